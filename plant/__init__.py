@@ -1,0 +1,15 @@
+"""The testbed plant: data, kinematics and exact closed-chain flexible dynamics.
+
+Nothing here knows about FMI or CAN.
+"""
+
+from .errors import ConfigurationError, MassDataError, ParameterError, PlantError, StepError
+from .parameters import BeamPart, FlexibleBody, Payload, PlantParameters, RigidPart
+from .plant import Plant, PlantOutputs, PlantState
+from .testbed import default_parameters
+
+__all__ = [
+    "BeamPart", "ConfigurationError", "FlexibleBody", "MassDataError", "ParameterError",
+    "Payload", "Plant", "PlantError", "PlantOutputs", "PlantParameters", "PlantState",
+    "RigidPart", "StepError", "default_parameters",
+]
