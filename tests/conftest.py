@@ -1,0 +1,36 @@
+"""Shared fixtures: the testbed parameters and a plant per modes-per-beam setting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant import Plant, default_parameters
+
+
+@pytest.fixture(scope="session")
+def params2():
+    return default_parameters(modes_per_beam=2)
+
+
+@pytest.fixture
+def plant2(params2):
+    return Plant(params2)
+
+
+def rotation(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def circle_pose(t: float) -> np.ndarray:
+    """The desired payload pose of testbed.md's trajectory, written here independently."""
+    period = 4.0
+    if t <= period:
+        psi = np.pi / 2 + np.pi * t / period - np.sin(np.pi * t / period)
+    elif t <= 4 * period:
+        psi = np.pi / 2 + np.pi + 2 * np.pi * (t - period) / period
+    else:
+        u = 5 * period - t
+        psi = 9 * np.pi - (np.pi / 2 + np.pi * u / period - np.sin(np.pi * u / period))
+    return np.array([-0.3 + 0.15 * np.cos(psi), 0.75 + 0.15 * np.sin(psi), 0.0])
