@@ -151,8 +151,8 @@ class PlantParameters:
     beam_thickness: float = 0.006
     gauge_fractions: tuple[float, float] = (0.10, 0.50)
     rtol: float = 1e-6
-    atol_position: float = 1e-9
-    atol_velocity: float = 1e-7
+    atol_position: float = 1e-8
+    atol_velocity: float = 1e-6
     max_modes_per_beam: int = field(default=8, repr=False)
 
     def __post_init__(self) -> None:

@@ -145,8 +145,11 @@ class Plant:
             s.z, s.z_rate, float(dt), s.step_size, tau, p.rtol, p.atol_position, p.atol_velocity,
             MAX_INTERNAL_STEPS, counters, self.model.n, *self._args)
         if status != kernel.OK:
-            raise StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; "
-                            "the state is kept from before the step", s.time)
+            theta = self.outputs().theta
+            raise StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; elbow angles "
+                            f"theta_2 = {math.degrees(theta[1]):.2f} deg, theta_5 = "
+                            f"{math.degrees(theta[4]):.2f} deg (0 = fully stretched); the state is kept "
+                            "from before the step", s.time)
         self._state = PlantState(s.time + dt, z, v, h_next, counters)
 
     # -- outputs ----------------------------------------------------------------------------

@@ -1,0 +1,94 @@
+"""The stepping interface: rollback, failures that keep the state, bad input, the integrator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant import ParameterError, Plant, PlantState, StepError, default_parameters
+from plant import kernel
+
+AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
+FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
+
+
+def _run(plant, steps, start=0):
+    for k in range(start, start + steps):
+        plant.step(0.002, AMPLITUDE * np.sin(2 * np.pi * FREQUENCY * 0.002 * k))
+    return plant.outputs()
+
+
+def test_set_state_repeats_a_run_bit_for_bit(plant2):
+    _run(plant2, 50)
+    saved = plant2.get_state()
+    first = _run(plant2, 100, start=50)
+    plant2.set_state(saved)
+    again = _run(plant2, 100, start=50)
+    for name in ("theta", "omega", "strain", "payload_pose", "payload_rate"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(again, name))
+    assert first.time == again.time
+
+
+def test_state_round_trips_through_a_flat_array(plant2):
+    _run(plant2, 20)
+    state = plant2.get_state()
+    restored = PlantState.from_array(state.to_array(), plant2.dof)
+    np.testing.assert_array_equal(restored.z, state.z)
+    assert restored.step_size == state.step_size and restored.time == state.time
+    with pytest.raises(ParameterError, match="expected"):
+        PlantState.from_array(np.zeros(5), plant2.dof)
+
+
+def test_a_step_that_cannot_succeed_raises_and_keeps_the_state(plant2):
+    # a large constant torque stretches arm 1 to its singular, fully extended configuration
+    with pytest.raises(StepError) as info:
+        for _ in range(2000):
+            before = plant2.get_state()
+            plant2.step(0.01, [20.0, -20.0, 0.0, 0.0, 0.0, 0.0])
+    assert info.value.time == pytest.approx(before.time)
+    after = plant2.get_state()
+    np.testing.assert_array_equal(after.z, before.z)
+    assert after.time == before.time
+    assert np.all(np.isfinite(plant2.outputs().theta))
+
+
+@pytest.mark.parametrize("dt, tau, message", [
+    (0.0, np.zeros(6), "dt = 0.0"),
+    (-1e-3, np.zeros(6), "dt = -0.001"),
+    (float("nan"), np.zeros(6), "dt = nan"),
+    (1e-3, np.zeros(5), "tau has 5 values: expected 6"),
+    (1e-3, [0, 0, np.inf, 0, 0, 0], "tau = "),
+])
+def test_bad_step_input_names_the_value(plant2, dt, tau, message):
+    with pytest.raises(ParameterError, match=message.replace("(", r"\(")):
+        plant2.step(dt, tau)
+    assert plant2.time == 0.0
+
+
+def test_rosenbrock_coefficients_satisfy_the_order_conditions():
+    """Hairer and Wanner's order conditions of Rosenbrock methods, from the tableau."""
+    gamma = kernel._GAMMA
+    beta = kernel._ALPHA + kernel._GAMMA_MATRIX - np.diag(np.full(4, gamma))
+    alpha_sums = kernel._ALPHA.sum(axis=1)
+    beta_sums = beta.sum(axis=1)
+    for b, order in ((kernel._B, 3), (kernel._B_HAT, 2)):
+        assert b.sum() == pytest.approx(1.0, abs=1e-14)
+        assert b @ beta_sums == pytest.approx(0.5 - gamma, abs=1e-14)
+        if order == 3:
+            assert b @ alpha_sums**2 == pytest.approx(1.0 / 3.0, abs=1e-14)
+            assert b @ beta @ beta_sums == pytest.approx(1.0 / 6.0 - gamma + gamma**2, abs=1e-14)
+
+
+def test_error_falls_with_the_tolerance():
+    def final_strain(rtol):
+        plant = Plant(default_parameters(modes_per_beam=2, rtol=rtol, atol_position=rtol * 1e-2,
+                                         atol_velocity=rtol))
+        return _run(plant, 500)
+
+    reference = final_strain(1e-11)
+    errors = []
+    for rtol in (1e-5, 1e-7, 1e-9):
+        out = final_strain(rtol)
+        errors.append(np.max(np.abs(out.payload_pose - reference.payload_pose)))
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 1e-9
