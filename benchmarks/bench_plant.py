@@ -33,7 +33,7 @@ def run(modes: int, phase: str):
 
     plant = Plant(default_parameters(modes_per_beam=modes))
     wave = np.sin if phase == "sin" else np.cos
-    steps = int(round(DURATION / DT))
+    steps = round(DURATION / DT)
     failure = None
     start = time.perf_counter()
     for k in range(steps):
@@ -56,7 +56,7 @@ def kernel_only(modes: int, phase: str) -> float:
     z, v, h = state.z, state.z_rate, state.step_size
     counters = np.zeros(4, dtype=np.int64)
     wave = np.sin if phase == "sin" else np.cos
-    taus = AMPLITUDE * wave(2 * np.pi * FREQUENCY * (np.arange(int(round(DURATION / DT))) * DT)[:, None])
+    taus = AMPLITUDE * wave(2 * np.pi * FREQUENCY * (np.arange(round(DURATION / DT)) * DT)[:, None])
     start = time.perf_counter()
     for tau in taus:
         z, v, status, h = kernel.advance(z, v, DT, h, tau, p.rtol, p.atol_position, p.atol_velocity,

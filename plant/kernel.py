@@ -143,7 +143,6 @@ def _arm_terms(i, z, v, tau3, n, geometry, gauss_s, gauss_m, gauss_phi, tip_phi,
                mass, force, theta_out, omega_out, closure, work):
     """Add arm i's contribution to M(z) and the generalized force; fill its joint outputs."""
     nx = 3 + 2 * n
-    ndof = 3 + 4 * n
     g = gauss_s.shape[1]
     ne = 2 * (g + 2)
     qoff = 3 + 2 * i * n

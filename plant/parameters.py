@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 from .errors import MassDataError, ParameterError
 
@@ -28,7 +29,7 @@ class RigidPart:
     first_moment: float
     second_moment: float
 
-    def reversed(self) -> "RigidPart":
+    def reversed(self) -> RigidPart:
         """The same part described from its other end: c' = m l - c, J' = J - 2 c l + m l^2."""
         l, m, c, j = self.length, self.mass, self.first_moment, self.second_moment
         return RigidPart(l, m, m * l - c, j - 2.0 * c * l + m * l * l)
@@ -50,7 +51,7 @@ class BeamPart(RigidPart):
 
     bending_stiffness: float = 39.3
 
-    def reversed(self) -> "BeamPart":
+    def reversed(self) -> BeamPart:
         r = RigidPart.reversed(self)
         return dataclasses.replace(self, first_moment=r.first_moment, second_moment=r.second_moment)
 
@@ -159,10 +160,10 @@ class PlantParameters:
         self.validate()
 
     # -- construction helpers -------------------------------------------------------------
-    def replace(self, **changes: Any) -> "PlantParameters":
+    def replace(self, **changes: Any) -> PlantParameters:
         return dataclasses.replace(self, **changes)
 
-    def with_values(self, values: Mapping[str, float]) -> "PlantParameters":
+    def with_values(self, values: Mapping[str, float]) -> PlantParameters:
         """Override fields by dotted path, e.g. ``{"B4.beam.mass": 0.16, "payload.mass": 20}``.
 
         Paths: ``<body>.<rotor|beam|stator>.<field>``, ``payload.<field>``,
@@ -173,7 +174,7 @@ class PlantParameters:
             params = params._with_value(path, value)
         return params
 
-    def _with_value(self, path: str, value: Any) -> "PlantParameters":
+    def _with_value(self, path: str, value: Any) -> PlantParameters:
         parts = path.split(".")
         if parts[0] in self.bodies and len(parts) == 3:
             body = self.bodies[parts[0]]
@@ -201,7 +202,7 @@ class PlantParameters:
                              f"payload.<field>, rotor_inertia.<joint> or a field of PlantParameters; "
                              f"bodies are {sorted(self.bodies)}")
 
-    def scaled(self, payload_mass: float = 1.0, beam_stiffness: float = 1.0) -> "PlantParameters":
+    def scaled(self, payload_mass: float = 1.0, beam_stiffness: float = 1.0) -> PlantParameters:
         """Scale the payload's density (m, c, J together) and every beam's EI."""
         p = self.payload
         payload = dataclasses.replace(p, mass=p.mass * payload_mass, first_moment=p.first_moment * payload_mass,

@@ -53,7 +53,7 @@ class PlantState:
     step_size: float
     counters: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))
 
-    def copy(self) -> "PlantState":
+    def copy(self) -> PlantState:
         return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.counters.copy())
 
     def to_array(self) -> np.ndarray:
@@ -62,7 +62,7 @@ class PlantState:
                                self.counters.astype(np.float64)))
 
     @classmethod
-    def from_array(cls, data: np.ndarray, dof: int) -> "PlantState":
+    def from_array(cls, data: np.ndarray, dof: int) -> PlantState:
         data = np.asarray(data, dtype=np.float64)
         if data.shape != (2 + 2 * dof + 4,):
             raise ParameterError(f"plant state of shape {data.shape}: expected ({2 + 2 * dof + 4},) "
@@ -155,7 +155,7 @@ class Plant:
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
         s = self._state
-        mass, force, theta, omega, closure = self._evaluate(s.z, s.z_rate)
+        mass, _, theta, omega, closure = self._evaluate(s.z, s.z_rate)
         n = self.model.n
         half_thickness = 0.5 * self.parameters.beam_thickness
         strain = np.zeros(8)

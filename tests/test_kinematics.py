@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant import ConfigurationError, Plant, default_parameters
-from plant import testbed
+from plant import ConfigurationError, Plant, default_parameters, testbed
 
 
 def _flexible_forward_kinematics(plant: Plant, theta: np.ndarray, z: np.ndarray):

@@ -7,8 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant import MassDataError, ParameterError, PlantParameters, RigidPart, default_parameters
-from plant import testbed
+from plant import MassDataError, ParameterError, PlantParameters, RigidPart, default_parameters, testbed
 
 
 def test_table1_as_printed_is_rejected_naming_the_bad_rows():

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant import ParameterError, Plant, PlantState, StepError, default_parameters
-from plant import kernel
+from plant import ParameterError, Plant, PlantState, StepError, default_parameters, kernel
 
 AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
 FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])

@@ -67,9 +67,9 @@ __all__ = [
     "BODIES",
     "PAYLOAD",
     "ROTOR_INERTIA",
+    "chain_joint_positions",
     "closed_chain_frequencies",
     "converged_frequencies",
-    "chain_joint_positions",
 ]
 
 # ----------------------------------------------------------------------------------------

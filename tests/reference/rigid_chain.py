@@ -47,13 +47,13 @@ Units SI, angles rad. No gravity (horizontal plane).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
-__all__ = ["RigidClosedChain", "SubBody", "assemble_body", "TABLE1_CORRECTED", "ROTOR_INERTIA"]
+__all__ = ["ROTOR_INERTIA", "TABLE1_CORRECTED", "RigidClosedChain", "SubBody", "assemble_body"]
 
 ArrayLike = Sequence[float]
 
@@ -102,7 +102,7 @@ J1_POS = np.array([0.0, 0.0])
 J6_POS = np.array([-0.600, 0.0])
 
 
-def assemble_body(parts: Sequence[SubBody]) -> Tuple[float, float, float, float]:
+def assemble_body(parts: Sequence[SubBody]) -> tuple[float, float, float, float]:
     """Weld sub-bodies laid end to end (first one at the inboard end).
 
     Returns (L, m, c, J): total length and the moments about the inboard end of the first
@@ -378,8 +378,8 @@ class RigidClosedChain:
         return np.linalg.solve(G, np.concatenate([np.zeros(3), np.asarray(rho_dot, float)]))
 
     def simulate(self, theta0: ArrayLike, theta_dot0: ArrayLike,
-                 tau_function: Optional[Callable[[float, np.ndarray, np.ndarray], ArrayLike]],
-                 t_end: float, t_eval: ArrayLike) -> Tuple[np.ndarray, np.ndarray]:
+                 tau_function: Callable[[float, np.ndarray, np.ndarray], ArrayLike] | None,
+                 t_end: float, t_eval: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Integrate the constrained ODE from t = 0 to t_end.
 
         tau_function(t, theta, theta_dot) -> tau (6); None means zero torque.
@@ -444,6 +444,7 @@ def _reduced_payload_acceleration(model: RigidClosedChain, rho, rho_dot, tau) ->
 
 def _main() -> None:
     import time
+
     from scipy.integrate import simpson
 
     np.set_printoptions(precision=6, suppress=False, linewidth=110)
