@@ -1,0 +1,112 @@
+"""The plant and the controller in a direct closed loop (no FMI), the paper's scenarios,
+and the metrics of the controller issue.
+
+This is the reference the co-simulation through the FMUs must reproduce.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller import Controller, ControllerConfig, Measurements
+from plant import Plant, PlantError, default_parameters
+from plant.parameters import PlantParameters
+
+HOLD_TIME = 2.0  # s held at the final pose after the 5 T motion
+
+SCENARIOS: dict[str, dict] = {
+    "pd": {"mode": "pd", "load_share": 0.5},
+    "fixed": {"mode": "fixed", "load_share": 0.5},
+    "adaptive": {"mode": "adaptive", "load_share": 0.5},
+    "adaptive_c1_0.25": {"mode": "adaptive", "load_share": 0.25},
+}
+
+
+@dataclass
+class ClosedLoopResult:
+    """Time series at every sample (arrays with one row per sample) and the run's status."""
+
+    time: np.ndarray
+    payload_pose: np.ndarray
+    payload_rate: np.ndarray
+    desired_pose: np.ndarray
+    estimated_pose: np.ndarray
+    strain: np.ndarray
+    tau: np.ndarray
+    a_hat: np.ndarray
+    s_mu: np.ndarray
+    error: str | None = None
+    config: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def metrics(self, motion_time: float | None = None) -> dict:
+        return scenario_metrics(self, motion_time)
+
+
+def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters | None = None,
+                    stop_time: float | None = None) -> ClosedLoopResult:
+    """Run plant and controller with a zero-order hold of one sample period.
+
+    Default stop time: the trajectory's 5 T plus 2 s of holding. A plant failure ends the
+    run early and is recorded in ``error``; the samples up to it are kept.
+    """
+    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters)
+    controller = Controller(config)
+    period = config.sample_period
+    stop = config.trajectory.duration + HOLD_TIME if stop_time is None else stop_time
+    count = int(round(stop / period)) + 1
+    rows: dict[str, list] = {k: [] for k in ("time", "payload_pose", "payload_rate", "desired_pose",
+                                             "estimated_pose", "strain", "tau", "a_hat", "s_mu")}
+    error = None
+    for k in range(count):
+        out = plant.outputs()
+        command = controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
+                                               out.payload_rate))
+        for name, value in (("time", k * period), ("payload_pose", out.payload_pose),
+                            ("payload_rate", out.payload_rate), ("desired_pose", command.desired_pose),
+                            ("estimated_pose", command.estimated_pose), ("strain", out.strain),
+                            ("tau", command.tau), ("a_hat", command.a_hat), ("s_mu", command.s_mu)):
+            rows[name].append(value)
+        if k == count - 1:
+            break
+        try:
+            plant.step(period, command.tau)
+        except PlantError as failure:
+            error = str(failure)
+            break
+    arrays = {k: np.array(v) for k, v in rows.items()}
+    return ClosedLoopResult(**arrays, error=error, config=config)
+
+
+def scenario_config(name: str, **overrides) -> ControllerConfig:
+    if name not in SCENARIOS:
+        raise KeyError(f"unknown scenario {name!r}: expected one of {sorted(SCENARIOS)}")
+    return ControllerConfig(**{**SCENARIOS[name], **overrides})
+
+
+def scenario_metrics(result: ClosedLoopResult, motion_time: float | None = None) -> dict:
+    """RMS / max position error (mm) and RMS orientation error (mrad) over the motion, RMS and
+    peak strain of each beam over the last 2 s, peak torque, final a_hat."""
+    motion = result.config.trajectory.duration if motion_time is None else motion_time
+    t = result.time
+    during = t <= motion + 1e-9
+    error = result.payload_pose - result.desired_pose
+    distance = np.hypot(error[:, 0], error[:, 1])[during]
+    orientation = np.angle(np.exp(1j * error[:, 2]))[during]
+    tail = t >= t[-1] - HOLD_TIME + 1e-9
+    strain = result.strain[tail]
+    beams = ("B1", "B2", "B5", "B4")
+    residual_rms = {b: float(np.sqrt(np.mean(strain[:, 2 * i:2 * i + 2] ** 2))) for i, b in enumerate(beams)}
+    residual_peak = {b: float(np.max(np.abs(strain[:, 2 * i:2 * i + 2]))) for i, b in enumerate(beams)}
+    return {
+        "rms_position_error_mm": float(1e3 * np.sqrt(np.mean(distance**2))),
+        "max_position_error_mm": float(1e3 * np.max(distance)),
+        "rms_orientation_error_mrad": float(1e3 * np.sqrt(np.mean(orientation**2))),
+        "residual_strain_rms": residual_rms,
+        "residual_strain_peak": residual_peak,
+        "peak_torque_nm": float(np.max(np.abs(result.tau))),
+        "final_a_hat": [float(x) for x in result.a_hat[-1]],
+        "completed": result.error is None,
+        "simulated_time": float(t[-1]),
+    }

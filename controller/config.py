@@ -1,0 +1,117 @@
+"""The controller's settings (defaults from the paper, Sec. 5) and its computed gains."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant import testbed
+
+from . import payload_model
+from .errors import ConfigurationError
+from .trajectory import CircleTrajectory
+
+MODES = ("pd", "fixed", "adaptive")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Every setting of the controller; all overridable.
+
+    ``mode``: "pd" (a_hat = 0), "fixed" (a_hat = the payload's true a) or "adaptive"
+    (a_hat(0) = ``a_hat_initial``, eq. 23). ``load_share`` is C1 (C2 = 1 - C1), ``mu`` the
+    mu-tip rate's weight, ``omega_c`` sets Lambda = omega_c 1 and K_d (Sec. 5).
+    ``adaptation_gain`` overrides the computed diagonal Gamma (4 values).
+    ``ideal_payload_sensor`` uses the plant's true payload pose and rate instead of the
+    estimate from encoders and strain gauges. ``modes_per_beam`` sizes the controller's own
+    modal model of the beams; ``rate_filter_hz`` is the cut-off of the filtered derivative
+    of the elastic estimates.
+    """
+
+    mode: str = "adaptive"
+    mu: float = testbed.MU
+    load_share: float = testbed.LOAD_SHARE_BALANCED
+    omega_c: float = testbed.OMEGA_C
+    sample_period: float = testbed.CONTROL_PERIOD
+    torque_limit: float = testbed.TORQUE_LIMIT
+    a_hat_initial: tuple[float, float, float, float] | None = None
+    adaptation_gain: tuple[float, float, float, float] | None = None
+    ideal_payload_sensor: bool = False
+    modes_per_beam: int = 2
+    rate_filter_hz: float = 50.0
+    trajectory: CircleTrajectory = CircleTrajectory()
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.mode not in MODES:
+            problems.append(f"mode = {self.mode!r}: expected one of {MODES}")
+        if not (0.0 < self.load_share < 1.0):
+            problems.append(f"load_share (C1) = {self.load_share!r}: must lie in (0, 1)")
+        if not (0.0 <= self.mu < 1.0):
+            problems.append(f"mu = {self.mu!r}: must lie in [0, 1)")
+        for name in ("omega_c", "sample_period", "torque_limit", "rate_filter_hz"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+                problems.append(f"{name} = {value!r}: must be a finite number > 0")
+        if self.adaptation_gain is not None and (
+                len(self.adaptation_gain) != 4 or not all(g >= 0.0 for g in self.adaptation_gain)):
+            problems.append(f"adaptation_gain = {self.adaptation_gain!r}: four values >= 0 expected")
+        if self.a_hat_initial is not None and len(self.a_hat_initial) != 4:
+            problems.append(f"a_hat_initial = {self.a_hat_initial!r}: four values (m, c_x, c_y, J_zz)")
+        if not (isinstance(self.modes_per_beam, int) and 0 <= self.modes_per_beam <= 8):
+            problems.append(f"modes_per_beam = {self.modes_per_beam!r}: an integer in [0, 8]")
+        if problems:
+            raise ConfigurationError("; ".join(problems))
+
+    def replace(self, **changes) -> "ControllerConfig":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def load_shares(self) -> tuple[float, float]:
+        return (self.load_share, 1.0 - self.load_share)
+
+
+def true_payload_parameters() -> np.ndarray:
+    """a = (m, c_x, c_y, J_zz) of the testbed's payload in its frame (testbed.md)."""
+    return np.array(testbed.payload().body_frame_parameters())
+
+
+def feedback_gain(omega_c: float, a=None, centre=testbed.CIRCLE_CENTRE) -> np.ndarray:
+    """K_d = Omega_c P(rho_c)^T M P(rho_c) (Sec. 5), with the payload's true M."""
+    a = true_payload_parameters() if a is None else a
+    p = payload_model.body_rate_map(centre[2])
+    return omega_c * p.T @ payload_model.mass_matrix(a) @ p
+
+
+def adaptation_gain(trajectory: CircleTrajectory, omega_c: float, feedback: np.ndarray,
+                    points: int = 400) -> np.ndarray:
+    """Diagonal Gamma of testbed.md: Gamma_mm = 4 Omega_c T / G_mm,
+    G = int_0^T W^T(dnu_d, nu_d, nu_d) K_d^-1 W(dnu_d, nu_d, nu_d) dt.
+
+    The orientation is constant along the circle, so W's J_zz column vanishes and G_JJ = 0;
+    as documented in testbed.md, G_JJ is evaluated with the missing angular acceleration
+    replaced by |dv_d| / (half the payload length).
+    """
+    period = trajectory.period
+    half_length = 0.5 * testbed.PAYLOAD_LENGTH
+    nodes, weights = np.polynomial.legendre.leggauss(points)
+    times = 0.5 * period * (nodes + 1.0)
+    weights = 0.5 * period * weights
+    k_inv = np.linalg.inv(feedback)
+    g = np.zeros((4, 4))
+    g_jj = 0.0
+    for t, w in zip(times, weights):
+        d = trajectory(t)
+        p = payload_model.body_rate_map(d.pose[2])
+        nu_d = p @ d.rate
+        nu_d_dot = payload_model.body_rate_map_derivative(d.pose[2], d.rate[2]) @ d.rate + p @ d.acceleration
+        big_w = payload_model.regressor(nu_d_dot, nu_d, nu_d)
+        g += w * big_w.T @ k_inv @ big_w
+        alpha = np.hypot(nu_d_dot[0], nu_d_dot[1]) / half_length
+        g_jj += w * alpha**2 * k_inv[2, 2]
+    diagonal = np.diag(g).copy()
+    diagonal[3] = g_jj if diagonal[3] <= 1e-12 * g_jj else diagonal[3]
+    return 4.0 * omega_c * period / diagonal
