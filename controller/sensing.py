@@ -53,9 +53,17 @@ class PayloadEstimator:
             testbed.default_parameters(modes_per_beam=modes_per_beam))
         n = self.model.n
         half_thickness = 0.5 * self.model.parameters.beam_thickness
-        # strain = (h/2) C q for the two gauges of each beam; least squares if n != 2
-        self._inverse = np.array([np.linalg.pinv(half_thickness * self.model.gauge_curvature[b])
-                                  for b in range(4)]) if n else np.zeros((4, 0, 2))
+        # strain = (h/2) C q for the two gauges of each beam. With more modes than gauges the
+        # deflection is the one of least elastic energy that meets the gauges (K^-1 weighted
+        # minimum norm); with fewer, the least-squares fit.
+        self._inverse = np.zeros((4, n, 2))
+        for b in range(4 if n else 0):
+            gauge = half_thickness * self.model.gauge_curvature[b]
+            if n > gauge.shape[0]:
+                compliance = np.linalg.inv(self.model.stiffness[b])
+                self._inverse[b] = compliance @ gauge.T @ np.linalg.inv(gauge @ compliance @ gauge.T)
+            else:
+                self._inverse[b] = np.linalg.pinv(gauge)
         time_constant = 1.0 / (2.0 * math.pi * rate_filter_hz)
         self._filter = time_constant / (time_constant + sample_period)
         self._period = sample_period
