@@ -55,7 +55,7 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
     controller = Controller(config)
     period = config.sample_period
     stop = config.trajectory.duration + HOLD_TIME if stop_time is None else stop_time
-    count = int(round(stop / period)) + 1
+    count = round(stop / period) + 1
     rows: dict[str, list] = {k: [] for k in ("time", "payload_pose", "payload_rate", "desired_pose",
                                              "estimated_pose", "strain", "tau", "a_hat", "s_mu")}
     error = None

@@ -42,7 +42,7 @@ class ControllerConfig:
     ideal_payload_sensor: bool = False
     modes_per_beam: int = 2
     rate_filter_hz: float = 50.0
-    trajectory: CircleTrajectory = CircleTrajectory()
+    trajectory: CircleTrajectory = dataclasses.field(default_factory=CircleTrajectory)
 
     def __post_init__(self) -> None:
         problems = []
@@ -66,7 +66,7 @@ class ControllerConfig:
         if problems:
             raise ConfigurationError("; ".join(problems))
 
-    def replace(self, **changes) -> "ControllerConfig":
+    def replace(self, **changes) -> ControllerConfig:
         return dataclasses.replace(self, **changes)
 
     @property

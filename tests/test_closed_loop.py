@@ -11,22 +11,17 @@ from coflex.closed_loop import run_closed_loop, scenario_config
 from controller import Controller, ControllerConfig, Measurements, PayloadEstimator
 from controller.trajectory import DesiredState
 from plant import Plant, default_parameters
-
-
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+from tests.conftest import spatial_cross, spatial_mass_matrix
 
 
 def _payload_acceleration(a, rho, rho_rate, tau_hat):
     """Eq. (12) for the rigid payload alone, from the 6-D forms, back in world rates."""
-    m, c_x, c_y, j = a
-    c = np.array([c_x, c_y, 0.0])
-    big_m = np.block([[m * np.eye(3), -_skew(c)], [_skew(c), np.diag([1.0, 1.0, j])]])
+    big_m = spatial_mass_matrix(a)
     cph, sph = np.cos(rho[2]), np.sin(rho[2])
     p = np.array([[cph, sph, 0], [-sph, cph, 0], [0, 0, 1.0]])
     nu = p @ rho_rate
     nu6 = np.array([nu[0], nu[1], 0, 0, 0, nu[2]])
-    cross = np.block([[_skew(nu6[3:]), np.zeros((3, 3))], [_skew(nu6[:3]), _skew(nu6[3:])]])
+    cross = spatial_cross(nu6)
     force = np.linalg.solve(p.T, tau_hat)
     rhs = np.array([force[0], force[1], 0, 0, 0, force[2]]) - cross @ big_m @ nu6
     keep = [0, 1, 5]

@@ -5,29 +5,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller import CircleTrajectory, ConfigurationError, Controller, ControllerConfig, Measurements
-from controller import payload_model
+from controller import (
+    CircleTrajectory,
+    ConfigurationError,
+    Controller,
+    ControllerConfig,
+    Measurements,
+    payload_model,
+)
 from controller.config import adaptation_gain, feedback_gain, true_payload_parameters
 from plant import Plant, default_parameters
-from tests.conftest import circle_pose
-
-
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+from tests.conftest import circle_pose, spatial_cross, spatial_mass_matrix
 
 
 def _spatial(a, nu_dot, nu_r, nu):
     """M nu_dot + nu_r^(x) M nu with the paper's 6-D definitions, planar components kept."""
-    m, c_x, c_y, j = a
-    c = np.array([c_x, c_y, 0.0])
-    big_m = np.block([[m * np.eye(3), -_skew(c)], [_skew(c), np.diag([1.0, 1.0, j])]])
+    big_m = spatial_mass_matrix(a)
 
     def six(n):
         return np.array([n[0], n[1], 0.0, 0.0, 0.0, n[2]])
 
-    v_r, w_r = six(nu_r)[:3], six(nu_r)[3:]
-    cross = np.block([[_skew(w_r), np.zeros((3, 3))], [_skew(v_r), _skew(w_r)]])
-    full = big_m @ six(nu_dot) + cross @ big_m @ six(nu)
+    full = big_m @ six(nu_dot) + spatial_cross(six(nu_r)) @ big_m @ six(nu)
     return full[[0, 1, 5]]
 
 
