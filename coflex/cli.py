@@ -27,6 +27,37 @@ def _modes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _build_fmus(args: argparse.Namespace) -> int:
+    from fmus.build import build_fmus
+
+    for name, path in build_fmus(args.out).items():
+        print(f"{name}: {path}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fmus.build import build_fmus
+
+    from .closed_loop import SCENARIOS
+    from .run import RunSettings, run_scenarios, summary_table
+
+    unknown = [s for s in args.scenario or [] if s not in SCENARIOS]
+    if unknown:
+        raise ParameterError(f"unknown scenario(s) {unknown}: expected any of {sorted(SCENARIOS)}")
+    settings = RunSettings(
+        scenarios=tuple(args.scenario) if args.scenario else tuple(SCENARIOS),
+        stop_time=args.stop_time, step=args.step, modes_per_beam=args.modes_per_beam, mu=args.mu,
+        omega_c=args.omega_c, load_share=args.load_share, ordering=args.ordering)
+    out = Path(args.out)
+    fmus = build_fmus(out / "fmus")
+    summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
+    print(summary_table(summary))
+    print(f"results, metrics.json and figures in {out}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coflex", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -38,6 +69,26 @@ def build_parser() -> argparse.ArgumentParser:
     modes.add_argument("--json", action="store_true",
                        help='print a JSON object with key "frequencies_hz" (ascending, non-zero)')
     modes.set_defaults(run=_modes)
+
+    build = sub.add_parser("build-fmus", help="build Plant.fmu and Controller.fmu")
+    build.add_argument("--out", default="build/fmus", help="output folder (default: build/fmus)")
+    build.set_defaults(run=_build_fmus)
+
+    run = sub.add_parser("run", help="co-simulate the paper's scenarios through the two FMUs")
+    run.add_argument("--out", default="results", help="output folder (default: results)")
+    run.add_argument("--scenario", action="append", metavar="NAME",
+                     help="pd, fixed, adaptive or adaptive_c1_0.25 (repeatable; default: all four)")
+    run.add_argument("--stop-time", type=float, default=22.0, help="s (default: 22 = 5 T + 2 s hold)")
+    run.add_argument("--step", type=float, default=0.002,
+                     help="communication step and controller sample period, s (default: 0.002)")
+    run.add_argument("--modes-per-beam", type=int, default=2, help="plant modes per beam (default: 2)")
+    run.add_argument("--mu", type=float, default=0.8, help="mu-tip weight (default: 0.8)")
+    run.add_argument("--omega-c", type=float, default=4.0, help="Omega_c, rad/s (default: 4)")
+    run.add_argument("--load-share", type=float, default=None, help="C1 for every scenario (default: each "
+                     "scenario's own)")
+    run.add_argument("--ordering", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(run=_run)
     return parser
 
 

@@ -86,16 +86,23 @@ def scenario_config(name: str, **overrides) -> ControllerConfig:
 
 
 def scenario_metrics(result: ClosedLoopResult, motion_time: float | None = None) -> dict:
+    """The metrics of one direct closed-loop run (see :func:`metrics`)."""
+    motion = result.config.trajectory.duration if motion_time is None else motion_time
+    return metrics(result.time, result.payload_pose, result.desired_pose, result.strain, result.tau,
+                   result.a_hat, motion, completed=result.error is None)
+
+
+def metrics(time, payload_pose, desired_pose, strain, tau, a_hat, motion_time: float,
+            completed: bool = True) -> dict:
     """RMS / max position error (mm) and RMS orientation error (mrad) over the motion, RMS and
     peak strain of each beam over the last 2 s, peak torque, final a_hat."""
-    motion = result.config.trajectory.duration if motion_time is None else motion_time
-    t = result.time
-    during = t <= motion + 1e-9
-    error = result.payload_pose - result.desired_pose
+    t = np.asarray(time)
+    during = t <= motion_time + 1e-9
+    error = np.asarray(payload_pose) - np.asarray(desired_pose)
     distance = np.hypot(error[:, 0], error[:, 1])[during]
     orientation = np.angle(np.exp(1j * error[:, 2]))[during]
     tail = t >= t[-1] - HOLD_TIME + 1e-9
-    strain = result.strain[tail]
+    strain = np.asarray(strain)[tail]
     beams = ("B1", "B2", "B5", "B4")
     residual_rms = {b: float(np.sqrt(np.mean(strain[:, 2 * i:2 * i + 2] ** 2))) for i, b in enumerate(beams)}
     residual_peak = {b: float(np.max(np.abs(strain[:, 2 * i:2 * i + 2]))) for i, b in enumerate(beams)}
@@ -105,8 +112,8 @@ def scenario_metrics(result: ClosedLoopResult, motion_time: float | None = None)
         "rms_orientation_error_mrad": float(1e3 * np.sqrt(np.mean(orientation**2))),
         "residual_strain_rms": residual_rms,
         "residual_strain_peak": residual_peak,
-        "peak_torque_nm": float(np.max(np.abs(result.tau))),
-        "final_a_hat": [float(x) for x in result.a_hat[-1]],
-        "completed": result.error is None,
+        "peak_torque_nm": float(np.max(np.abs(tau))),
+        "final_a_hat": [float(x) for x in np.asarray(a_hat)[-1]],
+        "completed": bool(completed),
         "simulated_time": float(t[-1]),
     }

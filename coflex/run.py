@@ -1,0 +1,169 @@
+"""The main job: the paper's scenarios co-simulated through Plant.fmu and Controller.fmu.
+
+Writes under ``--out`` (default ``results/``): one result table per scenario (CSV plus JSON
+metadata), ``metrics.json``, and PNG figures corresponding to the paper's Figures 3-6; prints
+a summary table.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from controller import CircleTrajectory
+from controller.config import true_payload_parameters
+
+from .closed_loop import HOLD_TIME, SCENARIOS, metrics
+
+PLANT_POSE = ("Plant.payload_x", "Plant.payload_y", "Plant.payload_phi")
+STRAINS = tuple(f"Plant.strain_{k}" for k in range(1, 9))
+TORQUES = tuple(f"Controller.tau_{n}" for n in range(1, 7))
+ESTIMATES = tuple(f"Controller.a_hat_{i}" for i in range(1, 5))
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What ``coflex run`` co-simulates; defaults are the paper's."""
+
+    scenarios: tuple[str, ...] = tuple(SCENARIOS)
+    stop_time: float = 5 * 4.0 + HOLD_TIME
+    step: float = 0.002
+    modes_per_beam: int = 2
+    mu: float = 0.8
+    omega_c: float = 4.0
+    trajectory_period: float = 4.0
+    load_share: float | None = None  # None: each scenario's own C1
+    ordering: str = "gauss-seidel"
+
+
+def component_parameters(name: str, settings: RunSettings) -> dict[str, dict]:
+    scenario = SCENARIOS[name]
+    share = scenario["load_share"] if settings.load_share is None else settings.load_share
+    return {
+        "Plant": {"modes_per_beam": settings.modes_per_beam},
+        "Controller": {"mode": scenario["mode"], "load_share": share, "mu": settings.mu,
+                       "omega_c": settings.omega_c, "sample_period": settings.step,
+                       "trajectory_period": settings.trajectory_period},
+    }
+
+
+def table_metrics(table: np.ndarray, settings: RunSettings, completed: bool) -> dict:
+    """The controller issue's metrics from a co-simulation result table."""
+    trajectory = CircleTrajectory(period=settings.trajectory_period)
+    t = table["time"]
+    desired = np.array([trajectory(x).pose for x in t])
+    pose = np.column_stack([table[n] for n in PLANT_POSE])
+    return metrics(t, pose, desired, np.column_stack([table[n] for n in STRAINS]),
+                   np.column_stack([table[n] for n in TORQUES]),
+                   np.column_stack([table[n] for n in ESTIMATES]), trajectory.duration, completed)
+
+
+def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet: bool = False) -> dict:
+    """Co-simulate every scenario; a failed run keeps its partial table and is reported."""
+    from fmus.master import CoSimulation, CoSimulationError
+
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, dict] = {}
+    tables: dict[str, np.ndarray] = {}
+    for name in settings.scenarios:
+        simulation = CoSimulation(fmus, parameters=component_parameters(name, settings), step=settings.step,
+                                  ordering=settings.ordering)
+        start = time.perf_counter()
+        error = None
+        try:
+            result = simulation.run(settings.stop_time, progress=not quiet)
+        except CoSimulationError as failure:
+            result, error = failure.result, str(failure)
+        finally:
+            simulation.terminate()
+        wall = time.perf_counter() - start
+        result.metadata.update({"scenario": name, "wall_time_s": wall, "error": error})
+        result.write(out / name)
+        tables[name] = result.table
+        entry = table_metrics(result.table, settings, completed=error is None)
+        entry.update({"wall_time_s": wall, "error": error})
+        summary[name] = entry
+        if not quiet and error:
+            print(f"{name}: {error}")
+    (out / "metrics.json").write_text(json.dumps({"scenarios": summary}, indent=2))
+    figures(tables, settings, out)
+    return summary
+
+
+def summary_table(summary: dict) -> str:
+    lines = [f"{'scenario':18s} {'RMS pos mm':>10s} {'max pos mm':>10s} {'RMS ori mrad':>12s} "
+             f"{'peak tau':>8s} {'resid. strain':>13s} {'m_hat':>8s}  status"]
+    for name, m in summary.items():
+        strain = max(m["residual_strain_rms"].values())
+        status = "ok" if m["completed"] else f"stopped at {m['simulated_time']:.2f} s"
+        lines.append(f"{name:18s} {m['rms_position_error_mm']:10.2f} {m['max_position_error_mm']:10.2f} "
+                     f"{m['rms_orientation_error_mrad']:12.2f} {m['peak_torque_nm']:8.2f} {strain:13.2e} "
+                     f"{m['final_a_hat'][0]:8.2f}  {status}")
+    return "\n".join(lines)
+
+
+def figures(tables: dict[str, np.ndarray], settings: RunSettings, out: Path) -> list[Path]:
+    """PNGs in the spirit of the paper's Figures 3-6."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trajectory = CircleTrajectory(period=settings.trajectory_period)
+    circle = np.array([trajectory(t).pose for t in np.linspace(0, trajectory.duration, 800)])
+    written = []
+    paths = [n for n in ("pd", "fixed", "adaptive") if n in tables]
+    if paths:
+        fig, axes = plt.subplots(1, len(paths), figsize=(5 * len(paths), 4.6), squeeze=False)
+        for ax, name in zip(axes[0], paths):
+            table = tables[name]
+            ax.plot(circle[:, 0], circle[:, 1], "k--", lw=1, label="desired")
+            ax.plot(table["Plant.payload_x"], table["Plant.payload_y"], lw=1.2, label="payload centre")
+            ax.set_title({"pd": "Fig. 3: PD feedback", "fixed": "Fig. 4: fixed parameters",
+                          "adaptive": "adaptive"}[name])
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)")
+            ax.set_aspect("equal")
+            ax.legend(loc="lower right", fontsize=8)
+        fig.tight_layout()
+        written.append(out / "fig3_4_payload_paths.png")
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    fig, (ax_pos, ax_ori) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for name, table in tables.items():
+        t = table["time"]
+        desired = np.array([trajectory(x).pose for x in t])
+        error = np.column_stack([table[n] for n in PLANT_POSE]) - desired
+        ax_pos.plot(t, 1e3 * np.hypot(error[:, 0], error[:, 1]), lw=1, label=name)
+        ax_ori.plot(t, 1e3 * np.angle(np.exp(1j * error[:, 2])), lw=1, label=name)
+    ax_pos.set_ylabel("position error (mm)")
+    ax_ori.set_ylabel("orientation error (mrad)")
+    ax_ori.set_xlabel("t (s)")
+    ax_pos.set_title("Fig. 5: tracking errors")
+    ax_pos.legend(fontsize=8)
+    fig.tight_layout()
+    written.append(out / "fig5_tracking_errors.png")
+    fig.savefig(written[-1], dpi=120)
+    plt.close(fig)
+    adaptive = [n for n in tables if SCENARIOS[n]["mode"] == "adaptive"]
+    if adaptive:
+        truth = true_payload_parameters()
+        labels = ("m (kg)", "c_x (kg m)", "c_y (kg m)", "J_zz (kg m^2)")
+        fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+        for i, ax in enumerate(axes):
+            for name in adaptive:
+                ax.plot(tables[name]["time"], tables[name][ESTIMATES[i]], lw=1, label=name)
+            ax.axhline(truth[i], color="k", ls="--", lw=1, label="payload's true value")
+            ax.set_ylabel(labels[i])
+        axes[0].set_title("Fig. 6: parameter estimates")
+        axes[0].legend(fontsize=8)
+        axes[-1].set_xlabel("t (s)")
+        fig.tight_layout()
+        written.append(out / "fig6_parameter_estimates.png")
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    return written

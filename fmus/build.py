@@ -1,0 +1,156 @@
+"""Build Plant.fmu and Controller.fmu with pythonfmu, self-contained and isolated.
+
+Self-contained: each FMU carries the Python sources it needs in its resources, so it runs
+wherever numpy, scipy and numba are installed, without coflex.
+
+Isolated: all pythonfmu FMUs in a process share one interpreter and one ``sys.modules``; two
+FMUs bundling modules of the same name would silently run whichever was imported first. So
+each FMU vendors ``plant`` (and ``controller``) inside a package of its own, named after the
+FMU and a hash of the bundled sources (``coflex_plant_<hash>``), with the imports rewritten;
+the slave script gets a unique name too. Two builds of identical sources share modules
+safely; any difference in the sources gives other names.
+
+Complete model structure: pythonfmu writes neither units, InitialUnknowns nor output
+dependencies. The modelDescription.xml is completed here: units for every signal, outputs
+with ``dependencies=""`` (no direct feedthrough: the plant integrates, the controller holds
+its sample), and InitialUnknowns.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree
+
+from pythonfmu.builder import FmuBuilder
+
+from plant.signals import PLANT_OUTPUTS, TORQUES
+from plant.signals import Signal as _Signal
+
+ROOT = Path(__file__).resolve().parent.parent
+FMUS = {
+    # FMU name: (facade module, packages it bundles)
+    "Plant": ("plant_fmu.py", ("plant",)),
+    "Controller": ("controller_fmu.py", ("plant", "controller")),
+}
+_EXTRA_UNITS = {"closure_error": "m", "energy": "J", "sample_period": "s", "trajectory_period": "s",
+                "omega_c": "rad/s", "torque_limit": "N.m", "initial_payload_x": "m",
+                "initial_payload_y": "m", "initial_payload_phi": "rad",
+                **{f"desired_{k}": u for k, u in (("x", "m"), ("y", "m"), ("phi", "rad"))},
+                **{f"estimated_{k}": u for k, u in (("x", "m"), ("y", "m"), ("phi", "rad"))},
+                "a_hat_1": "kg", "a_hat_2": "kg.m", "a_hat_3": "kg.m", "a_hat_4": "kg.m2"}
+
+
+def _units() -> dict[str, str]:
+    signals: tuple[_Signal, ...] = TORQUES + PLANT_OUTPUTS
+    return {**{s.name: s.unit for s in signals}, **_EXTRA_UNITS}
+
+
+def _sources(packages) -> list[Path]:
+    files = []
+    for package in packages:
+        files += sorted((ROOT / package).glob("*.py"))
+    return files
+
+
+def vendored_name(fmu: str) -> str:
+    """The unique package name the FMU's bundled sources live under."""
+    facade, packages = FMUS[fmu]
+    digest = hashlib.sha256()
+    for path in [Path(__file__).parent / facade, *_sources(packages)]:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return f"coflex_{fmu.lower()}_{digest.hexdigest()[:10]}"
+
+
+def _rewrite_imports(text: str, package: str, bundled) -> str:
+    names = "|".join(bundled)
+    text = re.sub(rf"^(\s*)from ({names})(\.|\s)", rf"\1from {package}.\2\3", text, flags=re.MULTILINE)
+    return re.sub(rf"^(\s*)import ({names})\b", rf"\1import {package}.\2 as \2", text, flags=re.MULTILINE)
+
+
+def _stage(fmu: str, stage: Path) -> tuple[Path, Path]:
+    facade, packages = FMUS[fmu]
+    package = vendored_name(fmu)
+    root = stage / package
+    root.mkdir(parents=True)
+    (root / "__init__.py").write_text(f'"""Sources of coflex bundled into {fmu}.fmu."""\n')
+    for name in packages:
+        (root / name).mkdir()
+        for source in _sources([name]):
+            (root / name / source.name).write_text(_rewrite_imports(source.read_text(), package, packages))
+    script = stage / f"{package}_slave.py"
+    script.write_text(_rewrite_imports((Path(__file__).parent / facade).read_text(), package, packages))
+    return script, root
+
+
+def _complete_model_description(xml: bytes) -> bytes:
+    root = ElementTree.fromstring(xml)
+    variables = root.find("ModelVariables")
+    units = _units()
+    used = set()
+    outputs, parameters = [], []
+    for index, variable in enumerate(variables, start=1):
+        name = variable.get("name")
+        real = variable.find("Real")
+        if real is not None and name in units and units[name] != "1":
+            real.set("unit", units[name])
+            used.add(units[name])
+        if variable.get("causality") == "output":
+            outputs.append(index)
+        if variable.get("causality") == "parameter":
+            parameters.append(index)
+    if used:
+        definitions = ElementTree.Element("UnitDefinitions")
+        for unit in sorted(used):
+            ElementTree.SubElement(definitions, "Unit", name=unit)
+        root.insert(list(root).index(root.find("CoSimulation")) + 1, definitions)
+    structure = root.find("ModelStructure")
+    for child in list(structure):
+        structure.remove(child)
+    node = ElementTree.SubElement(structure, "Outputs")
+    for index in outputs:
+        ElementTree.SubElement(node, "Unknown", index=str(index), dependencies="")
+    node = ElementTree.SubElement(structure, "InitialUnknowns")
+    for index in outputs:
+        ElementTree.SubElement(node, "Unknown", index=str(index),
+                               dependencies=" ".join(str(p) for p in parameters))
+    ElementTree.indent(root)
+    return ElementTree.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
+def _rewrite_description(fmu_path: Path) -> None:
+    temporary = fmu_path.with_suffix(".tmp")
+    with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as target:
+        for item in source.infolist():
+            data = source.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = _complete_model_description(data)
+            target.writestr(item, data)
+    temporary.replace(fmu_path)
+
+
+def build_fmu(fmu: str, out_dir: Path | str) -> Path:
+    """Build one FMU ("Plant" or "Controller") into ``out_dir``; returns its path."""
+    if fmu not in FMUS:
+        raise ValueError(f"unknown FMU {fmu!r}: expected one of {sorted(FMUS)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="coflex_fmu_") as stage:
+        script, package = _stage(fmu, Path(stage))
+        built = FmuBuilder.build_FMU(script, dest=out_dir, project_files=[package],
+                                     canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+    target = out_dir / f"{fmu}.fmu"
+    if Path(built) != target:
+        shutil.move(built, target)
+    _rewrite_description(target)
+    return target
+
+
+def build_fmus(out_dir: Path | str = "build/fmus") -> dict[str, Path]:
+    """Build Plant.fmu and Controller.fmu."""
+    return {name: build_fmu(name, out_dir) for name in FMUS}

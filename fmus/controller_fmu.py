@@ -1,0 +1,136 @@
+"""Controller.fmu: a thin FMI 2.0 co-simulation facade over :class:`controller.Controller`.
+
+Each ``do_step(t, h)`` that contains a sample instant k * sample_period (relative to the start
+time) computes that sample's torques from the inputs at t and holds them as outputs, so the
+outputs do not depend directly on the inputs. The communication step should divide the
+sample period (2 ms by default for both).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.enums import Fmi2Status
+
+from controller import ConfigurationError, Controller as ControllerModel, ControllerConfig, Measurements
+from controller.trajectory import CircleTrajectory
+from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
+
+PARAMETERS = {
+    # name: (FMI type, default, description)
+    "mode": (String, "adaptive", "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
+    "mu": (Real, 0.8, "mu-tip rate weight, in [0, 1)"),
+    "load_share": (Real, 0.5, "load sharing C1 of arm 1, in (0, 1); C2 = 1 - C1"),
+    "omega_c": (Real, 4.0, "Omega_c (rad/s): Lambda = Omega_c 1, K_d = Omega_c M"),
+    "trajectory_period": (Real, 4.0, "T of the circle (s); the motion lasts 5 T"),
+    "sample_period": (Real, 0.002, "controller sample period (s)"),
+    "torque_limit": (Real, 20.0, "joint torque saturation (N m)"),
+    "ideal_payload_sensor": (Boolean, False, "use the payload pose inputs instead of the estimate"),
+    "modes_per_beam": (Integer, 2, "modes per beam of the controller's own modal model"),
+}
+INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE
+DIAGNOSTICS = (
+    [(f"desired_{k}", f"desired payload pose {k}") for k in ("x", "y", "phi")]
+    + [(f"estimated_{k}", f"estimated payload pose {k}") for k in ("x", "y", "phi")]
+    + [(f"a_hat_{i}", f"estimate of a_{i}, a = (m, c_x, c_y, J_zz)") for i in range(1, 5)]
+    + [(f"s_mu_{i}", f"s_mu component {i}") for i in range(1, 4)]
+)
+
+
+class Controller(Fmi2Slave):
+    """The paper's passivity-based adaptive controller for the two cooperating flexible arms."""
+
+    author = "coflex"
+    description = ("Passivity-based adaptive controller (Damaren): mu-tip rate, load sharing, regressor "
+                   "feedforward, adaptation law; encoders, joint rates and strain gauges in, joint torques out")
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.modelName = "Controller"
+        self._model: ControllerModel | None = None
+        self._start_time = 0.0
+        for name, (kind, default, text) in PARAMETERS.items():
+            setattr(self, name, default)
+            self.register_variable(kind(name, causality=Fmi2Causality.parameter,
+                                        variability=Fmi2Variability.fixed, description=text,
+                                        setter=lambda v, n=name: self._set_parameter(n, v)))
+        for signal in INPUTS:
+            setattr(self, signal.name, 0.0)
+            self.register_variable(Real(signal.name, causality=Fmi2Causality.input,
+                                        variability=Fmi2Variability.continuous, description=signal.description))
+        self._outputs = {s.name: 0.0 for s in TORQUES}
+        self._outputs.update({name: 0.0 for name, _ in DIAGNOSTICS})
+        for signal in TORQUES:
+            self.register_variable(Real(signal.name, causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.discrete, description=signal.description,
+                                        getter=lambda n=signal.name: self._outputs[n]))
+        for name, text in DIAGNOSTICS:
+            self.register_variable(Real(name, causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.discrete, description=text,
+                                        getter=lambda n=name: self._outputs[n]))
+
+    def _set_parameter(self, name: str, value) -> None:
+        setattr(self, name, value)
+        self._model = None
+
+    def config(self) -> ControllerConfig:
+        return ControllerConfig(mode=str(self.mode), mu=float(self.mu), load_share=float(self.load_share),
+                                omega_c=float(self.omega_c), sample_period=float(self.sample_period),
+                                torque_limit=float(self.torque_limit),
+                                ideal_payload_sensor=bool(self.ideal_payload_sensor),
+                                modes_per_beam=int(self.modes_per_beam),
+                                trajectory=CircleTrajectory(period=float(self.trajectory_period)))
+
+    def _controller(self) -> ControllerModel:
+        if self._model is None:
+            self._model = ControllerModel(self.config())
+        return self._model
+
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._start_time = float(start_time)
+
+    def exit_initialization_mode(self):
+        try:
+            self._controller()
+        except ConfigurationError as error:
+            self.log(f"Controller: bad parameters: {error}", Fmi2Status.error)
+            raise
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        try:
+            controller = self._controller()
+        except ConfigurationError as error:
+            self.log(f"Controller: bad parameters: {error}", Fmi2Status.error)
+            return False
+        period = controller.config.sample_period
+        elapsed = current_time - self._start_time
+        # a sample instant in [t, t + h): the next one is samples * period
+        if controller.samples * period < elapsed + step_size - 1e-9 * period:
+            values = np.array([getattr(self, s.name) for s in INPUTS])
+            measurements = Measurements(values[0:6], values[6:12], values[12:20], values[20:23], values[23:26])
+            command = controller.step(measurements)
+            for signal, value in zip(TORQUES, command.tau):
+                self._outputs[signal.name] = float(value)
+            diagnostics = np.concatenate((command.desired_pose, command.estimated_pose, command.a_hat,
+                                          command.s_mu))
+            for (name, _), value in zip(DIAGNOSTICS, diagnostics):
+                self._outputs[name] = float(value)
+        return True
+
+    def _get_fmu_state(self):
+        state = {name: getattr(self, name) for name in PARAMETERS}
+        state.update({s.name: getattr(self, s.name) for s in INPUTS})
+        state["outputs"] = dict(self._outputs)
+        state["start_time"] = self._start_time
+        state["controller_state"] = [float(x) for x in self._controller().get_state()]
+        return state
+
+    def _set_fmu_state(self, state):
+        for name in PARAMETERS:
+            setattr(self, name, state[name])
+        for s in INPUTS:
+            setattr(self, s.name, state[s.name])
+        self._model = None
+        self._outputs = dict(state["outputs"])
+        self._start_time = state["start_time"]
+        self._controller().set_state(np.array(state["controller_state"]))

@@ -1,0 +1,358 @@
+"""The co-simulation master: fmpy FMU2Slave instances coupled as a System Structure
+Description says, fixed communication step, Gauss-Seidel or Jacobi.
+
+FMI 2.0 rules kept: parameters are set in the instantiated state, before initialization;
+connections are propagated in initialization mode (every FMU's outputs are read and the
+connected inputs set) before leaving it; communication points are t0 + n h, never a running
+sum; inputs are set only between steps; every call's status is checked in one place
+(:meth:`Component.call`), which names the FMU, the call and the time. A failing FMU stops the
+run with :class:`CoSimulationError`; the rows recorded so far are kept in its ``result``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.etree import ElementTree
+
+import numpy as np
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+SSD = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
+DEFAULT_SSD = Path(__file__).with_name("SystemStructure.ssd")
+ORDERINGS = ("gauss-seidel", "jacobi")
+
+
+class CoSimulationError(RuntimeError):
+    """An FMU call failed: ``fmu``, ``call``, ``time``, and the partial ``result``."""
+
+    def __init__(self, fmu: str, call: str, time: float, detail: str, result=None):
+        self.fmu, self.call, self.time, self.result = fmu, call, time, result
+        super().__init__(f"{fmu}: {call} failed at t = {time:.6f} s: {detail}")
+
+
+@dataclass(frozen=True)
+class Connection:
+    start_element: str
+    start_connector: str
+    end_element: str
+    end_connector: str
+
+
+@dataclass(frozen=True)
+class SystemDescription:
+    """Components (name -> FMU source) and connections of an SSP system structure."""
+
+    name: str
+    components: dict[str, str]
+    connections: tuple[Connection, ...]
+
+    @classmethod
+    def read(cls, path: Path | str = DEFAULT_SSD) -> "SystemDescription":
+        root = ElementTree.parse(path).getroot()
+        system = root.find("ssd:System", SSD)
+        components = {c.get("name"): c.get("source") for c in system.find("ssd:Elements", SSD)}
+        connections = tuple(Connection(c.get("startElement"), c.get("startConnector"), c.get("endElement"),
+                                       c.get("endConnector"))
+                            for c in system.find("ssd:Connections", SSD))
+        return cls(system.get("name"), components, connections)
+
+    def export_ssp(self, path: Path | str, fmus: dict[str, Path], ssd: Path | str = DEFAULT_SSD) -> Path:
+        """An .ssp archive (SystemStructure.ssd plus the FMUs in resources/) for other SSP tools."""
+        import zipfile
+
+        path = Path(path)
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.write(ssd, "SystemStructure.ssd")
+            for name, source in self.components.items():
+                archive.write(fmus[name], source)
+        return path
+
+
+def _cache_root() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "coflex" / "fmus"
+
+
+def extracted(fmu_path: Path | str, cache: Path | None = None) -> Path:
+    """The FMU unpacked once per content hash and reused, so that its compiled kernel
+    (numba caches next to the sources) survives between runs."""
+    fmu_path = Path(fmu_path)
+    digest = hashlib.sha256(fmu_path.read_bytes()).hexdigest()[:16]
+    root = _cache_root() if cache is None else Path(cache)
+    target = root / f"{fmu_path.stem}_{digest}"
+    if not (target / "modelDescription.xml").exists():
+        root.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=root))
+        extract(str(fmu_path), str(staging))
+        try:
+            staging.rename(target)
+        except OSError:  # another process got there first
+            shutil.rmtree(staging, ignore_errors=True)
+    return target
+
+
+@dataclass
+class Component:
+    """One FMU instance with its variables by name; every call goes through :meth:`call`."""
+
+    name: str
+    fmu_path: Path
+    unzipdir: Path
+    description: object = None
+    slave: FMU2Slave | None = None
+    variables: dict = field(default_factory=dict)
+    time: float = 0.0
+    messages: list = field(default_factory=list)
+    callbacks: object = None
+
+    def call(self, function: str, *args):
+        try:
+            return getattr(self.slave, function)(*args)
+        except Exception as error:  # fmpy raises FMICallException; ctypes errors too
+            log = "; ".join(self.messages[-5:])
+            detail = f"{error}" + (f" (FMU log: {log})" if log else "")
+            raise CoSimulationError(self.name, function, self.time, detail) from error
+
+    def set(self, name: str, value) -> None:
+        variable = self.variables[name]
+        kind = variable.type
+        setter = {"Real": "setReal", "Integer": "setInteger", "Boolean": "setBoolean", "String": "setString",
+                  "Enumeration": "setInteger"}[kind]
+        if kind == "String":
+            value = value.decode() if isinstance(value, bytes) else str(value)
+        self.call(setter, [variable.valueReference], [value])
+
+
+class CoSimulation:
+    """Two or more FMUs coupled by a system description, stepped with a fixed step."""
+
+    def __init__(self, fmus: dict[str, Path | str], system: SystemDescription | None = None,
+                 parameters: dict[str, dict] | None = None, step: float = 0.002,
+                 ordering: str = "gauss-seidel", start_time: float = 0.0, cache: Path | None = None):
+        if ordering not in ORDERINGS:
+            raise ValueError(f"ordering = {ordering!r}: expected one of {ORDERINGS}")
+        if not step > 0.0:
+            raise ValueError(f"step = {step!r}: must be > 0 s")
+        self.system = SystemDescription.read() if system is None else system
+        missing = set(self.system.components) - set(fmus)
+        if missing:
+            raise ValueError(f"no FMU given for components {sorted(missing)}")
+        self.step = float(step)
+        self.ordering = ordering
+        self.start_time = float(start_time)
+        self.parameters = parameters or {}
+        self.components = {}
+        for name in self.system.components:
+            path = Path(fmus[name])
+            unzipdir = extracted(path, cache)
+            self.components[name] = Component(name, path, unzipdir, read_model_description(str(unzipdir)))
+        for name, values in self.parameters.items():
+            if name not in self.components:
+                raise ValueError(f"parameters for unknown component {name!r}: components are "
+                                 f"{sorted(self.components)}")
+            known = {v.name for v in self.components[name].description.modelVariables}
+            unknown = set(values) - known
+            if unknown:
+                raise ValueError(f"{name}: unknown parameters {sorted(unknown)}")
+        # the order in which Gauss-Seidel steps the components: sources of the plant's inputs first
+        self.order = [n for n in ("Controller", "Plant") if n in self.components] + \
+            [n for n in self.components if n not in ("Controller", "Plant")]
+        self.recorded = [(c, v.name) for c in self.order for v in self.components[c].description.modelVariables
+                         if v.causality == "output" and v.type == "Real"]
+        self.n = 0
+        self.rows: list[tuple] = []
+        self._instantiated = False
+
+    # -- life cycle ---------------------------------------------------------------------
+    @staticmethod
+    def _callbacks(component: Component):
+        """FMI callbacks whose logger keeps each FMU's messages (for error reports)."""
+        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, defaultCallbacks
+
+        def log(env, instance, status, category, message):
+            text = message.decode(errors="replace") if isinstance(message, bytes) else str(message)
+            component.messages.append(text)
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(log)
+        callbacks.allocateMemory = defaultCallbacks.allocateMemory
+        callbacks.freeMemory = defaultCallbacks.freeMemory
+        component.callbacks = callbacks  # keep the ctypes objects alive
+        return callbacks
+
+    def initialize(self) -> None:
+        for name, c in self.components.items():
+            md = c.description
+            c.variables = {v.name: v for v in md.modelVariables}
+            c.slave = FMU2Slave(guid=md.guid, unzipDirectory=str(c.unzipdir),
+                                modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+            c.call("instantiate", False, self._callbacks(c), True)
+            c.call("setupExperiment", None, self.start_time)
+            for key, value in self.parameters.get(name, {}).items():
+                c.set(key, value)
+        for c in self.components.values():
+            c.call("enterInitializationMode")
+        self._propagate(self.components)  # connections before leaving initialization mode
+        for c in self.components.values():
+            c.call("exitInitializationMode")
+        self._propagate(self.components)
+        self._instantiated = True
+        self.n = 0
+        self.rows = [self._row()]
+
+    def terminate(self) -> None:
+        for c in self.components.values():
+            if c.slave is not None:
+                try:
+                    c.slave.terminate()
+                finally:
+                    c.slave.freeInstance()
+                    c.slave = None
+        self._instantiated = False
+
+    # -- stepping -------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return self.start_time + self.n * self.step
+
+    def _outputs(self, component: Component, names: list[str]) -> list[float]:
+        refs = [component.variables[n].valueReference for n in names]
+        return list(component.call("getReal", refs))
+
+    def _propagate(self, sources) -> None:
+        """Read the outputs of ``sources`` and set every input they are connected to."""
+        by_start: dict[str, list[Connection]] = {}
+        for connection in self.system.connections:
+            by_start.setdefault(connection.start_element, []).append(connection)
+        for name in sources:
+            connections = by_start.get(name, [])
+            if not connections:
+                continue
+            values = self._outputs(self.components[name], [c.start_connector for c in connections])
+            targets: dict[str, tuple[list, list]] = {}
+            for connection, value in zip(connections, values):
+                refs, vals = targets.setdefault(connection.end_element, ([], []))
+                refs.append(self.components[connection.end_element].variables[connection.end_connector].valueReference)
+                vals.append(value)
+            for end, (refs, vals) in targets.items():
+                self.components[end].call("setReal", refs, vals)
+
+    def _row(self) -> tuple:
+        values = [self.time]
+        for name in self.order:
+            c = self.components[name]
+            names = [v for comp, v in self.recorded if comp == name]
+            values += self._outputs(c, names)
+        return tuple(values)
+
+    def _do_step(self, component: Component, t: float) -> None:
+        component.time = t
+        component.call("doStep", t, self.step, True)
+
+    def advance(self, steps: int, progress=None) -> None:
+        """Take ``steps`` communication steps, recording every output at every point."""
+        for _ in range(steps):
+            t = self.time
+            if self.ordering == "gauss-seidel":
+                for name in self.order:
+                    self._do_step(self.components[name], t)
+                    self._propagate([name])
+            else:
+                for name in self.order:
+                    self._do_step(self.components[name], t)
+                self._propagate(self.order)
+            self.n += 1
+            for c in self.components.values():
+                c.time = self.time
+            self.rows.append(self._row())
+            if progress is not None:
+                progress.update(1)
+
+    def run(self, stop_time: float, progress: bool = False) -> "Result":
+        """Initialize (if needed) and run to ``stop_time``; partial results stay on failure."""
+        if not self._instantiated:
+            self.initialize()
+        steps = int(round((stop_time - self.time) / self.step))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=steps, unit="step", desc="co-simulation", leave=False)
+        try:
+            self.advance(steps, bar)
+        except CoSimulationError as error:
+            error.result = self.result()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        return self.result()
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        """Every FMU's serialized state, the communication point and the rows so far."""
+        states = {}
+        for name, c in self.components.items():
+            state = c.call("getFMUstate")
+            states[name] = bytes(c.call("serializeFMUstate", state))
+            c.call("freeFMUstate", state)
+        return {"n": self.n, "states": states, "rows": list(self.rows)}
+
+    def restore(self, checkpoint: dict) -> None:
+        """Go back (or branch) to a checkpoint of this same system."""
+        for name, c in self.components.items():
+            state = c.call("deSerializeFMUstate", checkpoint["states"][name])
+            c.call("setFMUstate", state)
+            c.call("freeFMUstate", state)
+        self.n = checkpoint["n"]
+        self.rows = list(checkpoint["rows"])
+        for c in self.components.values():
+            c.time = self.time
+
+    # -- results --------------------------------------------------------------------------
+    def result(self) -> "Result":
+        names = ["time"] + [f"{c}.{v}" for c, v in self.recorded]
+        table = np.array(self.rows, dtype=[(n, np.float64) for n in names])
+        metadata = {
+            "step": self.step, "ordering": self.ordering, "start_time": self.start_time,
+            "stop_time": self.time,
+            "fmus": {n: {"guid": c.description.guid, "path": str(c.fmu_path),
+                         "generationTool": c.description.generationTool} for n, c in self.components.items()},
+            "parameters": self.parameters,
+        }
+        return Result(table, metadata)
+
+
+@dataclass
+class Result:
+    """One row per communication point (structured array like fmpy's) and its metadata."""
+
+    table: np.ndarray
+    metadata: dict
+
+    def column(self, name: str) -> np.ndarray:
+        return self.table[name]
+
+    def write(self, stem: Path | str) -> tuple[Path, Path]:
+        """``stem``.csv and ``stem``.json (metadata with package versions)."""
+        import fmpy
+        import numpy
+
+        stem = Path(stem)
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        csv = stem.parent / f"{stem.name}.csv"
+        names = self.table.dtype.names
+        np.savetxt(csv, np.column_stack([self.table[n] for n in names]) if len(self.table) else np.zeros((0, len(names))),
+                   delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+        meta = dict(self.metadata)
+        meta["versions"] = {"fmpy": fmpy.__version__, "numpy": numpy.__version__}
+        meta["rows"] = int(len(self.table))
+        path = stem.parent / f"{stem.name}.json"
+        path.write_text(json.dumps(meta, indent=2, default=str))
+        return csv, path

@@ -1,0 +1,152 @@
+"""Plant.fmu: a thin FMI 2.0 co-simulation facade over :class:`plant.Plant`.
+
+Variables follow testbed.md's signal table. The plant is built lazily from the parameters
+the first time an output is read or a step is taken, and rebuilt when a parameter changes.
+The FMU state captures the plant's whole state (not only the registered variables).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu.enums import Fmi2Status
+
+from plant import Plant as PlantModel
+from plant import PlantError, PlantState, default_parameters
+from plant.signals import PAYLOAD_POSE, PAYLOAD_RATE, PLANT_OUTPUTS, SENSORS, TORQUES
+
+PARAMETERS = {
+    # name: (default, description)
+    "modes_per_beam": (2, "assumed modes per beam (0 = rigid, up to 8)"),
+    "damping_ratio": (0.01, "modal damping ratio of every beam mode"),
+    "bending_stiffness_scale": (1.0, "factor on every beam's EI (39.3 N m^2)"),
+    "payload_mass_scale": (1.0, "factor on the payload's m, c and J"),
+    "rtol": (1e-6, "relative tolerance of the plant's integrator"),
+    "initial_payload_x": (-0.3, "initial payload pose x (m)"),
+    "initial_payload_y": (0.9, "initial payload pose y (m)"),
+    "initial_payload_phi": (0.0, "initial payload pose phi (rad)"),
+}
+
+
+class Plant(Fmi2Slave):
+    """The testbed: two flexible arms holding one payload, exact closed-chain dynamics."""
+
+    author = "coflex"
+    description = ("Two planar three-joint arms with flexible links holding one rigid payload "
+                   "(Damaren's testbed, shared/testbed.md): joint torques in, encoders, joint rates, "
+                   "strain gauges and the true payload pose out")
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.modelName = "Plant"
+        self._model: PlantModel | None = None
+        self._failed = False
+        for name, (default, _) in PARAMETERS.items():
+            setattr(self, name, default)
+        for signal in TORQUES:
+            setattr(self, signal.name, 0.0)
+        self.register_variable(Integer("modes_per_beam", causality=Fmi2Causality.parameter,
+                                       variability=Fmi2Variability.fixed,
+                                       description=PARAMETERS["modes_per_beam"][1],
+                                       setter=lambda v: self._set_parameter("modes_per_beam", int(v))))
+        for name, (_, text) in PARAMETERS.items():
+            if name == "modes_per_beam":
+                continue
+            self.register_variable(Real(name, causality=Fmi2Causality.parameter,
+                                        variability=Fmi2Variability.fixed, description=text,
+                                        setter=lambda v, n=name: self._set_parameter(n, float(v))))
+        for signal in TORQUES:
+            self.register_variable(Real(signal.name, causality=Fmi2Causality.input,
+                                        variability=Fmi2Variability.continuous, description=signal.description))
+        self._outputs = {s.name: 0.0 for s in PLANT_OUTPUTS}
+        for signal in PLANT_OUTPUTS:
+            self.register_variable(Real(signal.name, causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.continuous, description=signal.description,
+                                        getter=lambda n=signal.name: self._output(n)))
+        for name, text in (("closure_error", "loop closure error, position norm (m)"),
+                           ("energy", "mechanical energy (J)")):
+            self._outputs[name] = 0.0
+            self.register_variable(Real(name, causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.continuous, description=text,
+                                        getter=lambda n=name: self._output(n)))
+        self.register_variable(Boolean("failed", causality=Fmi2Causality.output,
+                                       variability=Fmi2Variability.discrete,
+                                       description="true once a step has failed",
+                                       getter=lambda: self._failed))
+
+    # -- parameters and lazy construction -----------------------------------------------
+    def _set_parameter(self, name: str, value) -> None:
+        setattr(self, name, value)
+        self._model = None
+
+    def parameters(self):
+        params = default_parameters(modes_per_beam=int(self.modes_per_beam), damping_ratio=self.damping_ratio,
+                                    rtol=self.rtol,
+                                    initial_payload_pose=(self.initial_payload_x, self.initial_payload_y,
+                                                          self.initial_payload_phi))
+        return params.scaled(payload_mass=self.payload_mass_scale, beam_stiffness=self.bending_stiffness_scale)
+
+    def _plant(self) -> PlantModel:
+        if self._model is None:
+            self._model = PlantModel(self.parameters())
+            self._refresh()
+        return self._model
+
+    def _refresh(self) -> None:
+        out = self._model.outputs()
+        values = np.concatenate((out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate))
+        for signal, value in zip(PLANT_OUTPUTS, values):
+            self._outputs[signal.name] = float(value)
+        self._outputs["closure_error"] = float(math.hypot(out.closure_error[0], out.closure_error[1]))
+        self._outputs["energy"] = out.energy
+
+    def _output(self, name: str) -> float:
+        try:
+            self._plant()
+        except PlantError as error:  # reported once by exit_initialization_mode / do_step
+            self.log(str(error), Fmi2Status.error)
+        return self._outputs[name]
+
+    # -- FMI ------------------------------------------------------------------------------
+    def exit_initialization_mode(self):
+        try:
+            self._plant()
+        except PlantError as error:
+            self.log(f"Plant: bad parameters: {error}", Fmi2Status.error)
+            raise
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        try:
+            plant = self._plant()
+            plant.step(step_size, [getattr(self, s.name) for s in TORQUES])
+        except PlantError as error:
+            self._failed = True
+            self.log(f"Plant: step at t = {current_time} s failed: {error}", Fmi2Status.error)
+            return False
+        self._refresh()
+        return True
+
+    # -- full state: the plant's state too, not only the registered variables -------------
+    def _get_fmu_state(self):
+        state = {name: getattr(self, name) for name in PARAMETERS}
+        state.update({s.name: getattr(self, s.name) for s in TORQUES})
+        state["failed"] = self._failed
+        state["plant_state"] = self._plant().get_state().to_array().tolist()
+        return state
+
+    def _set_fmu_state(self, state):
+        for name in PARAMETERS:
+            setattr(self, name, state[name])
+        self._model = None
+        for s in TORQUES:
+            setattr(self, s.name, state[s.name])
+        self._failed = bool(state["failed"])
+        plant = self._plant()
+        plant.set_state(PlantState.from_array(np.array(state["plant_state"]), plant.dof))
+        self._refresh()
+
+
+SIGNALS = {"inputs": [s.name for s in TORQUES], "outputs": [s.name for s in PLANT_OUTPUTS],
+           "sensors": [s.name for s in SENSORS], "pose": [s.name for s in PAYLOAD_POSE + PAYLOAD_RATE]}
