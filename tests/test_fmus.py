@@ -1,0 +1,166 @@
+"""The FMUs built by pythonfmu, loaded through fmpy, and the master algorithm."""
+
+from __future__ import annotations
+
+import sys
+import zipfile
+from xml.etree import ElementTree
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+from fmpy.validation import validate_fmu
+
+from coflex.closed_loop import run_closed_loop, scenario_config
+from fmus.build import build_fmus, vendored_name
+from fmus.master import CoSimulation, CoSimulationError, SystemDescription
+from plant import Plant
+
+AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
+FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory):
+    return build_fmus(tmp_path_factory.mktemp("fmus"))
+
+
+@pytest.fixture(scope="session")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("fmu_cache")
+
+
+@pytest.mark.parametrize("name", ["Plant", "Controller"])
+def test_fmus_pass_fmpy_validation_with_complete_model_structure(fmus, name):
+    assert validate_fmu(str(fmus[name])) == []
+    with zipfile.ZipFile(fmus[name]) as archive:
+        root = ElementTree.fromstring(archive.read("modelDescription.xml"))
+    variables = list(root.find("ModelVariables"))
+    outputs = [i for i, v in enumerate(variables, start=1) if v.get("causality") == "output"]
+    structure = root.find("ModelStructure")
+    declared = structure.find("Outputs")
+    assert [int(u.get("index")) for u in declared] == outputs
+    assert all(u.get("dependencies") == "" for u in declared)  # no direct feedthrough
+    assert len(structure.find("InitialUnknowns")) == len(outputs)
+    assert root.find("CoSimulation").get("canGetAndSetFMUstate") == "true"
+    units = {v.get("name"): v.find("Real").get("unit") for v in variables if v.find("Real") is not None}
+    assert units.get("tau_1") == "N.m" and units.get("theta_1", "rad") == "rad"
+
+
+def test_bundled_sources_live_under_names_of_their_own(fmus):
+    names = {}
+    for name, path in fmus.items():
+        with zipfile.ZipFile(path) as archive:
+            names[name] = {n.split("/")[1] for n in archive.namelist() if n.startswith("resources/coflex_")}
+        assert vendored_name(name) in names[name]
+        # no bare top-level plant/controller package that another FMU could shadow
+        assert not any(n.startswith(("resources/plant/", "resources/controller/"))
+                       for n in zipfile.ZipFile(path).namelist())
+    assert vendored_name("Plant") != vendored_name("Controller")
+
+
+def test_plant_fmu_alone_matches_the_plant_class(fmus):
+    t = np.arange(0.0, 0.5 + 1e-12, 0.002)
+    signals = np.zeros(len(t), dtype=[("time", float)] + [(f"tau_{i}", float) for i in range(1, 7)])
+    signals["time"] = t
+    for i in range(6):
+        signals[f"tau_{i + 1}"] = AMPLITUDE[i] * np.sin(2 * np.pi * FREQUENCY[i] * t)
+    result = simulate_fmu(str(fmus["Plant"]), stop_time=0.5, step_size=0.002, output_interval=0.002,
+                          input=signals, output=["theta_1", "theta_5", "strain_3", "payload_x", "payload_phi"])
+    plant = Plant()
+    expected = [plant.outputs()]
+    for k in range(250):
+        plant.step(0.002, AMPLITUDE * np.sin(2 * np.pi * FREQUENCY * 0.002 * k))
+        expected.append(plant.outputs())
+    np.testing.assert_allclose(result["theta_1"], [o.theta[0] for o in expected], atol=1e-9)
+    np.testing.assert_allclose(result["theta_5"], [o.theta[4] for o in expected], atol=1e-9)
+    np.testing.assert_allclose(result["strain_3"], [o.strain[2] for o in expected], atol=1e-12)
+    np.testing.assert_allclose(result["payload_x"], [o.payload_pose[0] for o in expected], atol=1e-9)
+    # the bundled copy, not this process' plant package, ran inside the FMU
+    vendored = [m for m in sys.modules if m.startswith(vendored_name("Plant")) and m.endswith(".kernel")]
+    assert vendored and sys.modules[vendored[0]] is not sys.modules["plant.kernel"]
+
+
+def test_co_simulation_equals_the_direct_loop(fmus, cache):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, cache=cache)
+    result = simulation.run(1.0)
+    simulation.terminate()
+    direct = run_closed_loop(scenario_config("adaptive"), stop_time=1.0)
+    pose = np.column_stack([result.table[f"Plant.payload_{k}"] for k in ("x", "y", "phi")])
+    np.testing.assert_array_equal(pose, direct.payload_pose)
+    # the torque recorded at t_(k+1) is the one held over [t_k, t_(k+1)]
+    np.testing.assert_array_equal(result.table["Controller.tau_2"][1:], direct.tau[:-1, 1])
+    np.testing.assert_array_equal(result.table["Controller.a_hat_1"][1:], direct.a_hat[:-1, 0])
+
+
+def test_checkpoint_restore_repeats_and_branches(fmus, cache):
+    simulation = CoSimulation(fmus, cache=cache)
+    simulation.run(0.1)
+    checkpoint = simulation.checkpoint()
+    first = simulation.run(0.3).table.copy()
+    simulation.restore(checkpoint)
+    assert simulation.time == pytest.approx(0.1)
+    again = simulation.run(0.3).table
+    simulation.terminate()
+    for name in first.dtype.names:
+        np.testing.assert_array_equal(first[name], again[name])
+
+
+def test_jacobi_ordering_lags_the_torques_by_one_step(fmus, cache):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "fixed"}}, ordering="jacobi", cache=cache)
+    jacobi = simulation.run(0.2).table
+    simulation.terminate()
+    direct = run_closed_loop(scenario_config("fixed"), stop_time=0.2)
+    error = np.abs(jacobi["Plant.payload_x"] - direct.payload_pose[:, 0])
+    assert 0.0 < np.max(error) < 1e-4
+
+
+def test_two_plant_instances_stay_independent(fmus, cache):
+    description = SystemDescription("two plants", {"Plant": "Plant.fmu"}, ())
+    runs = [CoSimulation({"Plant": fmus["Plant"]}, system=description, cache=cache,
+                         parameters={"Plant": {"tau_1": torque}}) for torque in (0.5, -0.5)]
+    for _ in range(50):  # interleaved steps in one process
+        for run in runs:
+            run.run(run.time + 0.002)
+    tables = [run.result().table for run in runs]
+    for run in runs:
+        run.terminate()
+    for torque, table in zip((0.5, -0.5), tables):
+        plant = Plant()
+        for _ in range(50):
+            plant.step(0.002, [torque, 0, 0, 0, 0, 0])
+        assert table["Plant.theta_1"][-1] == pytest.approx(plant.outputs().theta[0], abs=1e-12)
+
+
+def test_failed_step_stops_with_an_error_naming_fmu_call_and_time_and_keeps_rows(fmus, cache):
+    description = SystemDescription("plant", {"Plant": "Plant.fmu"}, ())
+    simulation = CoSimulation({"Plant": fmus["Plant"]}, system=description, cache=cache,
+                              parameters={"Plant": {"tau_1": 20.0, "tau_2": -20.0}}, step=0.01)
+    with pytest.raises(CoSimulationError) as info:
+        simulation.run(2.0)
+    simulation.terminate()
+    error = info.value
+    assert error.fmu == "Plant" and error.call == "doStep"
+    assert 0.0 < error.time < 2.0
+    assert "elbow angles" in str(error)  # the FMU's log message
+    assert len(error.result.table) == round(error.time / 0.01) + 1
+
+
+def test_bad_parameter_gives_an_fmi_error_with_a_log_message(fmus, cache):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"load_share": 1.5}}, cache=cache)
+    with pytest.raises(CoSimulationError) as info:
+        simulation.run(0.01)
+    simulation.terminate()
+    assert info.value.fmu == "Controller"
+    assert "load_share (C1) = 1.5" in str(info.value)
+    with pytest.raises(ValueError, match="unknown parameters"):
+        CoSimulation(fmus, parameters={"Plant": {"no_such_parameter": 1.0}}, cache=cache)
+
+
+def test_ssp_archive_holds_the_system_and_the_fmus(fmus, tmp_path):
+    path = SystemDescription.read().export_ssp(tmp_path / "coflex.ssp", fmus)
+    with zipfile.ZipFile(path) as archive:
+        names = set(archive.namelist())
+        assert {"SystemStructure.ssd", "resources/Plant.fmu", "resources/Controller.fmu"} <= names
+        root = ElementTree.fromstring(archive.read("SystemStructure.ssd"))
+    assert len(root.find("{*}System/{*}Connections")) == 6 + 26
