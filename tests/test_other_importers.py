@@ -1,0 +1,54 @@
+"""The same two FMUs in two other FMI importers: Ecos (ecospy) and libcosim (libcosimpy).
+
+Both step their components in parallel (Jacobi: every FMU steps on the inputs of the last
+communication point), so they are compared with the fmpy master's Jacobi ordering.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fmus.build import build_fmus
+from fmus.master import CoSimulation
+
+STEPS = 150
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    return build_fmus(tmp_path_factory.mktemp("fmus_other"))
+
+
+@pytest.fixture(scope="module")
+def jacobi(fmus, tmp_path_factory):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, ordering="jacobi",
+                              cache=tmp_path_factory.mktemp("cache"))
+    table = simulation.run(STEPS * 0.002).table
+    simulation.terminate()
+    return np.column_stack([table[f"Plant.payload_{k}"] for k in ("x", "y", "phi")])
+
+
+def _run(engine: str, fmus, tmp_path) -> np.ndarray:
+    out = tmp_path / f"{engine}.npy"
+    completed = subprocess.run(
+        [sys.executable, "-m", "tests.reference.other_importers", engine, str(fmus["Plant"]),
+         str(fmus["Controller"]), "adaptive", str(STEPS), str(out)],
+        capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    return np.load(out)
+
+
+def test_ecos_matches_the_fmpy_master(fmus, jacobi, tmp_path):
+    poses = _run("ecos", fmus, tmp_path)  # a row at t = 0 and after every step
+    assert poses.shape == jacobi.shape
+    np.testing.assert_allclose(poses, jacobi, atol=1e-12)
+    assert np.ptp(poses[:, 0]) > 1e-5  # the payload moved
+
+
+def test_libcosim_matches_the_fmpy_master(fmus, jacobi, tmp_path):
+    poses = _run("libcosim", fmus, tmp_path)  # a row after every step
+    np.testing.assert_allclose(poses, jacobi[1:], atol=1e-12)
