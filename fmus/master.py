@@ -197,12 +197,13 @@ class CoSimulation:
             c.call("setupExperiment", None, self.start_time)
             for key, value in self.parameters.get(name, {}).items():
                 c.set(key, value)
+        self._plan()
         for c in self.components.values():
             c.call("enterInitializationMode")
         self._propagate(self.components)  # connections before leaving initialization mode
         for c in self.components.values():
             c.call("exitInitializationMode")
-        self._propagate(self.components)
+        self._propagate(self.order)
         self._instantiated = True
         self.n = 0
         self.rows = [self._row()]
@@ -222,34 +223,40 @@ class CoSimulation:
     def time(self) -> float:
         return self.start_time + self.n * self.step
 
-    def _outputs(self, component: Component, names: list[str]) -> list[float]:
-        refs = [component.variables[n].valueReference for n in names]
-        return list(component.call("getReal", refs))
-
-    def _propagate(self, sources) -> None:
-        """Read the outputs of ``sources`` and set every input they are connected to."""
-        by_start: dict[str, list[Connection]] = {}
-        for connection in self.system.connections:
-            by_start.setdefault(connection.start_element, []).append(connection)
-        for name in sources:
-            connections = by_start.get(name, [])
-            if not connections:
-                continue
-            values = self._outputs(self.components[name], [c.start_connector for c in connections])
-            targets: dict[str, tuple[list, list]] = {}
-            for connection, value in zip(connections, values):
-                refs, vals = targets.setdefault(connection.end_element, ([], []))
-                refs.append(self.components[connection.end_element].variables[connection.end_connector].valueReference)
-                vals.append(value)
-            for end, (refs, vals) in targets.items():
-                self.components[end].call("setReal", refs, vals)
-
-    def _row(self) -> tuple:
-        values = [self.time]
+    def _plan(self) -> None:
+        """Per component: the value references of its recorded outputs, and for each
+        connection from it, the position of the source among them and the target."""
+        self._recorded_refs = {}
+        self._routes = {}
         for name in self.order:
             c = self.components[name]
             names = [v for comp, v in self.recorded if comp == name]
-            values += self._outputs(c, names)
+            self._recorded_refs[name] = [c.variables[n].valueReference for n in names]
+            position = {n: i for i, n in enumerate(names)}
+            routes: dict[str, tuple[list, list]] = {}
+            for connection in self.system.connections:
+                if connection.start_element != name:
+                    continue
+                target = self.components[connection.end_element]
+                positions, refs = routes.setdefault(connection.end_element, ([], []))
+                positions.append(position[connection.start_connector])
+                refs.append(target.variables[connection.end_connector].valueReference)
+            self._routes[name] = routes
+        self._latest = {}
+
+    def _propagate(self, sources) -> None:
+        """Read the outputs of ``sources`` (one getReal each) and set every input they feed."""
+        for name in sources:
+            values = self.components[name].call("getReal", self._recorded_refs[name])
+            self._latest[name] = values
+            for end, (positions, refs) in self._routes[name].items():
+                self.components[end].call("setReal", refs, [values[i] for i in positions])
+
+    def _row(self) -> tuple:
+        """The outputs last read by :meth:`_propagate` (every component is read each step)."""
+        values = [self.time]
+        for name in self.order:
+            values += list(self._latest[name])
         return tuple(values)
 
     def _do_step(self, component: Component, t: float) -> None:
@@ -314,6 +321,7 @@ class CoSimulation:
         self.rows = list(checkpoint["rows"])
         for c in self.components.values():
             c.time = self.time
+        self._propagate(self.order)
 
     # -- results --------------------------------------------------------------------------
     def result(self) -> "Result":

@@ -164,3 +164,27 @@ def test_ssp_archive_holds_the_system_and_the_fmus(fmus, tmp_path):
         assert {"SystemStructure.ssd", "resources/Plant.fmu", "resources/Controller.fmu"} <= names
         root = ElementTree.fromstring(archive.read("SystemStructure.ssd"))
     assert len(root.find("{*}System/{*}Connections")) == 6 + 26
+
+
+def test_coflex_run_writes_tables_metrics_and_figures(tmp_path):
+    import json
+    import subprocess
+
+    out = tmp_path / "results"
+    completed = subprocess.run([sys.executable, "-m", "coflex.cli", "run", "--scenario", "fixed", "--stop-time",
+                                "0.4", "--quiet", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    assert "fixed" in completed.stdout
+    data = json.loads((out / "metrics.json").read_text())
+    fixed = data["scenarios"]["fixed"]
+    for key in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad",
+                "peak_torque_nm", "residual_strain_rms", "final_a_hat"):
+        assert key in fixed
+    direct = run_closed_loop(scenario_config("fixed"), stop_time=0.4).metrics()
+    for key in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad"):
+        assert fixed[key] == pytest.approx(direct[key], rel=1e-9)
+    assert fixed["final_a_hat"] == pytest.approx(direct["final_a_hat"])
+    for name in ("fixed.csv", "fixed.json", "fig3_4_payload_paths.png", "fig5_tracking_errors.png"):
+        assert (out / name).stat().st_size > 0
+    rows = np.loadtxt(out / "fixed.csv", delimiter=",", skiprows=1)
+    assert rows.shape[0] == 201
