@@ -75,6 +75,17 @@ class SystemDescription:
         return path
 
 
+def release(slave: FMU2Slave) -> None:
+    """Free an FMU instance but keep its shared library loaded.
+
+    pythonfmu's binary creates Python objects that outlive the instance; unloading the
+    library (fmpy's freeInstance calls dlclose) lets the garbage collector later run into
+    unmapped code and crash the process.
+    """
+    slave.fmi2FreeInstance(slave.component)
+    slave.component = None
+
+
 def _cache_root() -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "coflex" / "fmus"
@@ -213,8 +224,10 @@ class CoSimulation:
             if c.slave is not None:
                 try:
                     c.slave.terminate()
+                except Exception:  # noqa: BLE001 - an FMU that failed may refuse to terminate
+                    pass
                 finally:
-                    c.slave.freeInstance()
+                    release(c.slave)
                     c.slave = None
         self._instantiated = False
 

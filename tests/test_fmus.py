@@ -8,12 +8,12 @@ from xml.etree import ElementTree
 
 import numpy as np
 import pytest
-from fmpy import simulate_fmu
+from fmpy import instantiate_fmu, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 
 from coflex.closed_loop import run_closed_loop, scenario_config
 from fmus.build import build_fmus, vendored_name
-from fmus.master import CoSimulation, CoSimulationError, SystemDescription
+from fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted, release
 from plant import Plant
 
 AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
@@ -59,14 +59,18 @@ def test_bundled_sources_live_under_names_of_their_own(fmus):
     assert vendored_name("Plant") != vendored_name("Controller")
 
 
-def test_plant_fmu_alone_matches_the_plant_class(fmus):
+def test_plant_fmu_alone_matches_the_plant_class(fmus, cache):
     t = np.arange(0.0, 0.5 + 1e-12, 0.002)
     signals = np.zeros(len(t), dtype=[("time", float)] + [(f"tau_{i}", float) for i in range(1, 7)])
     signals["time"] = t
     for i in range(6):
         signals[f"tau_{i + 1}"] = AMPLITUDE[i] * np.sin(2 * np.pi * FREQUENCY[i] * t)
-    result = simulate_fmu(str(fmus["Plant"]), stop_time=0.5, step_size=0.002, output_interval=0.002,
-                          input=signals, output=["theta_1", "theta_5", "strain_3", "payload_x", "payload_phi"])
+    unzipdir = extracted(fmus["Plant"], cache)
+    instance = instantiate_fmu(str(unzipdir), read_model_description(str(unzipdir)), "CoSimulation")
+    result = simulate_fmu(str(unzipdir), stop_time=0.5, step_size=0.002, output_interval=0.002,
+                          input=signals, output=["theta_1", "theta_5", "strain_3", "payload_x", "payload_phi"],
+                          fmu_instance=instance)
+    release(instance)  # keeps the library loaded (see fmus.master.release)
     plant = Plant()
     expected = [plant.outputs()]
     for k in range(250):
