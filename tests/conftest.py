@@ -2,8 +2,29 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import numpy as np
 import pytest
+
+
+def pytest_sessionfinish(session, exitstatus):
+    session.config.coflex_exitstatus = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """End the process without interpreter finalization once FMUs were loaded.
+
+    pythonfmu's binaries hold Python objects in C++ statics; with several instances loaded
+    (and their libraries kept mapped, see fmus.master.release) their destructors run after
+    Python has finalized and crash the process at exit, after every test has reported.
+    """
+    if "fmus.master" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(getattr(config, "coflex_exitstatus", 0))
 
 from plant import Plant, default_parameters
 

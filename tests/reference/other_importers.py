@@ -8,6 +8,7 @@ binaries as fmpy, and mixing two importers in one process corrupts the heap at e
 
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
@@ -76,6 +77,10 @@ def main(argv: list[str]) -> None:
     runner = {"ecos": run_ecos, "libcosim": run_libcosim}[engine]
     np.save(out, runner(plant, controller, mode, int(steps)))
     sys.stdout.flush()
+    sys.stderr.flush()
+    # the engines' C++ statics may touch freed Python objects during finalization: the
+    # result is saved, so leave without it
+    os._exit(0)
 
 
 if __name__ == "__main__":
