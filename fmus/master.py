@@ -54,7 +54,7 @@ class SystemDescription:
     connections: tuple[Connection, ...]
 
     @classmethod
-    def read(cls, path: Path | str = DEFAULT_SSD) -> "SystemDescription":
+    def read(cls, path: Path | str = DEFAULT_SSD) -> SystemDescription:
         root = ElementTree.parse(path).getroot()
         system = root.find("ssd:System", SSD)
         components = {c.get("name"): c.get("source") for c in system.find("ssd:Elements", SSD)}
@@ -185,7 +185,7 @@ class CoSimulation:
     @staticmethod
     def _callbacks(component: Component):
         """FMI callbacks whose logger keeps each FMU's messages (for error reports)."""
-        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, defaultCallbacks
+        from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 
         def log(env, instance, status, category, message):
             text = message.decode(errors="replace") if isinstance(message, bytes) else str(message)
@@ -224,8 +224,8 @@ class CoSimulation:
             if c.slave is not None:
                 try:
                     c.slave.terminate()
-                except Exception:  # noqa: BLE001 - an FMU that failed may refuse to terminate
-                    pass
+                except Exception as error:  # noqa: BLE001 - a failed FMU may refuse; it is freed anyway
+                    c.messages.append(f"terminate: {error}")
                 finally:
                     release(c.slave)
                     c.slave = None
@@ -295,7 +295,7 @@ class CoSimulation:
             if progress is not None:
                 progress.update(1)
 
-    def run(self, stop_time: float, progress: bool = False) -> "Result":
+    def run(self, stop_time: float, progress: bool = False) -> Result:
         """Initialize (if needed) and run to ``stop_time``; partial results stay on failure."""
         if not self._instantiated:
             self.initialize()
@@ -337,7 +337,7 @@ class CoSimulation:
         self._propagate(self.order)
 
     # -- results --------------------------------------------------------------------------
-    def result(self) -> "Result":
+    def result(self) -> Result:
         names = ["time"] + [f"{c}.{v}" for c, v in self.recorded]
         table = np.array(self.rows, dtype=[(n, np.float64) for n in names])
         metadata = {
@@ -373,7 +373,7 @@ class Result:
                    delimiter=",", header=",".join(names), comments="", fmt="%.17g")
         meta = dict(self.metadata)
         meta["versions"] = {"fmpy": fmpy.__version__, "numpy": numpy.__version__}
-        meta["rows"] = int(len(self.table))
+        meta["rows"] = len(self.table)
         path = stem.parent / f"{stem.name}.json"
         path.write_text(json.dumps(meta, indent=2, default=str))
         return csv, path
