@@ -8,19 +8,13 @@ of a :class:`plant.model.Model` (which need not be the plant's own modal model).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .model import Model
 from .testbed import ARM_JOINTS
-
-_S = np.array([[0.0, -1.0], [1.0, 0.0]])
-
-
-def _direction(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle), np.sin(angle)])
-
 
 @dataclass(frozen=True)
 class ArmPose:
@@ -35,45 +29,53 @@ def arm_forward(model: Model, arm: int, theta_arm, q_arm=None, phi_reference: fl
     """Payload pose from arm ``arm`` (0 or 1) and dF/dtheta, dF/dq at (theta, q).
 
     ``q_arm`` holds the modal coordinates of the arm's two bodies from its base outwards
-    (None: rigid). phi is returned on the branch nearest ``phi_reference``.
+    (None: rigid). phi is returned on the branch nearest ``phi_reference``. Scalar
+    arithmetic throughout: the controller calls this four times per sample.
     """
     n = model.n
-    theta_arm = np.asarray(theta_arm, dtype=float)
-    q_arm = np.zeros(2 * n) if q_arm is None else np.asarray(q_arm, dtype=float)
-    position = model.base[arm].astype(float).copy()
+    theta = [float(x) for x in theta_arm]
+    q = [0.0] * (2 * n) if q_arm is None else [float(x) for x in q_arm]
+    x, y = float(model.base[arm][0]), float(model.base[arm][1])
     angle = 0.0
-    joint_points = []
-    tips = []  # (tip position, body angle, tip_phi, tip_slope, column offset)
+    joints = []
+    tips = []  # (tip x, tip y, body angle, body index, column offset)
     for k in range(2):
         b = 2 * arm + k
         layout = model.bodies[b]
-        angle += theta_arm[k]
-        joint_points.append(position.copy())
-        q = q_arm[k * n:(k + 1) * n]
-        deflection = model.tip_phi[b] @ q if n else 0.0
-        slope = model.tip_slope[b] @ q if n else 0.0
-        tip = position + (layout.base_side.length + layout.modes.length) * _direction(angle) \
-            + deflection * _direction(angle + np.pi / 2)
-        tips.append((tip, angle, model.tip_phi[b], model.tip_slope[b], k * n))
+        angle += theta[k]
+        joints.append((x, y))
+        deflection = 0.0
+        slope = 0.0
+        for j in range(n):
+            deflection += model.tip_phi[b, j] * q[k * n + j]
+            slope += model.tip_slope[b, j] * q[k * n + j]
+        c, s = math.cos(angle), math.sin(angle)
+        reach = layout.base_side.length + layout.modes.length
+        tx = x + reach * c - deflection * s
+        ty = y + reach * s + deflection * c
+        tips.append((tx, ty, c, s, b, k * n))
         angle += slope
-        position = tip + layout.far_side.length * _direction(angle)
-    joint_points.append(position.copy())
-    angle += theta_arm[2]
+        x = tx + layout.far_side.length * math.cos(angle)
+        y = ty + layout.far_side.length * math.sin(angle)
+    joints.append((x, y))
+    angle += theta[2]
     half = model.payload[4]
-    mid = position + half * _direction(angle)
+    mx, my = x + half * math.cos(angle), y + half * math.sin(angle)
     phi = angle + model.wrist_offset[arm]
-    phi = phi_reference + np.angle(np.exp(1j * (phi - phi_reference)))
-    j_theta = np.zeros((3, 3))
-    for k, point in enumerate(joint_points):
-        j_theta[0:2, k] = _S @ (mid - point)
+    phi = phi_reference + math.remainder(phi - phi_reference, 2.0 * math.pi)
+    j_theta = np.empty((3, 3))
+    for k, (jx, jy) in enumerate(joints):  # d(mid)/d(theta_k) = S (mid - joint_k)
+        j_theta[0, k] = -(my - jy)
+        j_theta[1, k] = mx - jx
         j_theta[2, k] = 1.0
     j_elastic = np.zeros((3, 2 * n))
-    for tip, body_angle, tip_phi, tip_slope, offset in tips:
-        normal = _direction(body_angle + np.pi / 2)
+    for tx, ty, c, s, b, offset in tips:
         for j in range(n):
-            j_elastic[0:2, offset + j] = tip_phi[j] * normal + tip_slope[j] * (_S @ (mid - tip))
-            j_elastic[2, offset + j] = tip_slope[j]
-    return ArmPose(np.array([mid[0], mid[1], phi]), j_theta, j_elastic)
+            w, slope = model.tip_phi[b, j], model.tip_slope[b, j]
+            j_elastic[0, offset + j] = -w * s - slope * (my - ty)
+            j_elastic[1, offset + j] = w * c + slope * (mx - tx)
+            j_elastic[2, offset + j] = slope
+    return ArmPose(np.array([mx, my, phi]), j_theta, j_elastic)
 
 
 def arm_joint_angles(theta) -> tuple[np.ndarray, np.ndarray]:
