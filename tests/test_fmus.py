@@ -192,3 +192,28 @@ def test_coflex_run_writes_tables_metrics_and_figures(tmp_path):
         assert (out / name).stat().st_size > 0
     rows = np.loadtxt(out / "fixed.csv", delimiter=",", skiprows=1)
     assert rows.shape[0] == 201
+
+
+def test_reset_returns_the_fmu_to_its_initial_state(fmus, cache):
+    unzipdir = extracted(fmus["Plant"], cache)
+    description = read_model_description(str(unzipdir))
+    refs = {v.name: v.valueReference for v in description.modelVariables}
+    instance = instantiate_fmu(str(unzipdir), description, "CoSimulation")
+
+    def run():
+        instance.setupExperiment(startTime=0.0)
+        instance.enterInitializationMode()
+        instance.exitInitializationMode()
+        start = instance.getReal([refs["theta_1"], refs["tau_1"]])
+        instance.setReal([refs["tau_1"]], [1.0])
+        for k in range(20):
+            instance.doStep(k * 0.002, 0.002)
+        return start, instance.getReal([refs["theta_1"], refs["payload_x"]])
+
+    first_start, first_end = run()
+    instance.reset()
+    again_start, again_end = run()
+    release(instance)
+    assert again_start == first_start and again_start[1] == 0.0
+    assert again_end == first_end
+    assert first_end[0] != first_start[0]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fmus.build import build_fmus
-from fmus.master import CoSimulation
+from fmus.master import CoSimulation, SystemDescription
 
 STEPS = 150
 
@@ -34,10 +34,13 @@ def jacobi(fmus, tmp_path_factory):
 
 def _run(engine: str, fmus, tmp_path) -> np.ndarray:
     out = tmp_path / f"{engine}.npy"
-    completed = subprocess.run(
-        [sys.executable, "-m", "tests.reference.other_importers", engine, str(fmus["Plant"]),
-         str(fmus["Controller"]), "adaptive", str(STEPS), str(out)],
-        capture_output=True, text=True, timeout=600)
+    if engine == "ecos-ssp":
+        ssp = SystemDescription.read().export_ssp(tmp_path / "coflex.ssp", fmus)
+        arguments = [engine, str(ssp), str(STEPS), str(out)]
+    else:
+        arguments = [engine, str(fmus["Plant"]), str(fmus["Controller"]), "adaptive", str(STEPS), str(out)]
+    completed = subprocess.run([sys.executable, "-m", "tests.reference.other_importers", *arguments],
+                               capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-2000:]
     return np.load(out)
 
@@ -52,3 +55,8 @@ def test_ecos_matches_the_fmpy_master(fmus, jacobi, tmp_path):
 def test_libcosim_matches_the_fmpy_master(fmus, jacobi, tmp_path):
     poses = _run("libcosim", fmus, tmp_path)  # a row after every step
     np.testing.assert_allclose(poses, jacobi[1:], atol=1e-12)
+
+
+def test_ecos_opens_the_exported_ssp_archive(fmus, jacobi, tmp_path):
+    poses = _run("ecos-ssp", fmus, tmp_path)
+    np.testing.assert_allclose(poses, jacobi, atol=1e-12)

@@ -2,7 +2,7 @@
 (``ecospy``) and the Open Simulation Platform's libcosim (``libcosimpy``).
 
 Each runner is called in a subprocess of its own (``python -m tests.reference.other_importers
-ENGINE PLANT_FMU CONTROLLER_FMU MODE STEPS OUT.npy``): the engines load the same pythonfmu
+ENGINE PLANT_FMU CONTROLLER_FMU MODE STEPS OUT.npy``, or ``ecos-ssp SSP STEPS OUT.npy``): the engines load the same pythonfmu
 binaries as fmpy, and mixing two importers in one process corrupts the heap at exit.
 """
 
@@ -42,6 +42,20 @@ def run_ecos(plant: str, controller: str, mode: str, steps: int) -> np.ndarray:
     return np.array(rows)
 
 
+def run_ecos_ssp(ssp: str, steps: int) -> np.ndarray:
+    """Ecos opening the .ssp archive the master exports (default parameters: adaptive)."""
+    from ecospy import EcosSimulation
+
+    with EcosSimulation(ssp_path=ssp, step_size=STEP) as simulation:
+        simulation.init()
+        rows = [[simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")]]
+        for _ in range(steps):
+            simulation.step(1)
+            rows.append([simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")])
+        simulation.terminate()
+    return np.array(rows)
+
+
 def run_libcosim(plant: str, controller: str, mode: str, steps: int) -> np.ndarray:
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
@@ -73,9 +87,13 @@ def run_libcosim(plant: str, controller: str, mode: str, steps: int) -> np.ndarr
 
 
 def main(argv: list[str]) -> None:
-    engine, plant, controller, mode, steps, out = argv
-    runner = {"ecos": run_ecos, "libcosim": run_libcosim}[engine]
-    np.save(out, runner(plant, controller, mode, int(steps)))
+    if argv[0] == "ecos-ssp":
+        _, ssp, steps, out = argv
+        np.save(out, run_ecos_ssp(ssp, int(steps)))
+    else:
+        engine, plant, controller, mode, steps, out = argv
+        runner = {"ecos": run_ecos, "libcosim": run_libcosim}[engine]
+        np.save(out, runner(plant, controller, mode, int(steps)))
     sys.stdout.flush()
     sys.stderr.flush()
     # the engines' C++ statics may touch freed Python objects during finalization: the
