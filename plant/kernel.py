@@ -138,6 +138,64 @@ def arm_inverse_kinematics(i, z, n, geometry, tip_phi, tip_slope, base, elbow, p
 
 
 @njit(cache=True)
+def arm_forward(i, theta, q, n, geometry, tip_phi, tip_slope, base, payload, wrist_offset, phi_reference):
+    """Payload pose reached by arm i from its joint angles (arm order) and modal coordinates,
+    with d pose / d theta (3 x 3) and d pose / d q (3 x 2n); phi nearest ``phi_reference``."""
+    jx = np.empty(3)
+    jy = np.empty(3)
+    tips = np.empty((2, 4))
+    x = base[i, 0]
+    y = base[i, 1]
+    angle = 0.0
+    for k in range(2):
+        b = 2 * i + k
+        angle += theta[k]
+        jx[k] = x
+        jy[k] = y
+        deflection = 0.0
+        slope = 0.0
+        for j in range(n):
+            deflection += tip_phi[b, j] * q[k * n + j]
+            slope += tip_slope[b, j] * q[k * n + j]
+        c = math.cos(angle)
+        s = math.sin(angle)
+        reach = geometry[b, L_BASE] + geometry[b, L_BEAM]
+        tx = x + reach * c - deflection * s
+        ty = y + reach * s + deflection * c
+        tips[k, 0] = tx
+        tips[k, 1] = ty
+        tips[k, 2] = c
+        tips[k, 3] = s
+        angle += slope
+        x = tx + geometry[b, L_FAR] * math.cos(angle)
+        y = ty + geometry[b, L_FAR] * math.sin(angle)
+    jx[2] = x
+    jy[2] = y
+    angle += theta[2]
+    half = payload[4]
+    mx = x + half * math.cos(angle)
+    my = y + half * math.sin(angle)
+    phi = angle + wrist_offset[i] - phi_reference
+    phi = phi_reference + math.atan2(math.sin(phi), math.cos(phi))
+    pose = np.array([mx, my, phi])
+    j_theta = np.empty((3, 3))
+    for k in range(3):
+        j_theta[0, k] = -(my - jy[k])
+        j_theta[1, k] = mx - jx[k]
+        j_theta[2, k] = 1.0
+    j_elastic = np.zeros((3, 2 * n))
+    for k in range(2):
+        b = 2 * i + k
+        for j in range(n):
+            w = tip_phi[b, j]
+            slope = tip_slope[b, j]
+            j_elastic[0, k * n + j] = -w * tips[k, 3] - slope * (my - tips[k, 1])
+            j_elastic[1, k * n + j] = w * tips[k, 2] + slope * (mx - tips[k, 0])
+            j_elastic[2, k * n + j] = slope
+    return pose, j_theta, j_elastic
+
+
+@njit(cache=True)
 def _arm_terms(i, z, v, tau3, n, geometry, gauss_s, gauss_m, gauss_phi, tip_phi, tip_slope,
                stiffness, damping, rotor, base, elbow, payload, wrist_offset,
                mass, force, theta_out, omega_out, closure, work):
