@@ -15,7 +15,7 @@ from pythonfmu.enums import Fmi2Status
 
 from plant import Plant as PlantModel
 from plant import PlantError, PlantState, default_parameters
-from plant.signals import PAYLOAD_POSE, PAYLOAD_RATE, PLANT_OUTPUTS, SENSORS, TORQUES
+from plant.signals import PLANT_OUTPUTS, TORQUES
 
 PARAMETERS = {
     # name: (default, description)
@@ -147,6 +147,3 @@ class Plant(Fmi2Slave):
         plant.set_state(PlantState.from_array(np.array(state["plant_state"]), plant.dof))
         self._refresh()
 
-
-SIGNALS = {"inputs": [s.name for s in TORQUES], "outputs": [s.name for s in PLANT_OUTPUTS],
-           "sensors": [s.name for s in SENSORS], "pose": [s.name for s in PAYLOAD_POSE + PAYLOAD_RATE]}

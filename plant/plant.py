@@ -84,6 +84,8 @@ class Plant:
         self.model: Model = build_model(self.parameters)
         self._args = self.model.kernel_args()
         self._work = kernel.workspace(self.model.n, self.model.gauss_s.shape[1])
+        self._stiffness, self._damping = kernel._elastic_matrices(self.model.n, self.model.stiffness,
+                                                                  self.model.damping)
         self._state: PlantState
         self.reset()
 
@@ -174,12 +176,10 @@ class Plant:
 
     def stiffness_matrix(self) -> np.ndarray:
         """The elastic stiffness in z (zero on the payload pose)."""
-        kf, _ = kernel._elastic_matrices(self.model.n, self.model.stiffness, self.model.damping)
-        return kf
+        return self._stiffness.copy()
 
     def damping_matrix(self) -> np.ndarray:
-        _, df = kernel._elastic_matrices(self.model.n, self.model.stiffness, self.model.damping)
-        return df
+        return self._damping.copy()
 
     def joint_jacobian(self, z=None) -> np.ndarray:
         """d theta / d z (6 x dof) at z, joints in order 1..6."""
@@ -200,7 +200,7 @@ class Plant:
 
     # -- internals --------------------------------------------------------------------------
     def _energy(self, mass, z, v) -> float:
-        return float(0.5 * v @ mass @ v + 0.5 * z @ self.stiffness_matrix() @ z)
+        return float(0.5 * v @ mass @ v + 0.5 * z @ self._stiffness @ z)
 
     def _evaluate(self, z, v, tau=None):
         ndof = self.dof
