@@ -34,11 +34,16 @@ def run_ecos(plant: str, controller: str, mode: str, steps: int) -> np.ndarray:
         structure.add_parameter_set("scenario", {"Controller::mode": mode})
         with EcosSimulation(structure=structure, step_size=STEP) as simulation:
             simulation.init(parameter_set="scenario")
-            rows = [[simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")]]
-            for _ in range(steps):
-                simulation.step(1)
-                rows.append([simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")])
-            simulation.terminate()
+            return _ecos_poses(simulation, steps)
+
+
+def _ecos_poses(simulation, steps: int) -> np.ndarray:
+    """The payload pose at t = 0 and after every step."""
+    rows = [[simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")]]
+    for _ in range(steps):
+        simulation.step(1)
+        rows.append([simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")])
+    simulation.terminate()
     return np.array(rows)
 
 
@@ -48,12 +53,7 @@ def run_ecos_ssp(ssp: str, steps: int) -> np.ndarray:
 
     with EcosSimulation(ssp_path=ssp, step_size=STEP) as simulation:
         simulation.init()
-        rows = [[simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")]]
-        for _ in range(steps):
-            simulation.step(1)
-            rows.append([simulation.get_real(f"Plant::payload_{k}") for k in ("x", "y", "phi")])
-        simulation.terminate()
-    return np.array(rows)
+        return _ecos_poses(simulation, steps)
 
 
 def run_libcosim(plant: str, controller: str, mode: str, steps: int) -> np.ndarray:
