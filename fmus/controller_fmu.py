@@ -2,8 +2,8 @@
 
 Each ``do_step(t, h)`` that contains a sample instant k * sample_period (relative to the start
 time) computes that sample's torques from the inputs at t and holds them as outputs, so the
-outputs do not depend directly on the inputs. The communication step should divide the
-sample period (2 ms by default for both).
+outputs do not depend directly on the inputs. The communication step must not exceed the
+sample period and should divide it (2 ms by default for both).
 """
 
 from __future__ import annotations
@@ -104,6 +104,10 @@ class Controller(Fmi2Slave):
             self.log(f"Controller: bad parameters: {error}", Fmi2Status.error)
             return False
         period = controller.config.sample_period
+        if step_size > period * (1.0 + 1e-9):
+            self.log(f"Controller: communication step {step_size} s exceeds the sample period {period} s; "
+                     "a step may hold at most one sample", Fmi2Status.error)
+            return False
         elapsed = current_time - self._start_time
         # a sample instant in [t, t + h): the next one is samples * period
         if controller.samples * period < elapsed + step_size - 1e-9 * period:

@@ -161,6 +161,14 @@ def test_bad_parameter_gives_an_fmi_error_with_a_log_message(fmus, cache):
         CoSimulation(fmus, parameters={"Plant": {"no_such_parameter": 1.0}}, cache=cache)
 
 
+def test_a_step_longer_than_the_sample_period_is_refused(fmus, cache):
+    simulation = CoSimulation(fmus, step=0.004, cache=cache)
+    with pytest.raises(CoSimulationError) as info:
+        simulation.run(0.04)
+    simulation.terminate()
+    assert info.value.fmu == "Controller" and "exceeds the sample period" in str(info.value)
+
+
 def test_ssp_archive_holds_the_system_and_the_fmus(fmus, tmp_path):
     path = SystemDescription.read().export_ssp(tmp_path / "coflex.ssp", fmus)
     with zipfile.ZipFile(path) as archive:
