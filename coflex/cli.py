@@ -55,7 +55,9 @@ def _run(args: argparse.Namespace) -> int:
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
     print(summary_table(summary))
     print(f"results, metrics.json and figures in {out}/")
-    return 0
+    # a scenario that stops mid-run (the plant leaving its workspace) is a result; one that
+    # could not start (bad parameters) is an error
+    return 2 if any(m.get("simulated_time", 0.0) == 0.0 for m in summary.values()) else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.run(args)
-    except ParameterError as error:
+    except ValueError as error:  # ParameterError, ConfigurationError and bad settings
         parser.exit(2, f"coflex {args.command}: error: {error}\n")
     except PlantError as error:
         print(f"coflex {args.command}: error: {error}", file=sys.stderr)

@@ -83,14 +83,18 @@ def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet
         wall = time.perf_counter() - start
         result.metadata.update({"scenario": name, "wall_time_s": wall, "error": error})
         result.write(out / name)
-        tables[name] = result.table
-        entry = table_metrics(result.table, settings, completed=error is None)
+        if len(result.table):
+            tables[name] = result.table
+            entry = table_metrics(result.table, settings, completed=error is None)
+        else:  # failed before the first communication point (bad parameters)
+            entry = {"completed": False, "simulated_time": 0.0}
         entry.update({"wall_time_s": wall, "error": error})
         summary[name] = entry
         if not quiet and error:
             print(f"{name}: {error}")
     (out / "metrics.json").write_text(json.dumps({"scenarios": summary}, indent=2))
-    figures(tables, settings, out)
+    if tables:
+        figures(tables, settings, out)
     return summary
 
 
@@ -98,6 +102,9 @@ def summary_table(summary: dict) -> str:
     lines = [f"{'scenario':18s} {'RMS pos mm':>10s} {'max pos mm':>10s} {'RMS ori mrad':>12s} "
              f"{'peak tau':>8s} {'resid. strain':>13s} {'m_hat':>8s}  status"]
     for name, m in summary.items():
+        if "rms_position_error_mm" not in m:
+            lines.append(f"{name:18s} did not start: {m['error']}")
+            continue
         strain = max(m["residual_strain_rms"].values())
         status = "ok" if m["completed"] else f"stopped at {m['simulated_time']:.2f} s"
         lines.append(f"{name:18s} {m['rms_position_error_mm']:10.2f} {m['max_position_error_mm']:10.2f} "

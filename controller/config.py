@@ -59,8 +59,9 @@ class ControllerConfig:
         if self.adaptation_gain is not None and (
                 len(self.adaptation_gain) != 4 or not all(g >= 0.0 for g in self.adaptation_gain)):
             problems.append(f"adaptation_gain = {self.adaptation_gain!r}: four values >= 0 expected")
-        if self.a_hat_initial is not None and len(self.a_hat_initial) != 4:
-            problems.append(f"a_hat_initial = {self.a_hat_initial!r}: four values (m, c_x, c_y, J_zz)")
+        if self.a_hat_initial is not None and (len(self.a_hat_initial) != 4 or not all(
+                math.isfinite(a) for a in self.a_hat_initial)):
+            problems.append(f"a_hat_initial = {self.a_hat_initial!r}: four finite values (m, c_x, c_y, J_zz)")
         if not (isinstance(self.modes_per_beam, int) and 0 <= self.modes_per_beam <= 8):
             problems.append(f"modes_per_beam = {self.modes_per_beam!r}: an integer in [0, 8]")
         if problems:

@@ -16,7 +16,7 @@ from plant.kinematics import arm_forward, arm_joint_angles, joint_torques
 
 from . import payload_model
 from .config import ControllerConfig, adaptation_gain, feedback_gain, true_payload_parameters
-from .errors import ConfigurationError
+from .errors import ConfigurationError, ControllerError
 from .sensing import Measurements, PayloadEstimator
 
 
@@ -87,6 +87,12 @@ class Controller:
 
     # -- one sample -----------------------------------------------------------------------
     def step(self, measurements: Measurements) -> ControllerOutput:
+        """One sample. Non-finite measurements raise :class:`ControllerError` and leave the
+        controller's state untouched (the caller decides: hold, or zero torque)."""
+        for name in ("theta", "omega", "strain"):
+            values = np.asarray(getattr(measurements, name), dtype=float)
+            if not np.all(np.isfinite(values)):
+                raise ControllerError(f"non-finite {name} measurement: {values.tolist()}")
         c = self.config
         t = self.time
         desired = c.trajectory(t)

@@ -49,6 +49,8 @@ class Controller(Fmi2Slave):
         super().__init__(**kwargs)
         self.modelName = "Controller"
         self._model: ControllerModel | None = None
+        self._initialized = False
+        self._refused: str | None = None
         self._start_time = 0.0
         for name, (kind, default, text) in PARAMETERS.items():
             setattr(self, name, default)
@@ -71,6 +73,12 @@ class Controller(Fmi2Slave):
                                         getter=lambda n=name: self._outputs[n]))
 
     def _set_parameter(self, name: str, value) -> None:
+        if self._initialized:  # variability "fixed": FMI 2.0 allows no change after initialization
+            # refused, and reported by the next doStep (an exception here would go through
+            # pythonfmu's C bridge, which does not survive it)
+            self._refused = f"{self.modelName}: parameter {name} cannot change after initialization"
+            self.log(self._refused, Fmi2Status.error)
+            return
         setattr(self, name, value)
         self._model = None
 
@@ -96,8 +104,12 @@ class Controller(Fmi2Slave):
         except ConfigurationError as error:
             self.log(f"Controller: bad parameters: {error}", Fmi2Status.error)
             raise
+        self._initialized = True
 
     def do_step(self, current_time: float, step_size: float) -> bool:
+        if self._refused:
+            self.log(self._refused, Fmi2Status.error)
+            return False
         try:
             controller = self._controller()
         except ConfigurationError as error:
@@ -113,7 +125,11 @@ class Controller(Fmi2Slave):
         if controller.samples * period < elapsed + step_size - 1e-9 * period:
             values = np.array([getattr(self, s.name) for s in INPUTS])
             measurements = Measurements(values[0:6], values[6:12], values[12:20], values[20:23], values[23:26])
-            command = controller.step(measurements)
+            try:
+                command = controller.step(measurements)
+            except ControllerError as error:
+                self.log(f"Controller: sample at t = {current_time} s refused: {error}", Fmi2Status.error)
+                return False
             for signal, value in zip(TORQUES, command.tau):
                 self._outputs[signal.name] = float(value)
             diagnostics = np.concatenate((command.desired_pose, command.estimated_pose, command.a_hat,
@@ -131,6 +147,7 @@ class Controller(Fmi2Slave):
         return state
 
     def _set_fmu_state(self, state):
+        self._initialized = True
         for name in PARAMETERS:
             setattr(self, name, state[name])
         for s in INPUTS:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import os
 import shutil
 import tempfile
@@ -91,20 +92,42 @@ def _cache_root() -> Path:
     return Path(base) / "coflex" / "fmus"
 
 
+def content_key(fmu_path: Path | str) -> str:
+    """A hash of what an FMU does: every archived file, with the model description's
+    per-build GUID and generation date left out, so rebuilding identical sources hits the
+    same cache entry."""
+    import zipfile
+
+    digest = hashlib.sha256()
+    with zipfile.ZipFile(fmu_path) as archive:
+        for name in sorted(archive.namelist()):
+            data = archive.read(name)
+            if name == "modelDescription.xml":
+                data = re.sub(rb'(guid|generationDateAndTime)="[^"]*"', b"", data)
+            digest.update(name.encode())
+            digest.update(data)
+    return digest.hexdigest()[:16]
+
+
 def extracted(fmu_path: Path | str, cache: Path | None = None) -> Path:
-    """The FMU unpacked once per content hash and reused, so that its compiled kernel
-    (numba caches next to the sources) survives between runs."""
+    """The FMU unpacked once per content and reused, so that its compiled kernel (numba
+    caches next to the sources) survives between runs."""
     fmu_path = Path(fmu_path)
-    digest = hashlib.sha256(fmu_path.read_bytes()).hexdigest()[:16]
     root = _cache_root() if cache is None else Path(cache)
-    target = root / f"{fmu_path.stem}_{digest}"
-    if not (target / "modelDescription.xml").exists():
-        root.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=root))
+    target = root / f"{fmu_path.stem}_{content_key(fmu_path)}"
+    if (target / "modelDescription.xml").exists():
+        return target
+    root.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=root))
+    try:
         extract(str(fmu_path), str(staging))
         try:
             staging.rename(target)
-        except OSError:  # another process got there first
+        except OSError:
+            if not (target / "modelDescription.xml").exists():  # not another process' copy
+                raise
+    finally:
+        if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
     return target
 
@@ -122,11 +145,13 @@ class Component:
     time: float = 0.0
     messages: list = field(default_factory=list)
     callbacks: object = None
+    failed: bool = False
 
     def call(self, function: str, *args):
         try:
             return getattr(self.slave, function)(*args)
         except Exception as error:  # fmpy raises FMICallException; ctypes errors too
+            self.failed = True
             log = "; ".join(self.messages[-5:])
             detail = f"{error}" + (f" (FMU log: {log})" if log else "")
             raise CoSimulationError(self.name, function, self.time, detail) from error
@@ -180,6 +205,7 @@ class CoSimulation:
         self.n = 0
         self.rows: list[tuple] = []
         self._instantiated = False
+        self._checkpointed = False
 
     # -- life cycle ---------------------------------------------------------------------
     @staticmethod
@@ -220,15 +246,18 @@ class CoSimulation:
         self.rows = [self._row()]
 
     def terminate(self) -> None:
+        """fmi2Terminate where FMI 2.0 allows it (not after an error), then free every instance."""
         for c in self.components.values():
-            if c.slave is not None:
-                try:
-                    c.slave.terminate()
-                except Exception as error:  # noqa: BLE001 - a failed FMU may refuse; it is freed anyway
-                    c.messages.append(f"terminate: {error}")
-                finally:
-                    release(c.slave)
-                    c.slave = None
+            if c.slave is None:
+                continue
+            if c.slave.component is not None:
+                if not c.failed and self._instantiated:
+                    try:
+                        c.slave.terminate()
+                    except Exception as error:  # noqa: BLE001 - the instance is freed anyway
+                        c.messages.append(f"terminate: {error}")
+                release(c.slave)
+            c.slave = None
         self._instantiated = False
 
     # -- stepping -------------------------------------------------------------------------
@@ -274,7 +303,8 @@ class CoSimulation:
 
     def _do_step(self, component: Component, t: float) -> None:
         component.time = t
-        component.call("doStep", t, self.step, True)
+        # noSetFMUStatePriorToCurrentPoint: only promised while no checkpoint was taken
+        component.call("doStep", t, self.step, not self._checkpointed)
 
     def advance(self, steps: int, progress=None) -> None:
         """Take ``steps`` communication steps, recording every output at every point."""
@@ -297,9 +327,13 @@ class CoSimulation:
 
     def run(self, stop_time: float, progress: bool = False) -> Result:
         """Initialize (if needed) and run to ``stop_time``; partial results stay on failure."""
-        if not self._instantiated:
-            self.initialize()
-        steps = int(round((stop_time - self.time) / self.step))
+        try:
+            if not self._instantiated:
+                self.initialize()
+        except CoSimulationError as error:
+            error.result = self.result()
+            raise
+        steps = round((stop_time - self.time) / self.step)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -318,6 +352,7 @@ class CoSimulation:
     def checkpoint(self) -> dict:
         """Every FMU's serialized state, the communication point and the rows so far."""
         states = {}
+        self._checkpointed = True
         for name, c in self.components.items():
             state = c.call("getFMUstate")
             states[name] = bytes(c.call("serializeFMUstate", state))
@@ -339,7 +374,8 @@ class CoSimulation:
     # -- results --------------------------------------------------------------------------
     def result(self) -> Result:
         names = ["time"] + [f"{c}.{v}" for c, v in self.recorded]
-        table = np.array(self.rows, dtype=[(n, np.float64) for n in names])
+        table = np.array(self.rows, dtype=[(n, np.float64) for n in names]) if self.rows else \
+            np.zeros(0, dtype=[(n, np.float64) for n in names])
         metadata = {
             "step": self.step, "ordering": self.ordering, "start_time": self.start_time,
             "stop_time": self.time,

@@ -42,6 +42,8 @@ class Plant(Fmi2Slave):
         super().__init__(**kwargs)
         self.modelName = "Plant"
         self._model: PlantModel | None = None
+        self._initialized = False
+        self._refused: str | None = None
         self._failed = False
         for name, (default, _) in PARAMETERS.items():
             setattr(self, name, default)
@@ -78,6 +80,12 @@ class Plant(Fmi2Slave):
 
     # -- parameters and lazy construction -----------------------------------------------
     def _set_parameter(self, name: str, value) -> None:
+        if self._initialized:  # variability "fixed": FMI 2.0 allows no change after initialization
+            # refused, and reported by the next doStep (an exception here would go through
+            # pythonfmu's C bridge, which does not survive it)
+            self._refused = f"{self.modelName}: parameter {name} cannot change after initialization"
+            self.log(self._refused, Fmi2Status.error)
+            return
         setattr(self, name, value)
         self._model = None
 
@@ -116,8 +124,12 @@ class Plant(Fmi2Slave):
         except PlantError as error:
             self.log(f"Plant: bad parameters: {error}", Fmi2Status.error)
             raise
+        self._initialized = True
 
     def do_step(self, current_time: float, step_size: float) -> bool:
+        if self._refused:
+            self.log(self._refused, Fmi2Status.error)
+            return False
         try:
             plant = self._plant()
             plant.step(step_size, [getattr(self, s.name) for s in TORQUES])
@@ -140,6 +152,7 @@ class Plant(Fmi2Slave):
         for name in PARAMETERS:
             setattr(self, name, state[name])
         self._model = None
+        self._initialized = True
         for s in TORQUES:
             setattr(self, s.name, state[s.name])
         self._failed = bool(state["failed"])

@@ -134,3 +134,18 @@ def test_state_round_trip_repeats_the_output():
     np.testing.assert_array_equal(first.tau, again.tau)
     np.testing.assert_array_equal(first.a_hat, again.a_hat)
     assert np.any(first.a_hat != 0.0)  # the adaptation has moved
+
+
+def test_non_finite_measurements_are_refused_without_touching_the_state():
+    from controller import ControllerError
+
+    plant = Plant(default_parameters(modes_per_beam=2))
+    out = plant.outputs()
+    controller = Controller(ControllerConfig())
+    controller.step(Measurements(out.theta, out.omega, out.strain))
+    saved = controller.get_state()
+    strain = out.strain.copy()
+    strain[3] = np.nan
+    with pytest.raises(ControllerError, match="non-finite strain"):
+        controller.step(Measurements(out.theta, out.omega, strain))
+    np.testing.assert_array_equal(controller.get_state(), saved)

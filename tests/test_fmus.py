@@ -225,3 +225,37 @@ def test_reset_returns_the_fmu_to_its_initial_state(fmus, cache):
     assert again_start == first_start and again_start[1] == 0.0
     assert again_end == first_end
     assert first_end[0] != first_start[0]
+
+
+def test_rebuilding_identical_sources_reuses_the_unpacked_fmu(fmus, tmp_path):
+    import subprocess
+
+    from fmus.master import content_key
+
+    # built in another process: pythonfmu's builder imports the slave scripts, which must not
+    # happen in a process that has these FMUs loaded
+    subprocess.run([sys.executable, "-m", "coflex.cli", "build-fmus", "--out", str(tmp_path)], check=True,
+                   capture_output=True, timeout=600)
+    for name in fmus:
+        assert content_key(tmp_path / f"{name}.fmu") == content_key(fmus[name])
+
+
+def test_parameters_cannot_change_after_initialization(fmus, cache):
+    simulation = CoSimulation(fmus, cache=cache)
+    simulation.run(0.004)
+    simulation.components["Controller"].set("load_share", 0.3)
+    with pytest.raises(CoSimulationError) as info:  # refused, and the next step says so
+        simulation.run(0.008)
+    simulation.terminate()
+    assert info.value.fmu == "Controller" and info.value.call == "doStep"
+    assert "parameter load_share cannot change after initialization" in str(info.value)
+
+
+def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
+    import subprocess
+
+    completed = subprocess.run([sys.executable, "-m", "coflex.cli", "run", "--scenario", "fixed", "--mu", "1.0",
+                                "--stop-time", "0.1", "--quiet", "--out", str(tmp_path)],
+                               capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 2
+    assert "did not start" in completed.stdout and "mu = 1.0" in completed.stdout
