@@ -12,7 +12,7 @@ import numpy as np
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Status
 
-from controller import ConfigurationError, ControllerConfig, Measurements
+from controller import ConfigurationError, ControllerConfig, ControllerError, Measurements
 from controller import Controller as ControllerModel
 from controller.trajectory import CircleTrajectory
 from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES

@@ -76,6 +76,9 @@ class SystemDescription:
         return path
 
 
+_CALLBACKS: list = []
+
+
 def release(slave: FMU2Slave) -> None:
     """Free an FMU instance but keep its shared library loaded.
 
@@ -221,7 +224,10 @@ class CoSimulation:
         callbacks.logger = fmi2CallbackLoggerTYPE(log)
         callbacks.allocateMemory = defaultCallbacks.allocateMemory
         callbacks.freeMemory = defaultCallbacks.freeMemory
-        component.callbacks = callbacks  # keep the ctypes objects alive
+        component.callbacks = callbacks
+        # pythonfmu's binary may call the logger after its instance is gone (it logs from
+        # Python objects that outlive it): keep every callback for the process' lifetime
+        _CALLBACKS.append(callbacks)
         return callbacks
 
     def initialize(self) -> None:

@@ -259,3 +259,14 @@ def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
                                capture_output=True, text=True, timeout=600)
     assert completed.returncode == 2
     assert "did not start" in completed.stdout and "mu = 1.0" in completed.stdout
+
+
+def test_controller_fmu_refuses_a_non_finite_measurement(fmus, cache):
+    simulation = CoSimulation(fmus, cache=cache)
+    simulation.run(0.004)
+    simulation.components["Controller"].set("theta_2", float("nan"))
+    with pytest.raises(CoSimulationError) as info:
+        simulation.run(0.006)
+    simulation.terminate()
+    assert info.value.fmu == "Controller" and "non-finite theta" in str(info.value)
+    assert len(info.value.result.table) == 3  # t = 0, 2 ms, 4 ms kept
