@@ -36,6 +36,7 @@ def _build_fmus(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import gc
     from pathlib import Path
 
     from fmus.build import build_fmus
@@ -52,6 +53,9 @@ def _run(args: argparse.Namespace) -> int:
         omega_c=args.omega_c, load_share=args.load_share, ordering=args.ordering)
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
+    # pythonfmu 0.7 leaves objects behind that crash the cyclic garbage collector; this
+    # process ends after the run, so it is paused (reference counting still frees memory)
+    gc.disable()
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
     print(summary_table(summary))
     print(f"results, metrics.json and figures in {out}/")

@@ -13,6 +13,19 @@ def pytest_sessionfinish(session, exitstatus):
     session.config.coflex_exitstatus = int(exitstatus)
 
 
+@pytest.fixture(scope="session")
+def fmu_process():
+    """For tests that load FMUs: pause the cyclic garbage collector for the rest of the
+    session. pythonfmu 0.7's binary leaves objects behind that crash the collector when it
+    later traverses them (seen as "Garbage-collecting" segfaults); reference counting still
+    frees everything else, and the session ends without finalization (below)."""
+    import gc
+
+    gc.collect()
+    gc.disable()
+    yield
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     """End the process without interpreter finalization once FMUs were loaded.

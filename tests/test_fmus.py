@@ -21,7 +21,7 @@ FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
 
 
 @pytest.fixture(scope="session")
-def fmus(tmp_path_factory):
+def fmus(tmp_path_factory, fmu_process):
     return build_fmus(tmp_path_factory.mktemp("fmus"))
 
 

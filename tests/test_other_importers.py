@@ -19,7 +19,7 @@ STEPS = 150
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
+def fmus(tmp_path_factory, fmu_process):
     return build_fmus(tmp_path_factory.mktemp("fmus_other"))
 
 
