@@ -26,9 +26,10 @@ def fmu_process():
     yield
 
 
-@pytest.hookimpl(trylast=True)
+@pytest.hookimpl(tryfirst=True)
 def pytest_unconfigure(config):
-    """End the process without interpreter finalization once FMUs were loaded.
+    """End the process without interpreter finalization once FMUs were loaded (first among
+    the unconfigure hooks: pytest's own collects garbage there, see ``fmu_process``).
 
     pythonfmu's binaries hold Python objects in C++ statics; with several instances loaded
     (and their libraries kept mapped, see fmus.master.release) their destructors run after
