@@ -34,9 +34,11 @@ from plant.signals import Signal as _Signal
 ROOT = Path(__file__).resolve().parent.parent
 FMUS = {
     # FMU name: (facade module, packages it bundles)
-    "Plant": ("plant_fmu.py", ("plant",)),
-    "Controller": ("controller_fmu.py", ("plant", "controller")),
+    "Plant": ("plant_fmu.py", ("plant", "fmus")),
+    "Controller": ("controller_fmu.py", ("plant", "controller", "fmus")),
 }
+# of fmus/ itself the FMUs carry only what the facades import
+_FACADE_SUPPORT = ("__init__.py", "slave_rules.py")
 _EXTRA_UNITS = {"closure_error": "m", "energy": "J", "sample_period": "s", "trajectory_period": "s",
                 "omega_c": "rad/s", "torque_limit": "N.m", "initial_payload_x": "m",
                 "initial_payload_y": "m", "initial_payload_phi": "rad",
@@ -53,7 +55,8 @@ def _units() -> dict[str, str]:
 def _sources(packages) -> list[Path]:
     files = []
     for package in packages:
-        files += sorted((ROOT / package).glob("*.py"))
+        found = sorted((ROOT / package).glob("*.py"))
+        files += [f for f in found if f.name in _FACADE_SUPPORT] if package == "fmus" else found
     return files
 
 

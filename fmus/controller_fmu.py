@@ -15,6 +15,7 @@ from pythonfmu.enums import Fmi2Status
 from controller import ConfigurationError, ControllerConfig, ControllerError, Measurements
 from controller import Controller as ControllerModel
 from controller.trajectory import CircleTrajectory
+from fmus.slave_rules import SlaveRules
 from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
 
 PARAMETERS = {
@@ -38,19 +39,19 @@ DIAGNOSTICS = (
 )
 
 
-class Controller(Fmi2Slave):
+class Controller(SlaveRules, Fmi2Slave):
     """The paper's passivity-based adaptive controller for the two cooperating flexible arms."""
 
     author = "coflex"
     description = ("Passivity-based adaptive controller (Damaren): mu-tip rate, load sharing, regressor "
                    "feedforward, adaptation law; encoders, joint rates and strain gauges in, joint torques out")
 
+    build_errors = (ConfigurationError,)
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.modelName = "Controller"
-        self._model: ControllerModel | None = None
-        self._initialized = False
-        self._refused: str | None = None
+        self._init_rules()
         self._start_time = 0.0
         for name, (kind, default, text) in PARAMETERS.items():
             setattr(self, name, default)
@@ -72,16 +73,6 @@ class Controller(Fmi2Slave):
                                         variability=Fmi2Variability.discrete, description=text,
                                         getter=lambda n=name: self._outputs[n]))
 
-    def _set_parameter(self, name: str, value) -> None:
-        if self._initialized:  # variability "fixed": FMI 2.0 allows no change after initialization
-            # refused, and reported by the next doStep (an exception here would go through
-            # pythonfmu's C bridge, which does not survive it)
-            self._refused = f"{self.modelName}: parameter {name} cannot change after initialization"
-            self.log(self._refused, Fmi2Status.error)
-            return
-        setattr(self, name, value)
-        self._model = None
-
     def config(self) -> ControllerConfig:
         return ControllerConfig(mode=str(self.mode), mu=float(self.mu), load_share=float(self.load_share),
                                 omega_c=float(self.omega_c), sample_period=float(self.sample_period),
@@ -90,7 +81,7 @@ class Controller(Fmi2Slave):
                                 modes_per_beam=int(self.modes_per_beam),
                                 trajectory=CircleTrajectory(period=float(self.trajectory_period)))
 
-    def _controller(self) -> ControllerModel:
+    def _build(self) -> ControllerModel:
         if self._model is None:
             self._model = ControllerModel(self.config())
         return self._model
@@ -98,20 +89,11 @@ class Controller(Fmi2Slave):
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start_time = float(start_time)
 
-    def exit_initialization_mode(self):
-        try:
-            self._controller()
-        except ConfigurationError as error:
-            self.log(f"Controller: bad parameters: {error}", Fmi2Status.error)
-            raise
-        self._initialized = True
-
     def do_step(self, current_time: float, step_size: float) -> bool:
-        if self._refused:
-            self.log(self._refused, Fmi2Status.error)
+        if self._step_refused():
             return False
         try:
-            controller = self._controller()
+            controller = self._build()
         except ConfigurationError as error:
             self.log(f"Controller: bad parameters: {error}", Fmi2Status.error)
             return False
@@ -143,7 +125,7 @@ class Controller(Fmi2Slave):
         state.update({s.name: getattr(self, s.name) for s in INPUTS})
         state["outputs"] = dict(self._outputs)
         state["start_time"] = self._start_time
-        state["controller_state"] = [float(x) for x in self._controller().get_state()]
+        state["controller_state"] = [float(x) for x in self._build().get_state()]
         return state
 
     def _set_fmu_state(self, state):
@@ -155,4 +137,4 @@ class Controller(Fmi2Slave):
         self._model = None
         self._outputs = dict(state["outputs"])
         self._start_time = state["start_time"]
-        self._controller().set_state(np.array(state["controller_state"]))
+        self._build().set_state(np.array(state["controller_state"]))

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import os
+import re
 import shutil
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree
@@ -66,8 +67,6 @@ class SystemDescription:
 
     def export_ssp(self, path: Path | str, fmus: dict[str, Path], ssd: Path | str = DEFAULT_SSD) -> Path:
         """An .ssp archive (SystemStructure.ssd plus the FMUs in resources/) for other SSP tools."""
-        import zipfile
-
         path = Path(path)
         with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
             archive.write(ssd, "SystemStructure.ssd")
@@ -99,8 +98,6 @@ def content_key(fmu_path: Path | str) -> str:
     """A hash of what an FMU does: every archived file, with the model description's
     per-build GUID and generation date left out, so rebuilding identical sources hits the
     same cache entry."""
-    import zipfile
-
     digest = hashlib.sha256()
     with zipfile.ZipFile(fmu_path) as archive:
         for name in sorted(archive.namelist()):
@@ -398,9 +395,6 @@ class Result:
 
     table: np.ndarray
     metadata: dict
-
-    def column(self, name: str) -> np.ndarray:
-        return self.table[name]
 
     def write(self, stem: Path | str) -> tuple[Path, Path]:
         """``stem``.csv and ``stem``.json (metadata with package versions)."""

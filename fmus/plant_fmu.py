@@ -13,6 +13,7 @@ import numpy as np
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
 
+from fmus.slave_rules import SlaveRules
 from plant import Plant as PlantModel
 from plant import PlantError, PlantState, default_parameters
 from plant.signals import PLANT_OUTPUTS, TORQUES
@@ -30,7 +31,7 @@ PARAMETERS = {
 }
 
 
-class Plant(Fmi2Slave):
+class Plant(SlaveRules, Fmi2Slave):
     """The testbed: two flexible arms holding one payload, exact closed-chain dynamics."""
 
     author = "coflex"
@@ -38,12 +39,12 @@ class Plant(Fmi2Slave):
                    "(Damaren's testbed, shared/testbed.md): joint torques in, encoders, joint rates, "
                    "strain gauges and the true payload pose out")
 
+    build_errors = (PlantError,)
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.modelName = "Plant"
-        self._model: PlantModel | None = None
-        self._initialized = False
-        self._refused: str | None = None
+        self._init_rules()
         self._failed = False
         for name, (default, _) in PARAMETERS.items():
             setattr(self, name, default)
@@ -79,16 +80,6 @@ class Plant(Fmi2Slave):
                                        getter=lambda: self._failed))
 
     # -- parameters and lazy construction -----------------------------------------------
-    def _set_parameter(self, name: str, value) -> None:
-        if self._initialized:  # variability "fixed": FMI 2.0 allows no change after initialization
-            # refused, and reported by the next doStep (an exception here would go through
-            # pythonfmu's C bridge, which does not survive it)
-            self._refused = f"{self.modelName}: parameter {name} cannot change after initialization"
-            self.log(self._refused, Fmi2Status.error)
-            return
-        setattr(self, name, value)
-        self._model = None
-
     def parameters(self):
         params = default_parameters(modes_per_beam=int(self.modes_per_beam), damping_ratio=self.damping_ratio,
                                     rtol=self.rtol,
@@ -96,7 +87,7 @@ class Plant(Fmi2Slave):
                                                           self.initial_payload_phi))
         return params.scaled(payload_mass=self.payload_mass_scale, beam_stiffness=self.bending_stiffness_scale)
 
-    def _plant(self) -> PlantModel:
+    def _build(self) -> PlantModel:
         if self._model is None:
             self._model = PlantModel(self.parameters())
             self._refresh()
@@ -112,26 +103,17 @@ class Plant(Fmi2Slave):
 
     def _output(self, name: str) -> float:
         try:
-            self._plant()
+            self._build()
         except PlantError as error:  # reported once by exit_initialization_mode / do_step
             self.log(str(error), Fmi2Status.error)
         return self._outputs[name]
 
     # -- FMI ------------------------------------------------------------------------------
-    def exit_initialization_mode(self):
-        try:
-            self._plant()
-        except PlantError as error:
-            self.log(f"Plant: bad parameters: {error}", Fmi2Status.error)
-            raise
-        self._initialized = True
-
     def do_step(self, current_time: float, step_size: float) -> bool:
-        if self._refused:
-            self.log(self._refused, Fmi2Status.error)
+        if self._step_refused():
             return False
         try:
-            plant = self._plant()
+            plant = self._build()
             plant.step(step_size, [getattr(self, s.name) for s in TORQUES])
         except PlantError as error:
             self._failed = True
@@ -145,7 +127,7 @@ class Plant(Fmi2Slave):
         state = {name: getattr(self, name) for name in PARAMETERS}
         state.update({s.name: getattr(self, s.name) for s in TORQUES})
         state["failed"] = self._failed
-        state["plant_state"] = self._plant().get_state().to_array().tolist()
+        state["plant_state"] = self._build().get_state().to_array().tolist()
         return state
 
     def _set_fmu_state(self, state):
@@ -156,7 +138,7 @@ class Plant(Fmi2Slave):
         for s in TORQUES:
             setattr(self, s.name, state[s.name])
         self._failed = bool(state["failed"])
-        plant = self._plant()
+        plant = self._build()
         plant.set_state(PlantState.from_array(np.array(state["plant_state"]), plant.dof))
         self._refresh()
 

@@ -591,7 +591,8 @@ def acceleration(z, v, tau, n, geometry, gauss_s, gauss_m, gauss_phi, tip_phi, t
 
 
 @njit(cache=True)
-def _elastic_matrices(n, stiffness, damping):
+def elastic_matrices(n, stiffness, damping):
+    """The block-diagonal elastic stiffness and damping matrices in z."""
     ndof = 3 + 4 * n
     kf = np.zeros((ndof, ndof))
     df = np.zeros((ndof, ndof))
@@ -605,16 +606,17 @@ def _elastic_matrices(n, stiffness, damping):
 
 
 @njit(cache=True)
-def advance(z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters,
+def advance(z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters, kf, df, work,
             n, geometry, gauss_s, gauss_m, gauss_phi, tip_phi, tip_slope, stiffness, damping,
             rotor, base, elbow, payload, wrist_offset):
     """Integrate over ``duration`` with tau held; returns (z, z', status, next step size).
 
-    ``counters`` (int64[4]) accumulates right-hand-side evaluations, accepted steps,
-    rejected steps and Jacobian (W) factorizations. On failure z, z' are the input values.
+    ``kf``, ``df`` are the elastic stiffness and damping in z (:func:`elastic_matrices`),
+    ``work`` a :func:`workspace`. ``counters`` (int64[4]) accumulates right-hand-side
+    evaluations, accepted steps, rejected steps and Jacobian (W) factorizations. On failure
+    z, z' are the input values.
     """
     ndof = z.shape[0]
-    kf, df = _elastic_matrices(n, stiffness, damping)
     mass0 = np.empty((ndof, ndof))
     lower = np.empty((ndof, ndof))
     wmat = np.empty((ndof, ndof))
@@ -622,7 +624,6 @@ def advance(z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, count
     mass_stage = np.empty((ndof, ndof))
     uz = np.zeros((4, ndof))
     uv = np.zeros((4, ndof))
-    work = workspace(n, gauss_s.shape[1])
     zs = np.empty(ndof)
     vs = np.empty(ndof)
     fv = np.empty(ndof)

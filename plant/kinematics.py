@@ -16,6 +16,7 @@ from . import kernel
 from .model import Model
 from .testbed import ARM_JOINTS
 
+
 @dataclass(frozen=True)
 class ArmPose:
     """Payload pose reached by one arm and its Jacobians (world-frame rho = (x, y, phi))."""

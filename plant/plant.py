@@ -84,7 +84,7 @@ class Plant:
         self.model: Model = build_model(self.parameters)
         self._args = self.model.kernel_args()
         self._work = kernel.workspace(self.model.n, self.model.gauss_s.shape[1])
-        self._stiffness, self._damping = kernel._elastic_matrices(self.model.n, self.model.stiffness,
+        self._stiffness, self._damping = kernel.elastic_matrices(self.model.n, self.model.stiffness,
                                                                   self.model.damping)
         self._state: PlantState
         self.reset()
@@ -122,7 +122,7 @@ class Plant:
         if elastic_rate is not None:
             v[3:] = _vector(elastic_rate, 4 * n, "elastic_rate")
         state = PlantState(float(time), z, v, INITIAL_STEP)
-        self._check_reachable(state)
+        self._evaluate(state.z, state.z_rate)  # raises ConfigurationError if out of reach
         self._state = state
 
     def get_state(self) -> PlantState:
@@ -145,7 +145,8 @@ class Plant:
         counters = s.counters.copy()
         z, v, status, h_next = kernel.advance(
             s.z, s.z_rate, float(dt), s.step_size, tau, p.rtol, p.atol_position, p.atol_velocity,
-            MAX_INTERNAL_STEPS, counters, self.model.n, *self._args)
+            MAX_INTERNAL_STEPS, counters, self._stiffness, self._damping, self._work, self.model.n,
+            *self._args)
         if status != kernel.OK:
             theta = self.outputs().theta
             raise StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; elbow angles "
@@ -218,12 +219,6 @@ class Plant:
                                      "coordinates is outside the workspace: an arm cannot reach it "
                                      "(wrist distance from the shoulder beyond the arm's reach)")
         return mass, force, theta, omega, closure
-
-    def _joint_rates(self, v) -> np.ndarray:
-        return self._evaluate(self._state.z, v)[3]
-
-    def _check_reachable(self, state: PlantState) -> None:
-        self._evaluate(state.z, state.z_rate)
 
 
 def _vector(value, size: int, name: str) -> np.ndarray:
