@@ -60,7 +60,7 @@ def kernel_only(modes: int, phase: str) -> float:
     start = time.perf_counter()
     for tau in taus:
         z, v, status, h = kernel.advance(z, v, DT, h, tau, p.rtol, p.atol_position, p.atol_velocity,
-                                         200_000, counters, plant._stiffness, plant._damping, plant._work,
+                                         200_000, counters, plant._stiffness, plant._damping,
                                          modes, *plant._args)
         if status != kernel.OK:
             break

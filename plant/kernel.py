@@ -606,17 +606,19 @@ def elastic_matrices(n, stiffness, damping):
 
 
 @njit(cache=True)
-def advance(z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters, kf, df, work,
+def advance(z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters, kf, df,
             n, geometry, gauss_s, gauss_m, gauss_phi, tip_phi, tip_slope, stiffness, damping,
             rotor, base, elbow, payload, wrist_offset):
     """Integrate over ``duration`` with tau held; returns (z, z', status, next step size).
 
-    ``kf``, ``df`` are the elastic stiffness and damping in z (:func:`elastic_matrices`),
-    ``work`` a :func:`workspace`. ``counters`` (int64[4]) accumulates right-hand-side
+    ``kf``, ``df`` are the elastic stiffness and damping in z (:func:`elastic_matrices`).
+    The workspace is allocated here: unboxing one passed from Python costs more than that.
+    ``counters`` (int64[4]) accumulates right-hand-side
     evaluations, accepted steps, rejected steps and Jacobian (W) factorizations. On failure
     z, z' are the input values.
     """
     ndof = z.shape[0]
+    work = workspace(n, gauss_s.shape[1])
     mass0 = np.empty((ndof, ndof))
     lower = np.empty((ndof, ndof))
     wmat = np.empty((ndof, ndof))

@@ -145,7 +145,7 @@ class Plant:
         counters = s.counters.copy()
         z, v, status, h_next = kernel.advance(
             s.z, s.z_rate, float(dt), s.step_size, tau, p.rtol, p.atol_position, p.atol_velocity,
-            MAX_INTERNAL_STEPS, counters, self._stiffness, self._damping, self._work, self.model.n,
+            MAX_INTERNAL_STEPS, counters, self._stiffness, self._damping, self.model.n,
             *self._args)
         if status != kernel.OK:
             theta = self.outputs().theta
