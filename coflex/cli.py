@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--ordering", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(run=_run)
+
+    from .hil_commands import add_commands
+
+    add_commands(sub)
     return parser
 
 

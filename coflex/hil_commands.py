@@ -1,0 +1,158 @@
+"""``coflex hil``, ``coflex emulate`` and ``coflex can-budget``: the CAN side of the project."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+from pathlib import Path
+
+from .closed_loop import HOLD_TIME, SCENARIOS
+
+
+def _protocol(args: argparse.Namespace):
+    from hil import Protocol
+
+    return Protocol.load(args.protocol or ("fd" if args.fd else "classic"))
+
+
+def _hil(args: argparse.Namespace) -> int:
+    import gc
+
+    from hil import AdapterSettings, HilAdapter, open_bus
+
+    if args.scenario not in SCENARIOS:
+        raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
+    if not args.rate > 0:
+        raise ValueError(f"rate = {args.rate} Hz: must be > 0")
+    protocol = _protocol(args)
+    settings = AdapterSettings(period=1.0 / args.rate, clock=args.clock, deadline=args.deadline,
+                               max_missed=args.max_missed)
+    out = Path(args.out)
+    if args.controller_fmu:
+        fmu = Path(args.controller_fmu)
+    else:
+        from fmus.build import build_fmus
+
+        fmu = build_fmus(out / "fmus")["Controller"]
+    parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu}
+    stop_time = args.stop_time if args.stop_time is not None else 5 * 4.0 + HOLD_TIME
+    gc.disable()  # pythonfmu 0.7's leftovers crash the cyclic collector (see README)
+    bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
+    try:
+        adapter = HilAdapter(bus, protocol, fmu, parameters, settings,
+                             traffic_log=args.log if args.log else out / "traffic.asc")
+        run = adapter.run(stop_time=stop_time)
+    finally:
+        bus.shutdown()
+    csv, summary = run.write(out)
+    if not args.quiet:
+        print(run.summary.text())
+        print(f"per-cycle table {csv}, summary {summary}, traffic {args.log or out / 'traffic.asc'}")
+    return 0 if run.summary.stop_reason == "completed" else 1
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from hil import DriveEmulator, Fault, open_bus
+    from plant import Plant, default_parameters
+
+    protocol = _protocol(args)
+    faults = [Fault.parse(text) for text in args.fault or []]
+    bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    emulator = DriveEmulator(bus, protocol, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
+                             clock=args.clock, period=1.0 / args.rate, faults=faults,
+                             watchdog_cycles=args.watchdog_cycles)
+    if not args.quiet:
+        print(f"emulating {', '.join(protocol.nodes)} on {args.interface}:{args.channel} "
+              f"({args.clock} clock, {args.rate:g} Hz)", flush=True)
+    try:
+        emulator.serve(stop=stop, max_cycles=args.max_cycles, idle_timeout=args.idle_timeout)
+    finally:
+        bus.shutdown()
+    snapshot = emulator.snapshot()
+    if args.trace:
+        import numpy as np
+
+        trace = emulator.trace()
+        columns = np.column_stack([trace["cycle"], trace["time"], trace["payload_pose"], trace["tau"],
+                                   trace["enabled"]])
+        header = "cycle,time,payload_x,payload_y,payload_phi," + ",".join(f"tau_{n}" for n in range(1, 7)) + \
+            "," + ",".join(f"enabled_{u}" for u in snapshot["states"])
+        np.savetxt(args.trace, columns, delimiter=",", header=header, comments="", fmt="%.17g")
+    if not args.quiet:
+        print(json.dumps({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in snapshot.items()}, indent=1))
+    return 0
+
+
+def _can_budget(args: argparse.Namespace) -> int:
+    from hil import can_budget
+
+    protocol = _protocol(args)
+    budget = can_budget(protocol, args.rate, args.bitrate, fd=args.fd or protocol.fd, data_bitrate=args.data_bitrate)
+    if args.json:
+        print(json.dumps({"rate": budget.rate, "bitrate": budget.bitrate, "data_bitrate": budget.data_bitrate,
+                          "fd": budget.fd, "frames_per_cycle": budget.frames_per_cycle,
+                          "cycle_bus_time_s": budget.cycle_bus_time, "load": budget.load}, indent=2))
+    else:
+        print(f"{protocol.path.name}:")
+        print(budget.table())
+    return 0 if budget.load <= 1.0 else 1
+
+
+def _bus_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--interface", required=True, help="python-can interface, e.g. socketcan")
+    parser.add_argument("--channel", required=True, help="e.g. can0 or vcan0")
+    parser.add_argument("--bitrate", type=int, default=1_000_000,
+                        help="bit/s (default 1000000; on SocketCAN set it with ip link instead)")
+    parser.add_argument("--data-bitrate", type=int, default=None, help="CAN FD data phase bit/s")
+    parser.add_argument("--fd", action="store_true", help="CAN FD protocol variant (hil/coflex_fd.dbc)")
+    parser.add_argument("--protocol", default=None, help="classic, fd or a DBC path (default: classic, fd with --fd)")
+    parser.add_argument("--rate", type=float, default=500.0, help="control rate, Hz (default 500)")
+
+
+def add_commands(sub) -> None:
+    hil = sub.add_parser("hil", help="run Controller.fmu against the testbed's drives over CAN")
+    _bus_arguments(hil)
+    hil.add_argument("--scenario", default="adaptive", help=f"one of {sorted(SCENARIOS)} (default adaptive)")
+    hil.add_argument("--stop-time", type=float, default=None, help="s (default 22 = 5 T + 2 s hold)")
+    hil.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                     help="realtime paces the cycles; lockstep runs them back to back (lockstep emulator)")
+    hil.add_argument("--deadline", type=float, default=None,
+                     help="s after SYNC to wait for sensor frames (default 60 %% of the period; 2 s in lockstep)")
+    hil.add_argument("--max-missed", type=int, default=3, help="cycles in a row without fresh sensors (default 3)")
+    hil.add_argument("--mu", type=float, default=0.8)
+    hil.add_argument("--omega-c", type=float, default=4.0)
+    hil.add_argument("--controller-fmu", default=None, help="an existing Controller.fmu (default: build one)")
+    hil.add_argument("--out", default="results/hil", help="folder for hil.csv, hil.json, traffic.asc")
+    hil.add_argument("--log", default=None, help="traffic log file; .asc, .blf, .log, ... (python-can)")
+    hil.add_argument("--quiet", action="store_true")
+    hil.set_defaults(run=_hil)
+
+    emulate = sub.add_parser("emulate", help="play the testbed's drives and strain amplifier on a CAN bus")
+    _bus_arguments(emulate)
+    emulate.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    emulate.add_argument("--fault", action="append", metavar="SPEC",
+                         help="kind[:target][=seconds]@start[+cycles], e.g. drop:ENCODER_ARM1@100+5 (repeatable)")
+    emulate.add_argument("--modes-per-beam", type=int, default=2)
+    emulate.add_argument("--watchdog-cycles", type=int, default=3)
+    emulate.add_argument("--max-cycles", type=int, default=None)
+    emulate.add_argument("--idle-timeout", type=float, default=None, help="s without frames before exiting")
+    emulate.add_argument("--trace", default=None, help="CSV of the plant per cycle")
+    emulate.add_argument("--quiet", action="store_true")
+    emulate.set_defaults(run=_emulate)
+
+    budget = sub.add_parser("can-budget", help="frames per cycle and worst-case bus load of the protocol")
+    budget.add_argument("--rate", type=float, required=True, help="control rate, Hz")
+    budget.add_argument("--bitrate", type=float, default=1e6, help="(nominal) bit/s (default 1e6)")
+    budget.add_argument("--fd", action="store_true", help="the CAN FD variant")
+    budget.add_argument("--data-bitrate", type=float, default=None, help="CAN FD data bit/s (default 5e6)")
+    budget.add_argument("--protocol", default=None, help="classic, fd or a DBC path")
+    budget.add_argument("--json", action="store_true")
+    budget.set_defaults(run=_can_budget)
+
+
+__all__ = ["add_commands"]

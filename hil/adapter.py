@@ -1,0 +1,503 @@
+"""The HIL adapter: Controller.fmu against the testbed's drives over CAN.
+
+One cycle per control period: send SYNC, collect that cycle's sensor frames until a deadline,
+step the controller FMU, send the torques. Any doubt ends the run in zero torque and disabled
+drives: sensor frames missing or late for ``max_missed`` cycles in a row, a frozen counter,
+a value out of range, a bus error, a drive fault, an exception, SIGINT or SIGTERM. A cycle
+without a complete, fresh set of sensor frames sends zero torque. Every frame is logged with
+python-can's writers (ASC, BLF, ...) after the cycle's torques have gone out.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import math
+import signal
+import threading
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
+
+from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
+from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol, ProtocolError
+
+log = logging.getLogger(__name__)
+
+CLOCKS = ("realtime", "lockstep")
+CAN_ERR_BUSOFF = 0x040  # linux/can/error.h
+_FAULT_NAMES = {v: k for k, v in FAULT_CODES.items()}
+
+
+class StopReason(enum.IntEnum):
+    """Why a run ended; the values are the DBC's EMERGENCY_STOP reasons."""
+
+    completed = 1
+    sensor_timeout = 2
+    frozen_counter = 3
+    out_of_range = 4
+    bus_error = 5
+    drive_fault = 6
+    controller_error = 7
+    signal = 8
+    drives_not_ready = 9
+
+
+class _Stop(Exception):
+    def __init__(self, reason: StopReason, detail: str):
+        super().__init__(detail)
+        self.reason, self.detail = reason, detail
+
+
+@dataclass(frozen=True)
+class AdapterSettings:
+    """How the adapter runs the loop.
+
+    ``clock``: ``realtime`` paces cycles at ``period``; ``lockstep`` starts each cycle when the
+    last one is done (for a lockstep emulator, whose plant waits for the torques).
+    ``deadline``: seconds after SYNC to wait for the sensor frames (default 60 % of the period
+    in real time, 2 s in lockstep). ``max_missed``: cycles in a row without a complete fresh
+    sensor set before the run stops.
+    """
+
+    period: float = CONTROL_PERIOD
+    clock: str = "realtime"
+    deadline: float | None = None
+    max_missed: int = 3
+    torque_limit: float = TORQUE_LIMIT
+    ready_timeout: float = 2.0
+    stop_timeout: float = 0.5
+
+    def __post_init__(self):
+        if not (isinstance(self.period, (int, float)) and math.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"period = {self.period!r} s: must be a finite number > 0")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock = {self.clock!r}: expected one of {CLOCKS}")
+        if self.deadline is not None and not self.deadline > 0:
+            raise ValueError(f"deadline = {self.deadline!r} s: must be > 0")
+        if self.clock == "realtime" and self.deadline is not None and self.deadline >= self.period:
+            raise ValueError(f"deadline = {self.deadline} s: must be shorter than the period {self.period} s")
+        if not (isinstance(self.max_missed, int) and self.max_missed >= 1):
+            raise ValueError(f"max_missed = {self.max_missed!r}: must be an integer >= 1")
+        if not 0 < self.torque_limit <= TORQUE_LIMIT:
+            raise ValueError(f"torque_limit = {self.torque_limit!r} N m: allowed (0, {TORQUE_LIMIT}]")
+
+    @property
+    def sensor_deadline(self) -> float:
+        if self.deadline is not None:
+            return self.deadline
+        return 0.6 * self.period if self.clock == "realtime" else 2.0
+
+
+@dataclass
+class HilSummary:
+    """What a run did, for people and scripts (``hil.json``)."""
+
+    stop_reason: str = "completed"
+    detail: str = ""
+    cycles: int = 0
+    controlled_cycles: int = 0
+    deadline_misses: int = 0
+    missed_frames: dict = field(default_factory=dict)
+    stale_frames: dict = field(default_factory=dict)
+    clamped_torques: int = 0
+    error_frames: int = 0
+    overruns: int = 0
+    latency_median_us: float | None = None
+    latency_p99_us: float | None = None
+    latency_max_us: float | None = None
+    latency_histogram: dict = field(default_factory=dict)
+    faults: list = field(default_factory=list)
+    drives_disabled: bool = False
+    shutdown_cycles: int = 0
+    protocol: str = ""
+    period: float = CONTROL_PERIOD
+    clock: str = "realtime"
+    controller_guid: str = ""
+    controller_parameters: dict = field(default_factory=dict)
+
+    def text(self) -> str:
+        lat = (f"latency SYNC -> torques: median {self.latency_median_us:.0f} us, p99 {self.latency_p99_us:.0f} us, "
+               f"max {self.latency_max_us:.0f} us") if self.latency_median_us is not None else "no cycle completed"
+        return (f"HIL run: {self.cycles} cycles ({self.controlled_cycles} with fresh sensors), stop: "
+                f"{self.stop_reason}{(' (' + self.detail + ')') if self.detail else ''}\n"
+                f"deadline misses {self.deadline_misses}, overruns {self.overruns}, clamped torques "
+                f"{self.clamped_torques}, error frames {self.error_frames}; {lat}\n"
+                f"drives disabled at the end: {'yes' if self.drives_disabled else 'NOT CONFIRMED'}")
+
+
+@dataclass
+class HilRun:
+    """The per-cycle record (one row per cycle, kept when a run fails) and the summary."""
+
+    table: np.ndarray
+    summary: HilSummary
+
+    def write(self, out: Path | str) -> tuple[Path, Path]:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        names = self.table.dtype.names
+        csv = out / "hil.csv"
+        np.savetxt(csv, np.column_stack([self.table[n] for n in names]) if len(self.table)
+                   else np.zeros((0, len(names))), delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+        path = out / "hil.json"
+        path.write_text(json.dumps(asdict(self.summary), indent=2))
+        return csv, path
+
+
+TABLE_COLUMNS = (("cycle", "time", "fresh", "latency") + INPUT_NAMES
+                 + tuple(f"{n}_sent" if n.startswith("tau_") else n for n in OUTPUT_NAMES))
+_SENSORS = slice(4, 4 + len(INPUT_NAMES))
+_OUTPUTS = slice(_SENSORS.stop, _SENSORS.stop + len(OUTPUT_NAMES))
+
+
+class HilAdapter:
+    """Runs ``controller_fmu`` against the drives on ``bus`` (opened by the caller: see
+    :func:`hil.bus.open_bus`)."""
+
+    def __init__(self, bus: can.BusABC, protocol: Protocol, controller_fmu: Path | str,
+                 controller_parameters: dict | None = None, settings: AdapterSettings | None = None,
+                 traffic_log: Path | str | None = None, cache: Path | None = None):
+        self.bus, self.protocol = bus, protocol
+        self.controller_fmu = Path(controller_fmu)
+        self.controller_parameters = dict(controller_parameters or {})
+        self.settings = settings or AdapterSettings()
+        self.traffic_log = Path(traffic_log) if traffic_log is not None else None
+        self.cache = cache
+        drive_nodes = {m.senders[0] for m in protocol.sensor_messages
+                       if any(s.name.startswith("theta_") for s in m.signals)}
+        self._status_of = {m.senders[0]: m for m in protocol.status_messages}
+        missing = sorted(n for n in protocol.nodes if n not in self._status_of)
+        if missing:
+            raise ProtocolError(f"{protocol.path.name}: no STATUS_ frame for nodes {missing}")
+        self.drive_nodes = sorted(drive_nodes)
+        self._torque_signals = [[s.name for s in m.signals if s.name.startswith("tau_")]
+                                for m in protocol.torque_messages]
+        self._interrupted: int | None = None
+
+    # -- public ------------------------------------------------------------------------
+    def run(self, stop_time: float | None = None, cycles: int | None = None) -> HilRun:
+        """Run ``cycles`` control cycles (or up to ``stop_time`` seconds); always ends with
+        zero torque and disabled drives, and returns what was recorded even on a fault."""
+        if (stop_time is None) == (cycles is None):
+            raise ValueError("give exactly one of stop_time (s) or cycles")
+        if cycles is None:
+            if not (math.isfinite(stop_time) and stop_time > 0):
+                raise ValueError(f"stop_time = {stop_time!r} s: must be a finite number > 0")
+            cycles = round(stop_time / self.settings.period) + 1
+        if cycles < 1:
+            raise ValueError(f"cycles = {cycles}: must be >= 1")
+        s = self.settings
+        summary = HilSummary(protocol=self.protocol.path.name, period=s.period, clock=s.clock,
+                             controller_parameters=self.controller_parameters)
+        self._rows = np.full((cycles, len(TABLE_COLUMNS)), np.nan)
+        self._latency = np.full(cycles, np.nan)
+        self._summary = summary
+        self._writer = can.Logger(str(self.traffic_log)) if self.traffic_log else None
+        self._pending_log: list[can.Message] = []
+        self._states: dict[str, int] = {}
+        self._cycle = -1
+        self._running = False
+        controller = None
+        previous = self._install_signal_handlers()
+        reason, detail = StopReason.completed, ""
+        try:
+            controller = self._start()
+            self._running = True
+            self._loop(controller, cycles)
+        except _Stop as stop:
+            reason, detail = stop.reason, stop.detail
+        except (can.CanError, OSError) as error:
+            reason, detail = StopReason.bus_error, f"{type(error).__name__}: {error}"
+        except KeyboardInterrupt:
+            reason, detail = StopReason.signal, "KeyboardInterrupt"
+        except Exception as error:  # noqa: BLE001 - any doubt ends in zero torque
+            reason, detail = StopReason.controller_error, f"{type(error).__name__}: {error}"
+            log.error("HIL run stopped by an exception:\n%s", traceback.format_exc())
+        finally:
+            self._running = False
+            self._shutdown(reason)
+            self._restore_signal_handlers(previous)
+            if controller is not None:
+                controller.close()
+            self._flush_log()
+            if self._writer is not None:
+                self._writer.stop()
+        summary.stop_reason, summary.detail = reason.name, detail
+        if reason is not StopReason.completed:
+            summary.faults.append({"cycle": self._cycle, "reason": reason.name, "detail": detail})
+            log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
+        self._finish_summary()
+        rows = self._rows[:max(self._cycle + 1, 0)]
+        table = np.zeros(len(rows), dtype=[(n, np.float64) for n in TABLE_COLUMNS])
+        for i, name in enumerate(TABLE_COLUMNS):
+            table[name] = rows[:, i]
+        return HilRun(table, summary)
+
+    # -- start and stop ----------------------------------------------------------------
+    def _start(self) -> ControllerLink:
+        """Disable, wait until every node reports ready, load the controller, enable, wait
+        until every drive reports enabled."""
+        s = self.settings
+        self._send(self.protocol.frame(self.protocol.drive_command,
+                                       {"command": DRIVE_COMMANDS["disable"], "target": 0}))
+        ready = (DRIVE_STATES["ready"],)
+        if not self._wait_states(lambda st: all(st.get(n) in ready for n in self.protocol.nodes), s.ready_timeout):
+            raise _Stop(StopReason.drives_not_ready, "not every node reported ready within "
+                        f"{s.ready_timeout} s: states {self._state_names()}")
+        controller = ControllerLink(self.controller_fmu, s.period, self.controller_parameters, cache=self.cache)
+        self._summary.controller_guid = controller.guid
+        self._send(self.protocol.frame(self.protocol.drive_command,
+                                       {"command": DRIVE_COMMANDS["enable"], "target": 0}))
+        enabled = DRIVE_STATES["enabled"]
+        if not self._wait_states(lambda st: all(st.get(n) == enabled for n in self.drive_nodes), s.ready_timeout):
+            controller.close()
+            raise _Stop(StopReason.drives_not_ready, f"drives did not enable within {s.ready_timeout} s: "
+                        f"states {self._state_names()}")
+        return controller
+
+    def _shutdown(self, reason: StopReason) -> None:
+        """Zero torque, an emergency stop on a fault, disable; then wait for the drives to
+        confirm. If the bus itself failed the drives' own watchdog turns torque off."""
+        counter = max(self._cycle, 0)
+        try:
+            for message in self.protocol.torque_messages:
+                self._send(self.protocol.frame(message, {n: 0.0 for n in self.protocol.signal_message
+                                                         if n.startswith("tau_")}, counter=counter))
+            if reason is not StopReason.completed:
+                self._send(self.protocol.frame(self.protocol.emergency_stop, {"reason": int(reason)}))
+            self._send(self.protocol.frame(self.protocol.drive_command,
+                                           {"command": DRIVE_COMMANDS["disable"], "target": 0}))
+            start = time.perf_counter()
+            disabled = self._wait_states(lambda st: all(st.get(n, DRIVE_STATES["boot"]) != DRIVE_STATES["enabled"]
+                                                        for n in self.drive_nodes), self.settings.stop_timeout,
+                                         during_shutdown=True)
+            self._summary.drives_disabled = disabled
+            self._summary.shutdown_cycles = math.ceil((time.perf_counter() - start) / self.settings.period)
+        except (can.CanError, OSError) as error:
+            self._summary.drives_disabled = False
+            self._summary.faults.append({"cycle": self._cycle, "reason": "bus_error",
+                                         "detail": f"shutdown frames not sent: {error}; the drives' watchdog "
+                                                   "turns torque off"})
+            log.error("shutdown frames could not be sent (%s); relying on the drives' watchdog", error)
+
+    def _wait_states(self, done, timeout: float, during_shutdown: bool = False) -> bool:
+        deadline = time.perf_counter() + timeout
+        while not done(self._states):
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return False
+            if self._interrupted is not None and not during_shutdown:
+                raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
+            frame = self._recv(min(remaining, 0.05))
+            if frame is not None:
+                try:
+                    self._on_frame(frame, None)
+                except _Stop:
+                    if not during_shutdown:
+                        raise
+        return True
+
+    def _state_names(self) -> dict:
+        names = {v: k for k, v in DRIVE_STATES.items()}
+        return {n: names.get(self._states.get(n), "silent") for n in self.protocol.nodes}
+
+    # -- the loop ------------------------------------------------------------------------
+    def _loop(self, controller: ControllerLink, cycles: int) -> None:
+        s = self.settings
+        p = self.protocol
+        sensor_ids = {m.frame_id: m for m in p.sensor_messages}
+        held = None
+        missed_in_row = 0
+        start = time.perf_counter()
+        zero = np.zeros(6)
+        for k in range(cycles):
+            if self._interrupted is not None:
+                raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
+            if s.clock == "realtime":
+                self._idle_until(start + k * s.period)
+            self._cycle = k
+            t_sync = time.perf_counter()
+            self._send(p.frame(p.sync, counter=k))
+            fresh = self._collect(k, sensor_ids, t_sync + s.sensor_deadline)
+            complete = len(fresh) == len(sensor_ids)
+            row = self._rows[k]
+            row[0], row[1] = k, k * s.period
+            if complete:
+                values = {}
+                for decoded in fresh.values():
+                    values.update(decoded)
+                held = np.array([values[n] for n in INPUT_NAMES])
+                missed_in_row = 0
+            else:
+                self._summary.deadline_misses += 1
+                missed_in_row += 1
+                for message in sensor_ids.values():
+                    if message.frame_id not in fresh:
+                        self._summary.missed_frames[message.name] = self._summary.missed_frames.get(message.name, 0) + 1
+                if missed_in_row >= s.max_missed:
+                    names = sorted(m.name for i, m in sensor_ids.items() if i not in fresh)
+                    frozen = [n for n in names if self._frozen_count.get(n, 0) >= s.max_missed]
+                    if frozen:
+                        raise _Stop(StopReason.frozen_counter, f"cycle counter frozen in {frozen} for "
+                                    f"{s.max_missed} cycles")
+                    raise _Stop(StopReason.sensor_timeout, f"{names} missing or late for {missed_in_row} "
+                                f"cycles in a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
+            tau = zero
+            if held is not None:
+                outputs = controller.step(held)  # a missed cycle steps on held values; its output is not sent
+                row[_SENSORS] = held
+                row[_OUTPUTS] = outputs
+                if not np.all(np.isfinite(outputs[:6])):
+                    raise _Stop(StopReason.controller_error, f"controller torques not finite: {outputs[:6]}")
+                limited = np.clip(outputs[:6], -s.torque_limit, s.torque_limit)
+                self._summary.clamped_torques += int(np.count_nonzero(limited != outputs[:6]))
+                if complete:
+                    tau = limited
+            self._send_torques(tau, k)
+            self._latency[k] = row[3] = time.perf_counter() - t_sync
+            row[2] = float(complete)
+            row[_OUTPUTS.start:_OUTPUTS.start + 6] = tau
+            if complete:
+                self._summary.controlled_cycles += 1
+            self._summary.cycles = k + 1
+            if s.clock == "realtime" and time.perf_counter() - t_sync > s.period:
+                self._summary.overruns += 1
+            self._flush_log()
+
+    def _collect(self, k: int, sensor_ids: dict, deadline: float) -> dict:
+        """This cycle's fresh sensor values, by frame id, received before ``deadline``."""
+        fresh: dict[int, dict] = {}
+        while len(fresh) < len(sensor_ids):
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                break
+            frame = self._recv(remaining)
+            if frame is None:
+                break
+            decoded = self._on_frame(frame, k)
+            if decoded is not None:
+                fresh[frame.arbitration_id] = decoded
+        return fresh
+
+    def _idle_until(self, t: float) -> None:
+        """Until the next cycle: handle what arrives (status, faults), then spin the last 0.2 ms."""
+        while True:
+            remaining = t - time.perf_counter()
+            if remaining <= 2e-4:
+                break
+            frame = self._recv(remaining - 2e-4)
+            if frame is not None:
+                self._on_frame(frame, None)
+        while time.perf_counter() < t:
+            pass
+
+    def _send_torques(self, tau: np.ndarray, k: int) -> None:
+        values = {f"tau_{i + 1}": float(v) for i, v in enumerate(tau)}
+        for message in self.protocol.torque_messages:
+            self._send(self.protocol.frame(message, values, counter=k))
+
+    # -- frames --------------------------------------------------------------------------
+    def _on_frame(self, frame: can.Message, k: int | None) -> dict | None:
+        """Check one received frame; returns its values if it is a fresh sensor frame of cycle ``k``."""
+        if frame.is_error_frame:
+            self._summary.error_frames += 1
+            if frame.arbitration_id & CAN_ERR_BUSOFF:
+                raise _Stop(StopReason.bus_error, "controller reported bus-off")
+            return None
+        try:
+            decoded = self.protocol.decode(frame)
+        except ProtocolError as error:
+            raise _Stop(StopReason.out_of_range, str(error)) from None
+        if decoded is None:
+            return None
+        message, values = decoded
+        if message in self.protocol.status_messages:
+            node = message.senders[0]
+            self._states[node] = values["state"]
+            if self._running and node in self.drive_nodes and values["state"] != DRIVE_STATES["enabled"]:
+                code = _FAULT_NAMES.get(values["fault_code"], values["fault_code"])
+                raise _Stop(StopReason.drive_fault, f"{node} left the enabled state (state {values['state']}, "
+                            f"fault {code})")
+            if self._running and values["state"] == DRIVE_STATES["fault"]:
+                raise _Stop(StopReason.drive_fault, f"{node} reports a fault")
+            return None
+        if message in self.protocol.fault_messages:
+            code = _FAULT_NAMES.get(values["fault_code"], values["fault_code"])
+            self._summary.faults.append({"cycle": self._cycle, "reason": "drive_fault",
+                                         "detail": f"{message.senders[0]}: {code}"})
+            raise _Stop(StopReason.drive_fault, f"{message.senders[0]}: {code} (axis {values['axis']})")
+        if message not in self.protocol.sensor_messages or k is None:
+            return None
+        bad = self.protocol.out_of_range(message, values)
+        if bad:
+            raise _Stop(StopReason.out_of_range, "; ".join(bad))
+        if values.get("fault") or ("enabled" in values and not values["enabled"]):
+            raise _Stop(StopReason.drive_fault, f"{message.senders[0]} flags: enabled {values['enabled']}, "
+                        f"fault {values['fault']}")
+        counter = values["cycle_counter"]
+        if counter != k % self.protocol.counter_modulus(message):
+            name = message.name
+            self._summary.stale_frames[name] = self._summary.stale_frames.get(name, 0) + 1
+            if counter == self._last_counter.get(name):
+                self._frozen_count[name] = self._frozen_count.get(name, 0) + 1
+            self._last_counter[name] = counter
+            return None
+        self._last_counter[message.name] = counter
+        self._frozen_count[message.name] = 0
+        return values
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        frame = self.bus.recv(timeout=max(timeout, 0.0))
+        if frame is not None and self._writer is not None:
+            self._pending_log.append(frame)
+        return frame
+
+    def _send(self, frame: can.Message) -> None:
+        self.bus.send(frame)
+        if self._writer is not None:
+            frame.timestamp = time.time()
+            self._pending_log.append(frame)
+
+    def _flush_log(self) -> None:
+        if self._writer is not None:
+            for frame in self._pending_log:
+                self._writer.on_message_received(frame)
+        self._pending_log.clear()
+
+    # -- signals and summary -----------------------------------------------------------
+    _last_counter: dict
+    _frozen_count: dict
+
+    def _install_signal_handlers(self):
+        self._interrupted = None
+        self._last_counter, self._frozen_count = {}, {}
+        if threading.current_thread() is not threading.main_thread():
+            return None
+        def handler(signum, frame):  # noqa: ARG001
+            self._interrupted = signum
+        return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    @staticmethod
+    def _restore_signal_handlers(previous) -> None:
+        for sig, old in (previous or {}).items():
+            signal.signal(sig, old)
+
+    def _finish_summary(self) -> None:
+        latency = self._latency[np.isfinite(self._latency)]
+        if latency.size:
+            self._summary.latency_median_us = float(1e6 * np.median(latency))
+            self._summary.latency_p99_us = float(1e6 * np.percentile(latency, 99))
+            self._summary.latency_max_us = float(1e6 * latency.max())
+            edges = np.concatenate((np.arange(0, 1001, 50), [np.inf])) * 1e-6
+            counts, _ = np.histogram(latency, bins=edges)
+            self._summary.latency_histogram = {
+                f"{int(1e6 * lo)}-{'inf' if np.isinf(hi) else int(1e6 * hi)} us": int(c)
+                for lo, hi, c in zip(edges[:-1], edges[1:], counts) if c}

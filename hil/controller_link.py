@@ -1,0 +1,91 @@
+"""Controller.fmu as the HIL adapter runs it: the very FMU of the co-simulation, loaded
+through fmpy, one ``doStep`` per control cycle on the sensor values from the bus."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+from fmus.master import CoSimulation, CoSimulationError, Component, extracted, release
+from plant.signals import ANGLES, RATES, STRAINS, TORQUES
+
+INPUT_NAMES = tuple(s.name for s in ANGLES + RATES + STRAINS)
+OUTPUT_NAMES = tuple(s.name for s in TORQUES) + tuple(
+    [f"desired_{k}" for k in ("x", "y", "phi")] + [f"estimated_{k}" for k in ("x", "y", "phi")]
+    + [f"a_hat_{i}" for i in range(1, 5)])
+
+
+class ControllerLink:
+    """One Controller.fmu instance, initialized at ``start_time`` with ``parameters``.
+
+    ``step`` sets the 20 sensor inputs, takes one communication step of ``period`` and returns
+    the outputs in :data:`OUTPUT_NAMES` order (torques first). FMI errors raise
+    :class:`fmus.master.CoSimulationError` naming the call and the time.
+    """
+
+    def __init__(self, fmu_path: Path | str, period: float, parameters: Mapping[str, object] | None = None,
+                 start_time: float = 0.0, cache: Path | None = None):
+        fmu_path = Path(fmu_path)
+        unzipdir = extracted(fmu_path, cache)
+        description = read_model_description(str(unzipdir))
+        self.component = c = Component("Controller", fmu_path, unzipdir, description)
+        c.variables = {v.name: v for v in description.modelVariables}
+        missing = [n for n in INPUT_NAMES + OUTPUT_NAMES if n not in c.variables]
+        if missing:
+            raise ValueError(f"{fmu_path}: not a coflex Controller.fmu, variables {missing} missing")
+        self.period = float(period)
+        self.start_time = float(start_time)
+        self.samples = 0
+        values = {"sample_period": self.period, **(parameters or {})}
+        c.slave = FMU2Slave(guid=description.guid, unzipDirectory=str(unzipdir),
+                            modelIdentifier=description.coSimulation.modelIdentifier, instanceName="Controller")
+        c.call("instantiate", False, CoSimulation._callbacks(c), True)
+        try:
+            c.call("setupExperiment", None, self.start_time)
+            for name, value in values.items():
+                if name not in c.variables:
+                    raise ValueError(f"Controller parameter {name!r} unknown")
+                c.set(name, value)
+            c.call("enterInitializationMode")
+            c.call("exitInitializationMode")
+        except Exception:
+            self.close()
+            raise
+        self._inputs = [c.variables[n].valueReference for n in INPUT_NAMES]
+        self._outputs = [c.variables[n].valueReference for n in OUTPUT_NAMES]
+
+    @property
+    def time(self) -> float:
+        """The next communication point: t0 + n h, never a running sum."""
+        return self.start_time + self.samples * self.period
+
+    @property
+    def guid(self) -> str:
+        return self.component.description.guid
+
+    def step(self, sensors: np.ndarray) -> np.ndarray:
+        """Outputs after one sample on ``sensors`` (theta 1-6, omega 1-6, strain 1-8)."""
+        c = self.component
+        c.time = t = self.time
+        c.call("setReal", self._inputs, [float(x) for x in sensors])
+        c.call("doStep", t, self.period, True)
+        self.samples += 1
+        return np.array(c.call("getReal", self._outputs))
+
+    def close(self) -> None:
+        c = self.component
+        if c.slave is not None and c.slave.component is not None:
+            if not c.failed:
+                try:
+                    c.slave.terminate()
+                except Exception as error:  # noqa: BLE001 - freed anyway
+                    c.messages.append(f"terminate: {error}")
+            release(c.slave)
+        c.slave = None
+
+
+__all__ = ["ControllerLink", "CoSimulationError", "INPUT_NAMES", "OUTPUT_NAMES"]

@@ -1,0 +1,418 @@
+"""The testbed's digital twin on the bus: the two 3-axis drive units and the strain-gauge
+amplifier, answering SYNC with encoder, rate and strain frames of the plant model, applying
+the torque commands, with the drives' own watchdog and fault injection for tests.
+
+Two clocks. ``lockstep``: the plant advances one control period per cycle, once every drive
+unit's command for that cycle has arrived (or, with a command missing, with that unit's torque
+off when the next SYNC comes): deterministic and independent of wall time. ``realtime``: the
+plant follows the wall clock, each unit's torque held from its last valid command.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from plant import Plant, PlantError, default_parameters
+
+from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
+
+log = logging.getLogger(__name__)
+
+CLOCKS = ("lockstep", "realtime")
+FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_fault", "not_ready", "silent",
+               "error_frame")
+CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault, active from cycle ``start`` (the emulator's SYNC count, from 0) for
+    ``cycles`` cycles (None: to the end).
+
+    ``target`` is a frame name (drop, delay, corrupt, freeze, out_of_range) or a node name
+    (drive_fault, not_ready). ``corrupt`` of a torque frame flips a bit as it is received,
+    of a sensor frame as it is sent.
+    """
+
+    kind: str
+    target: str | None = None
+    start: int = 0
+    cycles: int | None = None
+    delay: float = 0.0
+    code: str = "overcurrent"
+
+    def __post_init__(self):
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"fault kind {self.kind!r}: expected one of {FAULT_KINDS}")
+        if self.kind not in ("silent", "error_frame") and not self.target:
+            raise ValueError(f"fault {self.kind!r} needs a target frame or node")
+        if self.code not in FAULT_CODES:
+            raise ValueError(f"fault code {self.code!r}: expected one of {sorted(FAULT_CODES)}")
+
+    def active(self, cycle: int) -> bool:
+        return cycle >= self.start and (self.cycles is None or cycle < self.start + self.cycles)
+
+    @classmethod
+    def parse(cls, text: str) -> Fault:
+        """``kind[:target][=seconds]@start[+cycles]``, e.g. ``drop:ENCODER_ARM1@100+5``,
+        ``delay:STRAIN_ARM2=0.05@200``, ``drive_fault:DRIVE_ARM2@300``, ``silent@400``."""
+        match = re.fullmatch(r"(\w+)(?::(\w+))?(?:=([0-9.eE+-]+))?(?:@(\d+)(?:\+(\d+))?)?", text.strip())
+        if not match:
+            raise ValueError(f"fault {text!r}: expected kind[:target][=seconds]@start[+cycles]")
+        kind, target, delay, start, cycles = match.groups()
+        return cls(kind, target, int(start or 0), int(cycles) if cycles else None, float(delay or 0.0))
+
+
+@dataclass
+class DriveUnit:
+    """One 3-axis drive unit: its state machine, its joints and the torque it applies."""
+
+    node: str
+    joints: list[int]
+    state: int = DRIVE_STATES["ready"]
+    fault_code: int = 0
+    last_counter: int = 0
+    torque: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    command: np.ndarray | None = None  # the pending cycle's valid command
+    missed: int = 0
+    last_valid: float = 0.0
+    last_reject: str = "watchdog"
+
+    @property
+    def enabled(self) -> bool:
+        return self.state == DRIVE_STATES["enabled"]
+
+
+class DriveEmulator:
+    """Serves the drive side of ``protocol`` on ``bus`` with ``plant`` (2 modes per beam by default)."""
+
+    def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None, clock: str = "lockstep",
+                 period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (), watchdog_cycles: int = 3,
+                 status_period: float = 0.1):
+        if clock not in CLOCKS:
+            raise ValueError(f"clock = {clock!r}: expected one of {CLOCKS}")
+        if not period > 0:
+            raise ValueError(f"period = {period!r} s: must be > 0")
+        if watchdog_cycles < 1:
+            raise ValueError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
+        self.bus, self.protocol, self.clock, self.period = bus, protocol, clock, float(period)
+        self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
+        self.faults = tuple(faults)
+        for fault in self.faults:
+            known = {m.name for m in protocol.database.messages} | set(protocol.nodes)
+            if fault.target is not None and fault.target not in known:
+                raise ValueError(f"fault target {fault.target!r}: expected a frame or node of {protocol.path.name}")
+            if fault.kind == "out_of_range":
+                _signal_with_headroom(protocol.message(fault.target))
+        self.watchdog_cycles = watchdog_cycles
+        self.status_period = status_period
+        owner = {}
+        for message in protocol.sensor_messages:
+            for signal in message.signals:
+                if signal.name.startswith("theta_"):
+                    owner[int(signal.name[6:]) - 1] = message.senders[0]
+        self.units = {node: DriveUnit(node, sorted(j for j, n in owner.items() if n == node))
+                      for node in sorted(set(owner.values()))}
+        self.amplifier_state = DRIVE_STATES["ready"]
+        for fault in self.faults:
+            if fault.kind == "not_ready" and fault.target in self.units:
+                self.units[fault.target].state = DRIVE_STATES["boot"]
+            elif fault.kind == "not_ready":
+                self.amplifier_state = DRIVE_STATES["boot"]
+        self.cycle = -1  # SYNCs seen, minus one
+        self.pending: int | None = None
+        self.history: list[tuple] = []
+        self.events: list[tuple[int, str]] = []
+        self.rejected = {"checksum": 0, "stale": 0}
+        self._frozen: dict[str, bytes] = {}
+        self._delayed: list[tuple[float, can.Message]] = []
+        self._next_status = 0.0
+        self._plant_failed = False
+        self._clock_start: float | None = None
+
+    # -- the serving loop ------------------------------------------------------------------
+    def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,
+              idle_timeout: float | None = None) -> None:
+        """Answer the bus until ``stop`` is set, ``max_cycles`` SYNCs have been served (and
+        their commands applied), or nothing arrived for ``idle_timeout`` seconds."""
+        self._send_status_all()
+        last_activity = time.perf_counter()
+        while stop is None or not stop.is_set():
+            now = time.perf_counter()
+            self._flush_delayed(now)
+            if now >= self._next_status:
+                self._send_status_all()
+            if self.clock == "realtime":
+                self._realtime_watchdog(now)
+            timeout = min(self._next_status - now, 0.05)
+            if self._delayed:
+                timeout = min(timeout, self._delayed[0][0] - now)
+            frame = self.bus.recv(timeout=max(timeout, 0.0))
+            if frame is None:
+                if idle_timeout is not None and time.perf_counter() - last_activity > idle_timeout:
+                    return
+                continue
+            last_activity = time.perf_counter()
+            self.handle(frame)
+            if max_cycles is not None and self.cycle + 1 >= max_cycles and self.pending is None:
+                return
+
+    def handle(self, frame: can.Message) -> None:
+        decoded = self.protocol.decode(frame) if not frame.is_error_frame else None
+        if decoded is None:
+            return
+        message, values = decoded
+        if self._silent():
+            return
+        if message is self.protocol.sync:
+            self._on_sync()
+        elif message in self.protocol.torque_messages:
+            self._on_torque(message, frame, values)
+        elif message is self.protocol.drive_command:
+            self._on_command(values)
+        elif message is self.protocol.emergency_stop:
+            for unit in self.units.values():
+                self._fault(unit, "emergency_stop")
+
+    # -- cycle ---------------------------------------------------------------------------
+    def _on_sync(self) -> None:
+        now = time.perf_counter()
+        if self.clock == "lockstep" and self.pending is not None:
+            for unit in self.units.values():  # this cycle's command never came: torque off
+                if unit.command is None:
+                    self._missed(unit)
+            self._advance_lockstep()
+        if self.clock == "realtime":
+            if self._clock_start is None:
+                self._clock_start = now - self.plant.time
+            self._advance_to(now - self._clock_start)
+        self.cycle += 1
+        for fault in self.faults:
+            if fault.kind == "drive_fault" and fault.start == self.cycle and fault.target in self.units:
+                self._fault(self.units[fault.target], fault.code)
+            if fault.kind == "error_frame" and fault.active(self.cycle):
+                self._send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
+                                       is_extended_id=False, data=bytes(8)))
+        self._record()
+        self._send_sensors()
+        self.pending = self.cycle
+        for unit in self.units.values():
+            unit.command = None
+
+    def _on_torque(self, message, frame: can.Message, values: dict) -> None:
+        data = bytearray(frame.data)
+        if any(f.kind == "corrupt" and f.target == message.name and f.active(self.cycle) for f in self.faults):
+            data[0] ^= 0x01
+        units = [self.units[n] for n in message.receivers if n in self.units]
+        if not self.protocol.checksum_ok(message.frame_id, data):
+            self.rejected["checksum"] += 1
+            for unit in units:
+                unit.last_reject = "checksum"
+            return
+        counter = values["cycle_counter"]
+        if self.pending is None and self.clock == "lockstep" or \
+                counter != max(self.cycle, 0) % self.protocol.counter_modulus(message):
+            self.rejected["stale"] += 1
+            for unit in units:
+                unit.last_reject = "stale_command"
+            return
+        now = time.perf_counter()
+        for unit in units:
+            tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
+            unit.command = tau
+            unit.last_counter = counter
+            unit.last_valid = now
+            unit.missed = 0
+            if self.clock == "realtime":
+                self._advance_to(now - (self._clock_start if self._clock_start is not None else now))
+                unit.torque = tau if unit.enabled else np.zeros(3)
+        if self.clock == "lockstep" and all(u.command is not None for u in self.units.values()):
+            self._advance_lockstep()
+
+    def _advance_lockstep(self) -> None:
+        for unit in self.units.values():
+            unit.torque = unit.command if (unit.enabled and unit.command is not None) else np.zeros(3)
+        self._step(self.period)
+        self.pending = None
+
+    def _advance_to(self, t: float) -> None:
+        for unit in self.units.values():
+            if not unit.enabled:
+                unit.torque = np.zeros(3)
+        while t - self.plant.time > 1e-9 and not self._plant_failed:
+            self._step(min(self.period, t - self.plant.time))
+
+    def _step(self, dt: float) -> None:
+        if self._plant_failed:
+            return
+        tau = np.zeros(6)
+        for unit in self.units.values():
+            tau[unit.joints] = unit.torque
+        try:
+            self.plant.step(dt, tau)
+        except PlantError as error:
+            self._plant_failed = True
+            self.events.append((self.cycle, f"plant: {error}"))
+            for unit in self.units.values():
+                self._fault(unit, "encoder")
+
+    def _missed(self, unit: DriveUnit) -> None:
+        if not unit.enabled:
+            return
+        unit.missed += 1
+        if unit.missed >= self.watchdog_cycles:
+            self._fault(unit, unit.last_reject if unit.last_reject in FAULT_CODES else "watchdog")
+
+    def _realtime_watchdog(self, now: float) -> None:
+        for unit in self.units.values():
+            if unit.enabled and now - unit.last_valid > self.watchdog_cycles * self.period:
+                self._fault(unit, "watchdog")
+
+    # -- state machine -------------------------------------------------------------------
+    def _on_command(self, values: dict) -> None:
+        target = values["target"]
+        units = list(self.units.values()) if target == 0 else \
+            [u for u in self.units.values() if u.node.endswith(f"ARM{target}")]
+        for unit in units:
+            before = unit.state
+            if values["command"] == DRIVE_COMMANDS["enable"] and unit.state == DRIVE_STATES["ready"]:
+                unit.state = DRIVE_STATES["enabled"]
+                unit.last_valid = time.perf_counter()
+                unit.missed = 0
+            elif values["command"] == DRIVE_COMMANDS["disable"] and unit.state == DRIVE_STATES["enabled"]:
+                unit.state = DRIVE_STATES["ready"]
+                unit.torque = np.zeros(3)
+            elif values["command"] == DRIVE_COMMANDS["reset_fault"] and unit.state == DRIVE_STATES["fault"]:
+                unit.state, unit.fault_code = DRIVE_STATES["ready"], 0
+            if unit.state != before:
+                self.events.append((self.cycle, f"{unit.node}: state {before} -> {unit.state}"))
+                self._send_status(unit)
+
+    def _fault(self, unit: DriveUnit, code: str) -> None:
+        if unit.state == DRIVE_STATES["fault"]:
+            return
+        unit.state, unit.fault_code = DRIVE_STATES["fault"], FAULT_CODES[code]
+        unit.torque = np.zeros(3)
+        self.events.append((self.cycle, f"{unit.node}: fault {code}"))
+        fault_frame = self.protocol.message(f"DRIVE_FAULT_{unit.node.split('_', 1)[1]}")
+        self._send(self.protocol.frame(fault_frame, {"fault_code": unit.fault_code, "axis": 0}))
+        self._send_status(unit)
+
+    # -- frames out ----------------------------------------------------------------------
+    def _send_sensors(self) -> None:
+        out = self.plant.outputs()
+        values = {f"theta_{n + 1}": v for n, v in enumerate(out.theta)}
+        values.update({f"omega_{n + 1}": v for n, v in enumerate(out.omega)})
+        values.update({f"strain_{k + 1}": v for k, v in enumerate(out.strain)})
+        for message in self.protocol.sensor_messages:
+            node = message.senders[0]
+            unit = self.units.get(node)
+            if unit is not None and unit.state == DRIVE_STATES["boot"] or \
+                    unit is None and self.amplifier_state == DRIVE_STATES["boot"]:
+                continue
+            flags = {"enabled": int(unit.enabled) if unit else 0,
+                     "fault": int(unit.state == DRIVE_STATES["fault"]) if unit else 0}
+            frame = self.protocol.frame(message, {**values, **flags}, counter=self.cycle)
+            name = message.name
+            if self._fault_on("freeze", name):
+                frame.data = self._frozen.setdefault(name, bytes(frame.data))
+            if self._fault_on("out_of_range", name):
+                frame.data = self._out_of_range(message, {**values, **flags})
+            if self._fault_on("corrupt", name):
+                data = bytearray(frame.data)
+                data[1] ^= 0xFF
+                frame.data = data
+            if self._fault_on("drop", name):
+                continue
+            delay = next((f.delay for f in self.faults if f.kind == "delay" and f.target == name
+                          and f.active(self.cycle)), 0.0)
+            if delay > 0:
+                self._delayed.append((time.perf_counter() + delay, frame))
+                self._delayed.sort(key=lambda item: item[0])
+                continue
+            self._send(frame)
+
+    def _out_of_range(self, message, values: dict) -> bytes:
+        """The frame as a broken sender would send it: its first signal with room in its raw
+        field set ten steps beyond the signal's range."""
+        signal = _signal_with_headroom(message)
+        data = {s.name: values.get(s.name, 0) for s in message.signals}
+        data["cycle_counter"] = self.cycle % self.protocol.counter_modulus(message)
+        data[signal.name] = signal.maximum + 10 * signal.scale
+        return message.encode(data, strict=False)
+
+    def _fault_on(self, kind: str, target: str) -> bool:
+        return any(f.kind == kind and f.target == target and f.active(self.cycle) for f in self.faults)
+
+    def _silent(self) -> bool:
+        return any(f.kind == "silent" and f.active(self.cycle) for f in self.faults)
+
+    def _flush_delayed(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            self._send(self._delayed.pop(0)[1])
+
+    def _send_status_all(self) -> None:
+        for unit in self.units.values():
+            self._send_status(unit)
+        if self.amplifier_state is not None:
+            message = self.protocol.message("STATUS_STRAIN_AMP")
+            self._send(self.protocol.frame(message, {"state": self.amplifier_state, "fault_code": 0,
+                                                     "last_counter": 0}))
+        self._next_status = time.perf_counter() + self.status_period
+
+    def _send_status(self, unit: DriveUnit) -> None:
+        message = self.protocol.message(f"STATUS_{unit.node}")
+        self._send(self.protocol.frame(message, {"state": unit.state, "fault_code": unit.fault_code,
+                                                 "last_counter": unit.last_counter}))
+
+    def _send(self, frame: can.Message) -> None:
+        if self._silent():
+            return
+        try:
+            self.bus.send(frame)
+        except can.CanError as error:  # a drive that cannot send just goes on; the adapter sees it missing
+            self.events.append((self.cycle, f"send failed: {error}"))
+
+    # -- what happened ---------------------------------------------------------------------
+    def _record(self) -> None:
+        out = self.plant.outputs()
+        tau = np.zeros(6)
+        for unit in self.units.values():
+            tau[unit.joints] = unit.torque
+        enabled = [unit.enabled for unit in self.units.values()]
+        self.history.append((self.cycle, out.time, *out.payload_pose, *tau, *enabled))
+
+    def trace(self) -> dict[str, np.ndarray]:
+        """Per served cycle, at its SYNC: cycle, plant time, payload pose, the torque applied
+        over the cycle before, and each unit's enabled flag."""
+        rows = np.array(self.history, dtype=float).reshape(-1, 2 + 3 + 6 + len(self.units))
+        return {"cycle": rows[:, 0].astype(int), "time": rows[:, 1], "payload_pose": rows[:, 2:5],
+                "tau": rows[:, 5:11], "enabled": rows[:, 11:].astype(bool)}
+
+    def snapshot(self) -> dict:
+        """The final state: applied torques, unit states, events and rejected commands."""
+        tau = np.zeros(6)
+        for unit in self.units.values():
+            tau[unit.joints] = unit.torque
+        return {"cycle": self.cycle, "time": self.plant.time, "tau": tau,
+                "states": {u.node: u.state for u in self.units.values()},
+                "fault_codes": {u.node: u.fault_code for u in self.units.values()},
+                "events": list(self.events), "rejected": dict(self.rejected)}
+
+
+def _signal_with_headroom(message):
+    """A signal whose raw field can hold a value beyond its range (out-of-range injection)."""
+    for signal in message.signals:
+        if signal.name == "cycle_counter" or signal.minimum is None:
+            continue
+        top = ((1 << (signal.length - 1)) - 1 if signal.is_signed else (1 << signal.length) - 1) * signal.scale
+        if top + signal.offset >= signal.maximum + 10 * signal.scale:
+            return signal
+    raise ValueError(f"{message.name}: no signal can carry an out-of-range value (every raw code is in range)")
