@@ -324,6 +324,7 @@ class HilAdapter:
             if s.clock == "realtime":
                 self._idle_until(start + k * s.period)
             self._cycle = k
+            self._summary.cycles = k + 1
             t_sync = time.perf_counter()
             self._send(p.frame(p.sync, counter=k))
             fresh = self._collect(k, sensor_ids, t_sync + s.sensor_deadline)
@@ -367,7 +368,6 @@ class HilAdapter:
             row[_OUTPUTS.start:_OUTPUTS.start + 6] = tau
             if complete:
                 self._summary.controlled_cycles += 1
-            self._summary.cycles = k + 1
             if s.clock == "realtime" and time.perf_counter() - t_sync > s.period:
                 self._summary.overruns += 1
             self._flush_log()

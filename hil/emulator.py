@@ -95,7 +95,7 @@ class DriveEmulator:
 
     def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None, clock: str = "lockstep",
                  period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (), watchdog_cycles: int = 3,
-                 status_period: float = 0.1):
+                 watchdog_timeout: float | None = None, status_period: float = 0.1):
         if clock not in CLOCKS:
             raise ValueError(f"clock = {clock!r}: expected one of {CLOCKS}")
         if not period > 0:
@@ -112,6 +112,10 @@ class DriveEmulator:
             if fault.kind == "out_of_range":
                 _signal_with_headroom(protocol.message(fault.target))
         self.watchdog_cycles = watchdog_cycles
+        # the wall-clock watchdog: by default watchdog_cycles periods in real time, off in
+        # lockstep (where the plant waits anyway); set it to stop torque if the bus goes quiet
+        self.watchdog_timeout = watchdog_timeout if watchdog_timeout is not None else \
+            (watchdog_cycles * self.period if clock == "realtime" else None)
         self.status_period = status_period
         owner = {}
         for message in protocol.sensor_messages:
@@ -149,12 +153,17 @@ class DriveEmulator:
             self._flush_delayed(now)
             if now >= self._next_status:
                 self._send_status_all()
-            if self.clock == "realtime":
-                self._realtime_watchdog(now)
+            if self.watchdog_timeout is not None:
+                self._wall_watchdog(now)
             timeout = min(self._next_status - now, 0.05)
             if self._delayed:
                 timeout = min(timeout, self._delayed[0][0] - now)
-            frame = self.bus.recv(timeout=max(timeout, 0.0))
+            try:
+                frame = self.bus.recv(timeout=max(timeout, 0.0))
+            except can.CanError as error:  # the interface went down: keep the watchdog running
+                self.events.append((self.cycle, f"receive failed: {error}"))
+                time.sleep(0.01)
+                continue
             if frame is None:
                 if idle_timeout is not None and time.perf_counter() - last_activity > idle_timeout:
                     return
@@ -270,9 +279,9 @@ class DriveEmulator:
         if unit.missed >= self.watchdog_cycles:
             self._fault(unit, unit.last_reject if unit.last_reject in FAULT_CODES else "watchdog")
 
-    def _realtime_watchdog(self, now: float) -> None:
+    def _wall_watchdog(self, now: float) -> None:
         for unit in self.units.values():
-            if unit.enabled and now - unit.last_valid > self.watchdog_cycles * self.period:
+            if unit.enabled and now - unit.last_valid > self.watchdog_timeout:
                 self._fault(unit, "watchdog")
 
     # -- state machine -------------------------------------------------------------------
