@@ -152,9 +152,9 @@ class HilRun:
         return csv, path
 
 
-TABLE_COLUMNS = (("cycle", "time", "fresh", "latency") + INPUT_NAMES
+TABLE_COLUMNS = (("cycle", "time", "fresh", "latency", "sensor_wait") + INPUT_NAMES
                  + tuple(f"{n}_sent" if n.startswith("tau_") else n for n in OUTPUT_NAMES))
-_SENSORS = slice(4, 4 + len(INPUT_NAMES))
+_SENSORS = slice(5, 5 + len(INPUT_NAMES))
 _OUTPUTS = slice(_SENSORS.stop, _SENSORS.stop + len(OUTPUT_NAMES))
 
 
@@ -330,6 +330,7 @@ class HilAdapter:
             fresh = self._collect(k, sensor_ids, t_sync + s.sensor_deadline)
             complete = len(fresh) == len(sensor_ids)
             row = self._rows[k]
+            row[4] = time.perf_counter() - t_sync
             row[0], row[1] = k, k * s.period
             if complete:
                 values = {}

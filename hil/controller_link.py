@@ -3,6 +3,7 @@ through fmpy, one ``doStep`` per control cycle on the sensor values from the bus
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from fmpy.fmi2 import FMU2Slave
 
 from fmus.master import CoSimulation, CoSimulationError, Component, extracted, release
 from plant.signals import ANGLES, RATES, STRAINS, TORQUES
+from plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
 INPUT_NAMES = tuple(s.name for s in ANGLES + RATES + STRAINS)
 OUTPUT_NAMES = tuple(s.name for s in TORQUES) + tuple(
@@ -28,7 +30,7 @@ class ControllerLink:
     """
 
     def __init__(self, fmu_path: Path | str, period: float, parameters: Mapping[str, object] | None = None,
-                 start_time: float = 0.0, cache: Path | None = None):
+                 start_time: float = 0.0, cache: Path | None = None, warm_up: bool = True):
         fmu_path = Path(fmu_path)
         unzipdir = extracted(fmu_path, cache)
         description = read_model_description(str(unzipdir))
@@ -57,6 +59,20 @@ class ControllerLink:
             raise
         self._inputs = [c.variables[n].valueReference for n in INPUT_NAMES]
         self._outputs = [c.variables[n].valueReference for n in OUTPUT_NAMES]
+        if warm_up:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One sample at the testbed's initial angles, then back to the initialized state
+        (FMI get/set FMU state): the controller's first real cycle then costs what every
+        other does, instead of building its model and compiling its kinematics."""
+        c = self.component
+        state = c.call("getFMUstate")
+        theta = [math.radians(INITIAL_JOINT_ANGLES_DEG[n]) for n in range(1, 7)]
+        c.call("setReal", self._inputs, theta + [0.0] * (len(INPUT_NAMES) - 6))
+        c.call("doStep", self.start_time, self.period, False)
+        c.call("setFMUstate", state)
+        c.call("freeFMUstate", state)
 
     @property
     def time(self) -> float:

@@ -83,6 +83,7 @@ class DriveUnit:
     command: np.ndarray | None = None  # the pending cycle's valid command
     missed: int = 0
     last_valid: float = 0.0
+    armed: bool = False  # the wall-clock watchdog runs from the first SYNC after enabling
     last_reject: str = "watchdog"
 
     @property
@@ -104,6 +105,11 @@ class DriveEmulator:
             raise ValueError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
         self.bus, self.protocol, self.clock, self.period = bus, protocol, clock, float(period)
         self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
+        # load the compiled kernels now, not in the first cycle: one step, then back exactly
+        state = self.plant.get_state()
+        self.plant.step(self.period, np.zeros(6))
+        self.plant.outputs()
+        self.plant.set_state(state)
         self.faults = tuple(faults)
         for fault in self.faults:
             known = {m.name for m in protocol.database.messages} | set(protocol.nodes)
@@ -139,6 +145,7 @@ class DriveEmulator:
         self._delayed: list[tuple[float, can.Message]] = []
         self._next_status = 0.0
         self._plant_failed = False
+        self._prepared: tuple | None = None
         self._clock_start: float | None = None
 
     # -- the serving loop ------------------------------------------------------------------
@@ -202,6 +209,9 @@ class DriveEmulator:
             if self._clock_start is None:
                 self._clock_start = now - self.plant.time
             self._advance_to(now - self._clock_start)
+        for unit in self.units.values():
+            if unit.enabled and not unit.armed:
+                unit.armed, unit.last_valid = True, now
         self.cycle += 1
         for fault in self.faults:
             if fault.kind == "drive_fault" and fault.start == self.cycle and fault.target in self.units:
@@ -209,8 +219,15 @@ class DriveEmulator:
             if fault.kind == "error_frame" and fault.active(self.cycle):
                 self._send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
                                        is_extended_id=False, data=bytes(8)))
-        self._record()
-        self._send_sensors()
+        prepared = self._prepared
+        if prepared is not None and prepared[0] == (self.cycle, self._unit_states()):
+            out, frames = prepared[1], prepared[2]
+        else:
+            out = self.plant.outputs()
+            frames = self._sensor_frames(out, self.cycle)
+        self._prepared = None
+        self._record(out)
+        self._send_sensors(frames)
         self.pending = self.cycle
         for unit in self.units.values():
             unit.command = None
@@ -250,6 +267,7 @@ class DriveEmulator:
             unit.torque = unit.command if (unit.enabled and unit.command is not None) else np.zeros(3)
         self._step(self.period)
         self.pending = None
+        self._prepare()
 
     def _advance_to(self, t: float) -> None:
         for unit in self.units.values():
@@ -281,7 +299,9 @@ class DriveEmulator:
 
     def _wall_watchdog(self, now: float) -> None:
         for unit in self.units.values():
-            if unit.enabled and now - unit.last_valid > self.watchdog_timeout:
+            if unit.enabled and unit.armed and now - unit.last_valid > self.watchdog_timeout:
+                self.events.append((self.cycle, f"{unit.node}: no valid command for "
+                                                f"{1e3 * (now - unit.last_valid):.1f} ms"))
                 self._fault(unit, "watchdog")
 
     # -- state machine -------------------------------------------------------------------
@@ -293,8 +313,7 @@ class DriveEmulator:
             before = unit.state
             if values["command"] == DRIVE_COMMANDS["enable"] and unit.state == DRIVE_STATES["ready"]:
                 unit.state = DRIVE_STATES["enabled"]
-                unit.last_valid = time.perf_counter()
-                unit.missed = 0
+                unit.armed, unit.missed = False, 0
             elif values["command"] == DRIVE_COMMANDS["disable"] and unit.state == DRIVE_STATES["enabled"]:
                 unit.state = DRIVE_STATES["ready"]
                 unit.torque = np.zeros(3)
@@ -315,25 +334,38 @@ class DriveEmulator:
         self._send_status(unit)
 
     # -- frames out ----------------------------------------------------------------------
-    def _send_sensors(self) -> None:
-        out = self.plant.outputs()
+    def _sensor_frames(self, out, cycle: int) -> list:
+        """(message, values, frame) of every sensor frame sampled from ``out`` for ``cycle``."""
         values = {f"theta_{n + 1}": v for n, v in enumerate(out.theta)}
         values.update({f"omega_{n + 1}": v for n, v in enumerate(out.omega)})
         values.update({f"strain_{k + 1}": v for k, v in enumerate(out.strain)})
+        frames = []
         for message in self.protocol.sensor_messages:
-            node = message.senders[0]
-            unit = self.units.get(node)
+            unit = self.units.get(message.senders[0])
             if unit is not None and unit.state == DRIVE_STATES["boot"] or \
                     unit is None and self.amplifier_state == DRIVE_STATES["boot"]:
                 continue
             flags = {"enabled": int(unit.enabled) if unit else 0,
                      "fault": int(unit.state == DRIVE_STATES["fault"]) if unit else 0}
-            frame = self.protocol.frame(message, {**values, **flags}, counter=self.cycle)
+            frames.append((message, {**values, **flags}, self.protocol.frame(message, {**values, **flags},
+                                                                               counter=cycle)))
+        return frames
+
+    def _prepare(self) -> None:
+        """Lockstep: the next cycle's frames right after the step, so SYNC is answered at once."""
+        out = self.plant.outputs()
+        self._prepared = ((self.cycle + 1, self._unit_states()), out, self._sensor_frames(out, self.cycle + 1))
+
+    def _unit_states(self) -> tuple:
+        return tuple(u.state for u in self.units.values()) + (self.amplifier_state,)
+
+    def _send_sensors(self, frames: list) -> None:
+        for message, values, frame in frames:
             name = message.name
             if self._fault_on("freeze", name):
                 frame.data = self._frozen.setdefault(name, bytes(frame.data))
             if self._fault_on("out_of_range", name):
-                frame.data = self._out_of_range(message, {**values, **flags})
+                frame.data = self._out_of_range(message, values)
             if self._fault_on("corrupt", name):
                 data = bytearray(frame.data)
                 data[1] ^= 0xFF
@@ -390,8 +422,7 @@ class DriveEmulator:
             self.events.append((self.cycle, f"send failed: {error}"))
 
     # -- what happened ---------------------------------------------------------------------
-    def _record(self) -> None:
-        out = self.plant.outputs()
+    def _record(self, out) -> None:
         tau = np.zeros(6)
         for unit in self.units.values():
             tau[unit.joints] = unit.torque
