@@ -193,10 +193,3 @@ class Protocol:
                 bad.append(f"{message.name}.{signal.name} = {value:g} {signal.unit or ''}".rstrip()
                            + f" (allowed [{signal.minimum:g}, {signal.maximum:g}])")
         return bad
-
-    def quantize(self, name: str, value: float) -> float:
-        """What a receiver decodes when ``value`` of signal ``name`` is sent: clamped, rounded
-        to the signal's resolution. For comparing runs over the bus with runs without it."""
-        signal = self.signal_message[name].get_signal_by_name(name)
-        value = min(max(float(value), signal.minimum), signal.maximum)
-        return round((value - signal.offset) / signal.scale) * signal.scale + signal.offset

@@ -86,3 +86,109 @@ def spatial_cross(nu6) -> np.ndarray:
     """The paper's 6-D cross operator nu^(x) = [[w^x, 0], [v^x, w^x]]."""
     v, w = nu6[:3], nu6[3:]
     return np.block([[skew(w), np.zeros((3, 3))], [skew(v), skew(w)]])
+
+
+# -- SocketCAN tests on hosts without CAN: run them in a qemu guest -------------------------
+# Tests marked ``vcan`` need a vcan interface. Where the host has one (or can create one) they
+# run here as they are. Otherwise each is replaced by an item of the same id that reports the
+# result of that very test run inside a qemu guest with Debian's kernel (tests/vcan_guest.py):
+# one guest boot per session runs all the selected ones.
+
+_GUEST_ENV = "COFLEX_IN_GUEST"
+
+
+def pytest_collection_modifyitems(session, config, items):
+    wanted = [item for item in items if item.get_closest_marker("vcan")]
+    if not wanted or os.environ.get(_GUEST_ENV) or os.environ.get("COFLEX_TEST_CAN_INTERFACE") == "virtual":
+        return
+    from tests.vcan_guest import ensure_native_vcan, native_vcan_available
+
+    if native_vcan_available():
+        ensure_native_vcan("vcan0")
+        return
+    config._coflex_guest_ids = [item.nodeid for item in wanted]
+    for index, item in enumerate(items):
+        if item.get_closest_marker("vcan"):
+            items[index] = GuestItem.from_parent(item.parent, name=item.name, original=item)
+
+
+class GuestFailure(Exception):
+    """A test that failed (or never ran) inside the guest; its text is the guest's report."""
+
+
+class GuestItem(pytest.Item):
+    """Stands for one vcan test: passes or fails as that test did inside the guest."""
+
+    def __init__(self, *, original, **kwargs):
+        super().__init__(**kwargs)
+        self.original_id = original.nodeid
+        self.own_markers = list(original.own_markers)
+
+    def runtest(self):
+        status, text = _guest_outcomes(self.config).get(self.original_id, ("missing", None))
+        if status == "passed":
+            return
+        if text is None:
+            text = f"{self.original_id} did not run in the guest; console tail:\n{self.config._coflex_guest_tail}"
+        raise GuestFailure(f"[in the vcan guest] {status}:\n{text}")
+
+    def repr_failure(self, excinfo, style=None):
+        if isinstance(excinfo.value, GuestFailure):
+            return str(excinfo.value)
+        return super().repr_failure(excinfo, style)
+
+    def reportinfo(self):
+        return self.path, None, f"{self.name} (in the vcan guest)"
+
+
+def _guest_outcomes(config) -> dict:
+    """Run every selected vcan test in one guest boot (once per session); outcome by test id."""
+    if hasattr(config, "_coflex_guest_outcomes"):
+        return config._coflex_guest_outcomes
+    import subprocess
+    import tempfile
+    from pathlib import Path
+    from xml.etree import ElementTree
+
+    from tests.vcan_guest import GuestError, run_in_guest
+
+    root = Path(__file__).resolve().parent.parent
+    share = Path(tempfile.mkdtemp(prefix="coflex-vcan-"))
+    env = {
+        _GUEST_ENV: "1",
+        "COFLEX_FMU_DIR": str(share / "fmus"),
+        "XDG_CACHE_HOME": str(share / "cache"),
+        # numba caches built here for a generic x86-64, so that the guest's emulated CPU can
+        # load them instead of compiling the kernels again (minutes under emulation)
+        "NUMBA_CACHE_DIR": str(share / "numba"),
+        "NUMBA_CPU_NAME": "generic",
+        "PYTHONDONTWRITEBYTECODE": "1",
+    }
+    subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share / "fmus")], cwd=root,
+                   env={**os.environ, **env}, check=True)
+    junit = share / "junit.xml"
+    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=-ra",
+               "--durations=8", f"--junitxml={junit}", *config._coflex_guest_ids]
+    outcomes: dict = {}
+    config._coflex_guest_tail = ""
+    try:
+        run = run_in_guest(command, cwd=root, env={**{k: v for k, v in os.environ.items()
+                                                      if k in ("PATH", "VIRTUAL_ENV", "LANG")}, **env},
+                           share=share, timeout=float(os.environ.get("COFLEX_GUEST_TIMEOUT", "2400")))
+        config._coflex_guest_tail = run.output[-6000:]
+        durations = run.output[run.output.find("slowest"):] if "slowest" in run.output else ""
+        sys.__stderr__.write(f"\nvcan guest: exit status {run.returncode}, {run.wall_seconds:.0f} s "
+                         f"(boot {run.boot_seconds or float('nan'):.0f} s)\n{durations[:3000]}\n")
+    except GuestError as error:
+        config._coflex_guest_tail = str(error)[-6000:]
+    if junit.exists():
+        for case in ElementTree.parse(junit).getroot().iter("testcase"):
+            nodeid = case.get("classname").replace(".", "/") + ".py::" + case.get("name")
+            problem = next((c for c in case if c.tag in ("failure", "error", "skipped")), None)
+            if problem is None:
+                outcomes[nodeid] = ("passed", "")
+            else:
+                outcomes[nodeid] = ({"failure": "failed", "error": "error", "skipped": "skipped"}[problem.tag],
+                                    (problem.get("message") or "") + "\n" + (problem.text or ""))
+    config._coflex_guest_outcomes = outcomes
+    return outcomes

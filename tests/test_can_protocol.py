@@ -78,8 +78,6 @@ def test_values_round_trip_within_half_a_step(protocol):
         decoded = message.decode(data, decode_choices=False)
         for s in signals:
             assert abs(decoded[s.name] - values[s.name]) <= 0.5 * s.scale * (1 + 1e-9), s.name
-            assert decoded[s.name] == pytest.approx(protocol.quantize(s.name, values[s.name]), abs=1e-15) \
-                if s.name in protocol.signal_message else True
         assert decoded["cycle_counter"] == 300 % protocol.counter_modulus(message)
 
 

@@ -1,0 +1,308 @@
+"""The HIL adapter with Controller.fmu against the drive emulator over SocketCAN ``vcan0``
+(python-can's ``socketcan`` interface): the adaptive scenario in lockstep, the CAN FD
+variant, and every safety case driven by the emulator's fault injection.
+
+These tests need a vcan interface. Where the kernel has none, ``tests/conftest.py`` runs this
+module inside a qemu guest with Debian's kernel (tests/vcan_guest.py) and reports each test's
+result from there.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from coflex.closed_loop import run_closed_loop, scenario_config
+from hil import AdapterSettings, DriveEmulator, Fault, HilAdapter, Protocol, open_bus
+from hil.protocol import DRIVE_STATES
+from plant import Plant, default_parameters
+from tests.reference.bus_rounding import rounded_loop
+
+pytestmark = pytest.mark.vcan
+
+CHANNEL = os.environ.get("COFLEX_VCAN_CHANNEL", "vcan0")
+# "virtual" (python-can's in-process bus) only for debugging the tests themselves: the cases
+# that take the interface down need SocketCAN
+INTERFACE = os.environ.get("COFLEX_TEST_CAN_INTERFACE", "socketcan")
+FD_CHANNEL = os.environ.get("COFLEX_VCANFD_CHANNEL", "vcanfd0")
+FAULT_CYCLE = 20
+MAX_MISSED = 3
+DEADLINE = 0.5  # s: lockstep, so only the fault cases ever wait for it
+# At 500 Hz the adaptive closed loop amplifies perturbations as small as the bus's rounding
+# (README, "HIL"): it follows the co-simulation for about 2 s, then its own path. At 1 kHz
+# (the CAN FD variant) it follows it through the whole scenario.
+SCENARIO_TIME = 2.0
+FD_SCENARIO_TIME = 1.0  # the whole 22 s at 1 kHz without the bus: tests/test_bus_rounding.py
+WATCHDOG = 1.0  # s: the emulated drives' wall-clock watchdog in the fault cases
+
+
+@pytest.fixture(scope="session")
+def controller_fmu(tmp_path_factory, fmu_process):
+    prebuilt = os.environ.get("COFLEX_FMU_DIR")
+    if prebuilt:
+        return Path(prebuilt) / "Controller.fmu"
+    from fmus.build import build_fmus
+
+    return build_fmus(tmp_path_factory.mktemp("fmus"))["Controller"]
+
+
+@pytest.fixture(scope="session")
+def fd_channel():
+    """A second vcan interface with the CAN FD MTU (vcan0 stays classic)."""
+    if INTERFACE == "virtual":
+        return FD_CHANNEL
+    if subprocess.run(["ip", "link", "show", FD_CHANNEL], capture_output=True).returncode != 0:
+        subprocess.run(["ip", "link", "add", "dev", FD_CHANNEL, "type", "vcan"], check=True)
+        subprocess.run(["ip", "link", "set", FD_CHANNEL, "mtu", "72"], check=True)
+        subprocess.run(["ip", "link", "set", "up", FD_CHANNEL], check=True)
+    return FD_CHANNEL
+
+
+class Rig:
+    """The emulator serving in a thread on its own socket; the adapter in the test's thread."""
+
+    def __init__(self, channel: str, protocol: Protocol, faults=(), watchdog_timeout=None, period=0.002):
+        self.protocol = protocol
+        self.buses = [open_bus(INTERFACE, channel, fd=protocol.fd) for _ in range(2)]
+        self.emulator = DriveEmulator(self.buses[0], protocol, Plant(default_parameters(modes_per_beam=2)),
+                                      clock="lockstep", period=period, faults=faults,
+                                      watchdog_timeout=watchdog_timeout)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.emulator.serve, kwargs={"stop": self.stop}, daemon=True)
+        self.thread.start()
+
+    def run(self, controller_fmu, cycles=None, stop_time=None, parameters=None, log=None, **settings):
+        settings = {"clock": "lockstep", "deadline": DEADLINE, "max_missed": MAX_MISSED,
+                    "period": self.emulator.period, **settings}
+        adapter = HilAdapter(self.buses[1], self.protocol, controller_fmu, parameters or {"mode": "adaptive"},
+                             AdapterSettings(**settings), traffic_log=log)
+        return adapter.run(cycles=cycles, stop_time=stop_time)
+
+    def close(self):
+        time.sleep(0.3)  # let the emulator take the shutdown frames
+        self.stop.set()
+        self.thread.join(timeout=10)
+        for bus in self.buses:
+            bus.shutdown()
+
+
+@pytest.fixture
+def testbed():
+    made = []
+
+    def make(faults=(), channel=CHANNEL, protocol="classic", **kwargs):
+        bed = Rig(channel, Protocol.load(protocol), faults, **kwargs)
+        made.append(bed)
+        return bed
+
+    yield make
+    for bed in made:
+        bed.close()
+
+
+def assert_safe_end(run, bed, reason, within_cycles, start=FAULT_CYCLE):
+    """Zero torque and no drive enabled, the reason recorded, within the allowed cycles."""
+    summary = run.summary
+    assert summary.stop_reason == reason, summary.text()
+    snapshot = bed.emulator.snapshot()
+    assert np.all(snapshot["tau"] == 0.0), snapshot
+    assert all(state != DRIVE_STATES["enabled"] for state in snapshot["states"].values()), snapshot
+    assert summary.cycles <= start + within_cycles, summary.text()
+    assert summary.faults and summary.faults[-1]["reason"] == reason
+
+
+# -- the scenario ------------------------------------------------------------------------
+
+def test_adaptive_scenario_over_vcan_tracks_like_the_cosimulation(testbed, controller_fmu, tmp_path):
+    """Lockstep over vcan0: the payload path equals the direct loop with the bus's rounding
+    (the FMU adds no error: test_fmus), and differs from the unrounded co-simulation only by
+    the signals' quantization."""
+    stop_time = SCENARIO_TIME
+    bed = testbed()
+    log = tmp_path / "traffic.asc"
+    run = bed.run(controller_fmu, stop_time=stop_time, log=log)
+    summary = run.summary
+    assert summary.stop_reason == "completed", summary.text()
+    cycles = round(stop_time / 0.002) + 1
+    assert summary.cycles == summary.controlled_cycles == cycles
+    assert summary.deadline_misses == 0 and summary.drives_disabled
+    trace = bed.emulator.trace()
+    assert len(trace["time"]) == cycles
+    np.testing.assert_allclose(trace["time"], np.arange(cycles) * 0.002, atol=1e-9)
+
+    config = scenario_config("adaptive")
+    rounded = rounded_loop(bed.protocol, config, cycles)
+    np.testing.assert_allclose(trace["payload_pose"], rounded, atol=1e-9)
+
+    exact = run_closed_loop(config, stop_time=stop_time)
+    distance = np.hypot(*(trace["payload_pose"][:, :2] - exact.payload_pose[:, :2]).T)
+    tracking = np.hypot(*(exact.payload_pose[:, :2] - exact.desired_pose[:, :2]).T)
+    print(f"HIL vs co-simulation: max {1e3 * distance.max():.4f} mm, rms "
+          f"{1e3 * np.sqrt(np.mean(distance ** 2)):.4f} mm; tracking error rms {1e3 * np.sqrt(np.mean(tracking ** 2)):.3f} mm")
+    assert distance.max() < 0.05 * np.sqrt(np.mean(tracking ** 2))
+
+    # the traffic log holds every frame both ways
+    frames = list(can.ASCReader(str(log)))
+    syncs = [f for f in frames if f.arbitration_id == bed.protocol.sync.frame_id]
+    torques = [f for f in frames if f.arbitration_id == bed.protocol.torque_messages[0].frame_id]
+    assert len(syncs) == cycles and len(torques) >= cycles
+    assert {f.arbitration_id for f in frames} >= {m.frame_id for m in bed.protocol.sensor_messages}
+
+
+def test_fd_variant_at_1_khz_over_vcan_tracks_like_the_cosimulation(testbed, controller_fmu, fd_channel):
+    bed = testbed(channel=fd_channel, protocol="fd", period=0.001)
+    cycles = round(FD_SCENARIO_TIME / 0.001) + 1
+    run = bed.run(controller_fmu, cycles=cycles, parameters={"mode": "adaptive", "sample_period": 0.001},
+                  period=0.001)
+    assert run.summary.stop_reason == "completed", run.summary.text()
+    assert run.summary.controlled_cycles == cycles
+    config = scenario_config("adaptive", sample_period=0.001)
+    poses = bed.emulator.trace()["payload_pose"]
+    np.testing.assert_allclose(poses, rounded_loop(bed.protocol, config, cycles), atol=1e-9)
+    exact = run_closed_loop(config, stop_time=FD_SCENARIO_TIME)
+    distance = np.hypot(*(poses[:, :2] - exact.payload_pose[:, :2]).T)
+    print(f"HIL (CAN FD, 1 kHz) vs co-simulation over {FD_SCENARIO_TIME} s: max {1e3 * distance.max():.4f} mm")
+    assert distance.max() < 1e-4
+
+
+# -- safety: each case ends in zero torque and disabled drives -----------------------------
+
+SENSOR_FAULTS = [
+    # (fault, expected reason, cycles allowed from the fault to the stop)
+    (Fault("drop", "ENCODER_ARM2", FAULT_CYCLE), "sensor_timeout", MAX_MISSED),
+    (Fault("delay", "STRAIN_ARM1", FAULT_CYCLE, delay=1.5 * DEADLINE), "sensor_timeout", MAX_MISSED),
+    (Fault("freeze", "RATE_ARM1", FAULT_CYCLE), "frozen_counter", 1 + MAX_MISSED),  # cycle 20's frame is fresh
+    (Fault("out_of_range", "STRAIN_ARM2", FAULT_CYCLE), "out_of_range", 1),
+    (Fault("corrupt", "TORQUE_ARM1", FAULT_CYCLE), "drive_fault", 3 + 2),  # the drive's watchdog, then its fault
+    (Fault("drive_fault", "DRIVE_ARM2", FAULT_CYCLE), "drive_fault", 1),
+    (Fault("silent", None, FAULT_CYCLE), "sensor_timeout", MAX_MISSED),
+]
+
+
+@pytest.mark.parametrize("fault, reason, within", SENSOR_FAULTS, ids=[f.kind for f, _, _ in SENSOR_FAULTS])
+def test_injected_fault_ends_in_zero_torque(testbed, controller_fmu, caplog, fault, reason, within):
+    bed = testbed([fault], watchdog_timeout=WATCHDOG)
+    with caplog.at_level(logging.WARNING, logger="hil.adapter"):
+        run = bed.run(controller_fmu, cycles=200)
+    if fault.kind == "silent":  # a node that hears nothing more: its own watchdog turns torque off
+        time.sleep(1.5 * WATCHDOG)
+    assert_safe_end(run, bed, reason, within)
+    assert reason in caplog.text
+    # torque was only ever sent on complete fresh data: the missed cycles sent zero
+    table = run.table
+    stale = table["fresh"] == 0.0
+    for n in range(1, 7):
+        assert np.all(table[f"tau_{n}_sent"][stale] == 0.0)
+    # partial results are kept
+    assert len(table) == run.summary.cycles and np.all(table["fresh"][:FAULT_CYCLE] == 1.0)
+
+
+def test_bus_off_error_frame_stops_the_run(testbed, controller_fmu):
+    bed = testbed([Fault("error_frame", None, FAULT_CYCLE, cycles=1)])
+    run = bed.run(controller_fmu, cycles=200)
+    assert_safe_end(run, bed, "bus_error", 1)
+    assert run.summary.error_frames >= 1
+
+
+def test_controller_exception_ends_in_zero_torque(testbed, controller_fmu, monkeypatch):
+    from hil import controller_link
+
+    original = controller_link.ControllerLink.step
+
+    def failing(self, sensors):
+        if self.samples == FAULT_CYCLE:
+            raise RuntimeError("injected controller failure")
+        return original(self, sensors)
+
+    monkeypatch.setattr(controller_link.ControllerLink, "step", failing)
+    bed = testbed()
+    run = bed.run(controller_fmu, cycles=200)
+    assert_safe_end(run, bed, "controller_error", 1)
+    assert "injected controller failure" in run.summary.detail
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_signal_ends_in_zero_torque(testbed, controller_fmu, signum):
+    bed = testbed()
+    sent_at = []
+
+    def send_signal():
+        while bed.emulator.cycle < FAULT_CYCLE:
+            time.sleep(0.001)
+        sent_at.append(bed.emulator.cycle)
+        os.kill(os.getpid(), signum)
+
+    threading.Thread(target=send_signal, daemon=True).start()
+    run = bed.run(controller_fmu, cycles=100_000)
+    assert_safe_end(run, bed, "signal", 2, start=sent_at[0])
+    assert signal.Signals(signum).name in run.summary.detail
+
+
+def test_interface_down_stops_the_run_and_the_drive_watchdog_turns_torque_off(testbed, controller_fmu):
+    bed = testbed(watchdog_timeout=0.5)
+    down_at = []
+
+    def link_down():
+        while bed.emulator.cycle < FAULT_CYCLE:
+            time.sleep(0.001)
+        subprocess.run(["ip", "link", "set", "down", CHANNEL], check=True)
+        down_at.append(bed.emulator.cycle)
+
+    threading.Thread(target=link_down, daemon=True).start()
+    try:
+        run = bed.run(controller_fmu, cycles=100_000)
+        assert run.summary.stop_reason == "bus_error", run.summary.text()
+        assert run.summary.cycles <= down_at[0] + 2
+        time.sleep(1.0)  # the drives' own watchdog
+        snapshot = bed.emulator.snapshot()
+        assert np.all(snapshot["tau"] == 0.0)
+        assert all(s == DRIVE_STATES["fault"] for s in snapshot["states"].values()), snapshot
+        assert any("watchdog" in text for _, text in snapshot["events"])
+    finally:
+        subprocess.run(["ip", "link", "set", "up", CHANNEL], check=True)
+
+
+def test_drives_are_enabled_only_when_every_node_reports_ready(testbed, controller_fmu):
+    bed = testbed([Fault("not_ready", "DRIVE_ARM1")])
+    run = bed.run(controller_fmu, cycles=50, ready_timeout=0.5)
+    assert run.summary.stop_reason == "drives_not_ready"
+    assert run.summary.cycles == 0
+    events = bed.emulator.snapshot()["events"]
+    assert not any("-> 2" in text for _, text in events), events  # nobody was enabled
+    assert bed.emulator.cycle == -1  # no SYNC, no torque
+
+
+def test_drive_watchdog_turns_torque_off_when_commands_stop():
+    """The emulated drive on its own: SYNCs arrive, torque commands do not."""
+    protocol = Protocol.load("classic")
+    buses = [open_bus(INTERFACE, CHANNEL) for _ in range(2)]
+    try:
+        emulator = DriveEmulator(buses[0], protocol, watchdog_cycles=3)
+        master = buses[1]
+        master.send(protocol.frame(protocol.drive_command, {"command": 1, "target": 0}))
+        emulator.handle(buses[0].recv(timeout=5))
+        frames = []
+        for k in range(5):
+            master.send(protocol.frame(protocol.sync, counter=k))
+            emulator.handle(buses[0].recv(timeout=5))
+        while (frame := master.recv(timeout=0.5)) is not None:
+            frames.append(frame)
+        fault_ids = {m.frame_id for m in protocol.fault_messages}
+        assert any(f.arbitration_id in fault_ids for f in frames)
+        snapshot = emulator.snapshot()
+        assert all(state == DRIVE_STATES["fault"] for state in snapshot["states"].values())
+        assert np.all(snapshot["tau"] == 0.0)
+        assert [text for _, text in snapshot["events"] if "fault" in text] == \
+            ["DRIVE_ARM1: fault watchdog", "DRIVE_ARM2: fault watchdog"]
+    finally:
+        for bus in buses:
+            bus.shutdown()

@@ -1,0 +1,44 @@
+"""Prepare a vcan guest run on the host: build the FMUs into the shared folder and compile
+every numba kernel the guest's tests call, into ``NUMBA_CACHE_DIR`` (for the generic CPU that
+``NUMBA_CPU_NAME`` names), so that the emulated guest loads them instead of compiling.
+
+Run: python -m tests.vcan_warmup FMU_DIR (with the environment the guest will get).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import sys
+import threading
+from pathlib import Path
+
+
+def main(fmu_dir: str) -> None:
+    gc.disable()  # pythonfmu's leftovers and the cyclic collector (see tests/conftest.py)
+    from controller import Controller, Measurements
+    from coflex.closed_loop import scenario_config
+    from fmus.build import build_fmus
+    from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
+
+    fmus = build_fmus(Path(fmu_dir))
+    protocol = Protocol.load("classic")
+    buses = [open_bus("virtual", "warmup") for _ in range(2)]
+    emulator = DriveEmulator(buses[0], protocol)
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
+    thread.start()
+    run = HilAdapter(buses[1], protocol, fmus["Controller"], {"mode": "adaptive"},
+                     AdapterSettings(clock="lockstep")).run(cycles=3)
+    stop.set()
+    thread.join()
+    assert run.summary.stop_reason == "completed", run.summary.text()
+    out = emulator.plant.outputs()
+    Controller(scenario_config("adaptive")).step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
+                                                              out.payload_rate))
+    sys.stdout.flush()
+    os._exit(0)  # see tests/conftest.py: no interpreter finalization after pythonfmu
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
