@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 CLOCKS = ("realtime", "lockstep")
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h
 _FAULT_NAMES = {v: k for k, v in FAULT_CODES.items()}
+CONTROLLER_STATES = {"init": 0, "ready": 1, "running": 2, "stopping": 3}  # HEARTBEAT_CTRL.state
 
 
 class StopReason(enum.IntEnum):
@@ -173,13 +174,12 @@ class HilAdapter:
         self.cache = cache
         drive_nodes = {m.senders[0] for m in protocol.sensor_messages
                        if any(s.name.startswith("theta_") for s in m.signals)}
-        self._status_of = {m.senders[0]: m for m in protocol.status_messages}
-        missing = sorted(n for n in protocol.nodes if n not in self._status_of)
+        reporting = {m.senders[0] for m in protocol.status_messages}
+        missing = sorted(n for n in protocol.nodes if n not in reporting)
         if missing:
             raise ProtocolError(f"{protocol.path.name}: no STATUS_ frame for nodes {missing}")
         self.drive_nodes = sorted(drive_nodes)
-        self._torque_signals = [[s.name for s in m.signals if s.name.startswith("tau_")]
-                                for m in protocol.torque_messages]
+        self._heartbeat_period = (protocol.heartbeat.cycle_time or 100) / 1000.0
         self._interrupted: int | None = None
 
     # -- public ------------------------------------------------------------------------
@@ -200,9 +200,14 @@ class HilAdapter:
         self._rows = np.full((cycles, len(TABLE_COLUMNS)), np.nan)
         self._latency = np.full(cycles, np.nan)
         self._summary = summary
+        if self.traffic_log is not None:
+            self.traffic_log.parent.mkdir(parents=True, exist_ok=True)
         self._writer = can.Logger(str(self.traffic_log)) if self.traffic_log else None
         self._pending_log: list[can.Message] = []
         self._states: dict[str, int] = {}
+        self._last_counter: dict[str, int] = {}
+        self._frozen_count: dict[str, int] = {}
+        self._next_heartbeat = 0.0
         self._cycle = -1
         self._running = False
         controller = None
@@ -296,6 +301,7 @@ class HilAdapter:
                 return False
             if self._interrupted is not None and not during_shutdown:
                 raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
+            self._heartbeat("stopping" if during_shutdown else "ready")
             frame = self._recv(min(remaining, 0.05))
             if frame is not None:
                 try:
@@ -323,6 +329,7 @@ class HilAdapter:
                 raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
             if s.clock == "realtime":
                 self._idle_until(start + k * s.period)
+            self._heartbeat("running")
             self._cycle = k
             self._summary.cycles = k + 1
             t_sync = time.perf_counter()
@@ -473,13 +480,16 @@ class HilAdapter:
                 self._writer.on_message_received(frame)
         self._pending_log.clear()
 
-    # -- signals and summary -----------------------------------------------------------
-    _last_counter: dict
-    _frozen_count: dict
+    def _heartbeat(self, state: str) -> None:
+        """HEARTBEAT_CTRL at its DBC cycle time, so that the nodes can see the controller alive."""
+        now = time.perf_counter()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self._heartbeat_period
+            self._send(self.protocol.frame(self.protocol.heartbeat, {"state": CONTROLLER_STATES[state]}))
 
+    # -- signals and summary -----------------------------------------------------------
     def _install_signal_handlers(self):
         self._interrupted = None
-        self._last_counter, self._frozen_count = {}, {}
         if threading.current_thread() is not threading.main_thread():
             return None
         def handler(signum, frame):  # noqa: ARG001

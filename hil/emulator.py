@@ -21,7 +21,7 @@ import numpy as np
 
 from plant import Plant, PlantError, default_parameters
 
-from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
+from .protocol import CONTROLLER_NODE, DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +29,7 @@ CLOCKS = ("lockstep", "realtime")
 FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_fault", "not_ready", "silent",
                "error_frame")
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
+REALTIME_SLACK = 2e-4  # s: how far the real-time plant may lag the wall clock while idle
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,10 @@ class DriveEmulator:
             timeout = min(self._next_status - now, 0.05)
             if self._delayed:
                 timeout = min(timeout, self._delayed[0][0] - now)
+            if self.clock == "realtime" and self._clock_start is not None:
+                # keep the plant near the wall clock while idle, so that a SYNC finds little to integrate
+                self._advance_to(now - self._clock_start - REALTIME_SLACK)
+                timeout = min(timeout, REALTIME_SLACK)
             try:
                 frame = self.bus.recv(timeout=max(timeout, 0.0))
             except can.CanError as error:  # the interface went down: keep the watchdog running
@@ -175,18 +180,20 @@ class DriveEmulator:
                 if idle_timeout is not None and time.perf_counter() - last_activity > idle_timeout:
                     return
                 continue
-            last_activity = time.perf_counter()
-            self.handle(frame)
+            if self.handle(frame):
+                last_activity = time.perf_counter()
             if max_cycles is not None and self.cycle + 1 >= max_cycles and self.pending is None:
                 return
 
-    def handle(self, frame: can.Message) -> None:
+    def handle(self, frame: can.Message) -> bool:
+        """Act on one received frame; False for frames not addressed to the drive side
+        (the drives' own frames, where the bus echoes them, or unknown ones)."""
         decoded = self.protocol.decode(frame) if not frame.is_error_frame else None
         if decoded is None:
-            return
+            return False
         message, values = decoded
         if self._silent():
-            return
+            return message.senders == [CONTROLLER_NODE]
         if message is self.protocol.sync:
             self._on_sync()
         elif message in self.protocol.torque_messages:
@@ -196,6 +203,9 @@ class DriveEmulator:
         elif message is self.protocol.emergency_stop:
             for unit in self.units.values():
                 self._fault(unit, "emergency_stop")
+        else:
+            return False
+        return True
 
     # -- cycle ---------------------------------------------------------------------------
     def _on_sync(self) -> None:
