@@ -1,0 +1,136 @@
+"""``coflex emulate`` and ``coflex hil`` as a user runs them: two processes on one bus
+(python-can's ``udp_multicast`` interface on this host's loopback, so no CAN kernel support is
+needed), lockstep and real time, a SIGTERM to the adapter, and ``coflex can-budget``."""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+COFLEX = [sys.executable, "-m", "coflex.cli"]
+
+
+def group() -> str:
+    """A multicast group of its own for each test, so that runs never hear each other."""
+    return f"239.74.{random.randint(0, 255)}.{random.randint(1, 254)}"
+
+
+def start_emulator(channel: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*COFLEX, "emulate", "--interface", "udp_multicast", "--channel", channel,
+                             "--idle-timeout", "20", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def finish(process: subprocess.Popen, timeout: float = 60) -> tuple[int, str, str]:
+    try:
+        out, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        out, err = process.communicate()
+    return process.returncode, out, err
+
+
+@pytest.fixture(scope="module")
+def controller_fmu(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fmus")
+    subprocess.run([*COFLEX, "build-fmus", "--out", str(out)], check=True, capture_output=True)
+    return out / "Controller.fmu"
+
+
+def test_lockstep_run_through_the_commands_writes_its_results(controller_fmu, tmp_path):
+    channel = group()
+    emulator = start_emulator(channel, "--clock", "lockstep", "--trace", str(tmp_path / "trace.csv"))
+    hil = subprocess.run([*COFLEX, "hil", "--interface", "udp_multicast", "--channel", channel, "--clock",
+                          "lockstep", "--stop-time", "0.2", "--controller-fmu", str(controller_fmu),
+                          "--out", str(tmp_path / "hil")], capture_output=True, text=True, timeout=120)
+    code, out, err = finish(emulator)
+    assert hil.returncode == 0, hil.stdout + hil.stderr
+    assert "stop: completed" in hil.stdout
+    summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
+    assert summary["stop_reason"] == "completed" and summary["cycles"] == 101 and summary["drives_disabled"]
+    table = np.genfromtxt(tmp_path / "hil" / "hil.csv", delimiter=",", names=True)
+    assert len(table) == 101 and np.all(table["fresh"] == 1)
+    frames = list(can.ASCReader(str(tmp_path / "hil" / "traffic.asc")))
+    assert sum(f.arbitration_id == 0x080 and not f.is_rx for f in frames) == 101  # the multicast echo is Rx
+    assert code == 0, err
+    trace = np.genfromtxt(tmp_path / "trace.csv", delimiter=",", names=True)
+    assert len(trace) == 101
+    np.testing.assert_allclose(trace["time"], np.arange(101) * 0.002, atol=1e-9)
+    snapshot = json.loads(out[out.index("{"):])
+    assert snapshot["tau"] == [0.0] * 6 and all(s != 2 for s in snapshot["states"].values())
+
+
+def test_sigterm_to_the_adapter_ends_in_zero_torque_and_disabled_drives(controller_fmu, tmp_path):
+    channel = group()
+    emulator = start_emulator(channel, "--clock", "lockstep")
+    hil = subprocess.Popen([*COFLEX, "hil", "--interface", "udp_multicast", "--channel", channel, "--clock",
+                            "lockstep", "--stop-time", "600", "--controller-fmu", str(controller_fmu),
+                            "--out", str(tmp_path / "hil")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    deadline = time.monotonic() + 60
+    traffic = tmp_path / "hil" / "traffic.asc"
+    while time.monotonic() < deadline and (not traffic.exists() or traffic.stat().st_size < 20_000):
+        time.sleep(0.1)  # running: the traffic log grows cycle by cycle
+    hil.send_signal(signal.SIGTERM)
+    code, out, err = finish(hil)
+    assert code == 1, out + err
+    summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
+    assert summary["stop_reason"] == "signal" and "SIGTERM" in summary["detail"]
+    assert summary["drives_disabled"] and 0 < summary["cycles"] < 300_000
+    table = np.genfromtxt(tmp_path / "hil" / "hil.csv", delimiter=",", names=True)
+    assert len(table) == summary["cycles"]  # the partial run is kept
+    emulator.send_signal(signal.SIGTERM)
+    code, out, err = finish(emulator)
+    assert code == 0, err
+    snapshot = json.loads(out[out.index("{"):])
+    assert snapshot["tau"] == [0.0] * 6
+    assert all(state == 3 for state in snapshot["states"].values()), snapshot  # emergency stop latched
+
+
+def test_realtime_clocks_follow_the_wall_clock(controller_fmu, tmp_path):
+    """Real time between two processes: the emulated plant's time at each SYNC follows the
+    wall clock (one period apart on average), and the paced run completes. A slow rate, so
+    that a loaded 2-core machine holds it; what 500 Hz costs is benchmarks/bench_hil.py's."""
+    channel = group()
+    rate = 100.0
+    emulator = start_emulator(channel, "--clock", "realtime", "--rate", str(rate), "--trace",
+                              str(tmp_path / "trace.csv"))
+    start = time.monotonic()
+    hil = subprocess.run([*COFLEX, "hil", "--interface", "udp_multicast", "--channel", channel, "--rate", str(rate),
+                          "--stop-time", "1.0", "--max-missed", "5", "--scenario", "pd",
+                          "--controller-fmu", str(controller_fmu), "--out", str(tmp_path / "hil")],
+                         capture_output=True, text=True, timeout=120)
+    elapsed = time.monotonic() - start
+    emulator.send_signal(signal.SIGTERM)
+    finish(emulator)
+    assert hil.returncode == 0, hil.stdout + hil.stderr
+    summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
+    assert summary["cycles"] == 101 and summary["deadline_misses"] <= 5
+    trace = np.genfromtxt(tmp_path / "trace.csv", delimiter=",", names=True)
+    steps = np.diff(trace["time"])
+    assert abs(np.mean(steps) - 1 / rate) < 0.02 / rate, steps
+    assert trace["time"][-1] == pytest.approx(1.0, abs=0.05) and elapsed > 1.0
+
+
+def test_can_budget_command_prints_the_load_and_fails_when_over_the_bus():
+    ok = subprocess.run([*COFLEX, "can-budget", "--rate", "500", "--bitrate", "1000000", "--json"],
+                        capture_output=True, text=True)
+    assert ok.returncode == 0
+    budget = json.loads(ok.stdout)
+    assert budget["frames_per_cycle"] == 9 and budget["load"] < 0.6
+    over = subprocess.run([*COFLEX, "can-budget", "--rate", "1000", "--bitrate", "1000000"],
+                          capture_output=True, text=True)
+    assert over.returncode == 1 and "114.8 %" in over.stdout
+    fd = subprocess.run([*COFLEX, "can-budget", "--rate", "1000", "--fd"], capture_output=True, text=True)
+    assert fd.returncode == 0 and "CAN FD" in fd.stdout
+    bad = subprocess.run([*COFLEX, "can-budget", "--rate", "-5"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "rate = -5" in bad.stderr
+
