@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -95,7 +96,27 @@ def adaptation_gain(trajectory: CircleTrajectory, omega_c: float, feedback: np.n
     The orientation is constant along the circle, so W's J_zz column vanishes and G_JJ = 0;
     as documented in testbed.md, G_JJ is evaluated with the missing angular acceleration
     replaced by |dv_d| / (half the payload length).
+
+    Remembered per process for each (trajectory, Omega_c, K_d, points): the quadrature's
+    nodes come from a 400 x 400 eigenproblem, which takes 15 ms to seconds (multithreaded
+    BLAS on a busy machine), and every controller instance would compute the same.
     """
+    feedback = np.asarray(feedback, dtype=float)
+    try:
+        hash(trajectory)
+    except TypeError:  # an unhashable trajectory: computed each time
+        return _adaptation_gain(trajectory, float(omega_c), feedback, points)
+    return _remembered_adaptation_gain(trajectory, float(omega_c), feedback.tobytes(), feedback.shape,
+                                       points).copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _remembered_adaptation_gain(trajectory, omega_c: float, feedback: bytes, shape: tuple,
+                                points: int) -> np.ndarray:
+    return _adaptation_gain(trajectory, omega_c, np.frombuffer(feedback).reshape(shape), points)
+
+
+def _adaptation_gain(trajectory, omega_c: float, feedback: np.ndarray, points: int) -> np.ndarray:
     period = trajectory.period
     half_length = 0.5 * testbed.PAYLOAD_LENGTH
     nodes, weights = np.polynomial.legendre.leggauss(points)

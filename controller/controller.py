@@ -8,16 +8,17 @@ joint torques (8), saturated; then the adaptation law (23), integrated over the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from plant.kinematics import arm_forward, arm_joint_angles, joint_torques
-
 from . import payload_model
+from .arm_kinematics import rigid_forward
 from .config import ControllerConfig, adaptation_gain, feedback_gain, true_payload_parameters
 from .errors import ConfigurationError, ControllerError
-from .sensing import Measurements, PayloadEstimator
+from .sensing import ARM_JOINT_INDEX, ARM_VALUES, BOTH_ARMS_VALUES, Measurements, PayloadEstimator
+from .trajectory import CircleTrajectory
 
 
 @dataclass(frozen=True)
@@ -36,8 +37,22 @@ class ControllerOutput:
     saturated: bool
 
 
+# the two arms' joints one after the other, each arm in arm order; and where joint 1..6 is there
+_ARM_ORDER = [j for joints in ARM_JOINT_INDEX for j in joints]
+_JOINT_FROM_ARM_ORDER = tuple(_ARM_ORDER.index(j) for j in range(6))
+
+
 def _wrap(angle: float) -> float:
-    return float(np.angle(np.exp(1j * angle)))
+    """angle on (-pi, pi]: numpy's angle of exp(i angle), which is arctan2(sin, cos)."""
+    return float(np.arctan2(math.sin(angle), math.cos(angle)))
+
+
+def _finite(name: str, values) -> list[float]:
+    """The measurement as plain floats; non-finite values raise :class:`ControllerError`."""
+    floats = values.tolist() if isinstance(values, np.ndarray) else list(values)
+    if not all(map(math.isfinite, floats)):
+        raise ControllerError(f"non-finite {name} measurement: {[float(v) for v in floats]}")
+    return floats
 
 
 class Controller:
@@ -52,7 +67,9 @@ class Controller:
         self.gamma = (np.diag(c.adaptation_gain) if c.adaptation_gain is not None
                       else np.diag(adaptation_gain(c.trajectory, c.omega_c, self.feedback)))
         self.estimator = PayloadEstimator(c.modes_per_beam, c.sample_period, c.rate_filter_hz)
-        self._rigid = self.estimator.model  # rigid kinematics: the same geometry, q = 0
+        self._rigid = self.estimator.arms  # rigid kinematics: the same geometry, q = 0
+        self._shares = np.array(c.load_shares)[:, None, None]  # C1, C2 on each arm's 3 x 3 Jacobian
+        self._feedback_entries = tuple(self.feedback.ravel().tolist())
         self.reset()
 
     # -- state --------------------------------------------------------------------------
@@ -88,54 +105,93 @@ class Controller:
     # -- one sample -----------------------------------------------------------------------
     def step(self, measurements: Measurements) -> ControllerOutput:
         """One sample. Non-finite measurements raise :class:`ControllerError` and leave the
-        controller's state untouched (the caller decides: hold, or zero torque)."""
-        for name in ("theta", "omega", "strain"):
-            values = np.asarray(getattr(measurements, name), dtype=float)
-            if not np.all(np.isfinite(values)):
-                raise ControllerError(f"non-finite {name} measurement: {values.tolist()}")
+        controller's state untouched (the caller decides: hold, or zero torque).
+
+        Element-wise arithmetic on the 3-vectors (x, y, phi) is done on plain floats, where
+        numpy's per-call cost would exceed it; the matrix products stay numpy's (BLAS), on
+        operands laid out as numpy would lay them out for the textbook expressions, so the
+        results are those of those expressions to the last bit. The paper's C1 = 0.25
+        scenario at 2 ms diverges, and with it any change of rounding would change its
+        reported numbers.
+        """
+        theta = _finite("theta", measurements.theta)
+        omega = _finite("omega", measurements.omega)
+        strain = _finite("strain", measurements.strain)
         c = self.config
         t = self.time
-        desired = c.trajectory(t)
-        estimate = self.estimator.update(measurements, desired.pose[2])
+        desired_pose, desired_rate, desired_acceleration = self._desired(t)
+        rho, rho_rate = self.estimator.advance(theta, omega, strain, desired_pose[2])
         if c.ideal_payload_sensor:
             if measurements.payload_pose is None or measurements.payload_rate is None:
                 raise ConfigurationError("ideal_payload_sensor is on but the measurements carry no "
                                          "payload_pose / payload_rate")
-            rho = np.asarray(measurements.payload_pose, dtype=float)
-            rho_rate = np.asarray(measurements.payload_rate, dtype=float)
-        else:
-            rho, rho_rate = estimate.pose, estimate.rate
-        thetas = arm_joint_angles(measurements.theta)
-        omegas = arm_joint_angles(measurements.omega)
-        rigid = [arm_forward(self._rigid, arm, thetas[arm], None, desired.pose[2]) for arm in range(2)]
-        shares = c.load_shares
+            rho = np.asarray(measurements.payload_pose, dtype=float).tolist()
+            rho_rate = np.asarray(measurements.payload_rate, dtype=float).tolist()
+        rigid = (rigid_forward(self._rigid[0], ARM_VALUES[0](theta), desired_pose[2]),
+                 rigid_forward(self._rigid[1], ARM_VALUES[1](theta), desired_pose[2]))
+        share_1, share_2 = c.load_shares
         mu = c.mu
-        # eqs. (6)-(7) with J_itheta(theta_i, q_i) ~ J_itheta(theta_i, 0): the mu-tip pose and rate
-        rho_mu = mu * rho + (1.0 - mu) * sum(C * r.pose for C, r in zip(shares, rigid))
-        rho_mu_rate = mu * rho_rate + (1.0 - mu) * sum(
-            C * r.jacobian_theta @ w for C, r, w in zip(shares, rigid, omegas))
-        error_mu = rho_mu - desired.pose  # rho_mu,d = rho_d (eq. 17 unused)
-        error_mu[2] = _wrap(error_mu[2])
-        error_mu_rate = rho_mu_rate - desired.rate
-        s_mu = error_mu_rate + self.lambda_gain @ error_mu  # (15)
-        p = payload_model.body_rate_map(rho[2])
-        p_dot = payload_model.body_rate_map_derivative(rho[2], rho_rate[2])
-        reference_rate = desired.rate - self.lambda_gain @ error_mu
-        nu = p @ rho_rate
-        nu_r = p @ reference_rate  # (13)-(14)
-        nu_r_dot = p_dot @ reference_rate + p @ (desired.acceleration - self.lambda_gain @ error_mu_rate)
+        lambda_gain = c.omega_c  # Lambda = Omega_c 1: Lambda x is Omega_c x, exactly
+        # eqs. (6)-(7) with J_itheta(theta_i, q_i) ~ J_itheta(theta_i, 0): the mu-tip pose and
+        # rate; C_i J_itheta of both arms stacked
+        shared_jacobians = self._shares * np.array(rigid[0].jacobian_theta + rigid[1].jacobian_theta).reshape(2, 3, 3)
+        joint_rates = np.array(BOTH_ARMS_VALUES(omega)).reshape(2, 3, 1)
+        rate_1, rate_2 = np.matmul(shared_jacobians, joint_rates).reshape(2, 3).tolist()
+        # (x, y, phi) written out component by component
+        pose_1, pose_2 = rigid[0].pose, rigid[1].pose
+        not_mu = 1.0 - mu
+        rho_mu = [mu * rho[0] + not_mu * (share_1 * pose_1[0] + share_2 * pose_2[0]),
+                  mu * rho[1] + not_mu * (share_1 * pose_1[1] + share_2 * pose_2[1]),
+                  mu * rho[2] + not_mu * (share_1 * pose_1[2] + share_2 * pose_2[2])]
+        rho_mu_rate = [mu * rho_rate[0] + not_mu * (rate_1[0] + rate_2[0]),
+                       mu * rho_rate[1] + not_mu * (rate_1[1] + rate_2[1]),
+                       mu * rho_rate[2] + not_mu * (rate_1[2] + rate_2[2])]
+        # rho_mu,d = rho_d (eq. 17 unused)
+        error_mu = (rho_mu[0] - desired_pose[0], rho_mu[1] - desired_pose[1], _wrap(rho_mu[2] - desired_pose[2]))
+        error_mu_rate = (rho_mu_rate[0] - desired_rate[0], rho_mu_rate[1] - desired_rate[1],
+                         rho_mu_rate[2] - desired_rate[2])
+        s_mu = (error_mu_rate[0] + lambda_gain * error_mu[0], error_mu_rate[1] + lambda_gain * error_mu[1],
+                error_mu_rate[2] + lambda_gain * error_mu[2])  # (15)
+        reference_rate = (desired_rate[0] - lambda_gain * error_mu[0], desired_rate[1] - lambda_gain * error_mu[1],
+                          desired_rate[2] - lambda_gain * error_mu[2])
+        reference_acceleration = (desired_acceleration[0] - lambda_gain * error_mu_rate[0],
+                                  desired_acceleration[1] - lambda_gain * error_mu_rate[1],
+                                  desired_acceleration[2] - lambda_gain * error_mu_rate[2])
+        # (13)-(14): nu = P rho', nu_r = P rho_r', nu_r' = P' rho_r' + P rho_r''; and K_d s_mu:
+        # the five products as one stack [P, P, P', P, K_d] times [rho', rho_r', rho_r', rho_r'', s_mu]
+        p = payload_model.body_rate_map_entries(rho[2])
+        p_dot = payload_model.body_rate_map_derivative_entries(rho[2], rho_rate[2])
+        matrices = np.array(p + p + p_dot + p + self._feedback_entries).reshape(5, 3, 3)
+        vectors = np.array([*rho_rate, *reference_rate, *reference_rate, *reference_acceleration, *s_mu]).reshape(5, 3, 1)
+        nu, nu_r, p_dot_rate, p_acceleration, feedback = np.matmul(matrices, vectors).reshape(5, 3).tolist()
+        nu_r_dot = (p_dot_rate[0] + p_acceleration[0], p_dot_rate[1] + p_acceleration[1],
+                    p_dot_rate[2] + p_acceleration[2])
+        p, s_mu_array = matrices[0], vectors[4, :, 0]
         big_w = payload_model.regressor(nu_r_dot, nu_r, nu)  # (16)
         a_used = self.a_hat.copy()
-        tau_hat = p.T @ big_w @ a_used - self.feedback @ s_mu  # (22)
-        arm_torques = [C * r.jacobian_theta.T @ tau_hat for C, r in zip(shares, rigid)]  # (8)
-        tau = joint_torques(*arm_torques)
+        feedforward = (p.T @ big_w @ a_used).tolist()
+        tau_hat = (feedforward[0] - feedback[0], feedforward[1] - feedback[1], feedforward[2] - feedback[2])  # (22)
+        # (8): C_i J_itheta^T tau_hat, both arms stacked; in joint order 1..6, saturated
+        arm_torques = np.matmul(shared_jacobians.transpose(0, 2, 1), tau_hat).reshape(6).tolist()
+        tau = [arm_torques[i] for i in _JOINT_FROM_ARM_ORDER]
         limit = c.torque_limit
-        saturated = bool(np.any(np.abs(tau) > limit))
-        tau = np.clip(tau, -limit, limit)
-        if c.mode == "adaptive":
-            self.a_hat = self.a_hat - c.sample_period * (self.gamma @ big_w.T @ p @ s_mu)  # (23)
+        saturated = any(abs(x) > limit for x in tau)
+        tau = [limit if x > limit else max(x, -limit) for x in tau]  # np.clip(tau, -limit, limit)
+        if c.mode == "adaptive":  # (23)
+            self.a_hat = self.a_hat - c.sample_period * (self.gamma @ big_w.T @ p @ s_mu_array)
         self.samples += 1
-        return ControllerOutput(t, tau, tau_hat, desired.pose, rho, rho_rate, rho_mu, s_mu, a_used, saturated)
+        # the output's vectors as views of one array
+        values = np.array([*tau, *tau_hat, *desired_pose, *rho, *rho_rate, *rho_mu, *s_mu])
+        return ControllerOutput(t, values[0:6], values[6:9], values[9:12], values[12:15], values[15:18],
+                                values[18:21], values[21:24], a_used, saturated)
+
+    def _desired(self, t: float):
+        """rho_d, its rate and acceleration at t as plain floats."""
+        trajectory = self.config.trajectory
+        if isinstance(trajectory, CircleTrajectory):
+            return trajectory.components(t)
+        desired = trajectory(t)  # any callable returning a DesiredState
+        return tuple(np.asarray(v, dtype=float).tolist() for v in (desired.pose, desired.rate, desired.acceleration))
 
 
 __all__ = ["Controller", "ControllerOutput", "Measurements"]

@@ -29,23 +29,38 @@ def cross(nu) -> np.ndarray:
 
 def regressor(nu_dot, nu_r, nu) -> np.ndarray:
     """W(dnu, nu_r, nu), 3 x 4, linear in a = (m, c_x, c_y, J): eq. (16)."""
+    return np.array(regressor_entries(nu_dot, nu_r, nu)).reshape(3, 4)
+
+
+def regressor_entries(nu_dot, nu_r, nu) -> tuple[float, ...]:
+    """W(dnu, nu_r, nu) as plain floats, row by row."""
     a_x, a_y, alpha = nu_dot
     vr_x, vr_y, omega_r = nu_r
     v_x, v_y, omega = nu
-    return np.array([
-        [a_x - omega_r * v_y, -omega_r * omega, -alpha, 0.0],
-        [a_y + omega_r * v_x, alpha, -omega_r * omega, 0.0],
-        [vr_x * v_y - vr_y * v_x, a_y + vr_x * omega, -a_x + vr_y * omega, alpha],
-    ])
+    return (a_x - omega_r * v_y, -omega_r * omega, -alpha, 0.0,
+            a_y + omega_r * v_x, alpha, -omega_r * omega, 0.0,
+            vr_x * v_y - vr_y * v_x, a_y + vr_x * omega, -a_x + vr_y * omega, alpha)
 
 
 def body_rate_map(phi: float) -> np.ndarray:
     """P(rho) = diag(C(phi)^T, 1): world-frame pose rates to the body-frame velocity nu."""
+    return np.array(body_rate_map_entries(phi)).reshape(3, 3)
+
+
+def body_rate_map_entries(phi: float) -> tuple[float, ...]:
+    """P(rho) as plain floats, row by row."""
     c, s = math.cos(phi), math.sin(phi)
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)
 
 
 def body_rate_map_derivative(phi: float, phi_rate: float) -> np.ndarray:
     """dP/dt at (phi, dphi/dt)."""
+    return np.array(body_rate_map_derivative_entries(phi, phi_rate)).reshape(3, 3)
+
+
+def body_rate_map_derivative_entries(phi: float, phi_rate: float) -> tuple[float, ...]:
+    """dP/dt as plain floats, row by row (phi_rate times every entry, the zeros too: their
+    sign follows phi_rate's, as in numpy's product of phi_rate and the matrix)."""
     c, s = math.cos(phi), math.sin(phi)
-    return phi_rate * np.array([[-s, c, 0.0], [-c, -s, 0.0], [0.0, 0.0, 0.0]])
+    zero = phi_rate * 0.0
+    return (phi_rate * -s, phi_rate * c, zero, phi_rate * -c, phi_rate * -s, zero, zero, zero, zero)

@@ -12,14 +12,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 
 from plant import testbed
-from plant.kinematics import arm_forward, arm_joint_angles
 from plant.model import Model, build_model
+from plant.testbed import ARM_JOINTS
 
+from .arm_kinematics import ArmGeometry, Vector3, flexible_forward
 from .errors import ConfigurationError
+
+# each arm's joints in arm order (arm 1: joints 1, 2, 3; arm 2: joints 6, 5, 4) as indices;
+# ARM_VALUES[arm](values of joints 1..6) picks that arm's in arm order, BOTH_ARMS_VALUES both
+# arms' one after the other
+ARM_JOINT_INDEX = tuple(tuple(j - 1 for j in joints) for joints in ARM_JOINTS)
+ARM_VALUES = tuple(itemgetter(*joints) for joints in ARM_JOINT_INDEX)
+BOTH_ARMS_VALUES = itemgetter(*(j for joints in ARM_JOINT_INDEX for j in joints))
 
 
 @dataclass(frozen=True)
@@ -45,7 +54,12 @@ class PayloadEstimate:
 
 
 class PayloadEstimator:
-    """Estimates rho and its rate; keeps the derivative filter's state."""
+    """Estimates rho and its rate; keeps the derivative filter's state.
+
+    :meth:`update` takes and returns arrays; :meth:`advance` is the same on plain float
+    sequences (the controller's sample loop, where numpy's per-call cost on 3-vectors would
+    exceed the arithmetic).
+    """
 
     def __init__(self, modes_per_beam: int, sample_period: float, rate_filter_hz: float,
                  model: Model | None = None):
@@ -56,14 +70,20 @@ class PayloadEstimator:
         # strain = (h/2) C q for the two gauges of each beam. With more modes than gauges the
         # deflection is the one of least elastic energy that meets the gauges (K^-1 weighted
         # minimum norm); with fewer, the least-squares fit.
-        self._inverse = np.zeros((4, n, 2))
+        inverse = np.zeros((4, n, 2))
         for b in range(4 if n else 0):
             gauge = half_thickness * self.model.gauge_curvature[b]
             if n > gauge.shape[0]:
                 compliance = np.linalg.inv(self.model.stiffness[b])
-                self._inverse[b] = compliance @ gauge.T @ np.linalg.inv(gauge @ compliance @ gauge.T)
+                inverse[b] = compliance @ gauge.T @ np.linalg.inv(gauge @ compliance @ gauge.T)
             else:
-                self._inverse[b] = np.linalg.pinv(gauge)
+                inverse[b] = np.linalg.pinv(gauge)
+        self._inverse = inverse
+        # q of beam b, mode i = w_1 strain[2 b] + w_2 strain[2 b + 1]: (w_1, w_2, 2 b, 2 b + 1) per
+        # mode, beam by beam, as plain floats
+        self._gauge_terms = tuple((w_1, w_2, 2 * b, 2 * b + 1) for b, beam in enumerate(inverse.tolist())
+                                  for w_1, w_2 in beam)
+        self.arms = (ArmGeometry.of(self.model, 0), ArmGeometry.of(self.model, 1))
         time_constant = 1.0 / (2.0 * math.pi * rate_filter_hz)
         self._filter = time_constant / (time_constant + sample_period)
         self._period = sample_period
@@ -71,48 +91,74 @@ class PayloadEstimator:
 
     def reset(self) -> None:
         n = self.model.n
-        self._previous: np.ndarray | None = None
-        self._rate = np.zeros((4, n))
+        self._previous: list[float] | None = None  # q of the last sample, beam by beam
+        self._rate = [0.0] * (4 * n)
 
     def get_state(self) -> np.ndarray:
-        previous = np.full((4, self.model.n), np.nan) if self._previous is None else self._previous
-        return np.concatenate((previous.ravel(), self._rate.ravel()))
+        n = self.model.n
+        previous = [math.nan] * (4 * n) if self._previous is None else self._previous
+        return np.array(previous + self._rate, dtype=float)
 
     def set_state(self, data: np.ndarray) -> None:
         n = self.model.n
         data = np.asarray(data, dtype=float)
         if data.shape != (8 * n,):
             raise ConfigurationError(f"estimator state of shape {data.shape}: expected ({8 * n},)")
-        previous = data[:4 * n].reshape(4, n)
-        self._previous = None if n and np.isnan(previous).any() else previous.copy()
-        self._rate = data[4 * n:].reshape(4, n).copy()
+        previous = data[:4 * n]
+        self._previous = None if n and np.isnan(previous).any() else previous.tolist()
+        self._rate = data[4 * n:].tolist()
 
-    def elastic(self, strain: np.ndarray) -> np.ndarray:
-        strain = np.asarray(strain, dtype=float).reshape(4, 2)
-        return np.einsum("bij,bj->bi", self._inverse, strain)
+    def elastic(self, strain) -> np.ndarray:
+        """The modal coordinates (4, n) of the four beams (B1, B2, B5, B4) from the 8 gauges."""
+        n = self.model.n
+        return np.array(self._elastic(np.asarray(strain, dtype=float).ravel().tolist())).reshape(4, n)
+
+    def _elastic(self, strain) -> list[float]:
+        return [w_1 * strain[first] + w_2 * strain[second] for w_1, w_2, first, second in self._gauge_terms]
 
     def update(self, measurements: Measurements, phi_reference: float) -> PayloadEstimate:
         """Advance the filter by one sample and estimate the payload pose and rate."""
-        q = self.elastic(measurements.strain)
+        n = self.model.n
+        pose, rate = self.advance(np.asarray(measurements.theta, dtype=float).tolist(),
+                                  np.asarray(measurements.omega, dtype=float).tolist(),
+                                  np.asarray(measurements.strain, dtype=float).ravel().tolist(),
+                                  phi_reference)
+        return PayloadEstimate(np.array(pose), np.array(rate), np.array(self._previous).reshape(4, n),
+                               np.array(self._rate).reshape(4, n))
+
+    def advance(self, theta, omega, strain, phi_reference: float) -> tuple[Vector3, Vector3]:
+        """:meth:`update` on float sequences (joints 1..6, gauges 1..8): rho and its rate."""
+        q = self._elastic(strain)
         if self._previous is None:
-            rate = np.zeros_like(q)
+            rate = [0.0] * len(q)
         else:  # backward-Euler discretization of s / (tau s + 1)
-            rate = self._filter * self._rate + (1.0 - self._filter) * (q - self._previous) / self._period
+            f, not_f, period = self._filter, 1.0 - self._filter, self._period
+            rate = [f * r + not_f * (q_i - p_i) / period for r, q_i, p_i in zip(self._rate, q, self._previous)]
         self._previous = q
         self._rate = rate
-        pose, pose_rate = self.flexible_pose(measurements.theta, measurements.omega, q, rate, phi_reference)
-        return PayloadEstimate(pose, pose_rate, q, rate)
+        return self._pose(theta, omega, q, rate, phi_reference)
 
     def flexible_pose(self, theta, omega, q, q_rate, phi_reference: float):
         """rho and its rate from both arms' flexible kinematics, averaged."""
-        thetas = arm_joint_angles(theta)
-        omegas = arm_joint_angles(omega)
-        poses = []
-        rates = []
-        for arm in range(2):
-            q_arm = q[2 * arm:2 * arm + 2].ravel()
-            qd_arm = q_rate[2 * arm:2 * arm + 2].ravel()
-            result = arm_forward(self.model, arm, thetas[arm], q_arm, phi_reference)
-            poses.append(result.pose)
-            rates.append(result.jacobian_theta @ omegas[arm] + result.jacobian_elastic @ qd_arm)
-        return 0.5 * (poses[0] + poses[1]), 0.5 * (rates[0] + rates[1])
+        pose, rate = self._pose(np.asarray(theta, dtype=float).tolist(), np.asarray(omega, dtype=float).tolist(),
+                                np.asarray(q, dtype=float).ravel().tolist(),
+                                np.asarray(q_rate, dtype=float).ravel().tolist(), phi_reference)
+        return np.array(pose), np.array(rate)
+
+    def _pose(self, theta, omega, q, q_rate, phi_reference: float) -> tuple[Vector3, Vector3]:
+        two_n = 2 * self.model.n
+        first = flexible_forward(self.arms[0], ARM_VALUES[0](theta), q[:two_n], phi_reference)
+        second = flexible_forward(self.arms[1], ARM_VALUES[1](theta), q[two_n:], phi_reference)
+        # rho' = J_theta theta' + J_e q' (eq. 5) of each arm, both arms stacked in each product
+        # (numpy multiplies each item of a stack as it would multiply it alone)
+        joint_rates = np.array(BOTH_ARMS_VALUES(omega)).reshape(2, 3, 1)
+        elastic_rates = np.array(q_rate).reshape(2, two_n, 1)
+        rates = (np.matmul(np.array(first.jacobian_theta + second.jacobian_theta).reshape(2, 3, 3), joint_rates)
+                 + np.matmul(np.array(first.jacobian_elastic + second.jacobian_elastic).reshape(2, 3, two_n),
+                             elastic_rates))
+        rate_1, rate_2 = rates.reshape(2, 3).tolist()
+        return _average(first.pose, second.pose), _average(rate_1, rate_2)
+
+
+def _average(first, second) -> Vector3:
+    return (0.5 * (first[0] + second[0]), 0.5 * (first[1] + second[1]), 0.5 * (first[2] + second[2]))

@@ -14,6 +14,8 @@ import numpy as np
 
 from plant import testbed
 
+Vector3 = tuple[float, float, float]
+
 
 @dataclass(frozen=True)
 class DesiredState:
@@ -57,10 +59,15 @@ class CircleTrajectory:
         return (9.0 * math.pi - math.pi / 2, 0.0, 0.0)
 
     def __call__(self, t: float) -> DesiredState:
+        return DesiredState(*(np.array(v) for v in self.components(t)))
+
+    def components(self, t: float) -> tuple[Vector3, Vector3, Vector3]:
+        """rho_d, its rate and its acceleration at t as plain tuples (the controller's sample
+        loop uses these; :meth:`__call__` returns the same numbers as a DesiredState)."""
         psi, dpsi, ddpsi = self.angle(t)
         c, s = math.cos(psi), math.sin(psi)
         r = self.radius
-        pose = np.array([self.centre[0] + r * c, self.centre[1] + r * s, self.centre[2]])
-        rate = np.array([-r * s * dpsi, r * c * dpsi, 0.0])
-        acceleration = np.array([-r * c * dpsi**2 - r * s * ddpsi, -r * s * dpsi**2 + r * c * ddpsi, 0.0])
-        return DesiredState(pose, rate, acceleration)
+        pose = (self.centre[0] + r * c, self.centre[1] + r * s, self.centre[2])
+        rate = (-r * s * dpsi, r * c * dpsi, 0.0)
+        acceleration = (-r * c * dpsi**2 - r * s * ddpsi, -r * s * dpsi**2 + r * c * ddpsi, 0.0)
+        return pose, rate, acceleration

@@ -19,8 +19,10 @@ its sample), and InitialUnknowns.
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import shutil
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -137,6 +139,23 @@ def _rewrite_description(fmu_path: Path) -> None:
     temporary.replace(fmu_path)
 
 
+def _forget_staged_modules(stage: Path) -> None:
+    """Drop the modules pythonfmu's builder imported from the staging folder.
+
+    The builder imports the slave script to write the model description, and with it the
+    bundled package, and leaves that in ``sys.modules``: an FMU of the same sources
+    instantiated later in this process would run those modules (from a folder deleted by
+    then, where numba cannot keep its compiled kernel, so it compiles again in every such
+    process) instead of the FMU's own unpacked copy. Modules loaded from anywhere else
+    (an FMU already running in this process) stay.
+    """
+    prefixes = tuple({os.path.join(str(stage), ""), os.path.join(str(stage.resolve()), "")})
+    for name, module in list(sys.modules.items()):
+        origin = getattr(module, "__file__", None)
+        if isinstance(origin, str) and origin.startswith(prefixes):
+            del sys.modules[name]
+
+
 def build_fmu(fmu: str, out_dir: Path | str) -> Path:
     """Build one FMU ("Plant" or "Controller") into ``out_dir``; returns its path."""
     if fmu not in FMUS:
@@ -145,8 +164,11 @@ def build_fmu(fmu: str, out_dir: Path | str) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="coflex_fmu_") as stage:
         script, package = _stage(fmu, Path(stage))
-        built = FmuBuilder.build_FMU(script, dest=out_dir, project_files=[package],
-                                     canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+        try:
+            built = FmuBuilder.build_FMU(script, dest=out_dir, project_files=[package],
+                                         canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+        finally:
+            _forget_staged_modules(Path(stage))
     target = out_dir / f"{fmu}.fmu"
     if Path(built) != target:
         shutil.move(built, target)

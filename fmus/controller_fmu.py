@@ -58,20 +58,8 @@ class Controller(SlaveRules, Fmi2Slave):
             self.register_variable(kind(name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.fixed, description=text,
                                         setter=lambda v, n=name: self._set_parameter(n, v)))
-        for signal in INPUTS:
-            setattr(self, signal.name, 0.0)
-            self.register_variable(Real(signal.name, causality=Fmi2Causality.input,
-                                        variability=Fmi2Variability.continuous, description=signal.description))
-        self._outputs = {s.name: 0.0 for s in TORQUES}
-        self._outputs.update({name: 0.0 for name, _ in DIAGNOSTICS})
-        for signal in TORQUES:
-            self.register_variable(Real(signal.name, causality=Fmi2Causality.output,
-                                        variability=Fmi2Variability.discrete, description=signal.description,
-                                        getter=lambda n=signal.name: self._outputs[n]))
-        for name, text in DIAGNOSTICS:
-            self.register_variable(Real(name, causality=Fmi2Causality.output,
-                                        variability=Fmi2Variability.discrete, description=text,
-                                        getter=lambda n=name: self._outputs[n]))
+        self._add_inputs([(s.name, s.description) for s in INPUTS], Fmi2Variability.continuous)
+        self._add_outputs([(s.name, s.description) for s in TORQUES] + DIAGNOSTICS, Fmi2Variability.discrete)
 
     def config(self) -> ControllerConfig:
         return ControllerConfig(mode=str(self.mode), mu=float(self.mu), load_share=float(self.load_share),
@@ -105,25 +93,23 @@ class Controller(SlaveRules, Fmi2Slave):
         elapsed = current_time - self._start_time
         # a sample instant in [t, t + h): the next one is samples * period
         if controller.samples * period < elapsed + step_size - 1e-9 * period:
-            values = np.array([getattr(self, s.name) for s in INPUTS])
+            values = self._input_values  # in the order of INPUTS
             measurements = Measurements(values[0:6], values[6:12], values[12:20], values[20:23], values[23:26])
             try:
                 command = controller.step(measurements)
             except ControllerError as error:
                 self.log(f"Controller: sample at t = {current_time} s refused: {error}", Fmi2Status.error)
                 return False
-            for signal, value in zip(TORQUES, command.tau):
-                self._outputs[signal.name] = float(value)
-            diagnostics = np.concatenate((command.desired_pose, command.estimated_pose, command.a_hat,
-                                          command.s_mu))
-            for (name, _), value in zip(DIAGNOSTICS, diagnostics):
-                self._outputs[name] = float(value)
+            # in the order of the outputs: TORQUES, then DIAGNOSTICS
+            self._output_values = (command.tau.tolist() + command.desired_pose.tolist()
+                                   + command.estimated_pose.tolist() + command.a_hat.tolist()
+                                   + command.s_mu.tolist())
         return True
 
     def _get_fmu_state(self):
         state = {name: getattr(self, name) for name in PARAMETERS}
-        state.update({s.name: getattr(self, s.name) for s in INPUTS})
-        state["outputs"] = dict(self._outputs)
+        state.update({s.name: value for s, value in zip(INPUTS, self._input_values)})
+        state["outputs"] = list(self._output_values)
         state["start_time"] = self._start_time
         state["controller_state"] = [float(x) for x in self._build().get_state()]
         return state
@@ -132,9 +118,8 @@ class Controller(SlaveRules, Fmi2Slave):
         self._initialized = True
         for name in PARAMETERS:
             setattr(self, name, state[name])
-        for s in INPUTS:
-            setattr(self, s.name, state[s.name])
+        self._input_values = [state[s.name] for s in INPUTS]
         self._model = None
-        self._outputs = dict(state["outputs"])
+        self._output_values = list(state["outputs"])
         self._start_time = state["start_time"]
         self._build().set_state(np.array(state["controller_state"]))

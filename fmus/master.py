@@ -4,13 +4,20 @@ Description says, fixed communication step, Gauss-Seidel or Jacobi.
 FMI 2.0 rules kept: parameters are set in the instantiated state, before initialization;
 connections are propagated in initialization mode (every FMU's outputs are read and the
 connected inputs set) before leaving it; communication points are t0 + n h, never a running
-sum; inputs are set only between steps; every call's status is checked in one place
-(:meth:`Component.call`), which names the FMU, the call and the time. A failing FMU stops the
-run with :class:`CoSimulationError`; the rows recorded so far are kept in its ``result``.
+sum; inputs are set only between steps; every call's status is checked by :class:`Component`,
+whose one error path names the FMU, the call and the time. A failing FMU stops the run with
+:class:`CoSimulationError`; the rows recorded so far are kept in its ``result``.
+
+Per communication step the master makes only the FMI calls themselves: doStep, one getReal
+per FMU and one setReal per connected pair, through fmi2DoStep / fmi2GetReal / fmi2SetReal
+with value-reference and value arrays laid out once (fmpy's FMU2Slave.getReal / setReal
+build ctypes arrays and lists on every call). Outputs are read straight into one row of
+values, which is copied into a preallocated result table.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
@@ -24,7 +31,8 @@ from xml.etree import ElementTree
 
 import numpy as np
 from fmpy import extract, read_model_description
-from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import FMU2Slave, fmi2Warning
 
 SSD = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
 DEFAULT_SSD = Path(__file__).with_name("SystemStructure.ssd")
@@ -134,7 +142,9 @@ def extracted(fmu_path: Path | str, cache: Path | None = None) -> Path:
 
 @dataclass
 class Component:
-    """One FMU instance with its variables by name; every call goes through :meth:`call`."""
+    """One FMU instance with its variables by name. Every call's status is checked here and a
+    failure raised by :meth:`_failure`: :meth:`call` for any call through fmpy, and
+    :meth:`do_step`, :meth:`get_real`, :meth:`set_real` for the calls of every step."""
 
     name: str
     fmu_path: Path
@@ -148,13 +158,18 @@ class Component:
     failed: bool = False
 
     def call(self, function: str, *args):
+        """Any FMI call through fmpy's FMU2Slave (``function`` is its method name)."""
         try:
             return getattr(self.slave, function)(*args)
         except Exception as error:  # fmpy raises FMICallException; ctypes errors too
-            self.failed = True
-            log = "; ".join(self.messages[-5:])
-            detail = f"{error}" + (f" (FMU log: {log})" if log else "")
-            raise CoSimulationError(self.name, function, self.time, detail) from error
+            raise self._failure(function, error) from error
+
+    def _failure(self, call: str, error: Exception) -> CoSimulationError:
+        """The one error path: the FMU, the call, the time, the FMU's last log messages."""
+        self.failed = True
+        log = "; ".join(self.messages[-5:])
+        detail = f"{error}" + (f" (FMU log: {log})" if log else "")
+        return CoSimulationError(self.name, call, self.time, detail)
 
     def set(self, name: str, value) -> None:
         variable = self.variables[name]
@@ -164,6 +179,62 @@ class Component:
         if kind == "String":
             value = value.decode() if isinstance(value, bytes) else str(value)
         self.call(setter, [variable.valueReference], [value])
+
+    # -- the calls of every communication step, on arrays laid out once --------------------
+    def bind(self) -> None:
+        """Look up fmi2DoStep / fmi2GetReal / fmi2SetReal in the instance's library, taking
+        addresses (value references, values) as plain integers."""
+        address = ctypes.c_void_p
+        self._fmi2_do_step = self._function("fmi2DoStep", address, ctypes.c_double, ctypes.c_double, ctypes.c_int)
+        self._fmi2_get_real = self._function("fmi2GetReal", address, address, ctypes.c_size_t, address)
+        self._fmi2_set_real = self._function("fmi2SetReal", address, address, ctypes.c_size_t, address)
+
+    def _function(self, name: str, *argtypes):
+        function = self.slave.dll[name]  # a new function object: fmpy's own keeps its argtypes
+        function.argtypes = argtypes
+        function.restype = ctypes.c_int
+        return function
+
+    def do_step(self, time: float, step: float, no_set_state_prior: bool) -> None:
+        self.time = time
+        status = self._fmi2_do_step(self.slave.component, time, step, no_set_state_prior)
+        if status > fmi2Warning:
+            raise self._failure("doStep", FMICallException("fmi2DoStep", status))
+
+    def get_real(self, refs: ValueReferences, values_address: int) -> None:
+        """fmi2GetReal of ``refs`` into the float64 values at ``values_address``."""
+        status = self._fmi2_get_real(self.slave.component, refs.address, refs.count, values_address)
+        if status > fmi2Warning:
+            raise self._failure("getReal", FMICallException("fmi2GetReal", status))
+
+    def set_real(self, refs: ValueReferences, values_address: int) -> None:
+        """fmi2SetReal of ``refs`` from the float64 values at ``values_address``."""
+        status = self._fmi2_set_real(self.slave.component, refs.address, refs.count, values_address)
+        if status > fmi2Warning:
+            raise self._failure("setReal", FMICallException("fmi2SetReal", status))
+
+
+class ValueReferences:
+    """Value references as the C array fmi2GetReal / fmi2SetReal take."""
+
+    def __init__(self, refs):
+        self.refs = tuple(int(r) for r in refs)
+        self.count = len(self.refs)
+        self._array = (ctypes.c_uint * max(self.count, 1))(*self.refs)  # fmi2ValueReference
+        self.address = ctypes.addressof(self._array)
+
+
+@dataclass
+class Route:
+    """The inputs of ``target`` fed by one source: the source outputs' positions in the row of
+    values, and where the values are handed to setReal from (the row itself where the
+    positions are consecutive, else a buffer gathered into before each call)."""
+
+    target: Component
+    refs: ValueReferences
+    positions: np.ndarray
+    buffer: np.ndarray | None
+    address: int
 
 
 class CoSimulation:
@@ -203,9 +274,18 @@ class CoSimulation:
         self.recorded = [(c, v.name) for c in self.order for v in self.components[c].description.modelVariables
                          if v.causality == "output" and v.type == "Real"]
         self.n = 0
-        self.rows: list[tuple] = []
+        # the latest values read (time, then every component's recorded outputs, as in a
+        # result row), and the result table the rows are copied into
+        self._values = np.zeros(1 + len(self.recorded))
+        self._table = np.zeros((0, len(self._values)))
+        self._count = 0
         self._instantiated = False
         self._checkpointed = False
+
+    @property
+    def rows(self) -> list[tuple]:
+        """The recorded rows (time, then every recorded output), oldest first."""
+        return [tuple(row) for row in self._table[:self._count].tolist()]
 
     # -- life cycle ---------------------------------------------------------------------
     @staticmethod
@@ -234,6 +314,7 @@ class CoSimulation:
             c.slave = FMU2Slave(guid=md.guid, unzipDirectory=str(c.unzipdir),
                                 modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
             c.call("instantiate", False, self._callbacks(c), True)
+            c.bind()
             c.call("setupExperiment", None, self.start_time)
             for key, value in self.parameters.get(name, {}).items():
                 c.set(key, value)
@@ -246,7 +327,8 @@ class CoSimulation:
         self._propagate(self.order)
         self._instantiated = True
         self.n = 0
-        self.rows = [self._row()]
+        self._count = 0
+        self._record()
 
     def terminate(self) -> None:
         """fmi2Terminate where FMI 2.0 allows it (not after an error), then free every instance."""
@@ -269,62 +351,90 @@ class CoSimulation:
         return self.start_time + self.n * self.step
 
     def _plan(self) -> None:
-        """Per component: the value references of its recorded outputs, and for each
-        connection from it, the position of the source among them and the target."""
+        """Per component: the value references of its recorded outputs and where they sit in
+        the row of values, and for each connection from it, the position of the source there
+        and the target."""
         self._recorded_refs = {}
+        self._addresses = {}
         self._routes = {}
+        base = self._values.ctypes.data
+        itemsize = self._values.itemsize
+        start = 1  # after the time
         for name in self.order:
             c = self.components[name]
             names = [v for comp, v in self.recorded if comp == name]
-            self._recorded_refs[name] = [c.variables[n].valueReference for n in names]
-            position = {n: i for i, n in enumerate(names)}
-            routes: dict[str, tuple[list, list]] = {}
+            self._recorded_refs[name] = ValueReferences(c.variables[n].valueReference for n in names)
+            self._addresses[name] = base + start * itemsize
+            position = {n: start + i for i, n in enumerate(names)}
+            grouped: dict[str, tuple[list, list]] = {}
             for connection in self.system.connections:
                 if connection.start_element != name:
                     continue
                 target = self.components[connection.end_element]
-                positions, refs = routes.setdefault(connection.end_element, ([], []))
+                positions, refs = grouped.setdefault(connection.end_element, ([], []))
                 positions.append(position[connection.start_connector])
                 refs.append(target.variables[connection.end_connector].valueReference)
+            routes = []
+            for end, (positions, refs) in grouped.items():
+                positions = np.array(positions, dtype=np.intp)
+                consecutive = bool(np.all(np.diff(positions) == 1))
+                buffer = None if consecutive else np.zeros(len(positions))
+                address = base + int(positions[0]) * itemsize if consecutive else buffer.ctypes.data
+                routes.append(Route(self.components[end], ValueReferences(refs), positions, buffer, address))
             self._routes[name] = routes
-        self._latest = {}
+            start += len(names)
 
     def _propagate(self, sources) -> None:
         """Read the outputs of ``sources`` (one getReal each) and set every input they feed."""
         for name in sources:
-            values = self.components[name].call("getReal", self._recorded_refs[name])
-            self._latest[name] = values
-            for end, (positions, refs) in self._routes[name].items():
-                self.components[end].call("setReal", refs, [values[i] for i in positions])
+            self._propagate_from(self.components[name])
 
-    def _row(self) -> tuple:
-        """The outputs last read by :meth:`_propagate` (every component is read each step)."""
-        values = [self.time]
-        for name in self.order:
-            values += list(self._latest[name])
-        return tuple(values)
+    def _propagate_from(self, component: Component) -> None:
+        name = component.name
+        component.get_real(self._recorded_refs[name], self._addresses[name])
+        for route in self._routes[name]:
+            if route.buffer is not None:
+                np.take(self._values, route.positions, out=route.buffer)
+            route.target.set_real(route.refs, route.address)
 
-    def _do_step(self, component: Component, t: float) -> None:
-        component.time = t
-        # noSetFMUStatePriorToCurrentPoint: only promised while no checkpoint was taken
-        component.call("doStep", t, self.step, not self._checkpointed)
+    def _record(self) -> None:
+        """A result row: the time and the outputs last read by :meth:`_propagate` (every
+        component is read each step)."""
+        self._reserve(self._count + 1)
+        self._values[0] = self.time
+        self._table[self._count] = self._values
+        self._count += 1
+
+    def _reserve(self, rows: int) -> None:
+        if rows > len(self._table):
+            table = np.zeros((max(rows, 2 * len(self._table)), len(self._values)))
+            table[:self._count] = self._table[:self._count]
+            self._table = table
 
     def advance(self, steps: int, progress=None) -> None:
         """Take ``steps`` communication steps, recording every output at every point."""
+        self._reserve(self._count + steps)
+        components = [self.components[name] for name in self.order]
+        gauss_seidel = self.ordering == "gauss-seidel"
+        # noSetFMUStatePriorToCurrentPoint: only promised while no checkpoint was taken
+        no_set_state_prior = not self._checkpointed
+        step = self.step
         for _ in range(steps):
             t = self.time
-            if self.ordering == "gauss-seidel":
-                for name in self.order:
-                    self._do_step(self.components[name], t)
-                    self._propagate([name])
+            if gauss_seidel:
+                for c in components:
+                    c.do_step(t, step, no_set_state_prior)
+                    self._propagate_from(c)
             else:
-                for name in self.order:
-                    self._do_step(self.components[name], t)
-                self._propagate(self.order)
+                for c in components:
+                    c.do_step(t, step, no_set_state_prior)
+                for c in components:
+                    self._propagate_from(c)
             self.n += 1
-            for c in self.components.values():
-                c.time = self.time
-            self.rows.append(self._row())
+            t = self.time
+            for c in components:
+                c.time = t
+            self._record()
             if progress is not None:
                 progress.update(1)
 
@@ -360,7 +470,7 @@ class CoSimulation:
             state = c.call("getFMUstate")
             states[name] = bytes(c.call("serializeFMUstate", state))
             c.call("freeFMUstate", state)
-        return {"n": self.n, "states": states, "rows": list(self.rows)}
+        return {"n": self.n, "states": states, "rows": self._table[:self._count].copy()}
 
     def restore(self, checkpoint: dict) -> None:
         """Go back (or branch) to a checkpoint of this same system."""
@@ -369,7 +479,11 @@ class CoSimulation:
             c.call("setFMUstate", state)
             c.call("freeFMUstate", state)
         self.n = checkpoint["n"]
-        self.rows = list(checkpoint["rows"])
+        rows = np.asarray(checkpoint["rows"], dtype=np.float64).reshape(-1, len(self._values))
+        self._count = 0
+        self._reserve(len(rows))
+        self._table[:len(rows)] = rows
+        self._count = len(rows)
         for c in self.components.values():
             c.time = self.time
         self._propagate(self.order)
@@ -377,8 +491,8 @@ class CoSimulation:
     # -- results --------------------------------------------------------------------------
     def result(self) -> Result:
         names = ["time"] + [f"{c}.{v}" for c, v in self.recorded]
-        table = np.array(self.rows, dtype=[(n, np.float64) for n in names]) if self.rows else \
-            np.zeros(0, dtype=[(n, np.float64) for n in names])
+        # every column is float64: the rows of the 2-D table are the records of the structured one
+        table = self._table[:self._count].copy().view([(n, np.float64) for n in names])[:, 0]
         metadata = {
             "step": self.step, "ordering": self.ordering, "start_time": self.start_time,
             "stop_time": self.time,

@@ -29,6 +29,8 @@ PARAMETERS = {
     "initial_payload_y": (0.9, "initial payload pose y (m)"),
     "initial_payload_phi": (0.0, "initial payload pose phi (rad)"),
 }
+# outputs after the signal table's: (name, description)
+EXTRA_OUTPUTS = (("closure_error", "loop closure error, position norm (m)"), ("energy", "mechanical energy (J)"))
 
 
 class Plant(SlaveRules, Fmi2Slave):
@@ -48,8 +50,6 @@ class Plant(SlaveRules, Fmi2Slave):
         self._failed = False
         for name, (default, _) in PARAMETERS.items():
             setattr(self, name, default)
-        for signal in TORQUES:
-            setattr(self, signal.name, 0.0)
         self.register_variable(Integer("modes_per_beam", causality=Fmi2Causality.parameter,
                                        variability=Fmi2Variability.fixed,
                                        description=PARAMETERS["modes_per_beam"][1],
@@ -60,20 +60,9 @@ class Plant(SlaveRules, Fmi2Slave):
             self.register_variable(Real(name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.fixed, description=text,
                                         setter=lambda v, n=name: self._set_parameter(n, float(v))))
-        for signal in TORQUES:
-            self.register_variable(Real(signal.name, causality=Fmi2Causality.input,
-                                        variability=Fmi2Variability.continuous, description=signal.description))
-        self._outputs = {s.name: 0.0 for s in PLANT_OUTPUTS}
-        for signal in PLANT_OUTPUTS:
-            self.register_variable(Real(signal.name, causality=Fmi2Causality.output,
-                                        variability=Fmi2Variability.continuous, description=signal.description,
-                                        getter=lambda n=signal.name: self._output(n)))
-        for name, text in (("closure_error", "loop closure error, position norm (m)"),
-                           ("energy", "mechanical energy (J)")):
-            self._outputs[name] = 0.0
-            self.register_variable(Real(name, causality=Fmi2Causality.output,
-                                        variability=Fmi2Variability.continuous, description=text,
-                                        getter=lambda n=name: self._output(n)))
+        self._add_inputs([(s.name, s.description) for s in TORQUES], Fmi2Variability.continuous)
+        self._add_outputs([(s.name, s.description) for s in PLANT_OUTPUTS] + list(EXTRA_OUTPUTS),
+                          Fmi2Variability.continuous)
         self.register_variable(Boolean("failed", causality=Fmi2Causality.output,
                                        variability=Fmi2Variability.discrete,
                                        description="true once a step has failed",
@@ -94,19 +83,20 @@ class Plant(SlaveRules, Fmi2Slave):
         return self._model
 
     def _refresh(self) -> None:
+        """The outputs from the plant's state: the signal table's, then EXTRA_OUTPUTS."""
         out = self._model.outputs()
-        values = np.concatenate((out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate))
-        for signal, value in zip(PLANT_OUTPUTS, values):
-            self._outputs[signal.name] = float(value)
-        self._outputs["closure_error"] = float(math.hypot(out.closure_error[0], out.closure_error[1]))
-        self._outputs["energy"] = out.energy
+        values = np.concatenate((out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate)).tolist()
+        values.append(math.hypot(out.closure_error[0], out.closure_error[1]))
+        values.append(out.energy)
+        self._output_values = values
 
-    def _output(self, name: str) -> float:
-        try:
-            self._build()
-        except PlantError as error:  # reported once by exit_initialization_mode / do_step
-            self.log(str(error), Fmi2Status.error)
-        return self._outputs[name]
+    def _current_outputs(self) -> list[float]:
+        if self._model is None:
+            try:
+                self._build()
+            except PlantError as error:  # reported once by exit_initialization_mode / do_step
+                self.log(str(error), Fmi2Status.error)
+        return self._output_values
 
     # -- FMI ------------------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
@@ -114,7 +104,7 @@ class Plant(SlaveRules, Fmi2Slave):
             return False
         try:
             plant = self._build()
-            plant.step(step_size, [getattr(self, s.name) for s in TORQUES])
+            plant.step(step_size, self._input_values)  # tau_1..tau_6
         except PlantError as error:
             self._failed = True
             self.log(f"Plant: step at t = {current_time} s failed: {error}", Fmi2Status.error)
@@ -125,7 +115,7 @@ class Plant(SlaveRules, Fmi2Slave):
     # -- full state: the plant's state too, not only the registered variables -------------
     def _get_fmu_state(self):
         state = {name: getattr(self, name) for name in PARAMETERS}
-        state.update({s.name: getattr(self, s.name) for s in TORQUES})
+        state.update({s.name: value for s, value in zip(TORQUES, self._input_values)})
         state["failed"] = self._failed
         state["plant_state"] = self._build().get_state().to_array().tolist()
         return state
@@ -135,8 +125,7 @@ class Plant(SlaveRules, Fmi2Slave):
             setattr(self, name, state[name])
         self._model = None
         self._initialized = True
-        for s in TORQUES:
-            setattr(self, s.name, state[s.name])
+        self._input_values = [state[s.name] for s in TORQUES]
         self._failed = bool(state["failed"])
         plant = self._build()
         plant.set_state(PlantState.from_array(np.array(state["plant_state"]), plant.dof))

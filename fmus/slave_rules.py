@@ -1,4 +1,5 @@
-"""What both FMU facades share: fixed parameters, and model errors as FMI statuses.
+"""What both FMU facades share: fixed parameters, model errors as FMI statuses, and Real
+inputs and outputs held in lists with a direct get_real / set_real.
 
 A mixin next to ``Fmi2Slave`` rather than a subclass of it, so that pythonfmu's loader
 still sees each facade as a direct ``Fmi2Slave`` class. Bundled into both FMUs.
@@ -6,12 +7,20 @@ still sees each facade as a direct ``Fmi2Slave`` class. Bundled into both FMUs.
 
 from __future__ import annotations
 
+from pythonfmu import Fmi2Causality, Real
 from pythonfmu.enums import Fmi2Status
 
 
 class SlaveRules:
     """``_build()`` makes the model from the parameters; ``build_errors`` are the model's
-    errors for bad parameters."""
+    errors for bad parameters.
+
+    Real inputs registered with :meth:`_add_inputs` live in ``self._input_values`` and Real
+    outputs registered with :meth:`_add_outputs` in ``self._output_values`` (lists, in the
+    order registered). :meth:`get_real` / :meth:`set_real` serve them with one list access
+    per value instead of pythonfmu's per-variable type check and getter / setter call; every
+    other variable (parameters, wrong types) goes through pythonfmu's own, unchanged.
+    """
 
     build_errors: tuple[type[Exception], ...] = ()
 
@@ -19,10 +28,72 @@ class SlaveRules:
         self._model = None
         self._initialized = False
         self._refused: str | None = None
+        self._input_values: list[float] = []
+        self._input_index: dict[int, int] = {}  # value reference -> position
+        self._input_refs: list[int] = []
+        self._output_values: list[float] = []
+        self._output_index: dict[int, int] = {}
+        self._output_refs: list[int] = []
 
     def _build(self):
         raise NotImplementedError
 
+    # -- Real inputs and outputs --------------------------------------------------------
+    def _add_inputs(self, variables, variability) -> None:
+        """Real inputs ``(name, description)``, each 0.0 until set."""
+        for name, description in variables:
+            position = len(self._input_values)
+            self._input_values.append(0.0)
+            variable = Real(name, causality=Fmi2Causality.input, variability=variability, description=description,
+                            getter=lambda i=position: self._input_values[i],
+                            setter=lambda value, i=position: self._set_input(i, value))
+            self.register_variable(variable)
+            self._input_index[variable.value_reference] = position
+            self._input_refs.append(variable.value_reference)
+
+    def _set_input(self, position: int, value: float) -> None:
+        self._input_values[position] = value
+
+    def _add_outputs(self, variables, variability) -> None:
+        """Real outputs ``(name, description)``, each 0.0 until the model sets them."""
+        for name, description in variables:
+            position = len(self._output_values)
+            self._output_values.append(0.0)
+            variable = Real(name, causality=Fmi2Causality.output, variability=variability, description=description,
+                            getter=lambda i=position: self._current_outputs()[i])
+            self.register_variable(variable)
+            self._output_index[variable.value_reference] = position
+            self._output_refs.append(variable.value_reference)
+
+    def _current_outputs(self) -> list[float]:
+        """The output values to report (a facade may bring its model up to date first)."""
+        return self._output_values
+
+    def get_real(self, vrs):
+        if vrs == self._output_refs:  # every output in order: what a master reads each step
+            return list(self._current_outputs())
+        index = self._output_index
+        try:
+            positions = [index[vr] for vr in vrs]
+        except KeyError:  # not only outputs
+            return super().get_real(vrs)
+        values = self._current_outputs()
+        return [values[i] for i in positions]
+
+    def set_real(self, vrs, values) -> None:
+        if vrs == self._input_refs:  # every input in order: what a master sets each step
+            self._input_values[:] = values
+            return
+        index = self._input_index
+        inputs = self._input_values
+        for vr, value in zip(vrs, values):
+            position = index.get(vr)
+            if position is None:  # a parameter, or not a Real: pythonfmu's setter or type error
+                super().set_real([vr], [value])
+            else:
+                inputs[position] = value
+
+    # -- parameters and errors ----------------------------------------------------------
     def _set_parameter(self, name: str, value) -> None:
         if self._initialized:  # variability "fixed": FMI 2.0 allows no change after initialization
             # refused, and reported by the next doStep (an exception here would go through

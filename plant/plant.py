@@ -86,6 +86,9 @@ class Plant:
         self._work = kernel.workspace(self.model.n, self.model.gauss_s.shape[1])
         self._stiffness, self._damping = kernel.elastic_matrices(self.model.n, self.model.stiffness,
                                                                   self.model.damping)
+        self._zero_torque = np.zeros(6)
+        self._scratch_mass = np.zeros((self.dof, self.dof))
+        self._scratch_force = np.zeros(self.dof)
         self._state: PlantState
         self.reset()
 
@@ -158,13 +161,13 @@ class Plant:
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
         s = self._state
-        mass, _, theta, omega, closure = self._evaluate(s.z, s.z_rate)
+        # M(z) is needed here only for the energy: the kernel writes it into scratch arrays
+        mass, _, theta, omega, closure = self._evaluate(s.z, s.z_rate, mass=self._scratch_mass,
+                                                        force=self._scratch_force)
         n = self.model.n
-        half_thickness = 0.5 * self.parameters.beam_thickness
-        strain = np.zeros(8)
-        for b in range(4):
-            q = s.z[self.model.elastic_slice(b)]
-            strain[2 * b:2 * b + 2] = half_thickness * (self.model.gauge_curvature[b] @ q) if n else 0.0
+        # (h/2) kappa at the two gauges of each beam: (4, 2, n) curvature rows times (4, n) q
+        strain = (0.5 * self.parameters.beam_thickness
+                  * np.matmul(self.model.gauge_curvature, s.z[3:].reshape(4, n, 1))).reshape(8)
         return PlantOutputs(
             time=s.time, theta=theta, omega=omega, strain=strain,
             payload_pose=s.z[0:3].copy(), payload_rate=s.z_rate[0:3].copy(),
@@ -203,14 +206,16 @@ class Plant:
     def _energy(self, mass, z, v) -> float:
         return float(0.5 * v @ mass @ v + 0.5 * z @ self._stiffness @ z)
 
-    def _evaluate(self, z, v, tau=None):
+    def _evaluate(self, z, v, tau=None, mass=None, force=None):
+        """The kernel's M(z) and generalized force at (z, z', tau) (into ``mass`` and ``force``
+        if given), joint angles and rates and the closure error."""
         ndof = self.dof
-        mass = np.zeros((ndof, ndof))
-        force = np.zeros(ndof)
+        mass = np.zeros((ndof, ndof)) if mass is None else mass
+        force = np.zeros(ndof) if force is None else force
         theta = np.zeros(6)
         omega = np.zeros(6)
         closure = np.zeros(3)
-        tau = np.zeros(6) if tau is None else tau
+        tau = self._zero_torque if tau is None else tau
         ok = kernel.evaluate(np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(v, dtype=float),
                              tau, self.model.n, *self._args, mass, force, theta, omega, closure,
                              self._work)
@@ -225,7 +230,7 @@ def _vector(value, size: int, name: str) -> np.ndarray:
     array = np.asarray(value, dtype=np.float64).reshape(-1)
     if array.shape != (size,):
         raise ParameterError(f"{name} has {array.size} values: expected {size}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ParameterError(f"{name} = {array.tolist()}: every value must be finite")
     return np.ascontiguousarray(array)
 
