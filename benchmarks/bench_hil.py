@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 
-def measure(fmu: Path, protocol_name: str, clock: str, cycles: int, rate: float) -> dict:
+def measure(fmu: Path, protocol_name: str, clock: str, cycles: int, rate: float, mode: str) -> dict:
     from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
 
     protocol = Protocol.load(protocol_name)
@@ -37,7 +37,7 @@ def measure(fmu: Path, protocol_name: str, clock: str, cycles: int, rate: float)
     thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
     thread.start()
     settings = AdapterSettings(period=1.0 / rate, clock=clock, max_missed=cycles)
-    adapter = HilAdapter(buses[1], protocol, fmu, {"mode": "adaptive", "sample_period": 1.0 / rate}, settings)
+    adapter = HilAdapter(buses[1], protocol, fmu, {"mode": mode, "sample_period": 1.0 / rate}, settings)
     start = time.perf_counter()
     run = adapter.run(cycles=cycles)
     wall = time.perf_counter() - start
@@ -57,17 +57,21 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--rate", type=float, default=500.0)
     parser.add_argument("--protocol", default="classic")
+    parser.add_argument("--mode", default="fixed",
+                        help="controller mode (default fixed: at 500 Hz the adaptive run leaves the path after "
+                             "a few seconds, see README)")
     args = parser.parse_args()
     gc.disable()  # pythonfmu 0.7 and the cyclic collector (README); also keeps GC pauses out
     sys.setswitchinterval(5e-5)
     from fmus.build import build_fmus
 
     fmu = build_fmus(Path(tempfile.mkdtemp()) / "fmus")["Controller"]
-    print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, python-can virtual bus")
+    print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode}, "
+          "python-can virtual bus")
     print(f"{'clock':<9} {'stop':<15} {'misses':>6} | {'latency median / p99 / max (us)':>32} | "
           f"{'sensor wait median / p99':>25} | {'adapter own median / p99':>25}")
     for clock in ("realtime", "lockstep"):
-        r = measure(fmu, args.protocol, clock, args.cycles, args.rate)
+        r = measure(fmu, args.protocol, clock, args.cycles, args.rate, args.mode)
         lat, wait, own = r["latency"], r["wait"], r["own"]
         print(f"{clock:<9} {r['summary'].stop_reason:<15} {r['summary'].deadline_misses:>6} | "
               f"{np.median(lat):>9.0f} / {np.percentile(lat, 99):>6.0f} / {lat.max():>7.0f}       | "
