@@ -96,9 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(run=_run)
 
-    from .hil_commands import add_commands
+    from .hil_commands import add_commands as add_hil_commands
+    from .sweep_commands import add_commands as add_sweep_commands
 
-    add_commands(sub)
+    add_hil_commands(sub)
+    add_sweep_commands(sub)
     return parser
 
 

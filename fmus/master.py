@@ -157,6 +157,30 @@ class Component:
     callbacks: object = None
     failed: bool = False
 
+    def instantiate(self) -> None:
+        """Load the FMU's library and instantiate it as ``name``, with callbacks whose logger
+        keeps the FMU's messages (for error reports)."""
+        from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+
+        md = self.description
+        self.variables = {v.name: v for v in md.modelVariables}
+        self.slave = FMU2Slave(guid=md.guid, unzipDirectory=str(self.unzipdir),
+                               modelIdentifier=md.coSimulation.modelIdentifier, instanceName=self.name)
+
+        def log(env, instance, status, category, message):
+            text = message.decode(errors="replace") if isinstance(message, bytes) else str(message)
+            self.messages.append(text)
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(log)
+        callbacks.allocateMemory = defaultCallbacks.allocateMemory
+        callbacks.freeMemory = defaultCallbacks.freeMemory
+        self.callbacks = callbacks
+        # pythonfmu's binary may call the logger after its instance is gone (it logs from
+        # Python objects that outlive it): keep every callback for the process' lifetime
+        _CALLBACKS.append(callbacks)
+        self.call("instantiate", False, callbacks, True)
+
     def call(self, function: str, *args):
         """Any FMI call through fmpy's FMU2Slave (``function`` is its method name)."""
         try:
@@ -288,32 +312,9 @@ class CoSimulation:
         return [tuple(row) for row in self._table[:self._count].tolist()]
 
     # -- life cycle ---------------------------------------------------------------------
-    @staticmethod
-    def _callbacks(component: Component):
-        """FMI callbacks whose logger keeps each FMU's messages (for error reports)."""
-        from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-
-        def log(env, instance, status, category, message):
-            text = message.decode(errors="replace") if isinstance(message, bytes) else str(message)
-            component.messages.append(text)
-
-        callbacks = fmi2CallbackFunctions()
-        callbacks.logger = fmi2CallbackLoggerTYPE(log)
-        callbacks.allocateMemory = defaultCallbacks.allocateMemory
-        callbacks.freeMemory = defaultCallbacks.freeMemory
-        component.callbacks = callbacks
-        # pythonfmu's binary may call the logger after its instance is gone (it logs from
-        # Python objects that outlive it): keep every callback for the process' lifetime
-        _CALLBACKS.append(callbacks)
-        return callbacks
-
     def initialize(self) -> None:
         for name, c in self.components.items():
-            md = c.description
-            c.variables = {v.name: v for v in md.modelVariables}
-            c.slave = FMU2Slave(guid=md.guid, unzipDirectory=str(c.unzipdir),
-                                modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-            c.call("instantiate", False, self._callbacks(c), True)
+            c.instantiate()
             c.bind()
             c.call("setupExperiment", None, self.start_time)
             for key, value in self.parameters.get(name, {}).items():

@@ -9,9 +9,7 @@ from pathlib import Path
 
 import numpy as np
 from fmpy import read_model_description
-from fmpy.fmi2 import FMU2Slave
-
-from fmus.master import CoSimulation, CoSimulationError, Component, extracted, release
+from fmus.master import CoSimulationError, Component, extracted, release
 from plant.signals import ANGLES, RATES, STRAINS, TORQUES
 from plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
@@ -35,17 +33,15 @@ class ControllerLink:
         unzipdir = extracted(fmu_path, cache)
         description = read_model_description(str(unzipdir))
         self.component = c = Component("Controller", fmu_path, unzipdir, description)
-        c.variables = {v.name: v for v in description.modelVariables}
-        missing = [n for n in INPUT_NAMES + OUTPUT_NAMES if n not in c.variables]
+        names = {v.name for v in description.modelVariables}
+        missing = [n for n in INPUT_NAMES + OUTPUT_NAMES if n not in names]
         if missing:
             raise ValueError(f"{fmu_path}: not a coflex Controller.fmu, variables {missing} missing")
         self.period = float(period)
         self.start_time = float(start_time)
         self.samples = 0
         values = {"sample_period": self.period, **(parameters or {})}
-        c.slave = FMU2Slave(guid=description.guid, unzipDirectory=str(unzipdir),
-                            modelIdentifier=description.coSimulation.modelIdentifier, instanceName="Controller")
-        c.call("instantiate", False, CoSimulation._callbacks(c), True)
+        c.instantiate()
         try:
             c.call("setupExperiment", None, self.start_time)
             for name, value in values.items():
