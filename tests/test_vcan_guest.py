@@ -117,7 +117,8 @@ def test_paths_under_tmpfs_are_exposed_parents_first(tmp_path: Path) -> None:
     exposed = vcan_guest._exposed_paths([str(tmp_path / "venv/bin/python")], tmp_path,
                                         {"VIRTUAL_ENV": "/work/venv"}, tmp_path / "share")
     assert exposed == [str(tmp_path), str(tmp_path / "venv")]
-    assert vcan_guest._exposed_paths(["python"], ROOT, {}, tmp_path / "share") == []
+    # nothing to bind back for a cwd outside the tmpfs places (wherever this checkout lies)
+    assert vcan_guest._exposed_paths(["python"], Path("/usr"), {}, tmp_path / "share") == []
 
 
 def test_module_order_follows_dependencies_not_listing_order(tmp_path: Path) -> None:
