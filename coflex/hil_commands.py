@@ -20,6 +20,7 @@ def _protocol(args: argparse.Namespace):
 def _hil(args: argparse.Namespace) -> int:
     import gc
 
+    from controller.trajectory import CircleTrajectory
     from hil import AdapterSettings, HilAdapter, open_bus
 
     if args.scenario not in SCENARIOS:
@@ -37,7 +38,7 @@ def _hil(args: argparse.Namespace) -> int:
 
         fmu = build_fmus(out / "fmus")["Controller"]
     parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu}
-    stop_time = args.stop_time if args.stop_time is not None else 5 * 4.0 + HOLD_TIME
+    stop_time = args.stop_time if args.stop_time is not None else CircleTrajectory().duration + HOLD_TIME
     gc.disable()  # pythonfmu 0.7's leftovers crash the cyclic collector (see README)
     bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
     try:

@@ -181,6 +181,20 @@ class Component:
         _CALLBACKS.append(callbacks)
         self.call("instantiate", False, callbacks, True)
 
+    def free(self, terminate: bool = True) -> None:
+        """fmi2Terminate where FMI 2.0 allows it (``terminate`` and no error), then free the
+        instance; the library stays loaded (see :func:`release`)."""
+        if self.slave is None:
+            return
+        if self.slave.component is not None:
+            if terminate and not self.failed:
+                try:
+                    self.slave.terminate()
+                except Exception as error:  # noqa: BLE001 - the instance is freed anyway
+                    self.messages.append(f"terminate: {error}")
+            release(self.slave)
+        self.slave = None
+
     def call(self, function: str, *args):
         """Any FMI call through fmpy's FMU2Slave (``function`` is its method name)."""
         try:
@@ -334,16 +348,7 @@ class CoSimulation:
     def terminate(self) -> None:
         """fmi2Terminate where FMI 2.0 allows it (not after an error), then free every instance."""
         for c in self.components.values():
-            if c.slave is None:
-                continue
-            if c.slave.component is not None:
-                if not c.failed and self._instantiated:
-                    try:
-                        c.slave.terminate()
-                    except Exception as error:  # noqa: BLE001 - the instance is freed anyway
-                        c.messages.append(f"terminate: {error}")
-                release(c.slave)
-            c.slave = None
+            c.free(terminate=self._instantiated)
         self._instantiated = False
 
     # -- stepping -------------------------------------------------------------------------
@@ -504,6 +509,14 @@ class CoSimulation:
         return Result(table, metadata)
 
 
+def write_table_csv(path: Path, table: np.ndarray) -> Path:
+    """A structured array as CSV: a header of its field names, every value to 17 digits."""
+    names = table.dtype.names
+    values = np.column_stack([table[n] for n in names]) if len(table) else np.zeros((0, len(names)))
+    np.savetxt(path, values, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+    return path
+
+
 @dataclass
 class Result:
     """One row per communication point (structured array like fmpy's) and its metadata."""
@@ -518,10 +531,7 @@ class Result:
 
         stem = Path(stem)
         stem.parent.mkdir(parents=True, exist_ok=True)
-        csv = stem.parent / f"{stem.name}.csv"
-        names = self.table.dtype.names
-        np.savetxt(csv, np.column_stack([self.table[n] for n in names]) if len(self.table) else np.zeros((0, len(names))),
-                   delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+        csv = write_table_csv(stem.parent / f"{stem.name}.csv", self.table)
         meta = dict(self.metadata)
         meta["versions"] = {"fmpy": fmpy.__version__, "numpy": numpy.__version__}
         meta["rows"] = len(self.table)

@@ -36,6 +36,7 @@ class SlaveRules:
         self._output_refs: list[int] = []
 
     def _build(self):
+        """The model the facade wraps, built from its parameters on first use (each facade's own)."""
         raise NotImplementedError
 
     # -- Real inputs and outputs --------------------------------------------------------

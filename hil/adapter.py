@@ -24,6 +24,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from fmus.master import write_table_csv
 from plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
 
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
@@ -144,10 +145,7 @@ class HilRun:
     def write(self, out: Path | str) -> tuple[Path, Path]:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        names = self.table.dtype.names
-        csv = out / "hil.csv"
-        np.savetxt(csv, np.column_stack([self.table[n] for n in names]) if len(self.table)
-                   else np.zeros((0, len(names))), delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+        csv = write_table_csv(out / "hil.csv", self.table)
         path = out / "hil.json"
         path.write_text(json.dumps(asdict(self.summary), indent=2))
         return csv, path

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 from fmpy import read_model_description
-from fmus.master import CoSimulationError, Component, extracted, release
+from fmus.master import CoSimulationError, Component, ValueReferences, extracted
 from plant.signals import ANGLES, RATES, STRAINS, TORQUES
 from plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
@@ -53,8 +53,12 @@ class ControllerLink:
         except Exception:
             self.close()
             raise
+        c.bind()
         self._inputs = [c.variables[n].valueReference for n in INPUT_NAMES]
         self._outputs = [c.variables[n].valueReference for n in OUTPUT_NAMES]
+        self._input_refs, self._output_refs = ValueReferences(self._inputs), ValueReferences(self._outputs)
+        self._input_values = np.zeros(len(INPUT_NAMES))
+        self._output_values = np.zeros(len(OUTPUT_NAMES))
         if warm_up:
             self._warm_up()
 
@@ -82,22 +86,16 @@ class ControllerLink:
     def step(self, sensors: np.ndarray) -> np.ndarray:
         """Outputs after one sample on ``sensors`` (theta 1-6, omega 1-6, strain 1-8)."""
         c = self.component
-        c.time = t = self.time
-        c.call("setReal", self._inputs, [float(x) for x in sensors])
-        c.call("doStep", t, self.period, True)
+        self._input_values[:] = sensors
+        c.time = self.time
+        c.set_real(self._input_refs, self._input_values.ctypes.data)
+        c.do_step(c.time, self.period, True)
         self.samples += 1
-        return np.array(c.call("getReal", self._outputs))
+        c.get_real(self._output_refs, self._output_values.ctypes.data)
+        return self._output_values.copy()
 
     def close(self) -> None:
-        c = self.component
-        if c.slave is not None and c.slave.component is not None:
-            if not c.failed:
-                try:
-                    c.slave.terminate()
-                except Exception as error:  # noqa: BLE001 - freed anyway
-                    c.messages.append(f"terminate: {error}")
-            release(c.slave)
-        c.slave = None
+        self.component.free()
 
 
 __all__ = ["ControllerLink", "CoSimulationError", "INPUT_NAMES", "OUTPUT_NAMES"]

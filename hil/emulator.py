@@ -112,8 +112,8 @@ class DriveEmulator:
         self.plant.outputs()
         self.plant.set_state(state)
         self.faults = tuple(faults)
+        known = {m.name for m in protocol.database.messages} | set(protocol.nodes)
         for fault in self.faults:
-            known = {m.name for m in protocol.database.messages} | set(protocol.nodes)
             if fault.target is not None and fault.target not in known:
                 raise ValueError(f"fault target {fault.target!r}: expected a frame or node of {protocol.path.name}")
             if fault.kind == "out_of_range":
@@ -260,6 +260,8 @@ class DriveEmulator:
                 unit.last_reject = "stale_command"
             return
         now = time.perf_counter()
+        if self.clock == "realtime":  # the old torques up to now, then the new ones
+            self._advance_to(now - (self._clock_start if self._clock_start is not None else now))
         for unit in units:
             tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
             unit.command = tau
@@ -267,7 +269,6 @@ class DriveEmulator:
             unit.last_valid = now
             unit.missed = 0
             if self.clock == "realtime":
-                self._advance_to(now - (self._clock_start if self._clock_start is not None else now))
                 unit.torque = tau if unit.enabled else np.zeros(3)
         if self.clock == "lockstep" and all(u.command is not None for u in self.units.values()):
             self._advance_lockstep()
