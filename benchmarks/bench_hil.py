@@ -2,11 +2,11 @@
 drive emulator on python-can's virtual bus (one process, the emulator in a thread).
 
 Prints median, 99th percentile and maximum over the cycles, split into the wait for the
-sensor frames (SYNC to the last of them: the emulator's answer) and the adapter's own work
-(decode, Controller.fmu step, encode and send the torques). Two runs: real time (cycles
-paced at the period, the emulator's plant following the wall clock) and lockstep (cycles
-back to back). Python's thread switch interval is set to 50 us: both ends share one
-interpreter here, which a real testbed does not.
+sensor frames (SYNC to the last of them decoded: the emulator's answer and the bus) and the
+adapter's own work (the Controller.fmu step, encoding and sending the torques). The adapter
+paces its cycles at the period; the emulator runs on the real-time clock (the plant follows
+the wall clock) or lockstep (one period per cycle), each once with the adapter's PM QoS
+request (the default) and once without it.
 
 Run: python benchmarks/bench_hil.py [--cycles 10000] [--rate 500] [--protocol classic|fd]
 """
@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import gc
 import os
+import random
+import subprocess
 import sys
 import tempfile
 import threading
@@ -25,31 +27,49 @@ from pathlib import Path
 import numpy as np
 
 
-def measure(fmu: Path, protocol_name: str, clock: str, cycles: int, rate: float, mode: str) -> dict:
+def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bool, cycles: int, rate: float,
+            mode: str) -> dict:
+    """One run of ``cycles`` against the emulator: in a thread on the virtual bus, or
+    ``coflex emulate`` in its own process on udp_multicast."""
     from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
+    from hil.realtime import LatencySettings
 
     protocol = Protocol.load(protocol_name)
-    channel = f"bench-{clock}"
-    buses = [open_bus("virtual", channel, fd=protocol.fd) for _ in range(2)]
-    emulator = DriveEmulator(buses[0], protocol, clock=clock, period=1.0 / rate,
-                             watchdog_timeout=0.1 if clock == "realtime" else None)
-    stop = threading.Event()
-    thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
-    thread.start()
-    settings = AdapterSettings(period=1.0 / rate, clock=clock, max_missed=cycles)
-    adapter = HilAdapter(buses[1], protocol, fmu, {"mode": mode, "sample_period": 1.0 / rate}, settings)
-    start = time.perf_counter()
+    # a drive watchdog of 0.1 s and no stop on misses: the benchmark counts the misses
+    watchdog_cycles = max(3, round(0.1 * rate))
+    process = thread = None
+    if bus_kind == "virtual":
+        channel = f"bench-{clock}-{pm_qos}"
+        emulator_bus = open_bus("virtual", channel, fd=protocol.fd)
+        emulator = DriveEmulator(emulator_bus, protocol, clock=clock, period=1.0 / rate,
+                                 watchdog_timeout=watchdog_cycles / rate if clock == "realtime" else None)
+        stop = threading.Event()
+        thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
+        thread.start()
+    else:
+        channel = f"239.74.{random.randint(0, 255)}.{random.randint(1, 254)}"
+        process = subprocess.Popen([sys.executable, "-m", "coflex.cli", "emulate", "--interface", bus_kind,
+                                    "--channel", channel, "--protocol", protocol_name, "--rate", str(rate),
+                                    "--clock", clock, "--watchdog-cycles", str(watchdog_cycles),
+                                    "--idle-timeout", "5", "--quiet"])
+        time.sleep(3.0)  # its imports and the plant's kernels
+    bus = open_bus(bus_kind, channel, fd=protocol.fd)
+    settings = AdapterSettings(period=1.0 / rate, clock="realtime", max_missed=cycles, ready_timeout=20.0,
+                               latency=LatencySettings(pm_qos=pm_qos))
+    adapter = HilAdapter(bus, protocol, fmu, {"mode": mode, "sample_period": 1.0 / rate}, settings)
     run = adapter.run(cycles=cycles)
-    wall = time.perf_counter() - start
-    stop.set()
-    thread.join()
-    for bus in buses:
-        bus.shutdown()
+    if thread is not None:
+        stop.set()
+        thread.join()
+        emulator_bus.shutdown()
+    if process is not None:
+        process.wait(timeout=30)
+    bus.shutdown()
     table = run.table
     latency = table["latency"][np.isfinite(table["latency"])] * 1e6
     wait = table["sensor_wait"][np.isfinite(table["sensor_wait"])] * 1e6
     own = latency - wait[: len(latency)]
-    return {"clock": clock, "summary": run.summary, "wall": wall, "latency": latency, "wait": wait, "own": own}
+    return {"summary": run.summary, "latency": latency, "wait": wait, "own": own}
 
 
 def main() -> None:
@@ -60,24 +80,31 @@ def main() -> None:
     parser.add_argument("--mode", default="fixed",
                         help="controller mode (default fixed: at 500 Hz the adaptive run leaves the path after "
                              "a few seconds, see README)")
+    parser.add_argument("--runs", default="virtual:realtime:qos,virtual:lockstep:qos,virtual:realtime:noqos,"
+                                          "udp_multicast:realtime:qos",
+                        help="comma-separated BUS:CLOCK:qos|noqos (default: all four)")
     args = parser.parse_args()
     gc.disable()  # pythonfmu 0.7 and the cyclic collector (README); also keeps GC pauses out
-    sys.setswitchinterval(5e-5)
     from fmus.build import build_fmus
 
     fmu = build_fmus(Path(tempfile.mkdtemp()) / "fmus")["Controller"]
-    print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode}, "
-          "python-can virtual bus")
-    print(f"{'clock':<9} {'stop':<15} {'misses':>6} | {'latency median / p99 / max (us)':>32} | "
-          f"{'sensor wait median / p99':>25} | {'adapter own median / p99':>25}")
-    for clock in ("realtime", "lockstep"):
-        r = measure(fmu, args.protocol, clock, args.cycles, args.rate, args.mode)
+    print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode}; "
+          "the adapter paced at the period")
+    print(f"{'bus':<14} {'emulator':<9} {'PM QoS':<7} {'stop':<10} {'misses':>6} | "
+          f"{'latency median / p99 / max (us)':>32} | {'sensor wait median / p99':>25} | "
+          f"{'adapter own median / p99':>25}")
+    for spec in args.runs.split(","):
+        bus_kind, clock, qos_flag = spec.split(":")
+        r = measure(fmu, args.protocol, bus_kind, clock, qos_flag == "qos", args.cycles, args.rate, args.mode)
         lat, wait, own = r["latency"], r["wait"], r["own"]
-        print(f"{clock:<9} {r['summary'].stop_reason:<15} {r['summary'].deadline_misses:>6} | "
+        qos = r["summary"].latency_tuning.get("pm_qos", "off")
+        qos = "on" if qos.startswith("cpu_dma") else "off" if qos == "off" else "refused"
+        where = "virtual" if bus_kind == "virtual" else f"{bus_kind}"
+        print(f"{where:<14} {clock:<9} {qos:<7} {r['summary'].stop_reason:<10} "
+              f"{r['summary'].deadline_misses:>6} | "
               f"{np.median(lat):>9.0f} / {np.percentile(lat, 99):>6.0f} / {lat.max():>7.0f}       | "
               f"{np.median(wait):>12.0f} / {np.percentile(wait, 99):>6.0f}   | "
-              f"{np.median(own):>12.0f} / {np.percentile(own, 99):>6.0f}")
-    sys.stdout.flush()
+              f"{np.median(own):>12.0f} / {np.percentile(own, 99):>6.0f}", flush=True)
     os._exit(0)  # pythonfmu: no interpreter finalization (README)
 
 

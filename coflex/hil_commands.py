@@ -22,14 +22,18 @@ def _hil(args: argparse.Namespace) -> int:
 
     from controller.trajectory import CircleTrajectory
     from hil import AdapterSettings, HilAdapter, open_bus
+    from hil.realtime import LatencySettings
 
     if args.scenario not in SCENARIOS:
         raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
     if not args.rate > 0:
         raise ValueError(f"rate = {args.rate} Hz: must be > 0")
     protocol = _protocol(args)
+    cpus = tuple(int(c) for c in args.cpus.split(",")) if args.cpus else None
+    latency = LatencySettings(pm_qos=not args.no_pm_qos, priority=args.priority, cpus=cpus,
+                              lock_memory=args.lock_memory)
     settings = AdapterSettings(period=1.0 / args.rate, clock=args.clock, deadline=args.deadline,
-                               max_missed=args.max_missed)
+                               max_missed=args.max_missed, latency=latency)
     out = Path(args.out)
     if args.controller_fmu:
         fmu = Path(args.controller_fmu)
@@ -130,6 +134,11 @@ def add_commands(sub) -> None:
     hil.add_argument("--controller-fmu", default=None, help="an existing Controller.fmu (default: build one)")
     hil.add_argument("--out", default="results/hil", help="folder for hil.csv, hil.json, traffic.asc")
     hil.add_argument("--log", default=None, help="traffic log file; .asc, .blf, .log, ... (python-can)")
+    hil.add_argument("--no-pm-qos", action="store_true",
+                     help="do not hold /dev/cpu_dma_latency at 0 us during the run (held by default)")
+    hil.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority 1-99 (default: none)")
+    hil.add_argument("--cpus", default=None, help="CPUs to run on, e.g. 1 or 2,3 (default: all)")
+    hil.add_argument("--lock-memory", action="store_true", help="mlockall for the run")
     hil.add_argument("--quiet", action="store_true")
     hil.set_defaults(run=_hil)
 

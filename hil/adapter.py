@@ -29,6 +29,7 @@ from plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
 
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
 from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol, ProtocolError
+from .realtime import LatencySettings, LatencyTuning
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,8 @@ class AdapterSettings:
     last one is done (for a lockstep emulator, whose plant waits for the torques).
     ``deadline``: seconds after SYNC to wait for the sensor frames (default 60 % of the period
     in real time, 2 s in lockstep). ``max_missed``: cycles in a row without a complete fresh
-    sensor set before the run stops.
+    sensor set before the run stops. ``latency``: the operating-system settings held while
+    the loop runs (:class:`hil.realtime.LatencySettings`: PM QoS by default).
     """
 
     period: float = CONTROL_PERIOD
@@ -76,6 +78,7 @@ class AdapterSettings:
     torque_limit: float = TORQUE_LIMIT
     ready_timeout: float = 2.0
     stop_timeout: float = 0.5
+    latency: LatencySettings = LatencySettings()
 
     def __post_init__(self):
         if not (isinstance(self.period, (int, float)) and math.isfinite(self.period) and self.period > 0):
@@ -124,6 +127,7 @@ class HilSummary:
     clock: str = "realtime"
     controller_guid: str = ""
     controller_parameters: dict = field(default_factory=dict)
+    latency_tuning: dict = field(default_factory=dict)
 
     def text(self) -> str:
         lat = (f"latency SYNC -> torques: median {self.latency_median_us:.0f} us, p99 {self.latency_p99_us:.0f} us, "
@@ -177,6 +181,9 @@ class HilAdapter:
         if missing:
             raise ProtocolError(f"{protocol.path.name}: no STATUS_ frame for nodes {missing}")
         self.drive_nodes = sorted(drive_nodes)
+        self._counter_modulus = {m.frame_id: protocol.counter_modulus(m) for m in protocol.sensor_messages}
+        self._status_ids = frozenset(m.frame_id for m in protocol.status_messages)
+        self._fault_ids = frozenset(m.frame_id for m in protocol.fault_messages)
         self._heartbeat_period = (protocol.heartbeat.cycle_time or 100) / 1000.0
         self._interrupted: int | None = None
 
@@ -211,7 +218,10 @@ class HilAdapter:
         controller = None
         previous = self._install_signal_handlers()
         reason, detail = StopReason.completed, ""
+        tuning = LatencyTuning(s.latency)
         try:
+            tuning.__enter__()
+            summary.latency_tuning = dict(tuning.applied)
             controller = self._start()
             self._running = True
             self._loop(controller, cycles)
@@ -227,6 +237,7 @@ class HilAdapter:
         finally:
             self._running = False
             self._shutdown(reason)
+            tuning.__exit__(None, None, None)
             self._restore_signal_handlers(previous)
             if controller is not None:
                 controller.close()
@@ -425,7 +436,11 @@ class HilAdapter:
         if decoded is None:
             return None
         message, values = decoded
-        if message in self.protocol.status_messages:
+        frame_id = message.frame_id
+        modulus = self._counter_modulus.get(frame_id)
+        if modulus is not None:
+            return self._on_sensor_frame(message, values, modulus, k)
+        if frame_id in self._status_ids:
             node = message.senders[0]
             self._states[node] = values["state"]
             if self._running and node in self.drive_nodes and values["state"] != DRIVE_STATES["enabled"]:
@@ -435,12 +450,15 @@ class HilAdapter:
             if self._running and values["state"] == DRIVE_STATES["fault"]:
                 raise _Stop(StopReason.drive_fault, f"{node} reports a fault")
             return None
-        if message in self.protocol.fault_messages:
+        if frame_id in self._fault_ids:
             code = _FAULT_NAMES.get(values["fault_code"], values["fault_code"])
             self._summary.faults.append({"cycle": self._cycle, "reason": "drive_fault",
                                          "detail": f"{message.senders[0]}: {code}"})
             raise _Stop(StopReason.drive_fault, f"{message.senders[0]}: {code} (axis {values['axis']})")
-        if message not in self.protocol.sensor_messages or k is None:
+        return None
+
+    def _on_sensor_frame(self, message, values: dict, modulus: int, k: int | None) -> dict | None:
+        if k is None:
             return None
         bad = self.protocol.out_of_range(message, values)
         if bad:
@@ -449,7 +467,7 @@ class HilAdapter:
             raise _Stop(StopReason.drive_fault, f"{message.senders[0]} flags: enabled {values['enabled']}, "
                         f"fault {values['fault']}")
         counter = values["cycle_counter"]
-        if counter != k % self.protocol.counter_modulus(message):
+        if counter != k % modulus:
             name = message.name
             self._summary.stale_frames[name] = self._summary.stale_frames.get(name, 0) + 1
             if counter == self._last_counter.get(name):

@@ -5,7 +5,15 @@ the torque commands, with the drives' own watchdog and fault injection for tests
 Two clocks. ``lockstep``: the plant advances one control period per cycle, once every drive
 unit's command for that cycle has arrived (or, with a command missing, with that unit's torque
 off when the next SYNC comes): deterministic and independent of wall time. ``realtime``: the
-plant follows the wall clock, each unit's torque held from its last valid command.
+plant follows the wall clock, each unit's torque held from its last valid command and applied
+from the moment it arrives.
+
+Like real drives, which latch their encoders on SYNC, the emulator answers a SYNC at once:
+with either clock, the plant is advanced to the next cycle's sampling time as soon as this
+cycle's commands are in, and the next cycle's frames are encoded then. In real time that
+sampling time is one period after this cycle's; a SYNC more than ``SYNC_TOLERANCE`` of a
+period later than that makes the drives sample the plant anew at its own time, and the
+schedule goes on from there.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import logging
 import re
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -29,7 +38,7 @@ CLOCKS = ("lockstep", "realtime")
 FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_fault", "not_ready", "silent",
                "error_frame")
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
-REALTIME_SLACK = 2e-4  # s: how far the real-time plant may lag the wall clock while idle
+SYNC_TOLERANCE = 0.1  # of a period: how late a SYNC may be and still be answered from frames sampled ahead
 
 
 @dataclass(frozen=True)
@@ -97,7 +106,8 @@ class DriveEmulator:
 
     def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None, clock: str = "lockstep",
                  period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (), watchdog_cycles: int = 3,
-                 watchdog_timeout: float | None = None, status_period: float = 0.1):
+                 watchdog_timeout: float | None = None, status_period: float = 0.1,
+                 timer: Callable[[], float] = time.perf_counter):
         if clock not in CLOCKS:
             raise ValueError(f"clock = {clock!r}: expected one of {CLOCKS}")
         if not period > 0:
@@ -105,6 +115,7 @@ class DriveEmulator:
         if watchdog_cycles < 1:
             raise ValueError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
         self.bus, self.protocol, self.clock, self.period = bus, protocol, clock, float(period)
+        self.timer = timer  # the wall clock, s (a test may replace it)
         self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
         # load the compiled kernels now, not in the first cycle: one step, then back exactly
         state = self.plant.get_state()
@@ -146,8 +157,9 @@ class DriveEmulator:
         self._delayed: list[tuple[float, can.Message]] = []
         self._next_status = 0.0
         self._plant_failed = False
-        self._prepared: tuple | None = None
-        self._clock_start: float | None = None
+        self._prepared: tuple | None = None  # (cycle, unit states, plant time), outputs, frames
+        self._clock_start: float | None = None  # realtime: the wall time of plant time 0
+        self._sync_time = 0.0  # realtime: plant time of the last SYNC's sample
 
     # -- the serving loop ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,
@@ -155,9 +167,9 @@ class DriveEmulator:
         """Answer the bus until ``stop`` is set, ``max_cycles`` SYNCs have been served (and
         their commands applied), or nothing arrived for ``idle_timeout`` seconds."""
         self._send_status_all()
-        last_activity = time.perf_counter()
+        last_activity = self.timer()
         while stop is None or not stop.is_set():
-            now = time.perf_counter()
+            now = self.timer()
             self._flush_delayed(now)
             if now >= self._next_status:
                 self._send_status_all()
@@ -167,9 +179,9 @@ class DriveEmulator:
             if self._delayed:
                 timeout = min(timeout, self._delayed[0][0] - now)
             if self.clock == "realtime" and self._clock_start is not None:
-                # keep the plant near the wall clock while idle, so that a SYNC finds little to integrate
-                self._advance_to(now - self._clock_start - REALTIME_SLACK)
-                timeout = min(timeout, REALTIME_SLACK)
+                # no commands for a period (the controller stalled): the plant goes on, a period behind
+                self._advance_to(now - self._clock_start - self.period)
+                timeout = min(timeout, self.period)
             try:
                 frame = self.bus.recv(timeout=max(timeout, 0.0))
             except can.CanError as error:  # the interface went down: keep the watchdog running
@@ -177,11 +189,11 @@ class DriveEmulator:
                 time.sleep(0.01)
                 continue
             if frame is None:
-                if idle_timeout is not None and time.perf_counter() - last_activity > idle_timeout:
+                if idle_timeout is not None and self.timer() - last_activity > idle_timeout:
                     return
                 continue
             if self.handle(frame):
-                last_activity = time.perf_counter()
+                last_activity = self.timer()
             if max_cycles is not None and self.cycle + 1 >= max_cycles and self.pending is None:
                 return
 
@@ -209,7 +221,7 @@ class DriveEmulator:
 
     # -- cycle ---------------------------------------------------------------------------
     def _on_sync(self) -> None:
-        now = time.perf_counter()
+        now = self.timer()
         if self.clock == "lockstep" and self.pending is not None:
             for unit in self.units.values():  # this cycle's command never came: torque off
                 if unit.command is None:
@@ -218,7 +230,7 @@ class DriveEmulator:
         if self.clock == "realtime":
             if self._clock_start is None:
                 self._clock_start = now - self.plant.time
-            self._advance_to(now - self._clock_start)
+            self._sync_time = now - self._clock_start
         for unit in self.units.values():
             if unit.enabled and not unit.armed:
                 unit.armed, unit.last_valid = True, now
@@ -229,15 +241,18 @@ class DriveEmulator:
             if fault.kind == "error_frame" and fault.active(self.cycle):
                 self._send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
                                        is_extended_id=False, data=bytes(8)))
-        prepared = self._prepared
-        if prepared is not None and prepared[0] == (self.cycle, self._unit_states()):
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and prepared[0] == (self.cycle, self._unit_states(), self.plant.time) and (
+                self.clock == "lockstep" or self._sync_time - self.plant.time <= SYNC_TOLERANCE * self.period):
             out, frames = prepared[1], prepared[2]
+            self._sync_time = self.plant.time  # on the schedule: the next sample one period on
         else:
+            if self.clock == "realtime":
+                self._advance_to(self._sync_time)
             out = self.plant.outputs()
             frames = self._sensor_frames(out, self.cycle)
-        self._prepared = None
-        self._record(out)
         self._send_sensors(frames)
+        self._record(out)
         self.pending = self.cycle
         for unit in self.units.values():
             unit.command = None
@@ -253,15 +268,14 @@ class DriveEmulator:
                 unit.last_reject = "checksum"
             return
         counter = values["cycle_counter"]
-        if self.pending is None and self.clock == "lockstep" or \
-                counter != max(self.cycle, 0) % self.protocol.counter_modulus(message):
+        if self.pending is None or counter != self.cycle % self.protocol.counter_modulus(message):
             self.rejected["stale"] += 1
             for unit in units:
                 unit.last_reject = "stale_command"
             return
-        now = time.perf_counter()
-        if self.clock == "realtime":  # the old torques up to now, then the new ones
-            self._advance_to(now - (self._clock_start if self._clock_start is not None else now))
+        now = self.timer()
+        if self.clock == "realtime" and self._clock_start is not None:  # the old torques up to now, then the new
+            self._advance_to(now - self._clock_start)
         for unit in units:
             tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
             unit.command = tau
@@ -270,8 +284,13 @@ class DriveEmulator:
             unit.missed = 0
             if self.clock == "realtime":
                 unit.torque = tau if unit.enabled else np.zeros(3)
-        if self.clock == "lockstep" and all(u.command is not None for u in self.units.values()):
-            self._advance_lockstep()
+        if all(u.command is not None for u in self.units.values()):
+            if self.clock == "lockstep":
+                self._advance_lockstep()
+            elif self._clock_start is not None:  # this cycle's commands are in: on to the next sampling time
+                self._advance_to(self._sync_time + self.period)
+                self.pending = None
+                self._prepare()
 
     def _advance_lockstep(self) -> None:
         for unit in self.units.values():
@@ -363,9 +382,11 @@ class DriveEmulator:
         return frames
 
     def _prepare(self) -> None:
-        """Lockstep: the next cycle's frames right after the step, so SYNC is answered at once."""
+        """The next cycle's frames, right after the plant reached its sampling time, so that
+        SYNC is answered at once."""
         out = self.plant.outputs()
-        self._prepared = ((self.cycle + 1, self._unit_states()), out, self._sensor_frames(out, self.cycle + 1))
+        self._prepared = ((self.cycle + 1, self._unit_states(), self.plant.time), out,
+                          self._sensor_frames(out, self.cycle + 1))
 
     def _unit_states(self) -> tuple:
         return tuple(u.state for u in self.units.values()) + (self.amplifier_state,)
@@ -386,7 +407,7 @@ class DriveEmulator:
             delay = next((f.delay for f in self.faults if f.kind == "delay" and f.target == name
                           and f.active(self.cycle)), 0.0)
             if delay > 0:
-                self._delayed.append((time.perf_counter() + delay, frame))
+                self._delayed.append((self.timer() + delay, frame))
                 self._delayed.sort(key=lambda item: item[0])
                 continue
             self._send(frame)
@@ -417,7 +438,7 @@ class DriveEmulator:
             message = self.protocol.message("STATUS_STRAIN_AMP")
             self._send(self.protocol.frame(message, {"state": self.amplifier_state, "fault_code": 0,
                                                      "last_counter": 0}))
-        self._next_status = time.perf_counter() + self.status_period
+        self._next_status = self.timer() + self.status_period
 
     def _send_status(self, unit: DriveUnit) -> None:
         message = self.protocol.message(f"STATUS_{unit.node}")

@@ -605,7 +605,7 @@ def elastic_matrices(n, stiffness, damping):
     return kf, df
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
 def advance(z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters, kf, df,
             n, geometry, gauss_s, gauss_m, gauss_phi, tip_phi, tip_slope, stiffness, damping,
             rotor, base, elbow, payload, wrist_offset):

@@ -129,6 +129,20 @@ def test_torque_checksum_detects_every_burst_of_up_to_eight_bits(protocol):
         assert not protocol.checksum_ok(message.frame_id + 1, data)
 
 
+def test_table_driven_crc_is_crccheck_sae_j1850():
+    # crccheck's bitwise CRC-8 SAE J1850 as the second implementation, and the catalogue's
+    # check value (reveng: CRC-8/SAE-J1850 of "123456789" is 0x4B)
+    from crccheck.crc import Crc8SaeJ1850
+    from hil.protocol import crc8_sae_j1850
+
+    assert crc8_sae_j1850(b"123456789") == 0x4B == Crc8SaeJ1850.calc(b"123456789")
+    rng = np.random.default_rng(7)
+    for length in range(0, 66):
+        for _ in range(20):
+            data = rng.integers(0, 256, length, dtype=np.uint8).tobytes()
+            assert crc8_sae_j1850(data) == Crc8SaeJ1850.calc(data), data.hex()
+
+
 def test_a_dbc_without_the_controller_signals_is_refused(tmp_path):
     text = Protocol.load("classic").path.read_text().replace("strain_8", "strain_9")
     (tmp_path / "bad.dbc").write_text(text)

@@ -1,0 +1,162 @@
+"""Real-time behaviour on the host, on python-can's virtual bus: the emulator's real-time clock
+answers a SYNC from frames sampled one period ahead and follows the wall clock, and the
+adapter's operating-system settings take effect and are withdrawn."""
+
+from __future__ import annotations
+
+import os
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from hil import DriveEmulator, Protocol, open_bus
+from hil.protocol import DRIVE_COMMANDS
+from hil.realtime import CPU_DMA_LATENCY, LatencySettings, LatencyTuning
+
+PERIOD = 0.002
+
+
+def system_dma_latency() -> int:
+    """The kernel's current PM QoS target for CPU wake-up latency, in us."""
+    fd = os.open(CPU_DMA_LATENCY, os.O_RDONLY)
+    try:
+        return struct.unpack("i", os.read(fd, 4))[0]
+    finally:
+        os.close(fd)
+
+
+class Clock:
+    """The emulator's wall clock, set by the test: the timing is then exactly the test's."""
+
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class Drives:
+    """A real-time emulator driven frame by frame from the test, as the adapter would."""
+
+    def __init__(self, channel: str, clock=time.perf_counter):
+        self.protocol = p = Protocol.load("classic")
+        self.buses = [open_bus("virtual", channel) for _ in range(2)]
+        self.emulator = DriveEmulator(self.buses[0], p, clock="realtime", period=PERIOD, watchdog_timeout=10.0,
+                                      timer=clock)
+        self.emulator.handle(p.frame(p.drive_command, {"command": DRIVE_COMMANDS["enable"], "target": 0}))
+
+    def sync(self, k: int) -> tuple[list, bool]:
+        """SYNC ``k`` handled: the sensor frames it was answered with, and whether the plant
+        had to be integrated to answer it."""
+        p = self.protocol
+        while self.buses[1].recv(0) is not None:
+            pass
+        evaluations = self.emulator.plant.counters["rhs_evaluations"]
+        self.emulator.handle(p.frame(p.sync, counter=k))
+        integrated = self.emulator.plant.counters["rhs_evaluations"] != evaluations
+        frames = []
+        while (frame := self.buses[1].recv(0)) is not None:
+            frames.append(frame)
+        return frames, integrated
+
+    def torques(self, k: int, tau: float) -> None:
+        p = self.protocol
+        for message in p.torque_messages:
+            self.emulator.handle(p.frame(message, {s.name: tau for s in message.signals
+                                                   if s.name.startswith("tau_")}, counter=k))
+
+    def close(self):
+        for bus in self.buses:
+            bus.shutdown()
+
+
+def test_realtime_emulator_answers_a_timely_sync_from_frames_sampled_a_period_ahead():
+    clock = Clock()
+    drives = Drives("rt-ahead", clock)
+    rng = np.random.default_rng(3)
+    try:
+        start = clock.now
+        frames, _ = drives.sync(0)
+        assert len(frames) == len(drives.protocol.sensor_messages)
+        for k in range(1, 40):
+            clock.now = start + (k - 1 + 0.2) * PERIOD  # the torques 0.2 periods after SYNC
+            drives.torques(k - 1, 0.5)  # the commands in: the plant goes on to the next sampling time
+            clock.now = start + (k + rng.uniform(-0.05, 0.09)) * PERIOD  # SYNC jitter within 10 %
+            frames, integrated = drives.sync(k)
+            assert len(frames) == len(drives.protocol.sensor_messages)
+            assert not integrated, f"SYNC {k} on time, but the plant was integrated to answer it"
+        # sampled on the schedule, exactly a period apart, whatever the SYNCs' jitter
+        times = drives.emulator.trace()["time"]
+        np.testing.assert_allclose(times, np.arange(40) * PERIOD, rtol=0, atol=1e-12)
+        assert drives.emulator.plant.time == pytest.approx(clock.now - start, abs=1.1 * PERIOD)
+    finally:
+        drives.close()
+
+
+def test_realtime_emulator_samples_a_late_sync_at_its_own_time():
+    clock = Clock()
+    drives = Drives("rt-late", clock)
+    try:
+        start = clock.now
+        drives.sync(0)
+        clock.now = start + 0.2 * PERIOD
+        drives.torques(0, 0.5)
+        ahead = drives.emulator.plant.outputs()  # sampled for a SYNC one period after the first
+        clock.now = start + 4 * PERIOD  # three periods late
+        frames, integrated = drives.sync(1)
+        assert integrated and len(frames) == len(drives.protocol.sensor_messages)
+        assert drives.emulator.trace()["time"][1] == pytest.approx(4 * PERIOD, abs=1e-12)
+        # the frames carry that sample, not the one taken ahead
+        out = drives.emulator.plant.outputs()
+        theta = {n: v for f in frames for n, v in drives.protocol.decode(f)[1].items() if n.startswith("theta_")}
+        counts = 2 * np.pi / 2**20
+        for n in range(6):
+            assert theta[f"theta_{n + 1}"] == pytest.approx(out.theta[n], abs=counts)
+        assert max(abs(a - b) for a, b in zip(out.theta, ahead.theta)) > 10 * counts
+    finally:
+        drives.close()
+
+
+def test_realtime_emulator_without_commands_follows_the_wall_clock():
+    drives = Drives("rt-idle")
+    try:
+        drives.sync(0)
+        start = time.perf_counter()
+        stop = start + 0.05
+        while time.perf_counter() < stop:  # the serving loop's idle path, without a controller
+            drives.emulator.serve(idle_timeout=0.0)
+        lag = (time.perf_counter() - start) - (drives.emulator.plant.time - 0.0)
+        assert -PERIOD <= lag <= 2 * PERIOD + 0.01
+    finally:
+        drives.close()
+
+
+@pytest.mark.skipif(not os.access(CPU_DMA_LATENCY, os.W_OK), reason=f"{CPU_DMA_LATENCY} is not writable here")
+def test_pm_qos_request_holds_wake_up_latency_at_zero_and_is_withdrawn():
+    before = system_dma_latency()
+    with LatencyTuning(LatencySettings(pm_qos=True)) as tuning:
+        assert system_dma_latency() == 0
+        assert tuning.applied["pm_qos"] == "cpu_dma_latency 0 us"
+    assert system_dma_latency() == before
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no POSIX scheduler interface")
+def test_fifo_priority_and_affinity_are_applied_and_restored():
+    policy, affinity = os.sched_getscheduler(0), os.sched_getaffinity(0)
+    cpu = min(affinity)
+    with LatencyTuning(LatencySettings(pm_qos=False, priority=1, cpus=(cpu,))) as tuning:
+        if tuning.applied["priority"].startswith("refused"):  # an unprivileged user: recorded, not raised
+            assert os.sched_getscheduler(0) == policy
+        else:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 1
+        assert os.sched_getaffinity(0) == {cpu}
+    assert os.sched_getscheduler(0) == policy and os.sched_getaffinity(0) == affinity
+
+
+def test_bad_latency_settings_are_named():
+    with pytest.raises(ValueError, match="priority = 120"):
+        LatencySettings(priority=120)
+    with pytest.raises(ValueError, match=r"cpus = \(4096,\)"):
+        LatencySettings(cpus=(4096,))
