@@ -1,12 +1,15 @@
 """HIL cycle latency: SYNC sent to torques sent, adapter plus Controller.fmu, against the
-drive emulator on python-can's virtual bus (one process, the emulator in a thread).
+drive emulator.
 
 Prints median, 99th percentile and maximum over the cycles, split into the wait for the
 sensor frames (SYNC to the last of them decoded: the emulator's answer and the bus) and the
 adapter's own work (the Controller.fmu step, encoding and sending the torques). The adapter
-paces its cycles at the period; the emulator runs on the real-time clock (the plant follows
-the wall clock) or lockstep (one period per cycle), each once with the adapter's PM QoS
-request (the default) and once without it.
+paces its cycles at the period. Runs (``--runs``): the emulator in a thread of this
+interpreter on python-can's virtual bus, on the real-time clock (the plant follows the wall
+clock) or lockstep (one period per cycle), with the adapter's PM QoS request (its default) or
+without; and ``coflex emulate`` in a process of its own on udp_multicast. Two reference
+figures come first: Controller.fmu's doStep alone, paced the same way (this machine's own
+jitter on a fixed part of the work), and the wire time a real bus would add.
 
 Run: python benchmarks/bench_hil.py [--cycles 10000] [--rate 500] [--protocol classic|fd]
 """
@@ -72,6 +75,32 @@ def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bo
     return {"summary": run.summary, "latency": latency, "wait": wait, "own": own}
 
 
+def reference(fmu: Path, rate: float, cycles: int, mode: str) -> np.ndarray:
+    """Controller.fmu's doStep alone, paced at the period like the loop, with PM QoS: the
+    machine's own jitter on a fixed piece of the cycle's work (us per step)."""
+    from hil.controller_link import ControllerLink
+    from hil.realtime import LatencyTuning
+    from plant.testbed import INITIAL_JOINT_ANGLES_DEG
+
+    link = ControllerLink(fmu, 1.0 / rate, {"mode": mode, "sample_period": 1.0 / rate})
+    sensors = np.zeros(20)
+    sensors[:6] = np.radians([INITIAL_JOINT_ANGLES_DEG[n] for n in range(1, 7)])
+    times = np.empty(cycles)
+    with LatencyTuning():
+        start = time.perf_counter()
+        for k in range(cycles):
+            target = start + k / rate
+            while time.perf_counter() < target - 2e-4:
+                time.sleep(1e-4)
+            while time.perf_counter() < target:
+                pass
+            t = time.perf_counter()
+            link.step(sensors)
+            times[k] = time.perf_counter() - t
+    link.close()
+    return times * 1e6
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=10_000)
@@ -88,8 +117,17 @@ def main() -> None:
     from fmus.build import build_fmus
 
     fmu = build_fmus(Path(tempfile.mkdtemp()) / "fmus")["Controller"]
+    from hil import Protocol, can_budget
+
+    protocol = Protocol.load(args.protocol)
+    wire = can_budget(protocol, args.rate, 1e6, fd=protocol.fd).cycle_bus_time * 1e6
     print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode}; "
           "the adapter paced at the period")
+    step = reference(fmu, args.rate, min(args.cycles, 5000), args.mode)
+    print(f"this machine: Controller.fmu doStep alone, paced the same way: median {np.median(step):.0f} us, "
+          f"p99 {np.percentile(step, 99):.0f} us (p99/median {np.percentile(step, 99) / np.median(step):.2f})")
+    print(f"on a real bus the cycle's frames alone take up to {wire:.0f} us of wire time "
+          f"({protocol.path.name}, worst case, bit stuffing included); the virtual bus has none")
     print(f"{'bus':<14} {'emulator':<9} {'PM QoS':<7} {'stop':<10} {'misses':>6} | "
           f"{'latency median / p99 / max (us)':>32} | {'sensor wait median / p99':>25} | "
           f"{'adapter own median / p99':>25}")

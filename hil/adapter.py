@@ -28,7 +28,7 @@ from fmus.master import write_table_csv
 from plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
 
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
-from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol, ProtocolError
+from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, TORQUE_SIGNALS, Protocol, ProtocolError
 from .realtime import LatencySettings, LatencyTuning
 
 log = logging.getLogger(__name__)
@@ -326,13 +326,16 @@ class HilAdapter:
 
     # -- the loop ------------------------------------------------------------------------
     def _loop(self, controller: ControllerLink, cycles: int) -> None:
+        """The control cycles. Between SYNC and the torques only what they need happens; the
+        record of the cycle is written after the torques have gone out."""
         s = self.settings
         p = self.protocol
         sensor_ids = {m.frame_id: m for m in p.sensor_messages}
+        limit = s.torque_limit
         held = None
         missed_in_row = 0
         start = time.perf_counter()
-        zero = np.zeros(6)
+        zero = [0.0] * 6
         for k in range(cycles):
             if self._interrupted is not None:
                 raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
@@ -344,50 +347,58 @@ class HilAdapter:
             t_sync = time.perf_counter()
             self._send(p.frame(p.sync, counter=k))
             fresh = self._collect(k, sensor_ids, t_sync + s.sensor_deadline)
+            t_sensors = time.perf_counter()
             complete = len(fresh) == len(sensor_ids)
-            row = self._rows[k]
-            row[4] = time.perf_counter() - t_sync
-            row[0], row[1] = k, k * s.period
             if complete:
                 values = {}
                 for decoded in fresh.values():
                     values.update(decoded)
-                held = np.array([values[n] for n in INPUT_NAMES])
+                held = [values[n] for n in INPUT_NAMES]
                 missed_in_row = 0
             else:
-                self._summary.deadline_misses += 1
                 missed_in_row += 1
-                for message in sensor_ids.values():
-                    if message.frame_id not in fresh:
-                        self._summary.missed_frames[message.name] = self._summary.missed_frames.get(message.name, 0) + 1
-                if missed_in_row >= s.max_missed:
-                    names = sorted(m.name for i, m in sensor_ids.items() if i not in fresh)
-                    frozen = [n for n in names if self._frozen_count.get(n, 0) >= s.max_missed]
-                    if frozen:
-                        raise _Stop(StopReason.frozen_counter, f"cycle counter frozen in {frozen} for "
-                                    f"{s.max_missed} cycles")
-                    raise _Stop(StopReason.sensor_timeout, f"{names} missing or late for {missed_in_row} "
-                                f"cycles in a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
+                self._missed(fresh, sensor_ids, missed_in_row)
             tau = zero
+            outputs = None
             if held is not None:
                 outputs = controller.step(held)  # a missed cycle steps on held values; its output is not sent
-                row[_SENSORS] = held
-                row[_OUTPUTS] = outputs
-                if not np.all(np.isfinite(outputs[:6])):
-                    raise _Stop(StopReason.controller_error, f"controller torques not finite: {outputs[:6]}")
-                limited = np.clip(outputs[:6], -s.torque_limit, s.torque_limit)
-                self._summary.clamped_torques += int(np.count_nonzero(limited != outputs[:6]))
+                commanded = outputs[:6].tolist()
+                if not all(map(math.isfinite, commanded)):
+                    raise _Stop(StopReason.controller_error, f"controller torques not finite: {commanded}")
+                limited = [limit if x > limit else -limit if x < -limit else x for x in commanded]
                 if complete:
                     tau = limited
             self._send_torques(tau, k)
-            self._latency[k] = row[3] = time.perf_counter() - t_sync
-            row[2] = float(complete)
+            t_torques = time.perf_counter()
+            row = self._rows[k]
+            row[:5] = k, k * s.period, float(complete), t_torques - t_sync, t_sensors - t_sync
+            self._latency[k] = t_torques - t_sync
+            if outputs is not None:
+                row[_SENSORS] = held
+                row[_OUTPUTS] = outputs
+                self._summary.clamped_torques += sum(a != b for a, b in zip(limited, commanded))
             row[_OUTPUTS.start:_OUTPUTS.start + 6] = tau
             if complete:
                 self._summary.controlled_cycles += 1
-            if s.clock == "realtime" and time.perf_counter() - t_sync > s.period:
+            if s.clock == "realtime" and t_torques - t_sync > s.period:
                 self._summary.overruns += 1
             self._flush_log()
+
+    def _missed(self, fresh: dict, sensor_ids: dict, missed_in_row: int) -> None:
+        """Count a cycle without a complete fresh sensor set; stop after ``max_missed`` in a row."""
+        s = self.settings
+        self._summary.deadline_misses += 1
+        for message in sensor_ids.values():
+            if message.frame_id not in fresh:
+                self._summary.missed_frames[message.name] = self._summary.missed_frames.get(message.name, 0) + 1
+        if missed_in_row >= s.max_missed:
+            names = sorted(m.name for i, m in sensor_ids.items() if i not in fresh)
+            frozen = [n for n in names if self._frozen_count.get(n, 0) >= s.max_missed]
+            if frozen:
+                raise _Stop(StopReason.frozen_counter, f"cycle counter frozen in {frozen} for "
+                            f"{s.max_missed} cycles")
+            raise _Stop(StopReason.sensor_timeout, f"{names} missing or late for {missed_in_row} "
+                        f"cycles in a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
 
     def _collect(self, k: int, sensor_ids: dict, deadline: float) -> dict:
         """This cycle's fresh sensor values, by frame id, received before ``deadline``."""
@@ -416,8 +427,8 @@ class HilAdapter:
         while time.perf_counter() < t:
             pass
 
-    def _send_torques(self, tau: np.ndarray, k: int) -> None:
-        values = {f"tau_{i + 1}": float(v) for i, v in enumerate(tau)}
+    def _send_torques(self, tau: list[float], k: int) -> None:
+        values = dict(zip(TORQUE_SIGNALS, tau))
         for message in self.protocol.torque_messages:
             self._send(self.protocol.frame(message, values, counter=k))
 

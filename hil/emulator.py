@@ -392,6 +392,10 @@ class DriveEmulator:
         return tuple(u.state for u in self.units.values()) + (self.amplifier_state,)
 
     def _send_sensors(self, frames: list) -> None:
+        if not self.faults:  # the common case, on the SYNC's critical path
+            for _, _, frame in frames:
+                self._send(frame)
+            return
         for message, values, frame in frames:
             name = message.name
             if self._fault_on("freeze", name):
