@@ -66,7 +66,11 @@ def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bo
         thread.join()
         emulator_bus.shutdown()
     if process is not None:
-        process.wait(timeout=30)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
     bus.shutdown()
     table = run.table
     latency = table["latency"][np.isfinite(table["latency"])] * 1e6

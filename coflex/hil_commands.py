@@ -29,7 +29,10 @@ def _hil(args: argparse.Namespace) -> int:
     if not args.rate > 0:
         raise ValueError(f"rate = {args.rate} Hz: must be > 0")
     protocol = _protocol(args)
-    cpus = tuple(int(c) for c in args.cpus.split(",")) if args.cpus else None
+    try:
+        cpus = tuple(int(c) for c in args.cpus.split(",")) if args.cpus else None
+    except ValueError:
+        raise ValueError(f"--cpus {args.cpus!r}: expected CPU numbers like 2 or 2,3") from None
     latency = LatencySettings(pm_qos=not args.no_pm_qos, priority=args.priority, cpus=cpus,
                               lock_memory=args.lock_memory)
     settings = AdapterSettings(period=1.0 / args.rate, clock=args.clock, deadline=args.deadline,

@@ -326,8 +326,9 @@ class HilAdapter:
 
     # -- the loop ------------------------------------------------------------------------
     def _loop(self, controller: ControllerLink, cycles: int) -> None:
-        """The control cycles. Between SYNC and the torques only what they need happens; the
-        record of the cycle is written after the torques have gone out."""
+        """The control cycles. Between SYNC and the torques little else happens: the cycle's
+        record is a few stores on the way (kept when a stop is raised), its counts come after
+        the torques have gone out."""
         s = self.settings
         p = self.protocol
         sensor_ids = {m.frame_id: m for m in p.sensor_messages}
@@ -344,10 +345,13 @@ class HilAdapter:
             self._heartbeat("running")
             self._cycle = k
             self._summary.cycles = k + 1
+            row = self._rows[k]
+            row[0], row[1] = k, k * s.period
             t_sync = time.perf_counter()
             self._send(p.frame(p.sync, counter=k))
             fresh = self._collect(k, sensor_ids, t_sync + s.sensor_deadline)
             t_sensors = time.perf_counter()
+            row[4] = t_sensors - t_sync
             complete = len(fresh) == len(sensor_ids)
             if complete:
                 values = {}
@@ -361,7 +365,9 @@ class HilAdapter:
             tau = zero
             outputs = None
             if held is not None:
+                row[_SENSORS] = held
                 outputs = controller.step(held)  # a missed cycle steps on held values; its output is not sent
+                row[_OUTPUTS] = outputs
                 commanded = outputs[:6].tolist()
                 if not all(map(math.isfinite, commanded)):
                     raise _Stop(StopReason.controller_error, f"controller torques not finite: {commanded}")
@@ -370,12 +376,9 @@ class HilAdapter:
                     tau = limited
             self._send_torques(tau, k)
             t_torques = time.perf_counter()
-            row = self._rows[k]
-            row[:5] = k, k * s.period, float(complete), t_torques - t_sync, t_sensors - t_sync
+            row[2], row[3] = float(complete), t_torques - t_sync
             self._latency[k] = t_torques - t_sync
             if outputs is not None:
-                row[_SENSORS] = held
-                row[_OUTPUTS] = outputs
                 self._summary.clamped_torques += sum(a != b for a, b in zip(limited, commanded))
             row[_OUTPUTS.start:_OUTPUTS.start + 6] = tau
             if complete:

@@ -11,9 +11,10 @@ from the moment it arrives.
 Like real drives, which latch their encoders on SYNC, the emulator answers a SYNC at once:
 with either clock, the plant is advanced to the next cycle's sampling time as soon as this
 cycle's commands are in, and the next cycle's frames are encoded then. In real time that
-sampling time is one period after this cycle's; a SYNC more than ``SYNC_TOLERANCE`` of a
-period later than that makes the drives sample the plant anew at its own time, and the
-schedule goes on from there.
+sampling time is one period after this cycle's. A SYNC more than ``SYNC_TOLERANCE`` of a
+period early or late, and any event before it (a fault, a disable, an emergency stop), takes
+the plant back to the moment the commands came in and on to its own time, so that it acts
+then; the schedule goes on from a SYNC sampled anew.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ CLOCKS = ("lockstep", "realtime")
 FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_fault", "not_ready", "silent",
                "error_frame")
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
-SYNC_TOLERANCE = 0.1  # of a period: how late a SYNC may be and still be answered from frames sampled ahead
+SYNC_TOLERANCE = 0.1  # of a period: how far off its time a SYNC is answered from frames sampled ahead
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,7 @@ class DriveEmulator:
         self._prepared: tuple | None = None  # (cycle, unit states, plant time), outputs, frames
         self._clock_start: float | None = None  # realtime: the wall time of plant time 0
         self._sync_time = 0.0  # realtime: plant time of the last SYNC's sample
+        self._ahead: object | None = None  # realtime: the plant's state before it was integrated ahead
 
     # -- the serving loop ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,
@@ -211,8 +213,10 @@ class DriveEmulator:
         elif message in self.protocol.torque_messages:
             self._on_torque(message, frame, values)
         elif message is self.protocol.drive_command:
+            self._back_to(self._plant_now())
             self._on_command(values)
         elif message is self.protocol.emergency_stop:
+            self._back_to(self._plant_now())
             for unit in self.units.values():
                 self._fault(unit, "emergency_stop")
         else:
@@ -227,10 +231,17 @@ class DriveEmulator:
                 if unit.command is None:
                     self._missed(unit)
             self._advance_lockstep()
+        prepared, self._prepared = self._prepared, None
         if self.clock == "realtime":
             if self._clock_start is None:
                 self._clock_start = now - self.plant.time
             self._sync_time = now - self._clock_start
+            if prepared is not None and abs(self._sync_time - self.plant.time) <= SYNC_TOLERANCE * self.period:
+                self._sync_time = self.plant.time  # on the schedule: the next sample one period on
+            else:  # off the schedule: sampled anew at the SYNC's own time
+                self._back_to(self._sync_time)
+                self._advance_to(self._sync_time)
+            self._ahead = None
         for unit in self.units.values():
             if unit.enabled and not unit.armed:
                 unit.armed, unit.last_valid = True, now
@@ -241,14 +252,9 @@ class DriveEmulator:
             if fault.kind == "error_frame" and fault.active(self.cycle):
                 self._send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
                                        is_extended_id=False, data=bytes(8)))
-        prepared, self._prepared = self._prepared, None
-        if prepared is not None and prepared[0] == (self.cycle, self._unit_states(), self.plant.time) and (
-                self.clock == "lockstep" or self._sync_time - self.plant.time <= SYNC_TOLERANCE * self.period):
+        if prepared is not None and prepared[0] == (self.cycle, self._unit_states(), self.plant.time):
             out, frames = prepared[1], prepared[2]
-            self._sync_time = self.plant.time  # on the schedule: the next sample one period on
         else:
-            if self.clock == "realtime":
-                self._advance_to(self._sync_time)
             out = self.plant.outputs()
             frames = self._sensor_frames(out, self.cycle)
         self._send_sensors(frames)
@@ -274,7 +280,7 @@ class DriveEmulator:
                 unit.last_reject = "stale_command"
             return
         now = self.timer()
-        if self.clock == "realtime" and self._clock_start is not None:  # the old torques up to now, then the new
+        if self.clock == "realtime":  # the old torques up to now, then the new
             self._advance_to(now - self._clock_start)
         for unit in units:
             tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
@@ -287,7 +293,8 @@ class DriveEmulator:
         if all(u.command is not None for u in self.units.values()):
             if self.clock == "lockstep":
                 self._advance_lockstep()
-            elif self._clock_start is not None:  # this cycle's commands are in: on to the next sampling time
+            else:  # this cycle's commands are in: on to the next sampling time
+                self._ahead = self.plant.get_state()
                 self._advance_to(self._sync_time + self.period)
                 self.pending = None
                 self._prepare()
@@ -298,6 +305,23 @@ class DriveEmulator:
         self._step(self.period)
         self.pending = None
         self._prepare()
+
+    def _plant_now(self) -> float:
+        """Real time: the wall clock's now in plant time (the plant's own time before the first SYNC)."""
+        if self.clock != "realtime" or self._clock_start is None:
+            return self.plant.time
+        return self.timer() - self._clock_start
+
+    def _back_to(self, t: float) -> None:
+        """Real time: a plant integrated ahead of ``t`` goes back to the moment the commands
+        came in and on to ``t`` (the torques were the same all along), so that what happens
+        at ``t`` acts from then."""
+        if self._ahead is None or self._plant_failed or self.plant.time <= t:
+            return
+        self.plant.set_state(self._ahead)
+        self._ahead = None
+        self._prepared = None
+        self._advance_to(t)
 
     def _advance_to(self, t: float) -> None:
         for unit in self.units.values():
@@ -330,6 +354,7 @@ class DriveEmulator:
     def _wall_watchdog(self, now: float) -> None:
         for unit in self.units.values():
             if unit.enabled and unit.armed and now - unit.last_valid > self.watchdog_timeout:
+                self._back_to(self._plant_now())
                 self.events.append((self.cycle, f"{unit.node}: no valid command for "
                                                 f"{1e3 * (now - unit.last_valid):.1f} ms"))
                 self._fault(unit, "watchdog")

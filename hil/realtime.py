@@ -27,8 +27,9 @@ _MCL_CURRENT, _MCL_FUTURE = 1, 2  # sys/mman.h
 @dataclass(frozen=True)
 class LatencySettings:
     """``pm_qos``: hold the CPUs' wake-up latency at 0 us while the loop runs.
-    ``priority``: SCHED_FIFO priority (1-99) of the loop's process, None to keep the default
-    scheduler. ``cpus``: the CPUs to run on, None for all. ``lock_memory``: mlockall."""
+    ``priority``: SCHED_FIFO priority (1-99) of the loop's thread (on Linux, the calling
+    thread only), None to keep the default scheduler. ``cpus``: the CPUs the loop's thread
+    runs on, None for all. ``lock_memory``: mlockall (the whole process)."""
 
     pm_qos: bool = True
     priority: int | None = None
@@ -67,9 +68,13 @@ class LatencyTuning:
             except OSError as error:
                 self._refused("pm_qos", error)
         if s.cpus is not None:
-            self._affinity = os.sched_getaffinity(0)
-            os.sched_setaffinity(0, s.cpus)
-            self.applied["cpus"] = ",".join(map(str, s.cpus))
+            try:
+                affinity = os.sched_getaffinity(0)
+                os.sched_setaffinity(0, s.cpus)
+                self._affinity = affinity
+                self.applied["cpus"] = ",".join(map(str, s.cpus))
+            except OSError as error:
+                self._refused("cpus", error)
         if s.priority is not None:
             try:
                 self._scheduler = (os.sched_getscheduler(0), os.sched_getparam(0))
@@ -79,26 +84,40 @@ class LatencyTuning:
                 self._scheduler = None
                 self._refused("priority", error)
         if s.lock_memory:
-            libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-            if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+                if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+                    raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
                 self._libc = libc
                 self.applied["lock_memory"] = "mlockall"
-            else:
-                self._refused("lock_memory", OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno())))
+            except OSError as error:
+                self._refused("lock_memory", error)
         return self
 
     def __exit__(self, *exc) -> None:
+        """Each setting restored on its own: one that fails is logged, the others still are."""
         if self._libc is not None:
-            self._libc.munlockall()
+            self._restore("lock_memory", self._libc.munlockall)
             self._libc = None
         if self._scheduler is not None:
             policy, param = self._scheduler
-            os.sched_setscheduler(0, policy, param)
+            self._restore("priority", lambda: os.sched_setscheduler(0, policy, param))
+            self._scheduler = None
         if self._affinity is not None:
-            os.sched_setaffinity(0, self._affinity)
+            affinity = self._affinity
+            self._restore("cpus", lambda: os.sched_setaffinity(0, affinity))
+            self._affinity = None
         if self._qos_fd is not None:
-            os.close(self._qos_fd)  # closing the file withdraws the request
+            fd = self._qos_fd
+            self._restore("pm_qos", lambda: os.close(fd))  # closing the file withdraws the request
             self._qos_fd = None
+
+    @staticmethod
+    def _restore(name: str, action) -> None:
+        try:
+            action()
+        except OSError as error:
+            log.error("latency setting %s not restored: %s", name, error)
 
     def _refused(self, name: str, error: OSError) -> None:
         self.applied[name] = f"refused: {error}"

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from hil import DriveEmulator, Protocol, open_bus
+from plant import Plant, default_parameters
 from hil.protocol import DRIVE_COMMANDS
 from hil.realtime import CPU_DMA_LATENCY, LatencySettings, LatencyTuning
 
@@ -30,8 +31,8 @@ def system_dma_latency() -> int:
 class Clock:
     """The emulator's wall clock, set by the test: the timing is then exactly the test's."""
 
-    def __init__(self):
-        self.now = 100.0
+    def __init__(self, now: float = 100.0):
+        self.now = now
 
     def __call__(self) -> float:
         return self.now
@@ -119,6 +120,80 @@ def test_realtime_emulator_samples_a_late_sync_at_its_own_time():
         drives.close()
 
 
+@pytest.mark.parametrize("offset, answered_ahead", [(0.09, True), (-0.09, True), (0.11, False), (-0.11, False)])
+def test_sync_tolerance_is_ten_percent_of_a_period_either_way(offset, answered_ahead):
+    clock = Clock()
+    drives = Drives(f"rt-edge-{offset}", clock)
+    try:
+        start = clock.now
+        drives.sync(0)
+        clock.now = start + 0.2 * PERIOD
+        drives.torques(0, 0.5)
+        clock.now = start + (1 + offset) * PERIOD
+        _, integrated = drives.sync(1)
+        assert integrated is not answered_ahead
+        expected = PERIOD if answered_ahead else (1 + offset) * PERIOD
+        assert drives.emulator.trace()["time"][1] == pytest.approx(expected, abs=1e-12)
+    finally:
+        drives.close()
+
+
+def test_early_syncs_do_not_run_the_plant_ahead_of_the_clock():
+    # a controller at twice the emulator's rate: every SYNC half a period early
+    clock = Clock()
+    drives = Drives("rt-early", clock)
+    try:
+        start = clock.now
+        drives.sync(0)
+        for k in range(1, 21):
+            clock.now = start + (k - 0.8) * PERIOD / 2
+            drives.torques(k - 1, 0.5)
+            clock.now = start + k * PERIOD / 2
+            drives.sync(k)
+            assert drives.emulator.plant.time == pytest.approx(k * PERIOD / 2, abs=1e-12)
+    finally:
+        drives.close()
+
+
+def test_an_emergency_stop_before_the_next_sync_acts_at_its_own_time():
+    """The plant was integrated ahead with the new torque; the stop takes it back. Truth: a
+    second plant stepped over the same intervals with the torque the drives applied."""
+    clock = Clock(0.0)  # plant time = clock time, to the last bit
+    drives = Drives("rt-estop", clock)
+    p = drives.protocol
+    try:
+        reference = Plant(default_parameters(modes_per_beam=2))
+        reference.set_state(drives.emulator.plant.get_state())
+        start = clock.now
+        drives.sync(0)
+        clock.now = start + 0.2 * PERIOD
+        drives.torques(0, 2.0)
+        clock.now = start + 0.3 * PERIOD
+        drives.emulator.handle(p.frame(p.emergency_stop, {"reason": 2}))
+        clock.now = start + PERIOD
+        drives.sync(1)
+        for t, tau in ((0.2 * PERIOD, 0.0), (0.3 * PERIOD, 2.0), (PERIOD, 0.0)):
+            reference.step(t - reference.time, np.full(6, tau))
+        assert drives.emulator.plant.time == reference.time
+        np.testing.assert_array_equal(drives.emulator.plant.get_state().z, reference.get_state().z)
+        assert np.all(drives.emulator.snapshot()["tau"] == 0.0)
+    finally:
+        drives.close()
+
+
+def test_a_repeated_torque_frame_is_stale_in_real_time():
+    clock = Clock()
+    drives = Drives("rt-stale", clock)
+    try:
+        drives.sync(0)
+        drives.torques(0, 0.5)
+        drives.torques(0, 0.7)  # the cycle's commands were in already
+        assert drives.emulator.rejected["stale"] == len(drives.protocol.torque_messages)
+        assert np.all(drives.emulator.snapshot()["tau"] == 0.5)
+    finally:
+        drives.close()
+
+
 def test_realtime_emulator_without_commands_follows_the_wall_clock():
     drives = Drives("rt-idle")
     try:
@@ -127,8 +202,8 @@ def test_realtime_emulator_without_commands_follows_the_wall_clock():
         stop = start + 0.05
         while time.perf_counter() < stop:  # the serving loop's idle path, without a controller
             drives.emulator.serve(idle_timeout=0.0)
-        lag = (time.perf_counter() - start) - (drives.emulator.plant.time - 0.0)
-        assert -PERIOD <= lag <= 2 * PERIOD + 0.01
+        lag = (time.perf_counter() - start) - drives.emulator.plant.time
+        assert 0.99 * PERIOD <= lag <= 2 * PERIOD + 0.005  # a period behind, no more
     finally:
         drives.close()
 

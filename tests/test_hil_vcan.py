@@ -202,8 +202,9 @@ def test_injected_fault_ends_in_zero_torque(testbed, controller_fmu, caplog, fau
     stale = table["fresh"] == 0.0
     for n in range(1, 7):
         assert np.all(table[f"tau_{n}_sent"][stale] == 0.0)
-    # partial results are kept
+    # partial results are kept, the cycle the run stopped in included
     assert len(table) == run.summary.cycles and np.all(table["fresh"][:FAULT_CYCLE] == 1.0)
+    assert table["cycle"][-1] == run.summary.cycles - 1 and np.isfinite(table["time"][-1])
 
 
 def test_bus_off_error_frame_stops_the_run(testbed, controller_fmu):
