@@ -11,10 +11,11 @@ from the moment it arrives.
 Like real drives, which latch their encoders on SYNC, the emulator answers a SYNC at once:
 with either clock, the plant is advanced to the next cycle's sampling time as soon as this
 cycle's commands are in, and the next cycle's frames are encoded then. In real time that
-sampling time is one period after this cycle's. A SYNC more than ``SYNC_TOLERANCE`` of a
-period early or late, and any event before it (a fault, a disable, an emergency stop), takes
-the plant back to the moment the commands came in and on to its own time, so that it acts
-then; the schedule goes on from a SYNC sampled anew.
+sampling time is when the next SYNC is expected: the schedule follows the controller's SYNCs
+(the receive timestamps where the interface gives them), a period apart. A SYNC more than
+``SYNC_TOLERANCE`` of a period early or late, and any event before it (a fault, a disable, an
+emergency stop), takes the plant back to the moment the commands came in and on to its own
+time, so that it acts then.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_faul
                "error_frame")
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
 SYNC_TOLERANCE = 0.1  # of a period: how far off its time a SYNC is answered from frames sampled ahead
+SYNC_TRACKING = 0.1  # of each SYNC's offset: how fast the emulator's schedule follows the controller's
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,7 @@ class DriveEmulator:
             raise ValueError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
         self.bus, self.protocol, self.clock, self.period = bus, protocol, clock, float(period)
         self.timer = timer  # the wall clock, s (a test may replace it)
+        self._wall_offset = time.time() - time.perf_counter()  # receive timestamps to perf_counter
         self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
         # load the compiled kernels now, not in the first cycle: one step, then back exactly
         state = self.plant.get_state()
@@ -154,13 +157,14 @@ class DriveEmulator:
         self.history: list[tuple] = []
         self.events: list[tuple[int, str]] = []
         self.rejected = {"checksum": 0, "stale": 0}
+        self.off_schedule_syncs = 0  # real time: SYNCs too early or late for the frames sampled ahead
         self._frozen: dict[str, bytes] = {}
         self._delayed: list[tuple[float, can.Message]] = []
         self._next_status = 0.0
         self._plant_failed = False
         self._prepared: tuple | None = None  # (cycle, unit states, plant time), outputs, frames
         self._clock_start: float | None = None  # realtime: the wall time of plant time 0
-        self._sync_time = 0.0  # realtime: plant time of the last SYNC's sample
+        self._next_sample: float | None = None  # realtime: plant time the next SYNC is expected at
         self._ahead: object | None = None  # realtime: the plant's state before it was integrated ahead
 
     # -- the serving loop ------------------------------------------------------------------
@@ -209,7 +213,7 @@ class DriveEmulator:
         if self._silent():
             return message.senders == [CONTROLLER_NODE]
         if message is self.protocol.sync:
-            self._on_sync()
+            self._on_sync(frame)
         elif message in self.protocol.torque_messages:
             self._on_torque(message, frame, values)
         elif message is self.protocol.drive_command:
@@ -224,8 +228,19 @@ class DriveEmulator:
         return True
 
     # -- cycle ---------------------------------------------------------------------------
-    def _on_sync(self) -> None:
+    def _arrival(self, frame: can.Message) -> float:
+        """When ``frame`` was on the bus: its receive timestamp where the interface gives a
+        wall-clock one (SocketCAN's kernel stamp, the virtual bus's send time), so that this
+        process's own wake-up delay does not count; else now."""
         now = self.timer()
+        if self.timer is time.perf_counter and frame.timestamp:
+            stamped = frame.timestamp - self._wall_offset
+            if now - 0.1 < stamped <= now:
+                return stamped
+        return now
+
+    def _on_sync(self, frame: can.Message) -> None:
+        now = self._arrival(frame)
         if self.clock == "lockstep" and self.pending is not None:
             for unit in self.units.values():  # this cycle's command never came: torque off
                 if unit.command is None:
@@ -235,13 +250,7 @@ class DriveEmulator:
         if self.clock == "realtime":
             if self._clock_start is None:
                 self._clock_start = now - self.plant.time
-            self._sync_time = now - self._clock_start
-            if prepared is not None and abs(self._sync_time - self.plant.time) <= SYNC_TOLERANCE * self.period:
-                self._sync_time = self.plant.time  # on the schedule: the next sample one period on
-            else:  # off the schedule: sampled anew at the SYNC's own time
-                self._back_to(self._sync_time)
-                self._advance_to(self._sync_time)
-            self._ahead = None
+            self._on_realtime_sync(now - self._clock_start, prepared is not None)
         for unit in self.units.values():
             if unit.enabled and not unit.armed:
                 unit.armed, unit.last_valid = True, now
@@ -263,6 +272,27 @@ class DriveEmulator:
         for unit in self.units.values():
             unit.command = None
 
+    def _on_realtime_sync(self, sync_time: float, prepared: bool) -> None:
+        """Take the sample of a SYNC at ``sync_time`` and set when the next is expected.
+
+        The schedule is the controller's, followed as drives follow a SYNC master: each SYNC
+        is expected one period after the one before was, corrected by ``SYNC_TRACKING`` of its
+        offset (so a controller clock off by up to SYNC_TOLERANCE x SYNC_TRACKING, 1 %, is
+        followed). A SYNC within ``SYNC_TOLERANCE`` of its expected time takes the sample made
+        ahead for it; any other is sampled at its own time and leaves the schedule where it
+        was: a late SYNC is one the controller catches up on, not the start of a new schedule."""
+        expected = sync_time if self._next_sample is None else self._next_sample
+        offset = sync_time - expected
+        reached = abs(self.plant.time - expected) <= 1e-9  # the look-ahead got there (a + (b - a) may not be b)
+        if prepared and reached and abs(offset) <= SYNC_TOLERANCE * self.period:
+            self._next_sample = expected + self.period + SYNC_TRACKING * offset
+        else:
+            self.off_schedule_syncs += prepared
+            self._back_to(sync_time)
+            self._advance_to(sync_time)
+            self._next_sample = expected + self.period
+        self._ahead = None
+
     def _on_torque(self, message, frame: can.Message, values: dict) -> None:
         data = bytearray(frame.data)
         if any(f.kind == "corrupt" and f.target == message.name and f.active(self.cycle) for f in self.faults):
@@ -279,8 +309,8 @@ class DriveEmulator:
             for unit in units:
                 unit.last_reject = "stale_command"
             return
-        now = self.timer()
-        if self.clock == "realtime":  # the old torques up to now, then the new
+        now = self._arrival(frame)
+        if self.clock == "realtime":  # the old torques up to their arrival, then the new
             self._advance_to(now - self._clock_start)
         for unit in units:
             tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
@@ -295,7 +325,7 @@ class DriveEmulator:
                 self._advance_lockstep()
             else:  # this cycle's commands are in: on to the next sampling time
                 self._ahead = self.plant.get_state()
-                self._advance_to(self._sync_time + self.period)
+                self._advance_to(self._next_sample)
                 self.pending = None
                 self._prepare()
 
@@ -505,7 +535,8 @@ class DriveEmulator:
         return {"cycle": self.cycle, "time": self.plant.time, "tau": tau,
                 "states": {u.node: u.state for u in self.units.values()},
                 "fault_codes": {u.node: u.fault_code for u in self.units.values()},
-                "events": list(self.events), "rejected": dict(self.rejected)}
+                "events": list(self.events), "rejected": dict(self.rejected),
+                "off_schedule_syncs": self.off_schedule_syncs}
 
 
 def _signal_with_headroom(message):

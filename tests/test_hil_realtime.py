@@ -81,17 +81,57 @@ def test_realtime_emulator_answers_a_timely_sync_from_frames_sampled_a_period_ah
         start = clock.now
         frames, _ = drives.sync(0)
         assert len(frames) == len(drives.protocol.sensor_messages)
+        sync_times = [0.0]
         for k in range(1, 40):
             clock.now = start + (k - 1 + 0.2) * PERIOD  # the torques 0.2 periods after SYNC
             drives.torques(k - 1, 0.5)  # the commands in: the plant goes on to the next sampling time
-            clock.now = start + (k + rng.uniform(-0.05, 0.09)) * PERIOD  # SYNC jitter within 10 %
+            clock.now = start + (k + rng.uniform(-0.05, 0.05)) * PERIOD  # SYNC jitter of 5 %
+            sync_times.append(clock.now - start)
             frames, integrated = drives.sync(k)
             assert len(frames) == len(drives.protocol.sensor_messages)
             assert not integrated, f"SYNC {k} on time, but the plant was integrated to answer it"
-        # sampled on the schedule, exactly a period apart, whatever the SYNCs' jitter
+        # sampled on the schedule: within the tolerance of each SYNC, a period apart but for a
+        # tenth of the jitter that the schedule follows
         times = drives.emulator.trace()["time"]
-        np.testing.assert_allclose(times, np.arange(40) * PERIOD, rtol=0, atol=1e-12)
+        assert np.all(np.abs(times - sync_times) <= 0.1 * PERIOD)
+        assert np.all(np.abs(np.diff(times) - PERIOD) <= 0.1 * 0.1 * PERIOD + 1e-12)
         assert drives.emulator.plant.time == pytest.approx(clock.now - start, abs=1.1 * PERIOD)
+    finally:
+        drives.close()
+
+
+def test_the_schedule_follows_a_controller_whose_clock_runs_fast():
+    # 0.5 % fast, far beyond any crystal: untracked, the offsets would pass the tolerance in 20 cycles
+    clock = Clock()
+    drives = Drives("rt-drift", clock)
+    try:
+        start = clock.now
+        drives.sync(0)
+        late = 0
+        for k in range(1, 200):
+            clock.now = start + (k - 1 + 0.2) * PERIOD * 0.995
+            drives.torques(k - 1, 0.5)
+            clock.now = start + k * PERIOD * 0.995
+            late += drives.sync(k)[1]
+        assert late == 0, f"{late} SYNCs off the schedule"
+        assert drives.emulator.off_schedule_syncs == 0
+    finally:
+        drives.close()
+
+
+def test_a_late_sync_does_not_move_the_schedule():
+    clock = Clock()
+    drives = Drives("rt-catch-up", clock)
+    try:
+        start = clock.now
+        drives.sync(0)
+        integrated = []
+        for k, at in enumerate((1.0, 2.0, 3.3, 3.55, 5.0, 6.0), start=1):  # SYNC 3 late, 4 catching up
+            clock.now = start + (k - 1 + 0.2) * PERIOD if k < 4 else clock.now + 0.05 * PERIOD
+            drives.torques(k - 1, 0.5)
+            clock.now = start + at * PERIOD
+            integrated.append(drives.sync(k)[1])
+        assert integrated == [False, False, True, True, False, False]
     finally:
         drives.close()
 
