@@ -472,6 +472,7 @@ class HilAdapter:
         return None
 
     def _on_sensor_frame(self, message, values: dict, modulus: int, k: int | None) -> dict | None:
+        """The values of a sensor frame of cycle ``k`` that is in range and fresh, else None."""
         if k is None:
             return None
         bad = self.protocol.out_of_range(message, values)
