@@ -267,6 +267,7 @@ class DriveEmulator:
             out = self.plant.outputs()
             frames = self._sensor_frames(out, self.cycle)
         self._send_sensors(frames)
+        time.sleep(0)  # yield: an adapter in this interpreter takes the frames now, not after the bookkeeping
         self._record(out)
         self.pending = self.cycle
         for unit in self.units.values():
