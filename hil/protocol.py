@@ -113,6 +113,11 @@ class Protocol:
                 raise ProtocolError(f"{self.path}: {message.name} needs an 8-bit checksum signal in its last byte")
         # the node whose frame says each drive unit's state, and the sensor frames it sends
         self.nodes = sorted({n for m in self.sensor_messages for n in m.senders})
+        # what a receiver accepts of each ranged signal: one half raw step of tolerance, since
+        # the limits themselves are exactly representable only to it
+        self._accepted = {m.frame_id: tuple((g.name, g.minimum - 0.5 * abs(g.scale), g.maximum + 0.5 * abs(g.scale))
+                                            for g in m.signals if g.minimum is not None and g.maximum is not None)
+                          for m in self.database.messages}
 
     @classmethod
     def load(cls, variant: str | Path = "classic") -> Protocol:
@@ -201,17 +206,13 @@ class Protocol:
             raise ProtocolError(f"{message.name}: {len(frame.data)} data bytes, expected {message.length}")
         return message, message.decode(bytes(frame.data), decode_choices=False)
 
-    @staticmethod
-    def out_of_range(message: Message, values: Mapping[str, float]) -> list[str]:
+    def out_of_range(self, message: Message, values: Mapping[str, float]) -> list[str]:
         """``signal = value (allowed [min, max])`` for each decoded value outside its range."""
         bad = []
-        for signal in message.signals:
-            value = values.get(signal.name)
-            if value is None or signal.minimum is None or signal.maximum is None:
-                continue
-            # one raw step of tolerance: the limits themselves are exactly representable only to it
-            tolerance = 0.5 * abs(signal.scale)
-            if value < signal.minimum - tolerance or value > signal.maximum + tolerance:
-                bad.append(f"{message.name}.{signal.name} = {value:g} {signal.unit or ''}".rstrip()
+        for name, low, high in self._accepted[message.frame_id]:
+            value = values.get(name)
+            if value is not None and not low <= value <= high:
+                signal = message.get_signal_by_name(name)
+                bad.append(f"{message.name}.{name} = {value:g} {signal.unit or ''}".rstrip()
                            + f" (allowed [{signal.minimum:g}, {signal.maximum:g}])")
         return bad
