@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from hil import DriveEmulator, Protocol, open_bus
-from plant import Plant, default_parameters
 from hil.protocol import DRIVE_COMMANDS
 from hil.realtime import CPU_DMA_LATENCY, LatencySettings, LatencyTuning
+from plant import Plant, default_parameters
 
 PERIOD = 0.002
 
@@ -54,9 +54,10 @@ class Drives:
         p = self.protocol
         while self.buses[1].recv(0) is not None:
             pass
-        evaluations = self.emulator.plant.counters["rhs_evaluations"]
+        plant = self.emulator.plant
+        before = plant.time, plant.counters["rhs_evaluations"]
         self.emulator.handle(p.frame(p.sync, counter=k))
-        integrated = self.emulator.plant.counters["rhs_evaluations"] != evaluations
+        integrated = (plant.time, plant.counters["rhs_evaluations"]) != before
         frames = []
         while (frame := self.buses[1].recv(0)) is not None:
             frames.append(frame)
