@@ -217,10 +217,10 @@ class DriveEmulator:
         elif message in self.protocol.torque_messages:
             self._on_torque(message, frame, values)
         elif message is self.protocol.drive_command:
-            self._back_to(self._plant_now())
+            self._back_to(self._plant_time(self._arrival(frame)))
             self._on_command(values)
         elif message is self.protocol.emergency_stop:
-            self._back_to(self._plant_now())
+            self._back_to(self._plant_time(self._arrival(frame)))
             for unit in self.units.values():
                 self._fault(unit, "emergency_stop")
         else:
@@ -312,7 +312,7 @@ class DriveEmulator:
             return
         now = self._arrival(frame)
         if self.clock == "realtime":  # the old torques up to their arrival, then the new
-            self._advance_to(now - self._clock_start)
+            self._advance_to(self._plant_time(now))
         for unit in units:
             tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
             unit.command = tau
@@ -337,11 +337,11 @@ class DriveEmulator:
         self.pending = None
         self._prepare()
 
-    def _plant_now(self) -> float:
-        """Real time: the wall clock's now in plant time (the plant's own time before the first SYNC)."""
+    def _plant_time(self, wall: float) -> float:
+        """Real time: wall time ``wall`` in plant time (the plant's own time before the first SYNC)."""
         if self.clock != "realtime" or self._clock_start is None:
             return self.plant.time
-        return self.timer() - self._clock_start
+        return wall - self._clock_start
 
     def _back_to(self, t: float) -> None:
         """Real time: a plant integrated ahead of ``t`` goes back to the moment the commands
@@ -385,7 +385,7 @@ class DriveEmulator:
     def _wall_watchdog(self, now: float) -> None:
         for unit in self.units.values():
             if unit.enabled and unit.armed and now - unit.last_valid > self.watchdog_timeout:
-                self._back_to(self._plant_now())
+                self._back_to(self._plant_time(now))
                 self.events.append((self.cycle, f"{unit.node}: no valid command for "
                                                 f"{1e3 * (now - unit.last_valid):.1f} ms"))
                 self._fault(unit, "watchdog")

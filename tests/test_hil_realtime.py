@@ -29,10 +29,11 @@ def system_dma_latency() -> int:
 
 
 class Clock:
-    """The emulator's wall clock, set by the test: the timing is then exactly the test's."""
+    """The emulator's wall clock, set by the test: the timing is then exactly the test's (from
+    0, so that plant time and clock time agree to the last bit)."""
 
-    def __init__(self, now: float = 100.0):
-        self.now = now
+    def __init__(self):
+        self.now = 0.0
 
     def __call__(self) -> float:
         return self.now
@@ -43,10 +44,15 @@ class Drives:
 
     def __init__(self, channel: str, clock=time.perf_counter):
         self.protocol = p = Protocol.load("classic")
+        self.clock = clock
         self.buses = [open_bus("virtual", channel) for _ in range(2)]
         self.emulator = DriveEmulator(self.buses[0], p, clock="realtime", period=PERIOD, watchdog_timeout=10.0,
                                       timer=clock)
         self.emulator.handle(p.frame(p.drive_command, {"command": DRIVE_COMMANDS["enable"], "target": 0}))
+
+    def at(self, periods: float) -> None:
+        """Set the test's clock to ``periods`` control periods."""
+        self.clock.now = periods * PERIOD
 
     def sync(self, k: int) -> tuple[list, bool]:
         """SYNC ``k`` handled: the sensor frames it was answered with, and whether the plant
@@ -69,170 +75,122 @@ class Drives:
             self.emulator.handle(p.frame(message, {s.name: tau for s in message.signals
                                                    if s.name.startswith("tau_")}, counter=k))
 
+    def cycle(self, k: int, torques_at: float, sync_at: float, tau: float = 0.5) -> tuple[list, bool]:
+        """Cycle ``k - 1``'s torques at ``torques_at``, then SYNC ``k`` at ``sync_at`` (periods)."""
+        self.at(torques_at)
+        self.torques(k - 1, tau)
+        self.at(sync_at)
+        return self.sync(k)
+
     def close(self):
         for bus in self.buses:
             bus.shutdown()
 
 
-def test_realtime_emulator_answers_a_timely_sync_from_frames_sampled_a_period_ahead():
-    clock = Clock()
-    drives = Drives("rt-ahead", clock)
+@pytest.fixture
+def drives(request):
+    """Drives on the test's clock, on a virtual channel of the test's own."""
+    bed = Drives(request.node.name, Clock())
+    yield bed
+    bed.close()
+
+
+def test_realtime_emulator_answers_a_timely_sync_from_frames_sampled_a_period_ahead(drives):
     rng = np.random.default_rng(3)
-    try:
-        start = clock.now
-        frames, _ = drives.sync(0)
+    frames, _ = drives.sync(0)
+    assert len(frames) == len(drives.protocol.sensor_messages)
+    sync_times = [0.0]
+    for k in range(1, 40):
+        # the torques 0.2 periods after SYNC, the next SYNC with a jitter of 5 %
+        frames, integrated = drives.cycle(k, k - 1 + 0.2, k + rng.uniform(-0.05, 0.05))
+        sync_times.append(drives.clock.now)
         assert len(frames) == len(drives.protocol.sensor_messages)
-        sync_times = [0.0]
-        for k in range(1, 40):
-            clock.now = start + (k - 1 + 0.2) * PERIOD  # the torques 0.2 periods after SYNC
-            drives.torques(k - 1, 0.5)  # the commands in: the plant goes on to the next sampling time
-            clock.now = start + (k + rng.uniform(-0.05, 0.05)) * PERIOD  # SYNC jitter of 5 %
-            sync_times.append(clock.now - start)
-            frames, integrated = drives.sync(k)
-            assert len(frames) == len(drives.protocol.sensor_messages)
-            assert not integrated, f"SYNC {k} on time, but the plant was integrated to answer it"
-        # sampled on the schedule: within the tolerance of each SYNC, a period apart but for a
-        # tenth of the jitter that the schedule follows
-        times = drives.emulator.trace()["time"]
-        assert np.all(np.abs(times - sync_times) <= 0.1 * PERIOD)
-        assert np.all(np.abs(np.diff(times) - PERIOD) <= 0.1 * 0.1 * PERIOD + 1e-12)
-        assert drives.emulator.plant.time == pytest.approx(clock.now - start, abs=1.1 * PERIOD)
-    finally:
-        drives.close()
+        assert not integrated, f"SYNC {k} on time, but the plant was integrated to answer it"
+    # sampled on the schedule: within the tolerance of each SYNC, a period apart but for a
+    # tenth of the jitter that the schedule follows
+    times = drives.emulator.trace()["time"]
+    assert np.all(np.abs(times - sync_times) <= 0.1 * PERIOD)
+    assert np.all(np.abs(np.diff(times) - PERIOD) <= 0.1 * 0.1 * PERIOD + 1e-12)
+    assert drives.emulator.plant.time == pytest.approx(drives.clock.now, abs=1.1 * PERIOD)
 
 
-def test_the_schedule_follows_a_controller_whose_clock_runs_fast():
+def test_the_schedule_follows_a_controller_whose_clock_runs_fast(drives):
     # 0.5 % fast, far beyond any crystal: untracked, the offsets would pass the tolerance in 20 cycles
-    clock = Clock()
-    drives = Drives("rt-drift", clock)
-    try:
-        start = clock.now
-        drives.sync(0)
-        late = 0
-        for k in range(1, 200):
-            clock.now = start + (k - 1 + 0.2) * PERIOD * 0.995
-            drives.torques(k - 1, 0.5)
-            clock.now = start + k * PERIOD * 0.995
-            late += drives.sync(k)[1]
-        assert late == 0, f"{late} SYNCs off the schedule"
-        assert drives.emulator.off_schedule_syncs == 0
-    finally:
-        drives.close()
+    drives.sync(0)
+    late = sum(drives.cycle(k, (k - 1 + 0.2) * 0.995, k * 0.995)[1] for k in range(1, 200))
+    assert late == 0, f"{late} SYNCs off the schedule"
+    assert drives.emulator.off_schedule_syncs == 0
 
 
-def test_a_late_sync_does_not_move_the_schedule():
-    clock = Clock()
-    drives = Drives("rt-catch-up", clock)
-    try:
-        start = clock.now
-        drives.sync(0)
-        integrated = []
-        for k, at in enumerate((1.0, 2.0, 3.3, 3.55, 5.0, 6.0), start=1):  # SYNC 3 late, 4 catching up
-            clock.now = start + (k - 1 + 0.2) * PERIOD if k < 4 else clock.now + 0.05 * PERIOD
-            drives.torques(k - 1, 0.5)
-            clock.now = start + at * PERIOD
-            integrated.append(drives.sync(k)[1])
-        assert integrated == [False, False, True, True, False, False]
-    finally:
-        drives.close()
+def test_a_late_sync_does_not_move_the_schedule(drives):
+    drives.sync(0)
+    # SYNC 3 late, 4 catching up; the torques 0.2 periods after each SYNC's schedule or 0.05 after its arrival
+    cycles = ((0.2, 1.0), (1.2, 2.0), (2.2, 3.3), (3.35, 3.55), (3.6, 5.0), (5.05, 6.0))
+    integrated = [drives.cycle(k, torques_at, sync_at)[1] for k, (torques_at, sync_at) in enumerate(cycles, start=1)]
+    assert integrated == [False, False, True, True, False, False]
 
 
-def test_realtime_emulator_samples_a_late_sync_at_its_own_time():
-    clock = Clock()
-    drives = Drives("rt-late", clock)
-    try:
-        start = clock.now
-        drives.sync(0)
-        clock.now = start + 0.2 * PERIOD
-        drives.torques(0, 0.5)
-        ahead = drives.emulator.plant.outputs()  # sampled for a SYNC one period after the first
-        clock.now = start + 4 * PERIOD  # three periods late
-        frames, integrated = drives.sync(1)
-        assert integrated and len(frames) == len(drives.protocol.sensor_messages)
-        assert drives.emulator.trace()["time"][1] == pytest.approx(4 * PERIOD, abs=1e-12)
-        # the frames carry that sample, not the one taken ahead
-        out = drives.emulator.plant.outputs()
-        theta = {n: v for f in frames for n, v in drives.protocol.decode(f)[1].items() if n.startswith("theta_")}
-        counts = 2 * np.pi / 2**20
-        for n in range(6):
-            assert theta[f"theta_{n + 1}"] == pytest.approx(out.theta[n], abs=counts)
-        assert max(abs(a - b) for a, b in zip(out.theta, ahead.theta)) > 10 * counts
-    finally:
-        drives.close()
+def test_realtime_emulator_samples_a_late_sync_at_its_own_time(drives):
+    drives.sync(0)
+    drives.at(0.2)
+    drives.torques(0, 0.5)
+    ahead = drives.emulator.plant.outputs()  # sampled for a SYNC one period after the first
+    drives.at(4)  # three periods late
+    frames, integrated = drives.sync(1)
+    assert integrated and len(frames) == len(drives.protocol.sensor_messages)
+    assert drives.emulator.trace()["time"][1] == pytest.approx(4 * PERIOD, abs=1e-12)
+    # the frames carry that sample, not the one taken ahead
+    out = drives.emulator.plant.outputs()
+    theta = {n: v for f in frames for n, v in drives.protocol.decode(f)[1].items() if n.startswith("theta_")}
+    counts = 2 * np.pi / 2**20
+    for n in range(6):
+        assert theta[f"theta_{n + 1}"] == pytest.approx(out.theta[n], abs=counts)
+    assert max(abs(a - b) for a, b in zip(out.theta, ahead.theta)) > 10 * counts
 
 
 @pytest.mark.parametrize("offset, answered_ahead", [(0.09, True), (-0.09, True), (0.11, False), (-0.11, False)])
-def test_sync_tolerance_is_ten_percent_of_a_period_either_way(offset, answered_ahead):
-    clock = Clock()
-    drives = Drives(f"rt-edge-{offset}", clock)
-    try:
-        start = clock.now
-        drives.sync(0)
-        clock.now = start + 0.2 * PERIOD
-        drives.torques(0, 0.5)
-        clock.now = start + (1 + offset) * PERIOD
-        _, integrated = drives.sync(1)
-        assert integrated is not answered_ahead
-        expected = PERIOD if answered_ahead else (1 + offset) * PERIOD
-        assert drives.emulator.trace()["time"][1] == pytest.approx(expected, abs=1e-12)
-    finally:
-        drives.close()
+def test_sync_tolerance_is_ten_percent_of_a_period_either_way(drives, offset, answered_ahead):
+    drives.sync(0)
+    _, integrated = drives.cycle(1, 0.2, 1 + offset)
+    assert integrated is not answered_ahead
+    expected = PERIOD if answered_ahead else (1 + offset) * PERIOD
+    assert drives.emulator.trace()["time"][1] == pytest.approx(expected, abs=1e-12)
 
 
-def test_early_syncs_do_not_run_the_plant_ahead_of_the_clock():
+def test_early_syncs_do_not_run_the_plant_ahead_of_the_clock(drives):
     # a controller at twice the emulator's rate: every SYNC half a period early
-    clock = Clock()
-    drives = Drives("rt-early", clock)
-    try:
-        start = clock.now
-        drives.sync(0)
-        for k in range(1, 21):
-            clock.now = start + (k - 0.8) * PERIOD / 2
-            drives.torques(k - 1, 0.5)
-            clock.now = start + k * PERIOD / 2
-            drives.sync(k)
-            assert drives.emulator.plant.time == pytest.approx(k * PERIOD / 2, abs=1e-12)
-    finally:
-        drives.close()
+    drives.sync(0)
+    for k in range(1, 21):
+        drives.cycle(k, (k - 0.8) / 2, k / 2)
+        assert drives.emulator.plant.time == pytest.approx(k * PERIOD / 2, abs=1e-12)
 
 
-def test_an_emergency_stop_before_the_next_sync_acts_at_its_own_time():
+def test_an_emergency_stop_before_the_next_sync_acts_at_its_own_time(drives):
     """The plant was integrated ahead with the new torque; the stop takes it back. Truth: a
     second plant stepped over the same intervals with the torque the drives applied."""
-    clock = Clock(0.0)  # plant time = clock time, to the last bit
-    drives = Drives("rt-estop", clock)
     p = drives.protocol
-    try:
-        reference = Plant(default_parameters(modes_per_beam=2))
-        reference.set_state(drives.emulator.plant.get_state())
-        start = clock.now
-        drives.sync(0)
-        clock.now = start + 0.2 * PERIOD
-        drives.torques(0, 2.0)
-        clock.now = start + 0.3 * PERIOD
-        drives.emulator.handle(p.frame(p.emergency_stop, {"reason": 2}))
-        clock.now = start + PERIOD
-        drives.sync(1)
-        for t, tau in ((0.2 * PERIOD, 0.0), (0.3 * PERIOD, 2.0), (PERIOD, 0.0)):
-            reference.step(t - reference.time, np.full(6, tau))
-        assert drives.emulator.plant.time == reference.time
-        np.testing.assert_array_equal(drives.emulator.plant.get_state().z, reference.get_state().z)
-        assert np.all(drives.emulator.snapshot()["tau"] == 0.0)
-    finally:
-        drives.close()
+    reference = Plant(default_parameters(modes_per_beam=2))
+    reference.set_state(drives.emulator.plant.get_state())
+    drives.sync(0)
+    drives.at(0.2)
+    drives.torques(0, 2.0)
+    drives.at(0.3)
+    drives.emulator.handle(p.frame(p.emergency_stop, {"reason": 2}))
+    drives.at(1)
+    drives.sync(1)
+    for t, tau in ((0.2 * PERIOD, 0.0), (0.3 * PERIOD, 2.0), (PERIOD, 0.0)):
+        reference.step(t - reference.time, np.full(6, tau))
+    assert drives.emulator.plant.time == reference.time
+    np.testing.assert_array_equal(drives.emulator.plant.get_state().z, reference.get_state().z)
+    assert np.all(drives.emulator.snapshot()["tau"] == 0.0)
 
 
-def test_a_repeated_torque_frame_is_stale_in_real_time():
-    clock = Clock()
-    drives = Drives("rt-stale", clock)
-    try:
-        drives.sync(0)
-        drives.torques(0, 0.5)
-        drives.torques(0, 0.7)  # the cycle's commands were in already
-        assert drives.emulator.rejected["stale"] == len(drives.protocol.torque_messages)
-        assert np.all(drives.emulator.snapshot()["tau"] == 0.5)
-    finally:
-        drives.close()
+def test_a_repeated_torque_frame_is_stale_in_real_time(drives):
+    drives.sync(0)
+    drives.torques(0, 0.5)
+    drives.torques(0, 0.7)  # the cycle's commands were in already
+    assert drives.emulator.rejected["stale"] == len(drives.protocol.torque_messages)
+    assert np.all(drives.emulator.snapshot()["tau"] == 0.5)
 
 
 def test_realtime_emulator_without_commands_follows_the_wall_clock():
