@@ -12,6 +12,7 @@ figures come first: Controller.fmu's doStep alone, paced the same way (this mach
 jitter on a fixed part of the work), and the wire time a real bus would add.
 
 Run: python benchmarks/bench_hil.py [--cycles 10000] [--rate 500] [--protocol classic|fd]
+[--implementation compiled|python]
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import numpy as np
 
 
 def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bool, cycles: int, rate: float,
-            mode: str) -> dict:
+            parameters: dict) -> dict:
     """One run of ``cycles`` against the emulator: in a thread on the virtual bus, or
     ``coflex emulate`` in its own process on udp_multicast."""
     from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
@@ -59,7 +60,7 @@ def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bo
     bus = open_bus(bus_kind, channel, fd=protocol.fd)
     settings = AdapterSettings(period=1.0 / rate, clock="realtime", max_missed=cycles, ready_timeout=20.0,
                                latency=LatencySettings(pm_qos=pm_qos))
-    adapter = HilAdapter(bus, protocol, fmu, {"mode": mode, "sample_period": 1.0 / rate}, settings)
+    adapter = HilAdapter(bus, protocol, fmu, {**parameters, "sample_period": 1.0 / rate}, settings)
     run = adapter.run(cycles=cycles)
     if thread is not None:
         stop.set()
@@ -79,14 +80,14 @@ def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bo
     return {"summary": run.summary, "latency": latency, "wait": wait, "own": own}
 
 
-def reference(fmu: Path, rate: float, cycles: int, mode: str) -> np.ndarray:
+def reference(fmu: Path, rate: float, cycles: int, parameters: dict) -> np.ndarray:
     """Controller.fmu's doStep alone, paced at the period like the loop, with PM QoS: the
     machine's own jitter on a fixed piece of the cycle's work (us per step)."""
     from hil.controller_link import ControllerLink
     from hil.realtime import LatencyTuning
     from plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
-    link = ControllerLink(fmu, 1.0 / rate, {"mode": mode, "sample_period": 1.0 / rate})
+    link = ControllerLink(fmu, 1.0 / rate, {**parameters, "sample_period": 1.0 / rate})
     sensors = np.zeros(20)
     sensors[:6] = np.radians([INITIAL_JOINT_ANGLES_DEG[n] for n in range(1, 7)])
     times = np.empty(cycles)
@@ -113,6 +114,8 @@ def main() -> None:
     parser.add_argument("--mode", default="fixed",
                         help="controller mode (default fixed: at 500 Hz the adaptive run leaves the path after "
                              "a few seconds, see README)")
+    parser.add_argument("--implementation", default="compiled", choices=("compiled", "python"),
+                        help="the controller's implementation in the runs (default compiled, as coflex hil)")
     parser.add_argument("--runs", default="virtual:realtime:qos,virtual:lockstep:qos,virtual:realtime:noqos,"
                                           "udp_multicast:realtime:qos",
                         help="comma-separated BUS:CLOCK:qos|noqos (default: all four)")
@@ -125,11 +128,14 @@ def main() -> None:
 
     protocol = Protocol.load(args.protocol)
     wire = can_budget(protocol, args.rate, 1e6, fd=protocol.fd).cycle_bus_time * 1e6
-    print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode}; "
-          "the adapter paced at the period")
-    step = reference(fmu, args.rate, min(args.cycles, 5000), args.mode)
-    print(f"this machine: Controller.fmu doStep alone, paced the same way: median {np.median(step):.0f} us, "
-          f"p99 {np.percentile(step, 99):.0f} us (p99/median {np.percentile(step, 99) / np.median(step):.2f})")
+    parameters = {"mode": args.mode, "implementation": args.implementation}
+    print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode} "
+          f"({args.implementation}); the adapter paced at the period")
+    for implementation in ("python", "compiled"):
+        step = reference(fmu, args.rate, min(args.cycles, 5000), {**parameters, "implementation": implementation})
+        print(f"this machine: Controller.fmu doStep alone ({implementation}), paced the same way: median "
+              f"{np.median(step):.0f} us, p99 {np.percentile(step, 99):.0f} us "
+              f"(p99/median {np.percentile(step, 99) / np.median(step):.2f})")
     print(f"on a real bus the cycle's frames alone take up to {wire:.0f} us of wire time "
           f"({protocol.path.name}, worst case, bit stuffing included); the virtual bus has none")
     print(f"{'bus':<14} {'emulator':<9} {'PM QoS':<7} {'stop':<10} {'misses':>6} | "
@@ -137,7 +143,7 @@ def main() -> None:
           f"{'adapter own median / p99':>25}")
     for spec in args.runs.split(","):
         bus_kind, clock, qos_flag = spec.split(":")
-        r = measure(fmu, args.protocol, bus_kind, clock, qos_flag == "qos", args.cycles, args.rate, args.mode)
+        r = measure(fmu, args.protocol, bus_kind, clock, qos_flag == "qos", args.cycles, args.rate, parameters)
         lat, wait, own = r["latency"], r["wait"], r["own"]
         qos = r["summary"].latency_tuning.get("pm_qos", "off")
         qos = "on" if qos.startswith("cpu_dma") else "off" if qos == "off" else "refused"

@@ -8,6 +8,8 @@ import signal
 import threading
 from pathlib import Path
 
+from controller.config import IMPLEMENTATIONS
+
 from .closed_loop import HOLD_TIME, SCENARIOS
 
 
@@ -44,7 +46,8 @@ def _hil(args: argparse.Namespace) -> int:
         from fmus.build import build_fmus
 
         fmu = build_fmus(out / "fmus")["Controller"]
-    parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu}
+    parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu,
+                  "implementation": args.controller_implementation}
     stop_time = args.stop_time if args.stop_time is not None else CircleTrajectory().duration + HOLD_TIME
     gc.disable()  # pythonfmu 0.7's leftovers crash the cyclic collector (see README)
     bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
@@ -135,6 +138,9 @@ def add_commands(sub) -> None:
     hil.add_argument("--mu", type=float, default=0.8)
     hil.add_argument("--omega-c", type=float, default=4.0)
     hil.add_argument("--controller-fmu", default=None, help="an existing Controller.fmu (default: build one)")
+    hil.add_argument("--controller-implementation", choices=IMPLEMENTATIONS, default="compiled",
+                     help="the control law as one numba call (compiled, the default: about 10 us per sample) or "
+                          "the Python reference of the co-simulation (python: about 75 us)")
     hil.add_argument("--out", default="results/hil", help="folder for hil.csv, hil.json, traffic.asc")
     hil.add_argument("--log", default=None, help="traffic log file; .asc, .blf, .log, ... (python-can)")
     hil.add_argument("--no-pm-qos", action="store_true",

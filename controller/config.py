@@ -16,6 +16,7 @@ from .errors import ConfigurationError
 from .trajectory import CircleTrajectory
 
 MODES = ("pd", "fixed", "adaptive")
+IMPLEMENTATIONS = ("python", "compiled")
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,9 @@ class ControllerConfig:
     ``ideal_payload_sensor`` uses the plant's true payload pose and rate instead of the
     estimate from encoders and strain gauges. ``modes_per_beam`` sizes the controller's own
     modal model of the beams; ``rate_filter_hz`` is the cut-off of the filtered derivative
-    of the elastic estimates.
+    of the elastic estimates. ``implementation``: "python" (the reference, whose rounding the
+    documented results have) or "compiled" (numba, a tenth of the time per sample, for the
+    HIL loop; agrees to rounding, see :mod:`controller.compiled`).
     """
 
     mode: str = "adaptive"
@@ -44,11 +47,17 @@ class ControllerConfig:
     modes_per_beam: int = 2
     rate_filter_hz: float = 50.0
     trajectory: CircleTrajectory = dataclasses.field(default_factory=CircleTrajectory)
+    implementation: str = "python"
 
     def __post_init__(self) -> None:
         problems = []
         if self.mode not in MODES:
             problems.append(f"mode = {self.mode!r}: expected one of {MODES}")
+        if self.implementation not in IMPLEMENTATIONS:
+            problems.append(f"implementation = {self.implementation!r}: expected one of {IMPLEMENTATIONS}")
+        elif self.implementation == "compiled" and not isinstance(self.trajectory, CircleTrajectory):
+            problems.append(f"trajectory {self.trajectory!r}: the compiled implementation follows the "
+                            "CircleTrajectory only; use implementation 'python' for others")
         if not (0.0 < self.load_share < 1.0):
             problems.append(f"load_share (C1) = {self.load_share!r}: must lie in (0, 1)")
         if not (0.0 <= self.mu < 1.0):

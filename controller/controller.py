@@ -70,6 +70,11 @@ class Controller:
         self._rigid = self.estimator.arms  # rigid kinematics: the same geometry, q = 0
         self._shares = np.array(c.load_shares)[:, None, None]  # C1, C2 on each arm's 3 x 3 Jacobian
         self._feedback_entries = tuple(self.feedback.ravel().tolist())
+        self._law = None
+        if c.implementation == "compiled":
+            from .compiled import CompiledLaw  # numba, imported only when asked for
+
+            self._law = CompiledLaw(self)
         self.reset()
 
     # -- state --------------------------------------------------------------------------
@@ -84,10 +89,18 @@ class Controller:
         self.a_hat = a0
         self.samples = 0
         self.estimator.reset()
+        self._load_law()
+
+    def _load_law(self) -> None:
+        """The compiled law takes over a_hat and the filter's state (a_hat becomes a view of its state)."""
+        if self._law is not None:
+            self._law.load(self.a_hat, self.estimator._previous, self.estimator._rate)
+            self.a_hat = self._law.a_hat
 
     def get_state(self) -> np.ndarray:
         """a_hat, the sample count and the estimator's filter state, as one flat array."""
-        return np.concatenate((self.a_hat, [float(self.samples)], self.estimator.get_state()))
+        filter_state = self.estimator.get_state() if self._law is None else self._law.filter_state()
+        return np.concatenate((self.a_hat, [float(self.samples)], filter_state))
 
     def set_state(self, data) -> None:
         data = np.asarray(data, dtype=float)
@@ -97,6 +110,7 @@ class Controller:
         self.a_hat = data[:4].copy()
         self.samples = int(data[4])
         self.estimator.set_state(data[5:])
+        self._load_law()
 
     @property
     def time(self) -> float:
@@ -112,8 +126,11 @@ class Controller:
         operands laid out as numpy would lay them out for the textbook expressions, so the
         results are those of those expressions to the last bit. The paper's C1 = 0.25
         scenario at 2 ms diverges, and with it any change of rounding would change its
-        reported numbers.
+        reported numbers. With ``implementation = "compiled"`` the same law runs as one numba
+        call (:mod:`controller.compiled`).
         """
+        if self._law is not None:
+            return self._compiled_step(measurements)
         theta = _finite("theta", measurements.theta)
         omega = _finite("omega", measurements.omega)
         strain = _finite("strain", measurements.strain)
@@ -184,6 +201,30 @@ class Controller:
         values = np.array([*tau, *tau_hat, *desired_pose, *rho, *rho_rate, *rho_mu, *s_mu])
         return ControllerOutput(t, values[0:6], values[6:9], values[9:12], values[12:15], values[15:18],
                                 values[18:21], values[21:24], a_used, saturated)
+
+    def _compiled_step(self, measurements: Measurements) -> ControllerOutput:
+        law = self._law
+        inputs = law.inputs
+        inputs[0:6] = measurements.theta
+        inputs[6:12] = measurements.omega
+        inputs[12:20] = measurements.strain
+        ideal = self.config.ideal_payload_sensor
+        if ideal:
+            if measurements.payload_pose is None or measurements.payload_rate is None:
+                raise ConfigurationError("ideal_payload_sensor is on but the measurements carry no "
+                                         "payload_pose / payload_rate")
+            inputs[20:23] = measurements.payload_pose
+            inputs[23:26] = measurements.payload_rate
+        t = self.time
+        if not law.step(t, ideal):
+            for name in ("theta", "omega", "strain"):
+                _finite(name, getattr(measurements, name))
+            raise ControllerError(f"non-finite payload measurement: pose {list(measurements.payload_pose)}, "
+                                  f"rate {list(measurements.payload_rate)}")
+        self.samples += 1
+        v = law.out.copy()
+        return ControllerOutput(t, v[0:6], v[6:9], v[9:12], v[12:15], v[15:18], v[18:21], v[21:24], v[24:28],
+                                bool(v[28]))
 
     def _desired(self, t: float):
         """rho_d, its rate and acceleration at t as plain floats."""

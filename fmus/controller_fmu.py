@@ -29,6 +29,8 @@ PARAMETERS = {
     "torque_limit": (Real, 20.0, "joint torque saturation (N m)"),
     "ideal_payload_sensor": (Boolean, False, "use the payload pose inputs instead of the estimate"),
     "modes_per_beam": (Integer, 2, "modes per beam of the controller's own modal model"),
+    "implementation": (String, "python", "python (the reference) or compiled (numba, a tenth of the time "
+                                         "per sample; for the HIL loop)"),
 }
 INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE
 DIAGNOSTICS = (
@@ -66,7 +68,7 @@ class Controller(SlaveRules, Fmi2Slave):
                                 omega_c=float(self.omega_c), sample_period=float(self.sample_period),
                                 torque_limit=float(self.torque_limit),
                                 ideal_payload_sensor=bool(self.ideal_payload_sensor),
-                                modes_per_beam=int(self.modes_per_beam),
+                                modes_per_beam=int(self.modes_per_beam), implementation=str(self.implementation),
                                 trajectory=CircleTrajectory(period=float(self.trajectory_period)))
 
     def _build(self) -> ControllerModel:

@@ -13,7 +13,7 @@ from controller import (
     Measurements,
     payload_model,
 )
-from controller.config import adaptation_gain, feedback_gain, true_payload_parameters
+from controller.config import IMPLEMENTATIONS, adaptation_gain, feedback_gain, true_payload_parameters
 from plant import Plant, default_parameters
 from tests.conftest import circle_pose, spatial_cross, spatial_mass_matrix
 
@@ -85,12 +85,13 @@ def test_feedback_gain_is_omega_c_times_payload_mass_matrix():
     np.testing.assert_allclose(feedback_gain(4.0), 4.0 * payload_model.mass_matrix(true_payload_parameters()))
 
 
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 @pytest.mark.parametrize("load_share", [0.1, 0.25, 0.5, 0.8])
-def test_joint_torques_realize_the_task_space_force(load_share):
+def test_joint_torques_realize_the_task_space_force(load_share, implementation):
     plant = Plant(default_parameters(modes_per_beam=0))
     plant.reset(payload_pose=(-0.25, 0.8, 0.05))
     out = plant.outputs()
-    controller = Controller(ControllerConfig(mode="fixed", load_share=load_share))
+    controller = Controller(ControllerConfig(mode="fixed", load_share=load_share, implementation=implementation))
     command = controller.step(Measurements(out.theta, out.omega, out.strain))
     assert not command.saturated
     # virtual power: the generalized force on rho of the joint torques is (d theta / d rho)^T tau
@@ -112,6 +113,9 @@ def test_joint_torques_realize_the_task_space_force(load_share):
     ({"sample_period": 0.0}, "sample_period = 0.0"),
     ({"mode": "lqr"}, "mode = 'lqr'"),
     ({"adaptation_gain": (1.0, -1.0, 1.0, 1.0)}, "adaptation_gain"),
+    ({"implementation": "cython"}, "implementation = 'cython': expected one of ('python', 'compiled')"),
+    ({"implementation": "compiled", "trajectory": lambda t: None}, "the compiled implementation follows the "
+                                                                    "CircleTrajectory only"),
 ])
 def test_bad_configuration_is_rejected(changes, message):
     with pytest.raises(ConfigurationError) as info:
@@ -120,9 +124,10 @@ def test_bad_configuration_is_rejected(changes, message):
     assert isinstance(info.value, ValueError)
 
 
-def test_state_round_trip_repeats_the_output():
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_state_round_trip_repeats_the_output(implementation):
     plant = Plant(default_parameters(modes_per_beam=2))
-    controller = Controller(ControllerConfig())
+    controller = Controller(ControllerConfig(implementation=implementation))
     for _ in range(20):
         out = plant.outputs()
         plant.step(0.002, controller.step(Measurements(out.theta, out.omega, out.strain)).tau)
@@ -136,12 +141,13 @@ def test_state_round_trip_repeats_the_output():
     assert np.any(first.a_hat != 0.0)  # the adaptation has moved
 
 
-def test_non_finite_measurements_are_refused_without_touching_the_state():
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_non_finite_measurements_are_refused_without_touching_the_state(implementation):
     from controller import ControllerError
 
     plant = Plant(default_parameters(modes_per_beam=2))
     out = plant.outputs()
-    controller = Controller(ControllerConfig())
+    controller = Controller(ControllerConfig(implementation=implementation))
     controller.step(Measurements(out.theta, out.omega, out.strain))
     saved = controller.get_state()
     strain = out.strain.copy()
@@ -149,3 +155,34 @@ def test_non_finite_measurements_are_refused_without_touching_the_state():
     with pytest.raises(ControllerError, match="non-finite strain"):
         controller.step(Measurements(out.theta, out.omega, strain))
     np.testing.assert_array_equal(controller.get_state(), saved)
+
+
+def test_compiled_law_agrees_with_the_python_reference_along_a_closed_loop_run():
+    """A second implementation: the numba law, fed each sample the measurements that the
+    Python controller closing the loop receives, and given that controller's state every
+    100 samples, returns the same outputs to rounding (1e-12 of each signal's largest value), across
+    the acceleration, the circles and a state round trip (get_state / set_state)."""
+    plant = Plant(default_parameters(modes_per_beam=2))
+    config = ControllerConfig(mode="adaptive", load_share=0.3)
+    reference = Controller(config)
+    compiled = Controller(config.replace(implementation="compiled"))
+    fields = ("tau", "tau_hat", "desired_pose", "estimated_pose", "estimated_rate", "mu_pose", "s_mu", "a_hat")
+    rows = {f: ([], []) for f in fields}
+    for k in range(2500):  # 5 s: the accelerating half circle and the first full circle
+        if k % 100 == 0:
+            compiled.set_state(reference.get_state())
+        out = plant.outputs()
+        measurements = Measurements(out.theta, out.omega, out.strain)
+        first, second = reference.step(measurements), compiled.step(measurements)
+        assert first.saturated == second.saturated and first.time == second.time
+        for f in fields:
+            rows[f][0].append(getattr(first, f))
+            rows[f][1].append(getattr(second, f))
+        plant.step(0.002, first.tau)
+    for f in fields:
+        expected, actual = np.array(rows[f][0]), np.array(rows[f][1])
+        scale = np.abs(expected).max(axis=0)  # per component; a component that stays 0 must stay exactly 0
+        worst = np.abs(actual - expected).max(axis=0)
+        assert np.all(worst <= 1e-12 * scale), (f, worst, scale)
+    assert np.ptp(np.array(rows["a_hat"][0]), axis=0).max() > 1e-3  # the adaptation moved
+    np.testing.assert_allclose(compiled.get_state(), reference.get_state(), rtol=1e-9, atol=1e-12)

@@ -97,6 +97,21 @@ def test_co_simulation_equals_the_direct_loop(fmus, cache):
     np.testing.assert_array_equal(result.table["Controller.a_hat_1"][1:], direct.a_hat[:-1, 0])
 
 
+def test_compiled_controller_fmu_follows_the_python_reference(fmus, cache):
+    """implementation = compiled (the HIL default): the same closed loop through fmpy, to rounding."""
+    poses, torques = {}, {}
+    for implementation in ("python", "compiled"):
+        simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive", "implementation": implementation}},
+                                  cache=cache)
+        result = simulation.run(1.0)
+        simulation.terminate()
+        poses[implementation] = np.column_stack([result.table[f"Plant.payload_{k}"] for k in ("x", "y", "phi")])
+        torques[implementation] = np.column_stack([result.table[f"Controller.tau_{j}"] for j in range(1, 7)])
+    np.testing.assert_allclose(poses["compiled"], poses["python"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(torques["compiled"], torques["python"], rtol=0, atol=1e-9 * np.abs(torques["python"]).max())
+    assert np.abs(torques["python"]).max() > 0.1  # the arms are driven
+
+
 def test_checkpoint_restore_repeats_and_branches(fmus, cache):
     simulation = CoSimulation(fmus, cache=cache)
     simulation.run(0.1)
@@ -261,8 +276,9 @@ def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
     assert "did not start" in completed.stdout and "mu = 1.0" in completed.stdout
 
 
-def test_controller_fmu_refuses_a_non_finite_measurement(fmus, cache):
-    simulation = CoSimulation(fmus, cache=cache)
+@pytest.mark.parametrize("implementation", ["python", "compiled"])
+def test_controller_fmu_refuses_a_non_finite_measurement(fmus, cache, implementation):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"implementation": implementation}}, cache=cache)
     simulation.run(0.004)
     simulation.components["Controller"].set("theta_2", float("nan"))
     with pytest.raises(CoSimulationError) as info:
