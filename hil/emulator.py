@@ -162,7 +162,7 @@ class DriveEmulator:
         self._delayed: list[tuple[float, can.Message]] = []
         self._next_status = 0.0
         self._plant_failed = False
-        self._prepared: tuple | None = None  # (cycle, unit states, plant time), outputs, frames
+        self._prepared: tuple | None = None  # (cycle, unit states, plant time), frames, history row
         self._clock_start: float | None = None  # realtime: the wall time of plant time 0
         self._next_sample: float | None = None  # realtime: plant time the next SYNC is expected at
         self._ahead: object | None = None  # realtime: the plant's state before it was integrated ahead
@@ -174,34 +174,51 @@ class DriveEmulator:
         their commands applied), or nothing arrived for ``idle_timeout`` seconds."""
         self._send_status_all()
         last_activity = self.timer()
+        timeout = 0.0
+        answered = False
         while stop is None or not stop.is_set():
-            now = self.timer()
-            self._flush_delayed(now)
-            if now >= self._next_status:
-                self._send_status_all()
-            if self.watchdog_timeout is not None:
-                self._wall_watchdog(now)
-            timeout = min(self._next_status - now, 0.05)
-            if self._delayed:
-                timeout = min(timeout, self._delayed[0][0] - now)
-            if self.clock == "realtime" and self._clock_start is not None:
-                # no commands for a period (the controller stalled): the plant goes on, a period behind
-                self._advance_to(now - self._clock_start - self.period)
+            # right after answering a SYNC, straight back to the bus: the adapter is taking the
+            # frames and sending its torques now, and this thread's housekeeping would hold the
+            # interpreter it shares with an adapter in this process
+            if not answered or self._delayed:
+                timeout = self._housekeeping()
+            else:  # the housekeeping at the latest a period on
                 timeout = min(timeout, self.period)
             try:
                 frame = self.bus.recv(timeout=max(timeout, 0.0))
             except can.CanError as error:  # the interface went down: keep the watchdog running
                 self.events.append((self.cycle, f"receive failed: {error}"))
                 time.sleep(0.01)
+                answered = False
                 continue
+            answered = False
             if frame is None:
                 if idle_timeout is not None and self.timer() - last_activity > idle_timeout:
                     return
                 continue
             if self.handle(frame):
                 last_activity = self.timer()
+                answered = self.pending is not None and frame.arbitration_id == self.protocol.sync.frame_id
             if max_cycles is not None and self.cycle + 1 >= max_cycles and self.pending is None:
                 return
+
+    def _housekeeping(self) -> float:
+        """Delayed frames, status frames, the wall-clock watchdog, the plant's clock; returns
+        how long the bus may be waited on before the next of these is due."""
+        now = self.timer()
+        self._flush_delayed(now)
+        if now >= self._next_status:
+            self._send_status_all()
+        if self.watchdog_timeout is not None:
+            self._wall_watchdog(now)
+        timeout = min(self._next_status - now, 0.05)
+        if self._delayed:
+            timeout = min(timeout, self._delayed[0][0] - now)
+        if self.clock == "realtime" and self._clock_start is not None:
+            # no commands for a period (the controller stalled): the plant goes on, a period behind
+            self._advance_to(now - self._clock_start - self.period)
+            timeout = min(timeout, self.period)
+        return timeout
 
     def handle(self, frame: can.Message) -> bool:
         """Act on one received frame; False for frames not addressed to the drive side
@@ -262,13 +279,13 @@ class DriveEmulator:
                 self._send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
                                        is_extended_id=False, data=bytes(8)))
         if prepared is not None and prepared[0] == (self.cycle, self._unit_states(), self.plant.time):
-            out, frames = prepared[1], prepared[2]
+            frames, row = prepared[1], prepared[2]
         else:
             out = self.plant.outputs()
-            frames = self._sensor_frames(out, self.cycle)
+            frames, row = self._sensor_frames(out, self.cycle), self._history_row(out, self.cycle)
         self._send_sensors(frames)
         time.sleep(0)  # yield: an adapter in this interpreter takes the frames now, not after the bookkeeping
-        self._record(out)
+        self.history.append(row)
         self.pending = self.cycle
         for unit in self.units.values():
             unit.command = None
@@ -441,8 +458,8 @@ class DriveEmulator:
         """The next cycle's frames, right after the plant reached its sampling time, so that
         SYNC is answered at once."""
         out = self.plant.outputs()
-        self._prepared = ((self.cycle + 1, self._unit_states(), self.plant.time), out,
-                          self._sensor_frames(out, self.cycle + 1))
+        self._prepared = ((self.cycle + 1, self._unit_states(), self.plant.time), self._sensor_frames(out, self.cycle + 1),
+                          self._history_row(out, self.cycle + 1))
 
     def _unit_states(self) -> tuple:
         return tuple(u.state for u in self.units.values()) + (self.amplifier_state,)
@@ -514,12 +531,13 @@ class DriveEmulator:
             self.events.append((self.cycle, f"send failed: {error}"))
 
     # -- what happened ---------------------------------------------------------------------
-    def _record(self, out) -> None:
+    def _history_row(self, out, cycle: int) -> tuple:
+        """The trace's row of the SYNC of ``cycle``, sampled in ``out``: made with its frames."""
         tau = np.zeros(6)
         for unit in self.units.values():
             tau[unit.joints] = unit.torque
         enabled = [unit.enabled for unit in self.units.values()]
-        self.history.append((self.cycle, out.time, *out.payload_pose, *tau, *enabled))
+        return (cycle, out.time, *out.payload_pose, *tau, *enabled)
 
     def trace(self) -> dict[str, np.ndarray]:
         """Per served cycle, at its SYNC: cycle, plant time, payload pose, the torque applied
