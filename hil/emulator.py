@@ -174,16 +174,19 @@ class DriveEmulator:
         their commands applied), or nothing arrived for ``idle_timeout`` seconds."""
         self._send_status_all()
         last_activity = self.timer()
-        timeout = 0.0
+        due = last_activity  # when the housekeeping must run next, at the latest
         answered = False
         while stop is None or not stop.is_set():
             # right after answering a SYNC, straight back to the bus: the adapter is taking the
             # frames and sending its torques now, and this thread's housekeeping would hold the
-            # interpreter it shares with an adapter in this process
-            if not answered or self._delayed:
+            # interpreter it shares with an adapter in this process; the housekeeping waits
+            # for the next frame, and never beyond its due time
+            now = self.timer()
+            if answered and not self._delayed and now < due:
+                timeout = due - now
+            else:
                 timeout = self._housekeeping()
-            else:  # the housekeeping at the latest a period on
-                timeout = min(timeout, self.period)
+                due = self.timer() + min(timeout, self.period)
             try:
                 frame = self.bus.recv(timeout=max(timeout, 0.0))
             except can.CanError as error:  # the interface went down: keep the watchdog running

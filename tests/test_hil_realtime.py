@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 import time
 
 import numpy as np
 import pytest
 
 from hil import DriveEmulator, Protocol, open_bus
-from hil.protocol import DRIVE_COMMANDS
+from hil.protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES
 from hil.realtime import CPU_DMA_LATENCY, LatencySettings, LatencyTuning
 from plant import Plant, default_parameters
 
@@ -204,6 +205,38 @@ def test_realtime_emulator_without_commands_follows_the_wall_clock():
         lag = (time.perf_counter() - start) - drives.emulator.plant.time
         assert 0.99 * PERIOD <= lag <= 2 * PERIOD + 0.005  # a period behind, no more
     finally:
+        drives.close()
+
+
+def test_the_wall_watchdog_fires_when_only_syncs_arrive():
+    """A SYNC master without torque commands: the serving loop goes straight back to the bus
+    after each answer, but its housekeeping still runs at least once a period, so the drives'
+    watchdog turns the torque off (SYNCs at twice the rate, so that one always comes before a
+    period is over)."""
+    drives = Drives("rt-sync-only")
+    emulator, p = drives.emulator, drives.protocol
+    emulator.watchdog_timeout = 0.02
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
+    try:
+        drives.sync(0)
+        drives.torques(0, 0.5)
+        thread.start()
+        start = time.perf_counter()
+        k = 1
+        while time.perf_counter() < start + 0.2:
+            drives.buses[1].send(p.frame(p.sync, counter=k))
+            k += 1
+            time.sleep(PERIOD / 2)
+        stop.set()
+        thread.join()
+        snapshot = emulator.snapshot()
+        assert set(snapshot["states"].values()) == {DRIVE_STATES["fault"]}
+        assert set(snapshot["fault_codes"].values()) == {FAULT_CODES["watchdog"]}
+        assert np.all(snapshot["tau"] == 0.0)
+        assert any("no valid command" in text for _, text in snapshot["events"])
+    finally:
+        stop.set()
         drives.close()
 
 
