@@ -139,8 +139,8 @@ def add_commands(sub) -> None:
     hil.add_argument("--omega-c", type=float, default=4.0)
     hil.add_argument("--controller-fmu", default=None, help="an existing Controller.fmu (default: build one)")
     hil.add_argument("--controller-implementation", choices=IMPLEMENTATIONS, default="compiled",
-                     help="the control law as one numba call (compiled, the default: about 10 us per sample) or "
-                          "the Python reference of the co-simulation (python: about 75 us)")
+                     help="the control law as one numba call (compiled, the default: a doStep takes about 11 us) "
+                          "or the co-simulation's Python reference (python: about 70 us)")
     hil.add_argument("--out", default="results/hil", help="folder for hil.csv, hil.json, traffic.asc")
     hil.add_argument("--log", default=None, help="traffic log file; .asc, .blf, .log, ... (python-can)")
     hil.add_argument("--no-pm-qos", action="store_true",

@@ -55,7 +55,7 @@ class ControllerConfig:
             problems.append(f"mode = {self.mode!r}: expected one of {MODES}")
         if self.implementation not in IMPLEMENTATIONS:
             problems.append(f"implementation = {self.implementation!r}: expected one of {IMPLEMENTATIONS}")
-        elif self.implementation == "compiled" and not isinstance(self.trajectory, CircleTrajectory):
+        elif self.implementation == "compiled" and type(self.trajectory) is not CircleTrajectory:
             problems.append(f"trajectory {self.trajectory!r}: the compiled implementation follows the "
                             "CircleTrajectory only; use implementation 'python' for others")
         if not (0.0 < self.load_share < 1.0):

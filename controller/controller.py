@@ -47,6 +47,22 @@ def _wrap(angle: float) -> float:
     return float(np.arctan2(math.sin(angle), math.cos(angle)))
 
 
+def _check_payload_sensor(measurements: Measurements) -> None:
+    if measurements.payload_pose is None or measurements.payload_rate is None:
+        raise ConfigurationError("ideal_payload_sensor is on but the measurements carry no "
+                                 "payload_pose / payload_rate")
+    _finite("payload_pose", measurements.payload_pose)
+    _finite("payload_rate", measurements.payload_rate)
+
+
+def _check_measurements(measurements: Measurements, ideal_payload_sensor: bool) -> None:
+    """Raise what the Python implementation raises for these measurements."""
+    for name in ("theta", "omega", "strain"):
+        _finite(name, getattr(measurements, name))
+    if ideal_payload_sensor:
+        _check_payload_sensor(measurements)
+
+
 def _finite(name: str, values) -> list[float]:
     """The measurement as plain floats; non-finite values raise :class:`ControllerError`."""
     floats = values.tolist() if isinstance(values, np.ndarray) else list(values)
@@ -91,11 +107,23 @@ class Controller:
         self.estimator.reset()
         self._load_law()
 
+    @property
+    def a_hat(self) -> np.ndarray:
+        """The current estimate of a = (m, c_x, c_y, J_zz); with the compiled law, a view of its state."""
+        return self._a_hat if self._law is None else self._law.a_hat
+
+    @a_hat.setter
+    def a_hat(self, value) -> None:
+        if self._law is None:
+            self._a_hat = value
+        else:
+            self._law.a_hat[:] = value
+
     def _load_law(self) -> None:
-        """The compiled law takes over a_hat and the filter's state (a_hat becomes a view of its state)."""
+        """The compiled law takes over the filter's state (its own from then on: ``estimator``
+        keeps the state it had here)."""
         if self._law is not None:
             self._law.load(self.a_hat, self.estimator._previous, self.estimator._rate)
-            self.a_hat = self._law.a_hat
 
     def get_state(self) -> np.ndarray:
         """a_hat, the sample count and the estimator's filter state, as one flat array."""
@@ -135,13 +163,12 @@ class Controller:
         omega = _finite("omega", measurements.omega)
         strain = _finite("strain", measurements.strain)
         c = self.config
+        if c.ideal_payload_sensor:
+            _check_payload_sensor(measurements)
         t = self.time
         desired_pose, desired_rate, desired_acceleration = self._desired(t)
         rho, rho_rate = self.estimator.advance(theta, omega, strain, desired_pose[2])
         if c.ideal_payload_sensor:
-            if measurements.payload_pose is None or measurements.payload_rate is None:
-                raise ConfigurationError("ideal_payload_sensor is on but the measurements carry no "
-                                         "payload_pose / payload_rate")
             rho = np.asarray(measurements.payload_pose, dtype=float).tolist()
             rho_rate = np.asarray(measurements.payload_rate, dtype=float).tolist()
         rigid = (rigid_forward(self._rigid[0], ARM_VALUES[0](theta), desired_pose[2]),
@@ -209,18 +236,14 @@ class Controller:
         inputs[6:12] = measurements.omega
         inputs[12:20] = measurements.strain
         ideal = self.config.ideal_payload_sensor
+        if ideal and (measurements.payload_pose is None or measurements.payload_rate is None):
+            _check_measurements(measurements, ideal)  # the errors in the Python implementation's order
         if ideal:
-            if measurements.payload_pose is None or measurements.payload_rate is None:
-                raise ConfigurationError("ideal_payload_sensor is on but the measurements carry no "
-                                         "payload_pose / payload_rate")
             inputs[20:23] = measurements.payload_pose
             inputs[23:26] = measurements.payload_rate
         t = self.time
         if not law.step(t, ideal):
-            for name in ("theta", "omega", "strain"):
-                _finite(name, getattr(measurements, name))
-            raise ControllerError(f"non-finite payload measurement: pose {list(measurements.payload_pose)}, "
-                                  f"rate {list(measurements.payload_rate)}")
+            _check_measurements(measurements, ideal)
         self.samples += 1
         v = law.out.copy()
         return ControllerOutput(t, v[0:6], v[6:9], v[9:12], v[12:15], v[15:18], v[18:21], v[21:24], v[24:28],

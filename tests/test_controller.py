@@ -157,32 +157,99 @@ def test_non_finite_measurements_are_refused_without_touching_the_state(implemen
     np.testing.assert_array_equal(controller.get_state(), saved)
 
 
-def test_compiled_law_agrees_with_the_python_reference_along_a_closed_loop_run():
-    """A second implementation: the numba law, fed each sample the measurements that the
-    Python controller closing the loop receives, and given that controller's state every
-    100 samples, returns the same outputs to rounding (1e-12 of each signal's largest value), across
-    the acceleration, the circles and a state round trip (get_state / set_state)."""
-    plant = Plant(default_parameters(modes_per_beam=2))
-    config = ControllerConfig(mode="adaptive", load_share=0.3)
-    reference = Controller(config)
-    compiled = Controller(config.replace(implementation="compiled"))
-    fields = ("tau", "tau_hat", "desired_pose", "estimated_pose", "estimated_rate", "mu_pose", "s_mu", "a_hat")
-    rows = {f: ([], []) for f in fields}
-    for k in range(2500):  # 5 s: the accelerating half circle and the first full circle
-        if k % 100 == 0:
-            compiled.set_state(reference.get_state())
-        out = plant.outputs()
-        measurements = Measurements(out.theta, out.omega, out.strain)
-        first, second = reference.step(measurements), compiled.step(measurements)
-        assert first.saturated == second.saturated and first.time == second.time
-        for f in fields:
-            rows[f][0].append(getattr(first, f))
-            rows[f][1].append(getattr(second, f))
-        plant.step(0.002, first.tau)
-    for f in fields:
-        expected, actual = np.array(rows[f][0]), np.array(rows[f][1])
-        scale = np.abs(expected).max(axis=0)  # per component; a component that stays 0 must stay exactly 0
+COMPILED_CASES = {
+    "adaptive, C1 = 0.3": dict(mode="adaptive", load_share=0.3),
+    "pd, mu = 0.5": dict(mode="pd", mu=0.5),
+    "fixed, 3 modes in the model": dict(mode="fixed", modes_per_beam=3),
+    "fixed, rigid model": dict(mode="fixed", modes_per_beam=0),
+    "adaptive, ideal payload sensor": dict(mode="adaptive", ideal_payload_sensor=True, load_share=0.7),
+}
+OUTPUT_FIELDS = ("tau", "tau_hat", "desired_pose", "estimated_pose", "estimated_rate", "mu_pose", "s_mu", "a_hat")
+
+
+def assert_same_outputs(reference: list, compiled: list) -> None:
+    """Each output of the compiled law within 1e-12 of its largest value over the run (a
+    component that stays 0 must stay exactly 0); the same saturation and times."""
+    assert [r.saturated for r in reference] == [c.saturated for c in compiled]
+    assert [r.time for r in reference] == [c.time for c in compiled]
+    for name in OUTPUT_FIELDS:
+        expected = np.array([getattr(r, name) for r in reference])
+        actual = np.array([getattr(c, name) for c in compiled])
+        scale = np.abs(expected).max(axis=0)
         worst = np.abs(actual - expected).max(axis=0)
-        assert np.all(worst <= 1e-12 * scale), (f, worst, scale)
-    assert np.ptp(np.array(rows["a_hat"][0]), axis=0).max() > 1e-3  # the adaptation moved
-    np.testing.assert_allclose(compiled.get_state(), reference.get_state(), rtol=1e-9, atol=1e-12)
+        assert np.all(worst <= 1e-12 * scale), (name, worst, scale)
+
+
+@pytest.mark.parametrize("case", COMPILED_CASES)
+def test_compiled_law_agrees_with_the_python_reference_along_a_closed_loop_run(case):
+    """A second implementation: the numba law, fed each sample the measurements that the
+    Python controller closing the loop receives, returns the same outputs to rounding over
+    2 s (the accelerating half circle), from beams deformed at the start (so the first
+    sample's filtered elastic rate is tested too); a state round trip (get_state /
+    set_state) half way."""
+    plant = Plant(default_parameters(modes_per_beam=2))
+    plant.reset(elastic=1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2]))
+    assert np.abs(plant.outputs().strain).min() > 1e-6
+    config = ControllerConfig(**COMPILED_CASES[case])
+    python, compiled = Controller(config), Controller(config.replace(implementation="compiled"))
+    outputs = ([], [])
+    for k in range(1000):
+        if k == 500:
+            compiled.set_state(python.get_state())
+        out = plant.outputs()
+        measurements = Measurements(out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate)
+        outputs[0].append(python.step(measurements))
+        outputs[1].append(compiled.step(measurements))
+        plant.step(0.002, outputs[0][-1].tau)
+    assert_same_outputs(*outputs)
+    # at rest with deformed beams: the first sample's elastic rate is 0 by definition (no sample
+    # before it), the second's is not
+    assert np.all(outputs[0][0].estimated_rate == 0.0)
+    assert np.abs(outputs[0][1].estimated_rate).max() > 1e-4
+    if config.mode == "adaptive":
+        assert np.ptp(np.array([o.a_hat for o in outputs[0]]), axis=0).max() > 1e-3  # the adaptation moved
+    else:
+        assert np.all(np.array([o.a_hat for o in outputs[1]]) == outputs[1][0].a_hat)
+    np.testing.assert_allclose(compiled.get_state(), python.get_state(), rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("trajectory_period", [4.0, 2.5])
+def test_compiled_law_follows_every_phase_of_the_trajectory(trajectory_period):
+    """Samples in every phase of the motion (the acceleration, the circles, the deceleration,
+    the hold after 5 T) on the same measurements: both implementations alike."""
+    plant = Plant(default_parameters(modes_per_beam=2))
+    plant.reset(elastic=1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2]),
+                payload_rate=(0.05, -0.02, 0.1))
+    out = plant.outputs()
+    config = ControllerConfig(mode="adaptive", trajectory=CircleTrajectory(period=trajectory_period))
+    python, compiled = Controller(config), Controller(config.replace(implementation="compiled"))
+    outputs = ([], [])
+    for t in np.arange(-0.5, 6.0, 0.25) * trajectory_period:
+        state = python.get_state()
+        state[4] = round(t / config.sample_period)  # the sample count: the controller's clock
+        for controller, results in zip((python, compiled), outputs):
+            controller.set_state(state)
+            for k in range(3):
+                measurements = Measurements(out.theta + 1e-3 * k, out.omega, out.strain * (1 + k))
+                results.append(controller.step(measurements))
+    assert_same_outputs(*outputs)
+    times = [o.time for o in outputs[0]]
+    assert min(times) < 0 < trajectory_period < max(times) and max(times) > 5 * trajectory_period
+
+
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_ideal_payload_sensor_refuses_missing_or_non_finite_values_without_touching_the_state(implementation):
+    from controller import ControllerError
+
+    plant = Plant(default_parameters(modes_per_beam=2))
+    out = plant.outputs()
+    controller = Controller(ControllerConfig(ideal_payload_sensor=True, implementation=implementation))
+    controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate))
+    saved = controller.get_state()
+    with pytest.raises(ConfigurationError, match="carry no payload_pose / payload_rate"):
+        controller.step(Measurements(out.theta, out.omega, out.strain))
+    rate = out.payload_rate.copy()
+    rate[2] = np.inf
+    with pytest.raises(ControllerError, match="non-finite payload_rate"):
+        controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose, rate))
+    np.testing.assert_array_equal(controller.get_state(), saved)

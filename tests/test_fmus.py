@@ -112,8 +112,10 @@ def test_compiled_controller_fmu_follows_the_python_reference(fmus, cache):
     assert np.abs(torques["python"]).max() > 0.1  # the arms are driven
 
 
-def test_checkpoint_restore_repeats_and_branches(fmus, cache):
-    simulation = CoSimulation(fmus, cache=cache)
+@pytest.mark.parametrize("implementation", ["python", "compiled"])
+def test_checkpoint_restore_repeats_and_branches(fmus, cache, implementation):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive", "implementation": implementation}},
+                              cache=cache)
     simulation.run(0.1)
     checkpoint = simulation.checkpoint()
     first = simulation.run(0.3).table.copy()
