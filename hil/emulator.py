@@ -403,8 +403,23 @@ class DriveEmulator:
             self._fault(unit, unit.last_reject if unit.last_reject in FAULT_CODES else "watchdog")
 
     def _wall_watchdog(self, now: float) -> None:
+        def expired(unit: DriveUnit) -> bool:
+            return unit.enabled and unit.armed and now - unit.last_valid > self.watchdog_timeout
+
+        if not any(map(expired, self.units.values())):
+            return
+        # frames this loop has not handled yet count from their arrival, as in a drive that
+        # takes each frame as it comes: a watchdog runs out only if no valid command arrived
+        while True:
+            try:
+                frame = self.bus.recv(0.0)
+            except can.CanError:
+                break
+            if frame is None:
+                break
+            self.handle(frame)
         for unit in self.units.values():
-            if unit.enabled and unit.armed and now - unit.last_valid > self.watchdog_timeout:
+            if expired(unit):
                 self._back_to(self._plant_time(now))
                 self.events.append((self.cycle, f"{unit.node}: no valid command for "
                                                 f"{1e3 * (now - unit.last_valid):.1f} ms"))

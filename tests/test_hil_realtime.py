@@ -240,6 +240,36 @@ def test_the_wall_watchdog_fires_when_only_syncs_arrive():
         drives.close()
 
 
+@pytest.mark.parametrize("queued", [True, False])
+def test_the_wall_watchdog_counts_a_command_waiting_on_the_bus(queued):
+    """The serving loop came round late (its thread was busy): a valid command already on the
+    bus counts from when it arrived, as in a drive that takes frames as they come; with none
+    there the watchdog turns the torque off."""
+    clock = Clock()
+    drives = Drives("rt-queued", clock=clock)
+    emulator, p = drives.emulator, drives.protocol
+    emulator.watchdog_timeout = 5 * PERIOD
+    try:
+        drives.sync(0)
+        drives.cycle(1, torques_at=0.5, sync_at=1.0)  # cycle 0's torques, then SYNC 1
+        drives.at(1.5)
+        if queued:  # cycle 1's torques sent, not handled yet
+            for message in p.torque_messages:
+                drives.buses[1].send(p.frame(message, {s.name: 0.25 for s in message.signals
+                                                       if s.name.startswith("tau_")}, counter=1))
+        drives.at(7.0)  # the loop's next round, 5.5 periods after the last command it handled
+        emulator._housekeeping()
+        snapshot = emulator.snapshot()
+        if queued:
+            assert set(snapshot["states"].values()) == {DRIVE_STATES["enabled"]}
+            assert np.all(snapshot["tau"] == 0.25)
+        else:
+            assert set(snapshot["fault_codes"].values()) == {FAULT_CODES["watchdog"]}
+            assert np.all(snapshot["tau"] == 0.0)
+    finally:
+        drives.close()
+
+
 @pytest.mark.skipif(not os.access(CPU_DMA_LATENCY, os.W_OK), reason=f"{CPU_DMA_LATENCY} is not writable here")
 def test_pm_qos_request_holds_wake_up_latency_at_zero_and_is_withdrawn():
     before = system_dma_latency()
