@@ -236,9 +236,9 @@ class Controller:
         inputs[6:12] = measurements.omega
         inputs[12:20] = measurements.strain
         ideal = self.config.ideal_payload_sensor
-        if ideal and (measurements.payload_pose is None or measurements.payload_rate is None):
-            _check_measurements(measurements, ideal)  # the errors in the Python implementation's order
         if ideal:
+            if measurements.payload_pose is None or measurements.payload_rate is None:
+                _check_measurements(measurements, ideal)  # raises, in the Python implementation's order
             inputs[20:23] = measurements.payload_pose
             inputs[23:26] = measurements.payload_rate
         t = self.time

@@ -29,8 +29,8 @@ PARAMETERS = {
     "torque_limit": (Real, 20.0, "joint torque saturation (N m)"),
     "ideal_payload_sensor": (Boolean, False, "use the payload pose inputs instead of the estimate"),
     "modes_per_beam": (Integer, 2, "modes per beam of the controller's own modal model"),
-    "implementation": (String, "python", "python (the reference) or compiled (numba, a tenth of the time "
-                                         "per sample; for the HIL loop)"),
+    "implementation": (String, "python",
+                       "python (the reference) or compiled (numba, a tenth of the time per sample; for the HIL loop)"),
 }
 INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE
 DIAGNOSTICS = (

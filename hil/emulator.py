@@ -476,8 +476,9 @@ class DriveEmulator:
         """The next cycle's frames, right after the plant reached its sampling time, so that
         SYNC is answered at once."""
         out = self.plant.outputs()
-        self._prepared = ((self.cycle + 1, self._unit_states(), self.plant.time), self._sensor_frames(out, self.cycle + 1),
-                          self._history_row(out, self.cycle + 1))
+        cycle = self.cycle + 1
+        self._prepared = ((cycle, self._unit_states(), self.plant.time), self._sensor_frames(out, cycle),
+                          self._history_row(out, cycle))
 
     def _unit_states(self) -> tuple:
         return tuple(u.state for u in self.units.values()) + (self.amplifier_state,)

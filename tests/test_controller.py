@@ -114,8 +114,8 @@ def test_joint_torques_realize_the_task_space_force(load_share, implementation):
     ({"mode": "lqr"}, "mode = 'lqr'"),
     ({"adaptation_gain": (1.0, -1.0, 1.0, 1.0)}, "adaptation_gain"),
     ({"implementation": "cython"}, "implementation = 'cython': expected one of ('python', 'compiled')"),
-    ({"implementation": "compiled", "trajectory": lambda t: None}, "the compiled implementation follows the "
-                                                                    "CircleTrajectory only"),
+    ({"implementation": "compiled", "trajectory": lambda t: None},
+     "the compiled implementation follows the CircleTrajectory only"),
 ])
 def test_bad_configuration_is_rejected(changes, message):
     with pytest.raises(ConfigurationError) as info:
@@ -158,11 +158,11 @@ def test_non_finite_measurements_are_refused_without_touching_the_state(implemen
 
 
 COMPILED_CASES = {
-    "adaptive, C1 = 0.3": dict(mode="adaptive", load_share=0.3),
-    "pd, mu = 0.5": dict(mode="pd", mu=0.5),
-    "fixed, 3 modes in the model": dict(mode="fixed", modes_per_beam=3),
-    "fixed, rigid model": dict(mode="fixed", modes_per_beam=0),
-    "adaptive, ideal payload sensor": dict(mode="adaptive", ideal_payload_sensor=True, load_share=0.7),
+    "adaptive, C1 = 0.3": {"mode": "adaptive", "load_share": 0.3},
+    "pd, mu = 0.5": {"mode": "pd", "mu": 0.5},
+    "fixed, 3 modes in the model": {"mode": "fixed", "modes_per_beam": 3},
+    "fixed, rigid model": {"mode": "fixed", "modes_per_beam": 0},
+    "adaptive, ideal payload sensor": {"mode": "adaptive", "ideal_payload_sensor": True, "load_share": 0.7},
 }
 OUTPUT_FIELDS = ("tau", "tau_hat", "desired_pose", "estimated_pose", "estimated_rate", "mu_pose", "s_mu", "a_hat")
 
