@@ -4,12 +4,15 @@ drive emulator.
 Prints median, 99th percentile and maximum over the cycles, split into the wait for the
 sensor frames (SYNC to the last of them decoded: the emulator's answer and the bus) and the
 adapter's own work (the Controller.fmu step, encoding and sending the torques). The adapter
-paces its cycles at the period. Runs (``--runs``): the emulator in a thread of this
-interpreter on python-can's virtual bus, on the real-time clock (the plant follows the wall
-clock) or lockstep (one period per cycle), with the adapter's PM QoS request (its default) or
-without; and ``coflex emulate`` in a process of its own on udp_multicast. Two reference
-figures come first: Controller.fmu's doStep alone, paced the same way (this machine's own
-jitter on a fixed part of the work), and the wire time a real bus would add.
+paces its cycles at the period. Runs (``--runs``, each
+``BUS[@CHANNEL]:CLOCK:qos|noqos[:thread|process]``): the emulator on python-can's virtual bus,
+on SocketCAN (``socketcan@vcan0``, where the kernel has vcan) or on udp_multicast; on the
+real-time clock (the plant follows the wall clock) or lockstep (one period per cycle); with
+the adapter's PM QoS request (its default) or without; in a thread of this interpreter (the
+default on virtual and SocketCAN) or as ``coflex emulate`` in a process of its own (the
+default on udp_multicast). Two reference figures come first: Controller.fmu's doStep alone,
+paced the same way (this machine's own jitter on a fixed part of the work), and the wire time
+a real bus would add.
 
 Run: python benchmarks/bench_hil.py [--cycles 10000] [--rate 500] [--protocol classic|fd]
 [--implementation compiled|python]
@@ -26,15 +29,46 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 
-def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bool, cycles: int, rate: float,
-            parameters: dict) -> dict:
-    """One run of ``cycles`` against the emulator: in a thread on the virtual bus, or
-    ``coflex emulate`` in its own process on udp_multicast."""
+@dataclass(frozen=True)
+class Run:
+    """One ``--runs`` item: ``BUS[@CHANNEL]:CLOCK:qos|noqos[:thread|process]``."""
+
+    bus: str
+    channel: str | None
+    clock: str
+    pm_qos: bool
+    emulator_process: bool
+
+    @classmethod
+    def parse(cls, spec: str) -> Run:
+        parts = spec.split(":")
+        if len(parts) not in (3, 4) or parts[1] not in ("realtime", "lockstep") or parts[2] not in ("qos", "noqos") \
+                or (len(parts) == 4 and parts[3] not in ("thread", "process")):
+            raise SystemExit(f"--runs item {spec!r}: expected BUS[@CHANNEL]:realtime|lockstep:qos|noqos"
+                             "[:thread|process], e.g. virtual:realtime:qos or socketcan@vcan0:lockstep:qos")
+        bus, _, channel = parts[0].partition("@")
+        if bus == "socketcan" and not channel:
+            raise SystemExit(f"--runs item {spec!r}: SocketCAN needs a channel, e.g. socketcan@vcan0")
+        process = parts[3] == "process" if len(parts) == 4 else bus == "udp_multicast"
+        if bus == "virtual" and process:
+            raise SystemExit(f"--runs item {spec!r}: python-can's virtual bus does not leave its process")
+        return cls(bus, channel or None, parts[1], parts[2] == "qos", process)
+
+    @property
+    def label(self) -> str:
+        where = f"{self.bus}@{self.channel}" if self.bus == "socketcan" else self.bus
+        return where + (" (proc)" if self.emulator_process and self.bus != "udp_multicast" else "")
+
+
+def measure(fmu: Path, protocol_name: str, spec: Run, cycles: int, rate: float, parameters: dict) -> dict:
+    """One run of ``cycles`` against the emulator, in a thread of this interpreter or as
+    ``coflex emulate`` in its own process."""
     from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
     from hil.realtime import LatencySettings
 
@@ -42,24 +76,23 @@ def measure(fmu: Path, protocol_name: str, bus_kind: str, clock: str, pm_qos: bo
     # a drive watchdog of 0.1 s and no stop on misses: the benchmark counts the misses
     watchdog_cycles = max(3, round(0.1 * rate))
     process = thread = None
-    if bus_kind == "virtual":
-        channel = f"bench-{clock}-{pm_qos}"
-        emulator_bus = open_bus("virtual", channel, fd=protocol.fd)
-        emulator = DriveEmulator(emulator_bus, protocol, clock=clock, period=1.0 / rate,
-                                 watchdog_timeout=watchdog_cycles / rate if clock == "realtime" else None)
+    channel = spec.channel or (f"bench-{spec.clock}-{spec.pm_qos}" if spec.bus == "virtual" else
+                               f"239.74.{random.randint(0, 255)}.{random.randint(1, 254)}")
+    if not spec.emulator_process:
+        emulator_bus = open_bus(spec.bus, channel, fd=protocol.fd)
+        emulator = DriveEmulator(emulator_bus, protocol, clock=spec.clock, period=1.0 / rate,
+                                 watchdog_timeout=watchdog_cycles / rate if spec.clock == "realtime" else None)
         stop = threading.Event()
         thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
         thread.start()
-    else:
-        channel = f"239.74.{random.randint(0, 255)}.{random.randint(1, 254)}"
-        process = subprocess.Popen([sys.executable, "-m", "coflex.cli", "emulate", "--interface", bus_kind,
+    else:  # the adapter waits for its nodes to report ready: imports and the plant's kernels first
+        process = subprocess.Popen([sys.executable, "-m", "coflex.cli", "emulate", "--interface", spec.bus,
                                     "--channel", channel, "--protocol", protocol_name, "--rate", str(rate),
-                                    "--clock", clock, "--watchdog-cycles", str(watchdog_cycles),
+                                    "--clock", spec.clock, "--watchdog-cycles", str(watchdog_cycles),
                                     "--idle-timeout", "5", "--quiet"])
-        time.sleep(3.0)  # its imports and the plant's kernels
-    bus = open_bus(bus_kind, channel, fd=protocol.fd)
-    settings = AdapterSettings(period=1.0 / rate, clock="realtime", max_missed=cycles, ready_timeout=20.0,
-                               latency=LatencySettings(pm_qos=pm_qos))
+    bus = open_bus(spec.bus, channel, fd=protocol.fd)
+    settings = AdapterSettings(period=1.0 / rate, clock="realtime", max_missed=cycles, ready_timeout=300.0,
+                               latency=LatencySettings(pm_qos=spec.pm_qos))
     adapter = HilAdapter(bus, protocol, fmu, {**parameters, "sample_period": 1.0 / rate}, settings)
     run = adapter.run(cycles=cycles)
     if thread is not None:
@@ -118,8 +151,10 @@ def main() -> None:
                         help="the controller's implementation in the runs (default compiled, as coflex hil)")
     parser.add_argument("--runs", default="virtual:realtime:qos,virtual:lockstep:qos,virtual:realtime:noqos,"
                                           "udp_multicast:realtime:qos",
-                        help="comma-separated BUS:CLOCK:qos|noqos (default: all four)")
+                        help="comma-separated BUS[@CHANNEL]:CLOCK:qos|noqos[:thread|process] (default: these "
+                             "four; socketcan@vcan0:realtime:qos where the kernel has vcan)")
     args = parser.parse_args()
+    runs = [Run.parse(item) for item in args.runs.split(",")]
     gc.disable()  # pythonfmu 0.7 and the cyclic collector (README); also keeps GC pauses out
     from fmus.build import build_fmus
 
@@ -138,17 +173,15 @@ def main() -> None:
               f"(p99/median {np.percentile(step, 99) / np.median(step):.2f})")
     print(f"on a real bus the cycle's frames alone take up to {wire:.0f} us of wire time "
           f"({protocol.path.name}, worst case, bit stuffing included); the virtual bus has none")
-    print(f"{'bus':<14} {'emulator':<9} {'PM QoS':<7} {'stop':<10} {'misses':>6} | "
+    print(f"{'bus':<16} {'emulator':<9} {'PM QoS':<7} {'stop':<10} {'misses':>6} | "
           f"{'latency median / p99 / max (us)':>32} | {'sensor wait median / p99':>25} | "
           f"{'adapter own median / p99':>25}")
-    for spec in args.runs.split(","):
-        bus_kind, clock, qos_flag = spec.split(":")
-        r = measure(fmu, args.protocol, bus_kind, clock, qos_flag == "qos", args.cycles, args.rate, parameters)
+    for spec in runs:
+        r = measure(fmu, args.protocol, spec, args.cycles, args.rate, parameters)
         lat, wait, own = r["latency"], r["wait"], r["own"]
         qos = r["summary"].latency_tuning.get("pm_qos", "off")
         qos = "on" if qos.startswith("cpu_dma") else "off" if qos == "off" else "refused"
-        where = "virtual" if bus_kind == "virtual" else f"{bus_kind}"
-        print(f"{where:<14} {clock:<9} {qos:<7} {r['summary'].stop_reason:<10} "
+        print(f"{spec.label:<16} {spec.clock:<9} {qos:<7} {r['summary'].stop_reason:<10} "
               f"{r['summary'].deadline_misses:>6} | "
               f"{np.median(lat):>9.0f} / {np.percentile(lat, 99):>6.0f} / {lat.max():>7.0f}       | "
               f"{np.median(wait):>12.0f} / {np.percentile(wait, 99):>6.0f}   | "

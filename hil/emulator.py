@@ -42,6 +42,7 @@ FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_faul
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
 SYNC_TOLERANCE = 0.1  # of a period: how far off its time a SYNC is answered from frames sampled ahead
 SYNC_TRACKING = 0.1  # of each SYNC's offset: how fast the emulator's schedule follows the controller's
+SLIP_AFTER = 0.1  # s: a real-time plant this far behind the wall clock has its clock slip (a host too slow)
 
 
 @dataclass(frozen=True)
@@ -158,6 +159,7 @@ class DriveEmulator:
         self.events: list[tuple[int, str]] = []
         self.rejected = {"checksum": 0, "stale": 0}
         self.off_schedule_syncs = 0  # real time: SYNCs too early or late for the frames sampled ahead
+        self.clock_slips = 0  # real time: times the plant fell SLIP_AFTER behind the wall clock
         self._frozen: dict[str, bytes] = {}
         self._delayed: list[tuple[float, can.Message]] = []
         self._next_status = 0.0
@@ -218,6 +220,13 @@ class DriveEmulator:
         if self._delayed:
             timeout = min(timeout, self._delayed[0][0] - now)
         if self.clock == "realtime" and self._clock_start is not None:
+            behind = now - self._clock_start - self.period - self.plant.time
+            if behind > SLIP_AFTER:  # integrating the lost time would only lose more: the clock slips
+                self._clock_start += behind
+                self._next_sample = None
+                self.clock_slips += 1
+                self.events.append((self.cycle, f"plant {1e3 * behind:.0f} ms behind the wall clock: its clock "
+                                                "slips (this host cannot run it in real time)"))
             # no commands for a period (the controller stalled): the plant goes on, a period behind
             self._advance_to(now - self._clock_start - self.period)
             timeout = min(timeout, self.period)
@@ -345,10 +354,11 @@ class DriveEmulator:
             if self.clock == "lockstep":
                 self._advance_lockstep()
             else:  # this cycle's commands are in: on to the next sampling time
-                self._ahead = self.plant.get_state()
-                self._advance_to(self._next_sample)
                 self.pending = None
-                self._prepare()
+                if self._next_sample is not None:  # None after a clock slip: the next SYNC sets it
+                    self._ahead = self.plant.get_state()
+                    self._advance_to(self._next_sample)
+                    self._prepare()
 
     def _advance_lockstep(self) -> None:
         for unit in self.units.values():
@@ -574,7 +584,7 @@ class DriveEmulator:
                 "states": {u.node: u.state for u in self.units.values()},
                 "fault_codes": {u.node: u.fault_code for u in self.units.values()},
                 "events": list(self.events), "rejected": dict(self.rejected),
-                "off_schedule_syncs": self.off_schedule_syncs}
+                "off_schedule_syncs": self.off_schedule_syncs, "clock_slips": self.clock_slips}
 
 
 def _signal_with_headroom(message):

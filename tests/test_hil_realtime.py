@@ -270,6 +270,30 @@ def test_the_wall_watchdog_counts_a_command_waiting_on_the_bus(queued):
         drives.close()
 
 
+def test_a_plant_far_behind_the_wall_clock_slips_instead_of_catching_up():
+    """The serving loop came round a second late (a host too slow for real time): the plant
+    does not integrate the lost second in one go, which would leave the bus unserved for
+    longer still; its clock slips, the event says so, and the schedule restarts at the next
+    SYNC."""
+    clock = Clock()
+    drives = Drives("rt-slip", clock=clock)
+    emulator = drives.emulator
+    try:
+        drives.sync(0)
+        drives.cycle(1, torques_at=0.5, sync_at=1.0)
+        before = emulator.plant.time
+        drives.at(500.0)
+        emulator._housekeeping()
+        assert emulator.plant.time - before <= 2 * PERIOD
+        assert emulator.clock_slips == 1
+        assert any("clock slips" in text for _, text in emulator.events)
+        drives.cycle(2, torques_at=500.2, sync_at=501.0)  # on from here, a period a cycle
+        _, integrated = drives.cycle(3, torques_at=501.2, sync_at=502.0)
+        assert not integrated and emulator.off_schedule_syncs <= 1
+    finally:
+        drives.close()
+
+
 @pytest.mark.skipif(not os.access(CPU_DMA_LATENCY, os.W_OK), reason=f"{CPU_DMA_LATENCY} is not writable here")
 def test_pm_qos_request_holds_wake_up_latency_at_zero_and_is_withdrawn():
     before = system_dma_latency()
