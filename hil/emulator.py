@@ -225,8 +225,8 @@ class DriveEmulator:
                 self._clock_start += behind
                 self._next_sample = None
                 self.clock_slips += 1
-                self.events.append((self.cycle, f"plant {1e3 * behind:.0f} ms behind the wall clock: its clock "
-                                                "slips (this host cannot run it in real time)"))
+                self.events.append((self.cycle, (f"plant {1e3 * behind:.0f} ms behind the wall clock: its clock "
+                                                 "slips (this host cannot run it in real time)")))
             # no commands for a period (the controller stalled): the plant goes on, a period behind
             self._advance_to(now - self._clock_start - self.period)
             timeout = min(timeout, self.period)
