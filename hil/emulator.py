@@ -43,6 +43,7 @@ CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
 SYNC_TOLERANCE = 0.1  # of a period: how far off its time a SYNC is answered from frames sampled ahead
 SYNC_TRACKING = 0.1  # of each SYNC's offset: how fast the emulator's schedule follows the controller's
 SLIP_AFTER = 0.1  # s: a real-time plant this far behind the wall clock has its clock slip (a host too slow)
+DRAIN_FRAMES = 32  # frames taken from the bus before the wall watchdog decides
 
 
 @dataclass(frozen=True)
@@ -220,17 +221,25 @@ class DriveEmulator:
         if self._delayed:
             timeout = min(timeout, self._delayed[0][0] - now)
         if self.clock == "realtime" and self._clock_start is not None:
-            behind = now - self._clock_start - self.period - self.plant.time
-            if behind > SLIP_AFTER:  # integrating the lost time would only lose more: the clock slips
-                self._clock_start += behind
-                self._next_sample = None
-                self.clock_slips += 1
-                self.events.append((self.cycle, (f"plant {1e3 * behind:.0f} ms behind the wall clock: its clock "
-                                                 "slips (this host cannot run it in real time)")))
+            self._keep_up(now)
             # no commands for a period (the controller stalled): the plant goes on, a period behind
             self._advance_to(now - self._clock_start - self.period)
             timeout = min(timeout, self.period)
         return timeout
+
+    def _keep_up(self, wall: float) -> None:
+        """Real time: a plant more than SLIP_AFTER behind ``wall`` (a period allowed) has its
+        clock slip, since integrating the lost time would leave the bus unserved for longer
+        still; the schedule restarts at the next SYNC."""
+        if self.clock != "realtime" or self._clock_start is None:
+            return
+        behind = wall - self._clock_start - self.period - self.plant.time
+        if behind > SLIP_AFTER:
+            self._clock_start += behind
+            self._next_sample = None
+            self.clock_slips += 1
+            self.events.append((self.cycle, (f"plant {1e3 * behind:.0f} ms behind the wall clock: its clock "
+                                             "slips (this host cannot run it in real time)")))
 
     def handle(self, frame: can.Message) -> bool:
         """Act on one received frame; False for frames not addressed to the drive side
@@ -279,6 +288,7 @@ class DriveEmulator:
         if self.clock == "realtime":
             if self._clock_start is None:
                 self._clock_start = now - self.plant.time
+            self._keep_up(now)
             self._on_realtime_sync(now - self._clock_start, prepared is not None)
         for unit in self.units.values():
             if unit.enabled and not unit.armed:
@@ -341,6 +351,7 @@ class DriveEmulator:
             return
         now = self._arrival(frame)
         if self.clock == "realtime":  # the old torques up to their arrival, then the new
+            self._keep_up(now)
             self._advance_to(self._plant_time(now))
         for unit in units:
             tau = np.array([values[f"tau_{j + 1}"] for j in unit.joints])
@@ -420,7 +431,8 @@ class DriveEmulator:
             return
         # frames this loop has not handled yet count from their arrival, as in a drive that
         # takes each frame as it comes: a watchdog runs out only if no valid command arrived
-        while True:
+        # (among the next few: an emulator further behind than that has lost real time anyway)
+        for _ in range(DRAIN_FRAMES):
             try:
                 frame = self.bus.recv(0.0)
             except can.CanError:

@@ -294,6 +294,46 @@ def test_a_plant_far_behind_the_wall_clock_slips_instead_of_catching_up():
         drives.close()
 
 
+class SlowPlant(Plant):
+    """The plant on a host 40 times too slow for it."""
+
+    def step(self, dt, tau):
+        start = time.perf_counter()
+        super().step(dt, tau)
+        time.sleep(40 * (time.perf_counter() - start))
+
+
+def test_an_emulator_too_slow_for_real_time_stays_responsive():
+    """A controller at full rate against a plant that cannot keep up: the serving loop never
+    integrates more than the lost time allows, so it stops promptly when told, and its
+    clock slips are counted and logged."""
+    drives = Drives("rt-slow")
+    emulator, p = drives.emulator, drives.protocol
+    emulator.plant = SlowPlant(default_parameters(modes_per_beam=2))
+    emulator.watchdog_timeout = 0.1  # as the benchmark's: it takes the frames waiting on the bus first
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
+    try:
+        thread.start()
+        start = time.perf_counter()
+        k = 0
+        while time.perf_counter() < start + 1.0:
+            drives.buses[1].send(p.frame(p.sync, counter=k))
+            for message in p.torque_messages:
+                drives.buses[1].send(p.frame(message, {s.name: 0.1 for s in message.signals
+                                                       if s.name.startswith("tau_")}, counter=k))
+            k += 1
+            time.sleep(PERIOD)
+        stop.set()
+        thread.join(timeout=5.0)
+        assert not thread.is_alive()
+        assert emulator.clock_slips >= 1
+        assert any("its clock slips" in text for _, text in emulator.events)
+    finally:
+        stop.set()
+        drives.close()
+
+
 @pytest.mark.skipif(not os.access(CPU_DMA_LATENCY, os.W_OK), reason=f"{CPU_DMA_LATENCY} is not writable here")
 def test_pm_qos_request_holds_wake_up_latency_at_zero_and_is_withdrawn():
     before = system_dma_latency()
