@@ -199,6 +199,7 @@ class DriveEmulator:
                 continue
             answered = False
             if frame is None:
+                self._idle(self.timer())
                 if idle_timeout is not None and self.timer() - last_activity > idle_timeout:
                     return
                 continue
@@ -209,8 +210,9 @@ class DriveEmulator:
                 return
 
     def _housekeeping(self) -> float:
-        """Delayed frames, status frames, the wall-clock watchdog, the plant's clock; returns
-        how long the bus may be waited on before the next of these is due."""
+        """Delayed frames, status frames, the wall-clock watchdog; returns how long the bus may
+        be waited on before the next of these is due (in real time a period at most, so that
+        a quiet bus moves the plant on)."""
         now = self.timer()
         self._flush_delayed(now)
         if now >= self._next_status:
@@ -220,12 +222,16 @@ class DriveEmulator:
         timeout = min(self._next_status - now, 0.05)
         if self._delayed:
             timeout = min(timeout, self._delayed[0][0] - now)
-        if self.clock == "realtime" and self._clock_start is not None:
-            self._keep_up(now)
-            # no commands for a period (the controller stalled): the plant goes on, a period behind
-            self._advance_to(now - self._clock_start - self.period)
+        if self.clock == "realtime":
             timeout = min(timeout, self.period)
         return timeout
+
+    def _idle(self, now: float) -> None:
+        """Real time, the bus quiet for a while (the controller stalled): the plant goes on, a
+        period behind the wall clock. Only then: while frames wait, their own times drive it."""
+        if self.clock == "realtime" and self._clock_start is not None:
+            self._keep_up(now)
+            self._advance_to(now - self._clock_start - self.period)
 
     def _keep_up(self, wall: float) -> None:
         """Real time: a plant more than SLIP_AFTER behind ``wall`` (a period allowed) has its

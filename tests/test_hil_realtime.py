@@ -197,8 +197,8 @@ def test_a_repeated_torque_frame_is_stale_in_real_time(drives):
 def test_realtime_emulator_without_commands_follows_the_wall_clock():
     drives = Drives("rt-idle")
     try:
+        start = time.perf_counter()  # at most the plant's time 0: SYNC 0 is stamped after it
         drives.sync(0)
-        start = time.perf_counter()
         stop = start + 0.05
         while time.perf_counter() < stop:  # the serving loop's idle path, without a controller
             drives.emulator.serve(idle_timeout=0.0)
@@ -283,7 +283,7 @@ def test_a_plant_far_behind_the_wall_clock_slips_instead_of_catching_up():
         drives.cycle(1, torques_at=0.5, sync_at=1.0)
         before = emulator.plant.time
         drives.at(500.0)
-        emulator._housekeeping()
+        emulator._idle(clock.now)  # the bus quiet
         assert emulator.plant.time - before <= 2 * PERIOD
         assert emulator.clock_slips == 1
         assert any("clock slips" in text for _, text in emulator.events)
