@@ -321,13 +321,16 @@ class CompiledLaw:
         """One sample on :attr:`inputs` into :attr:`out`; False if a measurement is not finite."""
         return step(t, self.params, self.state, self.inputs, ideal_payload_sensor, self.out) == OK
 
-    def load(self, a_hat, previous, rate) -> None:
-        """Set the state: a_hat, the filter's previous q (None: no sample yet) and its rate."""
+    def load(self, a_hat, filter_state) -> None:
+        """Set the state: a_hat, and the filter's as :meth:`PayloadEstimator.get_state` gives it
+        (the previous q, NaN before the first sample, then its rate)."""
         m = 4 * self.modes
+        previous = np.asarray(filter_state[:m], dtype=float)
+        missing = bool(np.isnan(previous).any())
         self.state[S_A_HAT:S_A_HAT + 4] = a_hat
-        self.state[S_HAS_PREVIOUS] = 0.0 if previous is None else 1.0
-        self.state[S_PREVIOUS:S_PREVIOUS + m] = 0.0 if previous is None else previous
-        self.state[S_PREVIOUS + m:] = rate
+        self.state[S_HAS_PREVIOUS] = 0.0 if missing else 1.0
+        self.state[S_PREVIOUS:S_PREVIOUS + m] = 0.0 if missing else previous
+        self.state[S_PREVIOUS + m:] = filter_state[m:]
 
     @property
     def a_hat(self) -> np.ndarray:

@@ -123,7 +123,7 @@ class Controller:
         """The compiled law takes over the filter's state (its own from then on: ``estimator``
         keeps the state it had here)."""
         if self._law is not None:
-            self._law.load(self.a_hat, self.estimator._previous, self.estimator._rate)
+            self._law.load(self.a_hat, self.estimator.get_state())
 
     def get_state(self) -> np.ndarray:
         """a_hat, the sample count and the estimator's filter state, as one flat array."""

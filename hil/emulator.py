@@ -190,14 +190,13 @@ class DriveEmulator:
             else:
                 timeout = self._housekeeping()
                 due = self.timer() + min(timeout, self.period)
+            answered = False
             try:
                 frame = self.bus.recv(timeout=max(timeout, 0.0))
             except can.CanError as error:  # the interface went down: keep the watchdog running
                 self.events.append((self.cycle, f"receive failed: {error}"))
                 time.sleep(0.01)
-                answered = False
                 continue
-            answered = False
             if frame is None:
                 self._idle(self.timer())
                 if idle_timeout is not None and self.timer() - last_activity > idle_timeout:
