@@ -10,9 +10,10 @@ on SocketCAN (``socketcan@vcan0``, where the kernel has vcan) or on udp_multicas
 real-time clock (the plant follows the wall clock) or lockstep (one period per cycle); with
 the adapter's PM QoS request (its default) or without; in a thread of this interpreter (the
 default on virtual and SocketCAN) or as ``coflex emulate`` in a process of its own (the
-default on udp_multicast). Two reference figures come first: Controller.fmu's doStep alone,
-paced the same way (this machine's own jitter on a fixed part of the work), and the wire time
-a real bus would add.
+default on udp_multicast). Reference figures come first, each paced the same way:
+Controller.fmu's doStep alone (this machine's own jitter on a fixed part of the work), the
+cycle's frames alone between two threads on the virtual bus (the floor that thread wake-ups
+and the bus set before either end does any work); then the wire time a real bus would add.
 
 Run: python benchmarks/bench_hil.py [--cycles 10000] [--rate 500] [--protocol classic|fd]
 [--implementation compiled|python]
@@ -113,16 +114,11 @@ def measure(fmu: Path, protocol_name: str, spec: Run, cycles: int, rate: float, 
     return {"summary": run.summary, "latency": latency, "wait": wait, "own": own}
 
 
-def reference(fmu: Path, rate: float, cycles: int, parameters: dict) -> np.ndarray:
-    """Controller.fmu's doStep alone, paced at the period like the loop, with PM QoS: the
-    machine's own jitter on a fixed piece of the cycle's work (us per step)."""
-    from hil.controller_link import ControllerLink
+def paced(rate: float, cycles: int, work) -> np.ndarray:
+    """``work()`` once per period, paced as the adapter paces its cycles (sleep, then spin the
+    last 0.2 ms), with PM QoS; us per call."""
     from hil.realtime import LatencyTuning
-    from plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
-    link = ControllerLink(fmu, 1.0 / rate, {**parameters, "sample_period": 1.0 / rate})
-    sensors = np.zeros(20)
-    sensors[:6] = np.radians([INITIAL_JOINT_ANGLES_DEG[n] for n in range(1, 7)])
     times = np.empty(cycles)
     with LatencyTuning():
         start = time.perf_counter()
@@ -133,10 +129,67 @@ def reference(fmu: Path, rate: float, cycles: int, parameters: dict) -> np.ndarr
             while time.perf_counter() < target:
                 pass
             t = time.perf_counter()
-            link.step(sensors)
+            work()
             times[k] = time.perf_counter() - t
-    link.close()
     return times * 1e6
+
+
+def reference(fmu: Path, rate: float, cycles: int, parameters: dict) -> np.ndarray:
+    """Controller.fmu's doStep alone, paced like the loop: the machine's own jitter on a fixed
+    piece of the cycle's work (us per step)."""
+    from hil.controller_link import ControllerLink
+    from plant.testbed import INITIAL_JOINT_ANGLES_DEG
+
+    link = ControllerLink(fmu, 1.0 / rate, {**parameters, "sample_period": 1.0 / rate})
+    sensors = np.zeros(20)
+    sensors[:6] = np.radians([INITIAL_JOINT_ANGLES_DEG[n] for n in range(1, 7)])
+    times = paced(rate, cycles, lambda: link.step(sensors))
+    link.close()
+    return times
+
+
+def bus_floor(protocol_name: str, rate: float, cycles: int) -> np.ndarray:
+    """The cycle's frames alone between two threads on python-can's virtual bus, paced like
+    the loop: SYNC out, the protocol's sensor frames back from a thread that answers with
+    frames made beforehand, the torque frames out; no decoding, no controller, no plant. What
+    this machine's thread wake-ups and the bus cost before either end does any work (us)."""
+    import can
+
+    from hil import Protocol, open_bus
+
+    protocol = Protocol.load(protocol_name)
+    channel = f"bench-floor-{random.randint(0, 1 << 30)}"
+    adapter_bus, drive_bus = open_bus("virtual", channel, fd=protocol.fd), open_bus("virtual", channel, fd=protocol.fd)
+
+    def frames(messages):
+        return [can.Message(arbitration_id=m.frame_id, data=bytes(m.length), is_fd=m.is_fd,
+                            is_extended_id=m.is_extended_frame) for m in messages]
+
+    sync, sensors, torques = frames([protocol.sync])[0], frames(protocol.sensor_messages), frames(protocol.torque_messages)
+    done = threading.Event()
+
+    def answer():
+        while not done.is_set():
+            frame = drive_bus.recv(0.1)
+            if frame is not None and frame.arbitration_id == sync.arbitration_id:
+                for sensor in sensors:
+                    drive_bus.send(sensor)
+
+    def cycle():
+        adapter_bus.send(sync)
+        for _ in sensors:
+            adapter_bus.recv(1.0)
+        for torque in torques:
+            adapter_bus.send(torque)
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    times = paced(rate, cycles, cycle)
+    done.set()
+    thread.join()
+    adapter_bus.shutdown()
+    drive_bus.shutdown()
+    return times
 
 
 def main() -> None:
@@ -171,6 +224,10 @@ def main() -> None:
         print(f"this machine: Controller.fmu doStep alone ({implementation}), paced the same way: median "
               f"{np.median(step):.0f} us, p99 {np.percentile(step, 99):.0f} us "
               f"(p99/median {np.percentile(step, 99) / np.median(step):.2f})")
+    floor = bus_floor(args.protocol, args.rate, min(args.cycles, 5000))
+    print(f"this machine: the cycle's frames alone between two threads on the virtual bus, paced the same way "
+          f"(no decoding, controller or plant): median {np.median(floor):.0f} us, p99 "
+          f"{np.percentile(floor, 99):.0f} us")
     print(f"on a real bus the cycle's frames alone take up to {wire:.0f} us of wire time "
           f"({protocol.path.name}, worst case, bit stuffing included); the virtual bus has none")
     print(f"{'bus':<16} {'emulator':<9} {'PM QoS':<7} {'stop':<10} {'misses':>6} | "
