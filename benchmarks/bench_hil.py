@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.config import IMPLEMENTATIONS
+
 
 @dataclass(frozen=True)
 class Run:
@@ -200,7 +202,7 @@ def main() -> None:
     parser.add_argument("--mode", default="fixed",
                         help="controller mode (default fixed: at 500 Hz the adaptive run leaves the path after "
                              "a few seconds, see README)")
-    parser.add_argument("--implementation", default="compiled", choices=("compiled", "python"),
+    parser.add_argument("--implementation", default="compiled", choices=IMPLEMENTATIONS,
                         help="the controller's implementation in the runs (default compiled, as coflex hil)")
     parser.add_argument("--runs", default="virtual:realtime:qos,virtual:lockstep:qos,virtual:realtime:noqos,"
                                           "udp_multicast:realtime:qos",
@@ -219,7 +221,7 @@ def main() -> None:
     parameters = {"mode": args.mode, "implementation": args.implementation}
     print(f"{args.cycles} cycles at {args.rate:g} Hz, protocol {args.protocol}, controller {args.mode} "
           f"({args.implementation}); the adapter paced at the period")
-    for implementation in ("python", "compiled"):
+    for implementation in IMPLEMENTATIONS:
         step = reference(fmu, args.rate, min(args.cycles, 5000), {**parameters, "implementation": implementation})
         print(f"this machine: Controller.fmu doStep alone ({implementation}), paced the same way: median "
               f"{np.median(step):.0f} us, p99 {np.percentile(step, 99):.0f} us "

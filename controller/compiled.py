@@ -302,14 +302,14 @@ class CompiledLaw:
         n = estimator.model.n
         trajectory = config.trajectory
         head = [config.mu, *config.load_shares, config.omega_c, config.torque_limit, config.sample_period,
-                estimator._filter, float(config.mode == "adaptive"), float(n),
+                estimator.filter_weight, float(config.mode == "adaptive"), float(n),
                 *trajectory.centre, trajectory.radius, trajectory.period]
         arms = []
         for geometry in estimator.arms:
             arms += [*geometry.base, geometry.half_length, geometry.wrist_offset]
             for body in geometry.bodies:
                 arms += [body.reach, body.far_length, *body.tip_phi, *body.tip_slope]
-        gauges = [float(v) for term in estimator._gauge_terms for v in term]
+        gauges = [float(v) for term in estimator.gauge_terms for v in term]
         self.params = np.array(head + controller.feedback.ravel().tolist() + controller.gamma.ravel().tolist()
                                + arms + gauges)
         self.modes = n

@@ -80,12 +80,12 @@ class PayloadEstimator:
                 inverse[b] = np.linalg.pinv(gauge)
         self._inverse = inverse
         # q of beam b, mode i = w_1 strain[2 b] + w_2 strain[2 b + 1]: (w_1, w_2, 2 b, 2 b + 1) per
-        # mode, beam by beam, as plain floats
-        self._gauge_terms = tuple((w_1, w_2, 2 * b, 2 * b + 1) for b, beam in enumerate(inverse.tolist())
+        # mode, beam by beam, as plain floats (the compiled law takes them as they are)
+        self.gauge_terms = tuple((w_1, w_2, 2 * b, 2 * b + 1) for b, beam in enumerate(inverse.tolist())
                                   for w_1, w_2 in beam)
         self.arms = (ArmGeometry.of(self.model, 0), ArmGeometry.of(self.model, 1))
         time_constant = 1.0 / (2.0 * math.pi * rate_filter_hz)
-        self._filter = time_constant / (time_constant + sample_period)
+        self.filter_weight = time_constant / (time_constant + sample_period)  # of the last rate
         self._period = sample_period
         self.reset()
 
@@ -114,7 +114,7 @@ class PayloadEstimator:
         return np.array(self._elastic(np.asarray(strain, dtype=float).ravel().tolist())).reshape(4, n)
 
     def _elastic(self, strain) -> list[float]:
-        return [w_1 * strain[first] + w_2 * strain[second] for w_1, w_2, first, second in self._gauge_terms]
+        return [w_1 * strain[first] + w_2 * strain[second] for w_1, w_2, first, second in self.gauge_terms]
 
     def update(self, measurements: Measurements, phi_reference: float) -> PayloadEstimate:
         """Advance the filter by one sample and estimate the payload pose and rate."""
@@ -132,7 +132,7 @@ class PayloadEstimator:
         if self._previous is None:
             rate = [0.0] * len(q)
         else:  # backward-Euler discretization of s / (tau s + 1)
-            f, not_f, period = self._filter, 1.0 - self._filter, self._period
+            f, not_f, period = self.filter_weight, 1.0 - self.filter_weight, self._period
             rate = [f * r + not_f * (q_i - p_i) / period for r, q_i, p_i in zip(self._rate, q, self._previous)]
         self._previous = q
         self._rate = rate

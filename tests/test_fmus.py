@@ -12,6 +12,7 @@ from fmpy import instantiate_fmu, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 
 from coflex.closed_loop import run_closed_loop, scenario_config
+from controller.config import IMPLEMENTATIONS
 from fmus.build import build_fmus, vendored_name
 from fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted, release
 from plant import Plant
@@ -112,7 +113,7 @@ def test_compiled_controller_fmu_follows_the_python_reference(fmus, cache):
     assert np.abs(torques["python"]).max() > 0.1  # the arms are driven
 
 
-@pytest.mark.parametrize("implementation", ["python", "compiled"])
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 def test_checkpoint_restore_repeats_and_branches(fmus, cache, implementation):
     simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive", "implementation": implementation}},
                               cache=cache)
@@ -278,7 +279,7 @@ def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
     assert "did not start" in completed.stdout and "mu = 1.0" in completed.stdout
 
 
-@pytest.mark.parametrize("implementation", ["python", "compiled"])
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 def test_controller_fmu_refuses_a_non_finite_measurement(fmus, cache, implementation):
     simulation = CoSimulation(fmus, parameters={"Controller": {"implementation": implementation}}, cache=cache)
     simulation.run(0.004)

@@ -241,57 +241,47 @@ def test_the_wall_watchdog_fires_when_only_syncs_arrive():
 
 
 @pytest.mark.parametrize("queued", [True, False])
-def test_the_wall_watchdog_counts_a_command_waiting_on_the_bus(queued):
+def test_the_wall_watchdog_counts_a_command_waiting_on_the_bus(drives, queued):
     """The serving loop came round late (its thread was busy): a valid command already on the
     bus counts from when it arrived, as in a drive that takes frames as they come; with none
     there the watchdog turns the torque off."""
-    clock = Clock()
-    drives = Drives("rt-queued", clock=clock)
     emulator, p = drives.emulator, drives.protocol
     emulator.watchdog_timeout = 5 * PERIOD
-    try:
-        drives.sync(0)
-        drives.cycle(1, torques_at=0.5, sync_at=1.0)  # cycle 0's torques, then SYNC 1
-        drives.at(1.5)
-        if queued:  # cycle 1's torques sent, not handled yet
-            for message in p.torque_messages:
-                drives.buses[1].send(p.frame(message, {s.name: 0.25 for s in message.signals
-                                                       if s.name.startswith("tau_")}, counter=1))
-        drives.at(7.0)  # the loop's next round, 5.5 periods after the last command it handled
-        emulator._housekeeping()
-        snapshot = emulator.snapshot()
-        if queued:
-            assert set(snapshot["states"].values()) == {DRIVE_STATES["enabled"]}
-            assert np.all(snapshot["tau"] == 0.25)
-        else:
-            assert set(snapshot["fault_codes"].values()) == {FAULT_CODES["watchdog"]}
-            assert np.all(snapshot["tau"] == 0.0)
-    finally:
-        drives.close()
+    drives.sync(0)
+    drives.cycle(1, torques_at=0.5, sync_at=1.0)  # cycle 0's torques, then SYNC 1
+    drives.at(1.5)
+    if queued:  # cycle 1's torques sent, not handled yet
+        for message in p.torque_messages:
+            drives.buses[1].send(p.frame(message, {s.name: 0.25 for s in message.signals
+                                                   if s.name.startswith("tau_")}, counter=1))
+    drives.at(7.0)  # the loop's next round, 5.5 periods after the last command it handled
+    emulator._housekeeping()
+    snapshot = emulator.snapshot()
+    if queued:
+        assert set(snapshot["states"].values()) == {DRIVE_STATES["enabled"]}
+        assert np.all(snapshot["tau"] == 0.25)
+    else:
+        assert set(snapshot["fault_codes"].values()) == {FAULT_CODES["watchdog"]}
+        assert np.all(snapshot["tau"] == 0.0)
 
 
-def test_a_plant_far_behind_the_wall_clock_slips_instead_of_catching_up():
+def test_a_plant_far_behind_the_wall_clock_slips_instead_of_catching_up(drives):
     """The serving loop came round a second late (a host too slow for real time): the plant
     does not integrate the lost second in one go, which would leave the bus unserved for
     longer still; its clock slips, the event says so, and the schedule restarts at the next
     SYNC."""
-    clock = Clock()
-    drives = Drives("rt-slip", clock=clock)
     emulator = drives.emulator
-    try:
-        drives.sync(0)
-        drives.cycle(1, torques_at=0.5, sync_at=1.0)
-        before = emulator.plant.time
-        drives.at(500.0)
-        emulator._idle(clock.now)  # the bus quiet
-        assert emulator.plant.time - before <= 2 * PERIOD
-        assert emulator.clock_slips == 1
-        assert any("clock slips" in text for _, text in emulator.events)
-        drives.cycle(2, torques_at=500.2, sync_at=501.0)  # on from here, a period a cycle
-        _, integrated = drives.cycle(3, torques_at=501.2, sync_at=502.0)
-        assert not integrated and emulator.off_schedule_syncs <= 1
-    finally:
-        drives.close()
+    drives.sync(0)
+    drives.cycle(1, torques_at=0.5, sync_at=1.0)
+    before = emulator.plant.time
+    drives.at(500.0)
+    emulator._idle(drives.clock.now)  # the bus quiet
+    assert emulator.plant.time - before <= 2 * PERIOD
+    assert emulator.clock_slips == 1
+    assert any("clock slips" in text for _, text in emulator.events)
+    drives.cycle(2, torques_at=500.2, sync_at=501.0)  # on from here, a period a cycle
+    _, integrated = drives.cycle(3, torques_at=501.2, sync_at=502.0)
+    assert not integrated and emulator.off_schedule_syncs <= 1
 
 
 class SlowPlant(Plant):
