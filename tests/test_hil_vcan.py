@@ -109,6 +109,19 @@ def testbed():
         bed.close()
 
 
+def wait_until(condition, timeout, what):
+    """Poll ``condition`` until it holds (a slow guest takes its time; a fixed sleep would race)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"{what}: not within {timeout} s"
+        time.sleep(0.05)
+
+
+def drives_off(snapshot) -> bool:
+    return bool(np.all(snapshot["tau"] == 0.0)) and all(
+        state != DRIVE_STATES["enabled"] for state in snapshot["states"].values())
+
+
 def assert_safe_end(run, bed, reason, within_cycles, start=FAULT_CYCLE):
     """Zero torque and no drive enabled, the reason recorded, within the allowed cycles."""
     summary = run.summary
@@ -194,7 +207,7 @@ def test_injected_fault_ends_in_zero_torque(testbed, controller_fmu, caplog, fau
     with caplog.at_level(logging.WARNING, logger="hil.adapter"):
         run = bed.run(controller_fmu, cycles=200)
     if fault.kind == "silent":  # a node that hears nothing more: its own watchdog turns torque off
-        time.sleep(1.5 * WATCHDOG)
+        wait_until(lambda: drives_off(bed.emulator.snapshot()), 30.0, "the drives' watchdog")
     assert_safe_end(run, bed, reason, within)
     assert reason in caplog.text
     # torque was only ever sent on complete fresh data: the missed cycles sent zero
@@ -250,20 +263,27 @@ def test_signal_ends_in_zero_torque(testbed, controller_fmu, signum):
 
 def test_interface_down_stops_the_run_and_the_drive_watchdog_turns_torque_off(testbed, controller_fmu):
     bed = testbed(watchdog_timeout=0.5)
-    down_at = []
+    down_at = []  # the emulator's cycle just before and just after the link went down
 
     def link_down():
         while bed.emulator.cycle < FAULT_CYCLE:
             time.sleep(0.001)
+        down_at.append(bed.emulator.cycle)
         subprocess.run(["ip", "link", "set", "down", CHANNEL], check=True)
         down_at.append(bed.emulator.cycle)
 
-    threading.Thread(target=link_down, daemon=True).start()
+    # the run can end before `ip` returns (a slow guest): the thread is joined before its
+    # record is read, never raced
+    thread = threading.Thread(target=link_down, daemon=True)
+    thread.start()
     try:
         run = bed.run(controller_fmu, cycles=100_000)
+        thread.join(timeout=60.0)
+        assert len(down_at) == 2, "the link was not taken down within 60 s"
         assert run.summary.stop_reason == "bus_error", run.summary.text()
-        assert run.summary.cycles <= down_at[0] + 2
-        time.sleep(1.0)  # the drives' own watchdog
+        assert down_at[0] <= run.summary.cycles <= down_at[1] + 2
+        wait_until(lambda: all(s == DRIVE_STATES["fault"] for s in bed.emulator.snapshot()["states"].values()),
+                   30.0, "the drives' own watchdog (0.5 s)")
         snapshot = bed.emulator.snapshot()
         assert np.all(snapshot["tau"] == 0.0)
         assert all(s == DRIVE_STATES["fault"] for s in snapshot["states"].values()), snapshot
