@@ -1,20 +1,114 @@
-"""Forward kinematics of each arm, rigid or flexible, with its Jacobians (plain numpy).
+"""Forward kinematics of one arm, rigid or flexible, with its Jacobians: one compiled
+implementation for the plant's kernel and the controller.
 
-For the controller: the payload pose rho = F_i(theta_i, q_i) reached by arm i and the
-Jacobians J_itheta = dF_i/dtheta_i, J_ie = dF_i/dq_i of the paper's eq. (5), from joint angles
-in arm order (arm 1: joints 1, 2, 3; arm 2: joints 6, 5, 4) and the beams' modal coordinates
-of a :class:`plant.model.Model` (which need not be the plant's own modal model).
+The payload pose rho = F_i(theta_i, q_i) reached by arm i and the Jacobians
+J_itheta = dF_i/dtheta_i and J_ie = dF_i/dq_i of the paper's eq. (5). Joint angles are in
+arm order (arm 1: joints 1, 2, 3; arm 2: joints 6, 5, 4); q_i holds the modal coordinates of
+the arm's two bodies from its base outwards, on a :class:`plant.model.Model` that need not be
+the plant's own (the controller has its own modal model).
+
+From the shoulder, each body's base-side part and beam reach out along the body's joint
+angle, the beam's tip deflects by tip_phi . q and turns by tip_slope . q, the far-side part
+continues along the turned tip, and the payload's midpoint lies half its length beyond the
+wrist.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
-from . import kernel
-from .model import Model
+from .model import L_BASE, L_BEAM, L_FAR, Model
 from .testbed import ARM_JOINTS
+
+
+class ArmGeometry(NamedTuple):
+    """What the forward kinematics of one arm needs from a modal model (numba takes it as is)."""
+
+    base: np.ndarray  # (2,) shoulder joint position, m
+    reach: np.ndarray  # (2,) per body: base-side part plus beam, m
+    far_length: np.ndarray  # (2,) per body: far-side part, m
+    tip_phi: np.ndarray  # (2, n) tip deflection of each mode, m per unit q
+    tip_slope: np.ndarray  # (2, n) tip slope of each mode, rad per unit q
+    half_length: float  # half the payload's length, m
+    wrist_offset: float  # payload axis from the wrist = phi + offset, rad
+
+
+def arm_geometry(model: Model, arm: int) -> ArmGeometry:
+    """The geometry of arm ``arm`` (0 or 1) of ``model``."""
+    bodies = [2 * arm, 2 * arm + 1]
+    g = model.geometry
+    return ArmGeometry(
+        base=np.ascontiguousarray(model.base[arm], dtype=np.float64),
+        reach=np.ascontiguousarray(g[bodies, L_BASE] + g[bodies, L_BEAM], dtype=np.float64),
+        far_length=np.ascontiguousarray(g[bodies, L_FAR], dtype=np.float64),
+        tip_phi=np.ascontiguousarray(model.tip_phi[bodies], dtype=np.float64).reshape(2, model.n),
+        tip_slope=np.ascontiguousarray(model.tip_slope[bodies], dtype=np.float64).reshape(2, model.n),
+        half_length=float(model.payload[4]),
+        wrist_offset=float(model.wrist_offset[arm]),
+    )
+
+
+@njit(cache=True)
+def forward(geometry, theta, q, flexible, phi_reference, pose, jacobian_theta, jacobian_elastic):
+    """Fill ``pose`` (3), ``jacobian_theta`` (3 x 3) and, if ``flexible``, ``jacobian_elastic``
+    (3 x 2n) for the arm at joint angles ``theta`` (3, arm order) and modal coordinates ``q``
+    (2n; ignored when not ``flexible``: the rigid arm, q = 0). phi lies on the branch nearest
+    ``phi_reference``."""
+    n = geometry.tip_phi.shape[1]
+    x = geometry.base[0]
+    y = geometry.base[1]
+    joints_x = np.empty(3)
+    joints_y = np.empty(3)
+    tips = np.empty((2, 4))  # per body: x, y, cos, sin of the beam's tip frame
+    joints_x[0] = x
+    joints_y[0] = y
+    angle = 0.0
+    for k in range(2):
+        angle += theta[k]
+        c = math.cos(angle)
+        s = math.sin(angle)
+        deflection = 0.0
+        slope = 0.0
+        if flexible:
+            for j in range(n):
+                deflection += geometry.tip_phi[k, j] * q[k * n + j]
+                slope += geometry.tip_slope[k, j] * q[k * n + j]
+        tip_x = x + geometry.reach[k] * c - deflection * s
+        tip_y = y + geometry.reach[k] * s + deflection * c
+        tips[k, 0] = tip_x
+        tips[k, 1] = tip_y
+        tips[k, 2] = c
+        tips[k, 3] = s
+        angle += slope
+        x = tip_x + geometry.far_length[k] * math.cos(angle)
+        y = tip_y + geometry.far_length[k] * math.sin(angle)
+        joints_x[k + 1] = x
+        joints_y[k + 1] = y
+    angle += theta[2]
+    half = geometry.half_length
+    mx = x + half * math.cos(angle)
+    my = y + half * math.sin(angle)
+    phi = angle + geometry.wrist_offset - phi_reference
+    pose[0] = mx
+    pose[1] = my
+    pose[2] = phi_reference + math.atan2(math.sin(phi), math.cos(phi))
+    for k in range(3):  # each joint turns the payload about itself
+        jacobian_theta[0, k] = -(my - joints_y[k])
+        jacobian_theta[1, k] = mx - joints_x[k]
+        jacobian_theta[2, k] = 1.0
+    if flexible:  # mode j moves its beam's tip by tip_phi_j (-s, c) and turns the rest by tip_slope_j
+        for k in range(2):
+            for j in range(n):
+                w = geometry.tip_phi[k, j]
+                w_slope = geometry.tip_slope[k, j]
+                jacobian_elastic[0, k * n + j] = -w * tips[k, 3] - w_slope * (my - tips[k, 1])
+                jacobian_elastic[1, k * n + j] = w * tips[k, 2] + w_slope * (mx - tips[k, 0])
+                jacobian_elastic[2, k * n + j] = w_slope
 
 
 @dataclass(frozen=True)
@@ -27,19 +121,16 @@ class ArmPose:
 
 
 def arm_forward(model: Model, arm: int, theta_arm, q_arm=None, phi_reference: float = 0.0) -> ArmPose:
-    """Payload pose from arm ``arm`` (0 or 1) and dF/dtheta, dF/dq at (theta, q).
-
-    ``q_arm`` holds the modal coordinates of the arm's two bodies from its base outwards
-    (None: rigid). phi is returned on the branch nearest ``phi_reference``. Compiled
-    (:func:`plant.kernel.arm_forward`): the controller calls this four times per sample.
-    """
-    n = model.n
+    """:func:`forward` for arm ``arm`` (0 or 1) of ``model`` on arrays; ``q_arm`` None: rigid."""
+    geometry = arm_geometry(model, arm)
     theta = np.ascontiguousarray(theta_arm, dtype=np.float64)
-    q = np.zeros(2 * n) if q_arm is None else np.ascontiguousarray(q_arm, dtype=np.float64)
-    pose, j_theta, j_elastic = kernel.arm_forward(arm, theta, q, n, model.geometry, model.tip_phi,
-                                                  model.tip_slope, model.base, model.payload,
-                                                  model.wrist_offset, float(phi_reference))
-    return ArmPose(pose, j_theta, j_elastic)
+    flexible = q_arm is not None
+    q = np.ascontiguousarray(q_arm if flexible else np.zeros(2 * model.n), dtype=np.float64)
+    pose = np.empty(3)
+    jacobian_theta = np.empty((3, 3))
+    jacobian_elastic = np.zeros((3, 2 * model.n))
+    forward(geometry, theta, q, flexible, float(phi_reference), pose, jacobian_theta, jacobian_elastic)
+    return ArmPose(pose, jacobian_theta, jacobian_elastic)
 
 
 def arm_joint_angles(theta) -> tuple[np.ndarray, np.ndarray]:
