@@ -41,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from fmus.build import build_fmus
 
-    from .closed_loop import SCENARIOS
+    from .closed_loop import SCENARIOS, SETTINGS
     from .run import RunSettings, run_scenarios, summary_table
 
     unknown = [s for s in args.scenario or [] if s not in SCENARIOS]
@@ -50,7 +50,9 @@ def _run(args: argparse.Namespace) -> int:
     settings = RunSettings(
         scenarios=tuple(args.scenario) if args.scenario else tuple(SCENARIOS),
         stop_time=args.stop_time, step=args.step, modes_per_beam=args.modes_per_beam, mu=args.mu,
-        omega_c=args.omega_c, load_share=args.load_share, ordering=args.ordering)
+        omega_c=args.omega_c, load_share=args.load_share, ordering=args.ordering,
+        settings=tuple(args.setting) if args.setting else tuple(SETTINGS), seed=args.seed,
+        estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth)
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
     # pythonfmu 0.7 leaves objects behind that crash the cyclic garbage collector; this
@@ -61,7 +63,43 @@ def _run(args: argparse.Namespace) -> int:
     print(f"results, metrics.json and figures in {out}/")
     # a scenario that stops mid-run (the plant leaving its workspace) is a result; one that
     # could not start (bad parameters) is an error
-    return 2 if any(m.get("simulated_time", 0.0) == 0.0 for m in summary.values()) else 0
+    return 2 if any(m.get("simulated_time", 0.0) == 0.0 for s in summary.values() for m in s.values()) else 0
+
+
+def _stability(args: argparse.Namespace) -> int:
+    from . import stability
+    from .closed_loop import SCENARIOS, scenario_config
+
+    if args.scenario not in SCENARIOS:
+        raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
+    if not (args.rate > 0):
+        raise ValueError(f"rate = {args.rate} Hz: must be > 0")
+    changes = {k: v for k, v in (("mode", args.mode), ("load_share", args.load_share), ("mu", args.mu),
+                                 ("omega_c", args.omega_c), ("estimator", args.estimator),
+                                 ("observer_bandwidth_hz", args.bandwidth)) if v is not None}
+    config = scenario_config(args.scenario, sample_period=1.0 / args.rate, modes_per_beam=args.controller_modes,
+                             ideal_payload_sensor=args.ideal_payload_sensor, **changes)
+    plant = default_parameters(modes_per_beam=args.plant_modes)
+    if args.payload_mass is not None:
+        if not args.payload_mass > 0:
+            raise ValueError(f"payload mass = {args.payload_mass} kg: must be > 0")
+        plant = plant.scaled(payload_mass=args.payload_mass / plant.payload.mass)
+    if args.m_hat:
+        masses = [float(m) for m in args.m_hat.split(",")]
+        report = stability.held_masses(config, masses, plant)
+    else:
+        times = [float(t) for t in args.times.split(",")] if args.times else None
+        report = stability.analyze(config, times=times, plant_parameters=plant)
+    if args.json:
+        json.dump(report.as_dict(), sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        print(stability.table(report))
+    if args.figure:
+        stability.plot({f"{config.estimator}": report}, args.figure, x="m_hat" if args.m_hat else "time")
+        if not args.json:
+            print(f"figure: {args.figure}")
+    return 0 if report.stable else 3
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,8 +131,40 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--load-share", type=float, default=None, help="C1 for every scenario (default: each "
                      "scenario's own)")
     run.add_argument("--ordering", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
+    run.add_argument("--setting", action="append", choices=("paper", "testbed"),
+                     help="paper (true payload pose, exact signals) or testbed (estimated from encoders and "
+                     "gauges with the testbed's sensor imperfections); repeatable (default: both)")
+    run.add_argument("--seed", type=int, default=0, help="the testbed setting's sensor noise seed (default: 0)")
+    run.add_argument("--estimator", choices=("observer", "derivative"), default="observer",
+                     help="the payload rate estimator (default: observer; see coflex stability)")
+    run.add_argument("--observer-bandwidth", type=float, default=20.0,
+                     help="the payload observer's bandwidth, Hz (default: 20; at most a quarter of the sample rate)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(run=_run)
+
+    stable = sub.add_parser("stability", help="linear stability of the sampled closed loop (plant, hold, "
+                            "controller, estimator): spectral radius, least stable modes, margin")
+    stable.add_argument("--scenario", default="adaptive", help="pd, fixed, adaptive or adaptive_c1_0.25 "
+                        "(default: adaptive)")
+    stable.add_argument("--rate", type=float, default=500.0, help="controller sample rate, Hz (default: 500)")
+    stable.add_argument("--mode", choices=("pd", "fixed", "adaptive"), help="override the scenario's mode")
+    stable.add_argument("--load-share", type=float, help="C1 (default: the scenario's)")
+    stable.add_argument("--mu", type=float, help="mu-tip weight (default: 0.8)")
+    stable.add_argument("--omega-c", type=float, help="Omega_c, rad/s (default: 4)")
+    stable.add_argument("--estimator", choices=("observer", "derivative"), help="payload rate estimator "
+                        "(default: observer)")
+    stable.add_argument("--bandwidth", type=float, help="the observer's bandwidth, Hz (default: 20)")
+    stable.add_argument("--ideal-payload-sensor", action="store_true", help="feed back the true payload pose")
+    stable.add_argument("--controller-modes", type=int, default=2, help="modes per beam of the controller's "
+                        "model (default: 2)")
+    stable.add_argument("--plant-modes", type=int, default=2, help="modes per beam of the plant (default: 2)")
+    stable.add_argument("--payload-mass", type=float, help="the plant's payload mass, kg (default: 15.7)")
+    stable.add_argument("--times", help="instants of the run to linearize at, s, comma-separated (default: every "
+                        "second of the run and its end)")
+    stable.add_argument("--m-hat", help="instead: at rest with m_hat held at these masses, kg, comma-separated")
+    stable.add_argument("--json", action="store_true", help="print the report as JSON")
+    stable.add_argument("--figure", help="write a PNG: eigenvalues and spectral radius")
+    stable.set_defaults(run=_stability)
 
     from .hil_commands import add_commands as add_hil_commands
     from .sweep_commands import add_commands as add_sweep_commands

@@ -11,10 +11,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller import Controller, ControllerConfig, Measurements
-from plant import Plant, PlantError, default_parameters
+from plant import Plant, PlantError, SensorModel, Sensors, default_parameters
 from plant.parameters import PlantParameters
 
 HOLD_TIME = 2.0  # s held at the final pose after the 5 T motion
+
+# The two settings every scenario runs in: the paper's simulations (the true payload pose and
+# rate fed back, exact signals) and the testbed's (the pose and rate estimated from encoders
+# and gauges, with testbed.md's sensor imperfections).
+SETTINGS: dict[str, dict] = {
+    "paper": {"controller": {"ideal_payload_sensor": True}, "sensors": SensorModel.exact()},
+    "testbed": {"controller": {"ideal_payload_sensor": False}, "sensors": SensorModel.testbed()},
+}
 
 SCENARIOS: dict[str, dict] = {
     "pd": {"mode": "pd", "load_share": 0.5},
@@ -45,14 +53,17 @@ class ClosedLoopResult:
 
 
 def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters | None = None,
-                    stop_time: float | None = None) -> ClosedLoopResult:
+                    stop_time: float | None = None, sensors: SensorModel | None = None) -> ClosedLoopResult:
     """Run plant and controller with a zero-order hold of one sample period.
 
-    Default stop time: the trajectory's 5 T plus 2 s of holding. A plant failure ends the
-    run early and is recorded in ``error``; the samples up to it are kept.
+    ``sensors`` (default: exact signals) turns the plant's signals into the testbed's
+    measurements and rounds the torques as the drives apply them. Default stop time: the
+    trajectory's 5 T plus 2 s of holding. A plant failure ends the run early and is recorded
+    in ``error``; the samples up to it are kept.
     """
     plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters)
     controller = Controller(config)
+    measure = Sensors(SensorModel.exact() if sensors is None else sensors)
     period = config.sample_period
     stop = config.trajectory.duration + HOLD_TIME if stop_time is None else stop_time
     count = round(stop / period) + 1
@@ -61,8 +72,8 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
     error = None
     for k in range(count):
         out = plant.outputs()
-        command = controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
-                                               out.payload_rate))
+        theta, omega, strain = measure.measure(k, out.theta, out.omega, out.strain)
+        command = controller.step(Measurements(theta, omega, strain, out.payload_pose, out.payload_rate))
         for name, value in (("time", k * period), ("payload_pose", out.payload_pose),
                             ("payload_rate", out.payload_rate), ("desired_pose", command.desired_pose),
                             ("estimated_pose", command.estimated_pose), ("strain", out.strain),
@@ -71,7 +82,7 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
         if k == count - 1:
             break
         try:
-            plant.step(period, command.tau)
+            plant.step(period, measure.actuate(command.tau))
         except PlantError as failure:
             error = str(failure)
             break
@@ -83,6 +94,16 @@ def scenario_config(name: str, **overrides) -> ControllerConfig:
     if name not in SCENARIOS:
         raise KeyError(f"unknown scenario {name!r}: expected one of {sorted(SCENARIOS)}")
     return ControllerConfig(**{**SCENARIOS[name], **overrides})
+
+
+def run_scenario(name: str, setting: str = "testbed", seed: int = 0, plant_parameters=None,
+                 stop_time: float | None = None, **overrides) -> ClosedLoopResult:
+    """One of the paper's scenarios in one of :data:`SETTINGS` (``seed`` selects the noise)."""
+    if setting not in SETTINGS:
+        raise KeyError(f"unknown setting {setting!r}: expected one of {sorted(SETTINGS)}")
+    chosen = SETTINGS[setting]
+    config = scenario_config(name, **{**chosen["controller"], **overrides})
+    return run_closed_loop(config, plant_parameters, stop_time, chosen["sensors"].replace(seed=seed))
 
 
 def scenario_metrics(result: ClosedLoopResult, motion_time: float | None = None) -> dict:

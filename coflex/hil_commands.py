@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import threading
 from pathlib import Path
@@ -38,7 +39,7 @@ def _hil(args: argparse.Namespace) -> int:
     latency = LatencySettings(pm_qos=not args.no_pm_qos, priority=args.priority, cpus=cpus,
                               lock_memory=args.lock_memory)
     settings = AdapterSettings(period=1.0 / args.rate, clock=args.clock, deadline=args.deadline,
-                               max_missed=args.max_missed, latency=latency)
+                               max_missed=args.max_missed, latency=latency, ready_timeout=args.ready_timeout)
     out = Path(args.out)
     if args.controller_fmu:
         fmu = Path(args.controller_fmu)
@@ -50,6 +51,11 @@ def _hil(args: argparse.Namespace) -> int:
                   "implementation": args.controller_implementation}
     stop_time = args.stop_time if args.stop_time is not None else CircleTrajectory().duration + HOLD_TIME
     gc.disable()  # pythonfmu 0.7's leftovers crash the cyclic collector (see README)
+    if not args.quiet:  # the adapter logs every 5 s of waiting for the drives
+        logging.basicConfig(format="coflex hil: %(message)s", level=logging.WARNING)
+        logging.getLogger("hil.adapter").setLevel(logging.INFO)
+        print(f"waiting up to {args.ready_timeout:g} s for every node on {args.interface}:{args.channel} to report "
+              "ready", flush=True)
     bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
     try:
         adapter = HilAdapter(bus, protocol, fmu, parameters, settings,
@@ -66,7 +72,7 @@ def _hil(args: argparse.Namespace) -> int:
 
 def _emulate(args: argparse.Namespace) -> int:
     from hil import DriveEmulator, Fault, open_bus
-    from plant import Plant, default_parameters
+    from plant import Plant, SensorModel, default_parameters
 
     protocol = _protocol(args)
     faults = [Fault.parse(text) for text in args.fault or []]
@@ -74,9 +80,10 @@ def _emulate(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    sensors = SensorModel.exact() if args.sensors == "exact" else SensorModel.testbed(seed=args.sensor_seed)
     emulator = DriveEmulator(bus, protocol, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
                              clock=args.clock, period=1.0 / args.rate, faults=faults,
-                             watchdog_cycles=args.watchdog_cycles)
+                             watchdog_cycles=args.watchdog_cycles, sensors=sensors)
     if not args.quiet:
         print(f"emulating {', '.join(protocol.nodes)} on {args.interface}:{args.channel} "
               f"({args.clock} clock, {args.rate:g} Hz)", flush=True)
@@ -135,6 +142,8 @@ def add_commands(sub) -> None:
     hil.add_argument("--deadline", type=float, default=None,
                      help="s after SYNC to wait for sensor frames (default 60 %% of the period; 2 s in lockstep)")
     hil.add_argument("--max-missed", type=int, default=3, help="cycles in a row without fresh sensors (default 3)")
+    hil.add_argument("--ready-timeout", type=float, default=30.0,
+                     help="s to wait for every drive to report ready, and then enabled (default 30)")
     hil.add_argument("--mu", type=float, default=0.8)
     hil.add_argument("--omega-c", type=float, default=4.0)
     hil.add_argument("--controller-fmu", default=None, help="an existing Controller.fmu (default: build one)")
@@ -157,6 +166,10 @@ def add_commands(sub) -> None:
     emulate.add_argument("--fault", action="append", metavar="SPEC",
                          help="kind[:target][=seconds]@start[+cycles], e.g. drop:ENCODER_ARM1@100+5 (repeatable)")
     emulate.add_argument("--modes-per-beam", type=int, default=2)
+    emulate.add_argument("--sensors", choices=("testbed", "exact"), default="testbed",
+                         help="the encoders, joint rates and gauges as the testbed's (counts, resolution, "
+                              "1 microstrain of noise; the default) or exact")
+    emulate.add_argument("--sensor-seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     emulate.add_argument("--watchdog-cycles", type=int, default=3)
     emulate.add_argument("--max-cycles", type=int, default=None)
     emulate.add_argument("--idle-timeout", type=float, default=None, help="s without frames before exiting")

@@ -1,8 +1,11 @@
-"""The main job: the paper's scenarios co-simulated through Plant.fmu and Controller.fmu.
+"""The main job: the paper's scenarios co-simulated through Plant.fmu and Controller.fmu, in
+the paper's setting (the true payload pose fed back, exact signals) and the testbed's
+(pose and rate estimated from encoders and gauges, with the testbed's sensor imperfections).
 
-Writes under ``--out`` (default ``results/``): one result table per scenario (CSV plus JSON
-metadata), ``metrics.json``, and PNG figures corresponding to the paper's Figures 3-6; prints
-a summary table.
+Writes under ``--out`` (default ``results/``): one result table per setting and scenario
+(``<setting>/<scenario>.csv`` plus JSON metadata), ``metrics.json`` (``"scenarios"``: the
+paper's setting, ``"testbed"``: the testbed's, each by scenario), and PNG figures
+corresponding to the paper's Figures 3-6 with both settings; prints a summary table.
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ import numpy as np
 from controller import CircleTrajectory
 from controller.config import true_payload_parameters
 
-from .closed_loop import HOLD_TIME, SCENARIOS, metrics
+from .closed_loop import HOLD_TIME, SCENARIOS, SETTINGS, metrics
+
+METRICS_KEYS = {"paper": "scenarios", "testbed": "testbed"}  # metrics.json's key of each setting
 
 PLANT_POSE = ("Plant.payload_x", "Plant.payload_y", "Plant.payload_phi")
 STRAINS = tuple(f"Plant.strain_{k}" for k in range(1, 9))
@@ -38,16 +43,25 @@ class RunSettings:
     trajectory_period: float = 4.0
     load_share: float | None = None  # None: each scenario's own C1
     ordering: str = "gauss-seidel"
+    settings: tuple[str, ...] = tuple(SETTINGS)  # "paper", "testbed"
+    seed: int = 0  # the testbed setting's sensor noise
+    estimator: str = "observer"
+    observer_bandwidth_hz: float = 20.0
 
 
-def component_parameters(name: str, settings: RunSettings) -> dict[str, dict]:
+def component_parameters(name: str, settings: RunSettings, setting: str = "testbed") -> dict[str, dict]:
+    """Both FMUs' parameters for scenario ``name`` in ``setting`` (of :data:`SETTINGS`)."""
     scenario = SCENARIOS[name]
     share = scenario["load_share"] if settings.load_share is None else settings.load_share
+    chosen = SETTINGS[setting]
     return {
-        "Plant": {"modes_per_beam": settings.modes_per_beam},
+        "Plant": {"modes_per_beam": settings.modes_per_beam, "sensor_model": not chosen["sensors"].is_exact,
+                  "sensor_seed": settings.seed, "sensor_sample_period": settings.step},
         "Controller": {"mode": scenario["mode"], "load_share": share, "mu": settings.mu,
                        "omega_c": settings.omega_c, "sample_period": settings.step,
-                       "trajectory_period": settings.trajectory_period},
+                       "trajectory_period": settings.trajectory_period,
+                       "estimator": settings.estimator, "observer_bandwidth_hz": settings.observer_bandwidth_hz,
+                       **chosen["controller"]},
     }
 
 
@@ -63,58 +77,69 @@ def table_metrics(table: np.ndarray, settings: RunSettings, completed: bool) -> 
 
 
 def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet: bool = False) -> dict:
-    """Co-simulate every scenario; a failed run keeps its partial table and is reported."""
+    """Co-simulate every scenario in every setting; a failed run keeps its partial table and is
+    reported. Returns {setting: {scenario: metrics}}."""
     from fmus.master import CoSimulation, CoSimulationError
 
     out.mkdir(parents=True, exist_ok=True)
-    summary: dict[str, dict] = {}
-    tables: dict[str, np.ndarray] = {}
-    for name in settings.scenarios:
-        simulation = CoSimulation(fmus, parameters=component_parameters(name, settings), step=settings.step,
-                                  ordering=settings.ordering)
-        start = time.perf_counter()
-        error = None
-        try:
-            result = simulation.run(settings.stop_time, progress=not quiet)
-        except CoSimulationError as failure:
-            result, error = failure.result, str(failure)
-        finally:
-            simulation.terminate()
-        wall = time.perf_counter() - start
-        result.metadata.update({"scenario": name, "wall_time_s": wall, "error": error})
-        result.write(out / name)
-        if len(result.table):
-            tables[name] = result.table
-            entry = table_metrics(result.table, settings, completed=error is None)
-        else:  # failed before the first communication point (bad parameters)
-            entry = {"completed": False, "simulated_time": 0.0}
-        entry.update({"wall_time_s": wall, "error": error})
-        summary[name] = entry
-        if not quiet and error:
-            print(f"{name}: {error}")
-    (out / "metrics.json").write_text(json.dumps({"scenarios": summary}, indent=2))
+    summary: dict[str, dict[str, dict]] = {}
+    tables: dict[tuple[str, str], np.ndarray] = {}
+    for setting in settings.settings:
+        if setting not in SETTINGS:
+            raise ValueError(f"setting {setting!r}: expected any of {sorted(SETTINGS)}")
+        summary[setting] = {}
+        (out / setting).mkdir(exist_ok=True)
+        for name in settings.scenarios:
+            simulation = CoSimulation(fmus, parameters=component_parameters(name, settings, setting),
+                                      step=settings.step, ordering=settings.ordering)
+            start = time.perf_counter()
+            error = None
+            try:
+                result = simulation.run(settings.stop_time, progress=not quiet)
+            except CoSimulationError as failure:
+                result, error = failure.result, str(failure)
+            finally:
+                simulation.terminate()
+            wall = time.perf_counter() - start
+            result.metadata.update({"scenario": name, "setting": setting, "wall_time_s": wall, "error": error})
+            result.write(out / setting / name)
+            if len(result.table):
+                tables[setting, name] = result.table
+                entry = table_metrics(result.table, settings, completed=error is None)
+            else:  # failed before the first communication point (bad parameters)
+                entry = {"completed": False, "simulated_time": 0.0}
+            entry.update({"wall_time_s": wall, "error": error})
+            summary[setting][name] = entry
+            if not quiet and error:
+                print(f"{setting} {name}: {error}")
+    (out / "metrics.json").write_text(json.dumps({METRICS_KEYS[k]: v for k, v in summary.items()}, indent=2))
     if tables:
         figures(tables, settings, out)
     return summary
 
 
 def summary_table(summary: dict) -> str:
-    lines = [f"{'scenario':18s} {'RMS pos mm':>10s} {'max pos mm':>10s} {'RMS ori mrad':>12s} "
-             f"{'peak tau':>8s} {'resid. strain':>13s} {'m_hat':>8s}  status"]
-    for name, m in summary.items():
-        if "rms_position_error_mm" not in m:
-            lines.append(f"{name:18s} did not start: {m['error']}")
-            continue
-        strain = max(m["residual_strain_rms"].values())
-        status = "ok" if m["completed"] else f"stopped at {m['simulated_time']:.2f} s"
-        lines.append(f"{name:18s} {m['rms_position_error_mm']:10.2f} {m['max_position_error_mm']:10.2f} "
-                     f"{m['rms_orientation_error_mrad']:12.2f} {m['peak_torque_nm']:8.2f} {strain:13.2e} "
-                     f"{m['final_a_hat'][0]:8.2f}  {status}")
+    """Both settings' metrics, one line per scenario."""
+    lines = [(f"{'setting':8s} {'scenario':18s} {'RMS pos mm':>10s} {'max pos mm':>10s} {'RMS ori mrad':>12s} "
+              f"{'peak tau':>8s} {'resid. strain':>13s} {'m_hat':>8s}  status")]
+    for setting, scenarios in summary.items():
+        for name, m in scenarios.items():
+            if "rms_position_error_mm" not in m:
+                lines.append(f"{setting:8s} {name:18s} did not start: {m['error']}")
+                continue
+            strain = max(m["residual_strain_rms"].values())
+            status = "ok" if m["completed"] else f"stopped at {m['simulated_time']:.2f} s"
+            lines.append(f"{setting:8s} {name:18s} {m['rms_position_error_mm']:10.2f} "
+                         f"{m['max_position_error_mm']:10.2f} {m['rms_orientation_error_mrad']:12.2f} "
+                         f"{m['peak_torque_nm']:8.2f} {strain:13.2e} {m['final_a_hat'][0]:8.2f}  {status}")
     return "\n".join(lines)
 
 
-def figures(tables: dict[str, np.ndarray], settings: RunSettings, out: Path) -> list[Path]:
-    """PNGs in the spirit of the paper's Figures 3-6."""
+_STYLES = {"paper": "-", "testbed": "--"}
+
+
+def figures(tables: dict[tuple[str, str], np.ndarray], settings: RunSettings, out: Path) -> list[Path]:
+    """PNGs in the spirit of the paper's Figures 3-6, each setting in its own line style."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -122,14 +147,17 @@ def figures(tables: dict[str, np.ndarray], settings: RunSettings, out: Path) -> 
 
     trajectory = CircleTrajectory(period=settings.trajectory_period)
     circle = np.array([trajectory(t).pose for t in np.linspace(0, trajectory.duration, 800)])
+    colors = {name: f"C{k}" for k, name in enumerate(SCENARIOS)}
     written = []
-    paths = [n for n in ("pd", "fixed", "adaptive") if n in tables]
+    paths = [n for n in ("pd", "fixed", "adaptive") if any(name == n for _, name in tables)]
     if paths:
         fig, axes = plt.subplots(1, len(paths), figsize=(5 * len(paths), 4.6), squeeze=False)
         for ax, name in zip(axes[0], paths):
-            table = tables[name]
-            ax.plot(circle[:, 0], circle[:, 1], "k--", lw=1, label="desired")
-            ax.plot(table["Plant.payload_x"], table["Plant.payload_y"], lw=1.2, label="payload centre")
+            ax.plot(circle[:, 0], circle[:, 1], "k:", lw=1, label="desired")
+            for (setting, scenario), table in tables.items():
+                if scenario == name:
+                    ax.plot(table["Plant.payload_x"], table["Plant.payload_y"], _STYLES[setting], lw=1.2,
+                            label=f"payload centre, {setting}")
             ax.set_title({"pd": "Fig. 3: PD feedback", "fixed": "Fig. 4: fixed parameters",
                           "adaptive": "adaptive"}[name])
             ax.set_xlabel("x (m)")
@@ -141,33 +169,36 @@ def figures(tables: dict[str, np.ndarray], settings: RunSettings, out: Path) -> 
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
     fig, (ax_pos, ax_ori) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for name, table in tables.items():
+    for (setting, name), table in tables.items():
         t = table["time"]
         desired = np.array([trajectory(x).pose for x in t])
         error = np.column_stack([table[n] for n in PLANT_POSE]) - desired
-        ax_pos.plot(t, 1e3 * np.hypot(error[:, 0], error[:, 1]), lw=1, label=name)
-        ax_ori.plot(t, 1e3 * np.angle(np.exp(1j * error[:, 2])), lw=1, label=name)
+        style = {"color": colors[name], "ls": _STYLES[setting], "lw": 1, "label": f"{name}, {setting}"}
+        ax_pos.plot(t, 1e3 * np.hypot(error[:, 0], error[:, 1]), **style)
+        ax_ori.plot(t, 1e3 * np.angle(np.exp(1j * error[:, 2])), **style)
     ax_pos.set_ylabel("position error (mm)")
     ax_ori.set_ylabel("orientation error (mrad)")
     ax_ori.set_xlabel("t (s)")
-    ax_pos.set_title("Fig. 5: tracking errors")
-    ax_pos.legend(fontsize=8)
+    ax_pos.set_title("Fig. 5: tracking errors (solid: paper's setting, dashed: testbed's)")
+    ax_pos.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     written.append(out / "fig5_tracking_errors.png")
     fig.savefig(written[-1], dpi=120)
     plt.close(fig)
-    adaptive = [n for n in tables if SCENARIOS[n]["mode"] == "adaptive"]
+    adaptive = [(setting, n) for setting, n in tables if SCENARIOS[n]["mode"] == "adaptive"]
     if adaptive:
         truth = true_payload_parameters()
         labels = ("m (kg)", "c_x (kg m)", "c_y (kg m)", "J_zz (kg m^2)")
         fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
         for i, ax in enumerate(axes):
-            for name in adaptive:
-                ax.plot(tables[name]["time"], tables[name][ESTIMATES[i]], lw=1, label=name)
-            ax.axhline(truth[i], color="k", ls="--", lw=1, label="payload's true value")
+            for setting, name in adaptive:
+                table = tables[setting, name]
+                ax.plot(table["time"], table[ESTIMATES[i]], color=colors[name], ls=_STYLES[setting], lw=1,
+                        label=f"{name}, {setting}")
+            ax.axhline(truth[i], color="k", ls=":", lw=1, label="payload's true value")
             ax.set_ylabel(labels[i])
         axes[0].set_title("Fig. 6: parameter estimates")
-        axes[0].legend(fontsize=8)
+        axes[0].legend(fontsize=7, ncol=2)
         axes[-1].set_xlabel("t (s)")
         fig.tight_layout()
         written.append(out / "fig6_parameter_estimates.png")

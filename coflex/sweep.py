@@ -46,7 +46,7 @@ from typing import Any
 
 from distributed import WorkerPlugin
 
-from controller import MODES
+from controller import ESTIMATORS, MODES
 
 from .closed_loop import HOLD_TIME, SCENARIOS
 from .run import RunSettings, component_parameters, table_metrics
@@ -127,6 +127,14 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
     Parameter("torque_limit", float, "Controller", "torque_limit", 20.0, "N m", _positive, "torque saturation"),
     Parameter("ideal_payload_sensor", bool, "Controller", "ideal_payload_sensor", False, "", lambda v: None,
               "the controller uses the plant's true payload pose and rate"),
+    Parameter("estimator", str, "Controller", "estimator", "observer", "", _choice(ESTIMATORS),
+              "the payload rate estimator: observer or derivative"),
+    Parameter("observer_bandwidth_hz", float, "Controller", "observer_bandwidth_hz", 20.0, "Hz", _positive,
+              "the observer's bandwidth"),
+    Parameter("sensor_model", bool, "Plant", "sensor_model", True, "", lambda v: None,
+              "the testbed's sensor imperfections on (false: exact signals)"),
+    Parameter("sensor_seed", int, "Plant", "sensor_seed", 0, "", lambda v: None if v >= 0 else "must be >= 0",
+              "seed of the sensor noise"),
     Parameter("controller_modes_per_beam", int, "Controller", "modes_per_beam", 2, "", _modes,
               "modes per beam of the controller's own modal model"),
     Parameter("modes_per_beam", int, "Plant", "modes_per_beam", 2, "", _modes, "the plant's modes per beam"),

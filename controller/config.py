@@ -17,6 +17,9 @@ from .trajectory import CircleTrajectory
 
 MODES = ("pd", "fixed", "adaptive")
 IMPLEMENTATIONS = ("python", "compiled")
+ESTIMATORS = ("observer", "derivative")
+# the observer's bandwidth may not exceed this fraction of the sample rate
+MAX_OBSERVER_BANDWIDTH_FRACTION = 0.25
 
 
 @dataclass(frozen=True)
@@ -29,10 +32,15 @@ class ControllerConfig:
     ``adaptation_gain`` overrides the computed diagonal Gamma (4 values).
     ``ideal_payload_sensor`` uses the plant's true payload pose and rate instead of the
     estimate from encoders and strain gauges. ``modes_per_beam`` sizes the controller's own
-    modal model of the beams; ``rate_filter_hz`` is the cut-off of the filtered derivative
-    of the elastic estimates. ``implementation``: "python" (the reference, whose rounding the
-    documented results have) or "compiled" (numba, a tenth of the time per sample, for the
-    HIL loop; agrees to rounding, see :mod:`controller.compiled`).
+    modal model of the beams. ``estimator`` (:mod:`controller.estimation`): "observer" (a
+    steady-state Kalman filter of the sensed pose, bandwidth ``observer_bandwidth_hz``) or
+    "derivative" (joint rates plus the elastic estimates' derivative filtered at
+    ``rate_filter_hz``; unstable at 2 ms once m_hat exceeds about 50 kg).
+    ``adaptation_bounds``: four (low, high) pairs for (m, c_x, c_y, J_zz); a_hat is projected
+    onto them each sample (None: the paper's law). ``freeze_adaptation_when_saturated``: no
+    adaptation step in a sample whose torques saturate. ``implementation``: "python" (the
+    reference) or "compiled" (numba, a tenth of the time per sample, for the HIL loop; agrees
+    to rounding, see :mod:`controller.law`).
     """
 
     mode: str = "adaptive"
@@ -45,7 +53,11 @@ class ControllerConfig:
     adaptation_gain: tuple[float, float, float, float] | None = None
     ideal_payload_sensor: bool = False
     modes_per_beam: int = 2
+    estimator: str = "observer"
+    observer_bandwidth_hz: float = 20.0
     rate_filter_hz: float = 50.0
+    adaptation_bounds: tuple[tuple[float, float], ...] | None = None
+    freeze_adaptation_when_saturated: bool = False
     trajectory: CircleTrajectory = dataclasses.field(default_factory=CircleTrajectory)
     implementation: str = "python"
 
@@ -62,10 +74,19 @@ class ControllerConfig:
             problems.append(f"load_share (C1) = {self.load_share!r}: must lie in (0, 1)")
         if not (0.0 <= self.mu < 1.0):
             problems.append(f"mu = {self.mu!r}: must lie in [0, 1)")
-        for name in ("omega_c", "sample_period", "torque_limit", "rate_filter_hz"):
+        if self.estimator not in ESTIMATORS:
+            problems.append(f"estimator = {self.estimator!r}: expected one of {ESTIMATORS}")
+        for name in ("omega_c", "sample_period", "torque_limit", "rate_filter_hz", "observer_bandwidth_hz"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
                 problems.append(f"{name} = {value!r}: must be a finite number > 0")
+        if not problems:
+            limit = MAX_OBSERVER_BANDWIDTH_FRACTION / self.sample_period
+            if self.estimator == "observer" and self.observer_bandwidth_hz > limit:
+                problems.append(f"observer_bandwidth_hz = {self.observer_bandwidth_hz!r}: the observer cannot "
+                                f"run at a sample period of {self.sample_period} s with a bandwidth above "
+                                f"{limit:g} Hz (a quarter of the sample rate); lower the bandwidth or the period")
+        problems += self._bound_problems()
         if self.adaptation_gain is not None and (
                 len(self.adaptation_gain) != 4 or not all(g >= 0.0 for g in self.adaptation_gain)):
             problems.append(f"adaptation_gain = {self.adaptation_gain!r}: four values >= 0 expected")
@@ -76,6 +97,29 @@ class ControllerConfig:
             problems.append(f"modes_per_beam = {self.modes_per_beam!r}: an integer in [0, 8]")
         if problems:
             raise ConfigurationError("; ".join(problems))
+
+    def _bound_problems(self) -> list[str]:
+        bounds = self.adaptation_bounds
+        if bounds is None:
+            return []
+        names = ("m", "c_x", "c_y", "J_zz")
+        try:
+            pairs = [(float(low), float(high)) for low, high in bounds]
+        except (TypeError, ValueError):
+            pairs = []
+        if len(pairs) != 4:
+            return [f"adaptation_bounds = {bounds!r}: four (low, high) pairs for (m, c_x, c_y, J_zz)"]
+        problems = [f"adaptation_bounds for {name} = ({low!r}, {high!r}): need low < high, not NaN"
+                    for name, (low, high) in zip(names, pairs) if not low < high]
+        problems += [f"adaptation_bounds for {name} = ({low!r}, {high!r}) exclude the payload's true "
+                     f"{name} = {value:.6g}: the projection keeps the Lyapunov argument only if they contain it"
+                     for name, (low, high), value in zip(names, pairs, true_payload_parameters())
+                     if low < high and not low <= value <= high]
+        if self.mode == "adaptive" and self.a_hat_initial is not None and len(self.a_hat_initial) == 4:
+            problems += [f"a_hat_initial for {name} = {value!r} lies outside adaptation_bounds ({low!r}, {high!r})"
+                         for name, (low, high), value in zip(names, pairs, self.a_hat_initial)
+                         if low < high and not low <= value <= high]
+        return problems
 
     def replace(self, **changes) -> ControllerConfig:
         return dataclasses.replace(self, **changes)

@@ -3,6 +3,8 @@
 The payload centre runs on a circle at constant orientation: one acceleration semicircle
 psi(t) = pi/2 + pi t/T - sin(pi t/T), three full circles at 2 pi/T, one deceleration
 semicircle psi(t) = 9 pi - psi_acc(5T - t); then it holds the start point at rest.
+:func:`circle` is the one implementation (compiled, for both control laws);
+:class:`CircleTrajectory` is its parameter set.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from plant import testbed
 
@@ -24,6 +27,39 @@ class DesiredState:
     pose: np.ndarray
     rate: np.ndarray
     acceleration: np.ndarray
+
+
+@njit(cache=True)
+def circle_angle(t, period):
+    """psi, dpsi/dt, d2psi/dt2 at time t on the circle of period T = ``period``."""
+    w = math.pi / period
+    if t <= period:
+        u = max(t, 0.0)
+        return math.pi / 2 + w * u - math.sin(w * u), w - w * math.cos(w * u), w * w * math.sin(w * u)
+    if t <= 4.0 * period:
+        return 1.5 * math.pi + 2.0 * w * (t - period), 2.0 * w, 0.0
+    if t <= 5.0 * period:
+        u = 5.0 * period - t
+        return (9.0 * math.pi - (math.pi / 2 + w * u - math.sin(w * u)), w - w * math.cos(w * u),
+                -(w * w * math.sin(w * u)))
+    return 9.0 * math.pi - math.pi / 2, 0.0, 0.0
+
+
+@njit(cache=True)
+def circle(t, centre, radius, period, pose, rate, acceleration):
+    """rho_d, its rate and its acceleration at t into ``pose``, ``rate``, ``acceleration``."""
+    psi, dpsi, ddpsi = circle_angle(t, period)
+    c = math.cos(psi)
+    s = math.sin(psi)
+    pose[0] = centre[0] + radius * c
+    pose[1] = centre[1] + radius * s
+    pose[2] = centre[2]
+    rate[0] = -radius * s * dpsi
+    rate[1] = radius * c * dpsi
+    rate[2] = 0.0
+    acceleration[0] = -radius * c * dpsi * dpsi - radius * s * ddpsi
+    acceleration[1] = -radius * s * dpsi * dpsi + radius * c * ddpsi
+    acceleration[2] = 0.0
 
 
 @dataclass(frozen=True)
@@ -41,33 +77,10 @@ class CircleTrajectory:
 
     def angle(self, t: float) -> tuple[float, float, float]:
         """psi, dpsi/dt, d2psi/dt2 at time t."""
-        T = self.period
-        w = math.pi / T
-
-        def accelerating(u: float) -> tuple[float, float, float]:
-            return (math.pi / 2 + w * u - math.sin(w * u), w - w * math.cos(w * u), w * w * math.sin(w * u))
-
-        if t <= 0.0:
-            return accelerating(0.0)
-        if t <= T:
-            return accelerating(t)
-        if t <= 4.0 * T:
-            return (1.5 * math.pi + 2.0 * w * (t - T), 2.0 * w, 0.0)
-        if t <= 5.0 * T:
-            psi, dpsi, ddpsi = accelerating(5.0 * T - t)
-            return (9.0 * math.pi - psi, dpsi, -ddpsi)
-        return (9.0 * math.pi - math.pi / 2, 0.0, 0.0)
+        return circle_angle(float(t), float(self.period))
 
     def __call__(self, t: float) -> DesiredState:
-        return DesiredState(*(np.array(v) for v in self.components(t)))
-
-    def components(self, t: float) -> tuple[Vector3, Vector3, Vector3]:
-        """rho_d, its rate and its acceleration at t as plain tuples (the controller's sample
-        loop uses these; :meth:`__call__` returns the same numbers as a DesiredState)."""
-        psi, dpsi, ddpsi = self.angle(t)
-        c, s = math.cos(psi), math.sin(psi)
-        r = self.radius
-        pose = (self.centre[0] + r * c, self.centre[1] + r * s, self.centre[2])
-        rate = (-r * s * dpsi, r * c * dpsi, 0.0)
-        acceleration = (-r * c * dpsi**2 - r * s * ddpsi, -r * s * dpsi**2 + r * c * ddpsi, 0.0)
-        return pose, rate, acceleration
+        state = DesiredState(np.empty(3), np.empty(3), np.empty(3))
+        circle(float(t), np.asarray(self.centre, dtype=float), float(self.radius), float(self.period),
+               state.pose, state.rate, state.acceleration)
+        return state

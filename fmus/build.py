@@ -46,7 +46,11 @@ _EXTRA_UNITS = {"closure_error": "m", "energy": "J", "sample_period": "s", "traj
                 "initial_payload_y": "m", "initial_payload_phi": "rad",
                 **{f"desired_{k}": u for k, u in (("x", "m"), ("y", "m"), ("phi", "rad"))},
                 **{f"estimated_{k}": u for k, u in (("x", "m"), ("y", "m"), ("phi", "rad"))},
-                "a_hat_1": "kg", "a_hat_2": "kg.m", "a_hat_3": "kg.m", "a_hat_4": "kg.m2"}
+                "a_hat_1": "kg", "a_hat_2": "kg.m", "a_hat_3": "kg.m", "a_hat_4": "kg.m2",
+                "observer_bandwidth_hz": "Hz", "rate_resolution": "rad/s", "rate_noise_rms": "rad/s",
+                "torque_resolution": "N.m", "sensor_sample_period": "s",
+                **{f"{name}_{end}": unit for name, unit in (("m", "kg"), ("c_x", "kg.m"), ("c_y", "kg.m"),
+                                                            ("j_zz", "kg.m2")) for end in ("min", "max")}}
 
 
 def _units() -> dict[str, str]:

@@ -18,6 +18,9 @@ from controller.trajectory import CircleTrajectory
 from fmus.slave_rules import SlaveRules
 from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
 
+# bounds of the projection when it is on: physically possible values by default (m and J_zz
+# not negative); an upper bound a user would set below them
+PROJECTION_DEFAULTS = ((0.0, 1e3), (-1e3, 1e3), (-1e3, 1e3), (0.0, 1e3))
 PARAMETERS = {
     # name: (FMI type, default, description)
     "mode": (String, "adaptive", "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
@@ -31,6 +34,15 @@ PARAMETERS = {
     "modes_per_beam": (Integer, 2, "modes per beam of the controller's own modal model"),
     "implementation": (String, "python",
                        "python (the reference) or compiled (numba, a tenth of the time per sample; for the HIL loop)"),
+    "estimator": (String, "observer", ("payload rate estimator: observer (the sensed pose's Kalman filter) or "
+                                       "derivative (joint rates plus the gauges' filtered derivative)")),
+    "observer_bandwidth_hz": (Real, 20.0, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
+    "freeze_adaptation_when_saturated": (Boolean, False, "no adaptation step in a sample whose torques saturate"),
+    "adaptation_projection": (Boolean, False, "project a_hat onto the bounds below each sample"),
+    **{f"{name}_{end}": (Real, value, (f"{'lower' if end == 'min' else 'upper'} bound of a_hat's {name} "
+                                       "(with adaptation_projection)"))
+       for name, bounds in zip(("m", "c_x", "c_y", "j_zz"), PROJECTION_DEFAULTS)
+       for end, value in zip(("min", "max"), bounds)},
 }
 INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE
 DIAGNOSTICS = (
@@ -69,7 +81,16 @@ class Controller(SlaveRules, Fmi2Slave):
                                 torque_limit=float(self.torque_limit),
                                 ideal_payload_sensor=bool(self.ideal_payload_sensor),
                                 modes_per_beam=int(self.modes_per_beam), implementation=str(self.implementation),
+                                estimator=str(self.estimator), observer_bandwidth_hz=float(self.observer_bandwidth_hz),
+                                freeze_adaptation_when_saturated=bool(self.freeze_adaptation_when_saturated),
+                                adaptation_bounds=self._bounds(),
                                 trajectory=CircleTrajectory(period=float(self.trajectory_period)))
+
+    def _bounds(self):
+        if not self.adaptation_projection:
+            return None
+        return tuple((float(getattr(self, f"{name}_min")), float(getattr(self, f"{name}_max")))
+                     for name in ("m", "c_x", "c_y", "j_zz"))
 
     def _build(self) -> ControllerModel:
         if self._model is None:

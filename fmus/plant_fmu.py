@@ -14,21 +14,39 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Intege
 from pythonfmu.enums import Fmi2Status
 
 from fmus.slave_rules import SlaveRules
+from plant import ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
 from plant import Plant as PlantModel
-from plant import PlantError, PlantState, default_parameters
 from plant.signals import PLANT_OUTPUTS, TORQUES
 
+SENSOR_DEFAULTS = SensorModel.testbed()
+
 PARAMETERS = {
-    # name: (default, description)
-    "modes_per_beam": (2, "assumed modes per beam (0 = rigid, up to 8)"),
-    "damping_ratio": (0.01, "modal damping ratio of every beam mode"),
-    "bending_stiffness_scale": (1.0, "factor on every beam's EI (39.3 N m^2)"),
-    "payload_mass_scale": (1.0, "factor on the payload's m, c and J"),
-    "rtol": (1e-6, "relative tolerance of the plant's integrator"),
-    "initial_payload_x": (-0.3, "initial payload pose x (m)"),
-    "initial_payload_y": (0.9, "initial payload pose y (m)"),
-    "initial_payload_phi": (0.0, "initial payload pose phi (rad)"),
+    # name: (FMI type, default, description)
+    "modes_per_beam": (Integer, 2, "assumed modes per beam (0 = rigid, up to 8)"),
+    "damping_ratio": (Real, 0.01, "modal damping ratio of every beam mode"),
+    "bending_stiffness_scale": (Real, 1.0, "factor on every beam's EI (39.3 N m^2)"),
+    "payload_mass_scale": (Real, 1.0, "factor on the payload's m, c and J"),
+    "rtol": (Real, 1e-6, "relative tolerance of the plant's integrator"),
+    "initial_payload_x": (Real, -0.3, "initial payload pose x (m)"),
+    "initial_payload_y": (Real, 0.9, "initial payload pose y (m)"),
+    "initial_payload_phi": (Real, 0.0, "initial payload pose phi (rad)"),
+    # the sensor model (plant.sensors): off, the paper's exact signals; on, the testbed's
+    "sensor_model": (Boolean, False, ("true: the encoders, joint rates and gauges report as the testbed's (the "
+                                      "sensor parameters below) and torques apply at torque_resolution; false: "
+                                      "exact signals")),
+    "encoder_counts_per_rev": (Integer, SENSOR_DEFAULTS.encoder_counts_per_rev,
+                               "encoder counts per revolution (0: exact angles)"),
+    "rate_resolution": (Real, SENSOR_DEFAULTS.rate_resolution, "joint-rate resolution, rad/s (0: exact)"),
+    "rate_noise_rms": (Real, SENSOR_DEFAULTS.rate_noise_rms, "white joint-rate noise per sample, rad/s RMS"),
+    "strain_noise_rms": (Real, SENSOR_DEFAULTS.strain_noise_rms, "white gauge noise per sample, RMS"),
+    "strain_offset": (Real, 0.0, "offset added to every gauge"),
+    "strain_resolution": (Real, SENSOR_DEFAULTS.strain_resolution, "gauge resolution (0: exact)"),
+    "torque_resolution": (Real, SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
+    "sensor_seed": (Integer, SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
+    "sensor_sample_period": (Real, 0.002, "the noise's sample: output at time t is sample round(t / this), s"),
 }
+SENSOR_PARAMETERS = ("encoder_counts_per_rev", "rate_resolution", "rate_noise_rms", "strain_noise_rms",
+                     "strain_offset", "strain_resolution", "torque_resolution")
 # outputs after the signal table's: (name, description)
 EXTRA_OUTPUTS = (("closure_error", "loop closure error, position norm (m)"), ("energy", "mechanical energy (J)"))
 
@@ -48,18 +66,12 @@ class Plant(SlaveRules, Fmi2Slave):
         self.modelName = "Plant"
         self._init_rules()
         self._failed = False
-        for name, (default, _) in PARAMETERS.items():
+        for name, (kind, default, text) in PARAMETERS.items():
             setattr(self, name, default)
-        self.register_variable(Integer("modes_per_beam", causality=Fmi2Causality.parameter,
-                                       variability=Fmi2Variability.fixed,
-                                       description=PARAMETERS["modes_per_beam"][1],
-                                       setter=lambda v: self._set_parameter("modes_per_beam", int(v))))
-        for name, (_, text) in PARAMETERS.items():
-            if name == "modes_per_beam":
-                continue
-            self.register_variable(Real(name, causality=Fmi2Causality.parameter,
+            self.register_variable(kind(name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.fixed, description=text,
-                                        setter=lambda v, n=name: self._set_parameter(n, float(v))))
+                                        setter=lambda v, n=name: self._set_parameter(n, v)))
+        self._sensors: Sensors | None = None
         self._add_inputs([(s.name, s.description) for s in TORQUES], Fmi2Variability.continuous)
         self._add_outputs([(s.name, s.description) for s in PLANT_OUTPUTS] + list(EXTRA_OUTPUTS),
                           Fmi2Variability.continuous)
@@ -70,14 +82,31 @@ class Plant(SlaveRules, Fmi2Slave):
 
     # -- parameters and lazy construction -----------------------------------------------
     def parameters(self):
-        params = default_parameters(modes_per_beam=int(self.modes_per_beam), damping_ratio=self.damping_ratio,
-                                    rtol=self.rtol,
-                                    initial_payload_pose=(self.initial_payload_x, self.initial_payload_y,
-                                                          self.initial_payload_phi))
-        return params.scaled(payload_mass=self.payload_mass_scale, beam_stiffness=self.bending_stiffness_scale)
+        params = default_parameters(modes_per_beam=int(self.modes_per_beam), damping_ratio=float(self.damping_ratio),
+                                    rtol=float(self.rtol),
+                                    initial_payload_pose=(float(self.initial_payload_x), float(self.initial_payload_y),
+                                                          float(self.initial_payload_phi)))
+        return params.scaled(payload_mass=float(self.payload_mass_scale),
+                             beam_stiffness=float(self.bending_stiffness_scale))
+
+    def selected_sensor_model(self) -> SensorModel:
+        """The sensor model the parameters select (exact signals when ``sensor_model`` is off)."""
+        if not self.sensor_model_on:
+            return SensorModel.exact()
+        values = {name: getattr(self, name) for name in SENSOR_PARAMETERS}
+        values["encoder_counts_per_rev"] = int(values["encoder_counts_per_rev"])
+        return SensorModel(**{k: v if k == "encoder_counts_per_rev" else float(v) for k, v in values.items()},
+                           seed=int(self.sensor_seed))
+
+    @property
+    def sensor_model_on(self) -> bool:
+        return bool(self.sensor_model)
 
     def _build(self) -> PlantModel:
         if self._model is None:
+            if not float(self.sensor_sample_period) > 0.0:
+                raise ParameterError(f"sensor_sample_period = {self.sensor_sample_period!r}: must be > 0 s")
+            self._sensors = Sensors(self.selected_sensor_model())
             self._model = PlantModel(self.parameters())
             self._refresh()
         return self._model
@@ -85,7 +114,9 @@ class Plant(SlaveRules, Fmi2Slave):
     def _refresh(self) -> None:
         """The outputs from the plant's state: the signal table's, then EXTRA_OUTPUTS."""
         out = self._model.outputs()
-        values = np.concatenate((out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate)).tolist()
+        sample = round(out.time / float(self.sensor_sample_period))
+        theta, omega, strain = self._sensors.measure(sample, out.theta, out.omega, out.strain)
+        values = np.concatenate((theta, omega, strain, out.payload_pose, out.payload_rate)).tolist()
         values.append(math.hypot(out.closure_error[0], out.closure_error[1]))
         values.append(out.energy)
         self._output_values = values
@@ -104,7 +135,7 @@ class Plant(SlaveRules, Fmi2Slave):
             return False
         try:
             plant = self._build()
-            plant.step(step_size, self._input_values)  # tau_1..tau_6
+            plant.step(step_size, self._sensors.actuate(self._input_values))  # tau_1..tau_6
         except PlantError as error:
             self._failed = True
             self.log(f"Plant: step at t = {current_time} s failed: {error}", Fmi2Status.error)

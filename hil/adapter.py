@@ -76,7 +76,7 @@ class AdapterSettings:
     deadline: float | None = None
     max_missed: int = 3
     torque_limit: float = TORQUE_LIMIT
-    ready_timeout: float = 2.0
+    ready_timeout: float = 30.0  # a drive emulator started just before may take its time (numba's compile)
     stop_timeout: float = 0.5
     latency: LatencySettings = LatencySettings()
 
@@ -91,6 +91,8 @@ class AdapterSettings:
             raise ValueError(f"deadline = {self.deadline} s: must be shorter than the period {self.period} s")
         if not (isinstance(self.max_missed, int) and self.max_missed >= 1):
             raise ValueError(f"max_missed = {self.max_missed!r}: must be an integer >= 1")
+        if not (isinstance(self.ready_timeout, (int, float)) and self.ready_timeout > 0):
+            raise ValueError(f"ready_timeout = {self.ready_timeout!r} s: must be > 0")
         if not 0 < self.torque_limit <= TORQUE_LIMIT:
             raise ValueError(f"torque_limit = {self.torque_limit!r} N m: allowed (0, {TORQUE_LIMIT}]")
 
@@ -303,11 +305,19 @@ class HilAdapter:
             log.error("shutdown frames could not be sent (%s); relying on the drives' watchdog", error)
 
     def _wait_states(self, done, timeout: float, during_shutdown: bool = False) -> bool:
-        deadline = time.perf_counter() + timeout
+        """Wait until ``done(states)``; every 5 s of waiting is logged (INFO) with the states."""
+        start = time.perf_counter()
+        deadline = start + timeout
+        report = start + 5.0
         while not done(self._states):
-            remaining = deadline - time.perf_counter()
+            now = time.perf_counter()
+            remaining = deadline - now
             if remaining <= 0:
                 return False
+            if now >= report:
+                log.info("waiting %.0f s of %.0f s for the drives: states %s", now - start, timeout,
+                         self._state_names())
+                report += 5.0
             if self._interrupted is not None and not during_shutdown:
                 raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
             self._heartbeat("stopping" if during_shutdown else "ready")

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from plant import Plant, PlantError, default_parameters
+from plant import Plant, PlantError, SensorModel, Sensors, default_parameters
 
 from .protocol import CONTROLLER_NODE, DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
 
@@ -112,7 +112,7 @@ class DriveEmulator:
     def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None, clock: str = "lockstep",
                  period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (), watchdog_cycles: int = 3,
                  watchdog_timeout: float | None = None, status_period: float = 0.1,
-                 timer: Callable[[], float] = time.perf_counter):
+                 timer: Callable[[], float] = time.perf_counter, sensors: SensorModel | None = None):
         if clock not in CLOCKS:
             raise ValueError(f"clock = {clock!r}: expected one of {CLOCKS}")
         if not period > 0:
@@ -123,6 +123,8 @@ class DriveEmulator:
         self.timer = timer  # the wall clock, s (a test may replace it)
         self._wall_offset = time.time() - time.perf_counter()  # receive timestamps to perf_counter
         self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
+        # the sensors between the plant and the frames (exact by default): sample k at plant time k period
+        self.sensors = Sensors(SensorModel.exact() if sensors is None else sensors)
         # load the compiled kernels now, not in the first cycle: one step, then back exactly
         state = self.plant.get_state()
         self.plant.step(self.period, np.zeros(6))
@@ -414,7 +416,7 @@ class DriveEmulator:
         for unit in self.units.values():
             tau[unit.joints] = unit.torque
         try:
-            self.plant.step(dt, tau)
+            self.plant.step(dt, self.sensors.actuate(tau))
         except PlantError as error:
             self._plant_failed = True
             self.events.append((self.cycle, f"plant: {error}"))
@@ -484,9 +486,10 @@ class DriveEmulator:
     # -- frames out ----------------------------------------------------------------------
     def _sensor_frames(self, out, cycle: int) -> list:
         """(message, values, frame) of every sensor frame sampled from ``out`` for ``cycle``."""
-        values = {f"theta_{n + 1}": v for n, v in enumerate(out.theta)}
-        values.update({f"omega_{n + 1}": v for n, v in enumerate(out.omega)})
-        values.update({f"strain_{k + 1}": v for k, v in enumerate(out.strain)})
+        theta, omega, strain = self.sensors.measure(round(out.time / self.period), out.theta, out.omega, out.strain)
+        values = {f"theta_{n + 1}": v for n, v in enumerate(theta.tolist())}
+        values.update({f"omega_{n + 1}": v for n, v in enumerate(omega.tolist())})
+        values.update({f"strain_{k + 1}": v for k, v in enumerate(strain.tolist())})
         frames = []
         for message in self.protocol.sensor_messages:
             unit = self.units.get(message.senders[0])

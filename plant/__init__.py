@@ -6,10 +6,11 @@ Nothing here knows about FMI or CAN.
 from .errors import ConfigurationError, MassDataError, ParameterError, PlantError, StepError
 from .parameters import BeamPart, FlexibleBody, Payload, PlantParameters, RigidPart
 from .plant import Plant, PlantOutputs, PlantState
+from .sensors import SensorModel, Sensors
 from .testbed import default_parameters
 
 __all__ = [
     "BeamPart", "ConfigurationError", "FlexibleBody", "MassDataError", "ParameterError",
     "Payload", "Plant", "PlantError", "PlantOutputs", "PlantParameters", "PlantState",
-    "RigidPart", "StepError", "default_parameters",
+    "RigidPart", "SensorModel", "Sensors", "StepError", "default_parameters",
 ]

@@ -58,6 +58,10 @@ MODAL_DAMPING_RATIO = 0.01  # assumption: every elastic mode
 BEAM_THICKNESS = 0.006  # m, assumption: strip of about 30 x 6 mm, bending direction
 GAUGE_FRACTIONS = (0.10, 0.50)  # assumption: from each beam's base-side end
 ENCODER_COUNTS_PER_REV = 2**20  # assumption: encoders on the joint side
+# assumption, the testbed setting's sensor imperfections (the paper's simulations use exact signals)
+JOINT_RATE_RESOLUTION = 1e-4  # rad/s, joint rates from the drives
+STRAIN_NOISE_RMS = 1e-6  # white at the sample rate (quarter bridge, 16-bit converter), no offset
+TORQUE_RESOLUTION = 1e-3  # N m, torques as the drives apply them
 TORQUE_LIMIT = 20.0  # N m per joint, assumption
 CONTROL_PERIOD = 0.002  # s (500 Hz), assumption, configurable
 

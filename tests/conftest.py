@@ -9,6 +9,26 @@ import numpy as np
 import pytest
 
 
+def pytest_configure(config):
+    _drop_stale_numba_caches()
+
+
+def _drop_stale_numba_caches() -> None:
+    """numba's cache (``cache=True``) is keyed by each compiled function's own file: one that
+    calls a compiled function of another module keeps the old callee after that module is
+    edited. Every cached kernel of the project's packages is dropped once any of their
+    sources is newer than the oldest cache entry (a fresh clone has none)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    packages = [root / name for name in ("plant", "controller", "coflex", "hil", "fmus")]
+    caches = [f for package in packages for f in (package / "__pycache__").glob("*.nb[ic]")]
+    if caches and max(source.stat().st_mtime for package in packages for source in package.glob("*.py")) > \
+            min(f.stat().st_mtime for f in caches):
+        for f in caches:
+            f.unlink(missing_ok=True)
+
+
 def pytest_sessionfinish(session, exitstatus):
     session.config.coflex_exitstatus = int(exitstatus)
 

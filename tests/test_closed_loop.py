@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from coflex.closed_loop import run_closed_loop, scenario_config
-from controller import Controller, ControllerConfig, Measurements, PayloadEstimator
+from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
+from controller import Controller, ControllerConfig, Measurements
 from controller.trajectory import DesiredState
 from plant import Plant, default_parameters
 from tests.conftest import spatial_cross, spatial_mass_matrix
@@ -113,8 +113,8 @@ def _fixed_run_samples(plant_modes: int):
     return samples
 
 
-def _estimation_errors(samples, modes: int):
-    estimator = PayloadEstimator(modes, 0.002, 50.0)
+def _estimation_errors(samples, modes: int, estimator: str):
+    estimator = Controller(ControllerConfig(modes_per_beam=modes, estimator=estimator)).estimator()
     pose_error, rate_error = [], []
     for out in samples:
         estimate = estimator.update(Measurements(out.theta, out.omega, out.strain), 0.0)
@@ -123,10 +123,11 @@ def _estimation_errors(samples, modes: int):
     return np.sqrt(np.mean(np.square(pose_error))), np.sqrt(np.mean(np.square(rate_error)))
 
 
-def test_sensing_error_falls_as_the_modal_model_matches_the_plant():
+@pytest.mark.parametrize("estimator", ["observer", "derivative"])
+def test_sensing_error_falls_as_the_modal_model_matches_the_plant(estimator):
     """Two gauges per beam determine two modes: the controller's model has 0, 1 or 2."""
     samples = _fixed_run_samples(plant_modes=3)
-    errors = [_estimation_errors(samples, modes) for modes in (0, 1, 2)]
+    errors = [_estimation_errors(samples, modes, estimator) for modes in (0, 1, 2)]
     pose, rate = np.array(errors).T
     assert pose[0] > 5e-3  # rigid kinematics of the encoder angles: millimetres off
     assert pose[0] > pose[1] > pose[2] and rate[0] > rate[1] > rate[2]
@@ -134,9 +135,15 @@ def test_sensing_error_falls_as_the_modal_model_matches_the_plant():
 
 
 def test_sensing_is_exact_on_the_plants_own_modal_model():
-    pose, rate = _estimation_errors(_fixed_run_samples(plant_modes=2), 2)
+    """The sensed pose (the derivative estimator passes it through) is exact; the rates lag a
+    little, the observer's (its model extrapolates over the period) less than the filtered
+    derivative's."""
+    samples = _fixed_run_samples(plant_modes=2)
+    pose, rate = _estimation_errors(samples, 2, "derivative")
     assert pose < 1e-12
-    assert rate < 1e-3  # the filtered derivative of the elastic estimates lags a little
+    assert rate < 1e-3
+    observer_pose, observer_rate = _estimation_errors(samples, 2, "observer")
+    assert observer_pose < 1e-6 and observer_rate < 0.5 * rate
 
 
 def _vibration(strain, window=50):
@@ -172,10 +179,43 @@ def test_paper_claims_hold_in_closed_loop(paper_runs):
     assert m_adaptive["final_a_hat"][3] > 0.5609
 
 
-def test_second_load_sharing_at_1_ms():
-    """C1 = 0.25 diverges at the 2 ms default in this model (see README); at 1 ms it is
-    stable and better than the fixed-parameter controller."""
-    result = run_closed_loop(scenario_config("adaptive_c1_0.25", sample_period=0.001))
-    fixed = run_closed_loop(scenario_config("fixed", sample_period=0.001))
-    assert result.error is None
-    assert result.metrics()["rms_position_error_mm"] < fixed.metrics()["rms_position_error_mm"]
+TRACKING = ("fixed", "adaptive", "adaptive_c1_0.25")  # the scenarios that complete in every setting
+
+
+@pytest.fixture(scope="module")
+def ideal_and_sensed():
+    """Each scenario with the ideal payload sensor and sensed (encoders and gauges), exact signals."""
+    return {name: {"ideal": run_closed_loop(scenario_config(name, ideal_payload_sensor=True)),
+                   "sensed": run_closed_loop(scenario_config(name))} for name in TRACKING}
+
+
+@pytest.mark.parametrize("name", TRACKING)
+def test_the_sensed_loop_completes_and_tracks_like_the_ideal_sensor(ideal_and_sensed, name):
+    """At the paper's 2 ms, from encoders and gauges: each run completes, and the adaptive
+    runs (C1 = 0.5 and 0.25) track within 25 % of the ideal payload sensor's RMS error."""
+    ideal, sensed = ideal_and_sensed[name]["ideal"], ideal_and_sensed[name]["sensed"]
+    assert ideal.error is None and sensed.error is None, sensed.error
+    expected = ideal.metrics()["rms_position_error_mm"]
+    assert sensed.metrics()["rms_position_error_mm"] == pytest.approx(expected, rel=0.25 if name != "fixed" else 0.1)
+
+
+def _testbed_run(name_seed):
+    name, seed = name_seed
+    result = run_scenario(name, "testbed", seed=seed)
+    return result.error, result.metrics()["rms_position_error_mm"]
+
+
+@pytest.mark.slow
+def test_the_testbed_setting_completes_for_ten_noise_seeds(ideal_and_sensed):
+    """With testbed.md's sensor imperfections (encoder counts, rate resolution, 1 microstrain
+    of gauge noise, torque resolution), ten seeds each: every run completes within 25 % of the
+    RMS error without them."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(name, seed) for name in TRACKING for seed in range(10)]
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        outcomes = dict(zip(jobs, pool.map(_testbed_run, jobs)))
+    for (name, seed), (error, rms) in outcomes.items():
+        noiseless = ideal_and_sensed[name]["sensed"].metrics()["rms_position_error_mm"]
+        assert error is None, (name, seed, error)
+        assert rms == pytest.approx(noiseless, rel=0.25), (name, seed)

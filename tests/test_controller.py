@@ -116,6 +116,17 @@ def test_joint_torques_realize_the_task_space_force(load_share, implementation):
     ({"implementation": "cython"}, "implementation = 'cython': expected one of ('python', 'compiled')"),
     ({"implementation": "compiled", "trajectory": lambda t: None},
      "the compiled implementation follows the CircleTrajectory only"),
+    ({"estimator": "luenberger"}, "estimator = 'luenberger': expected one of ('observer', 'derivative')"),
+    ({"observer_bandwidth_hz": 200.0}, ("observer_bandwidth_hz = 200.0: the observer cannot run at a sample "
+                                        "period of 0.002 s with a bandwidth above 125 Hz")),
+    ({"observer_bandwidth_hz": 30.0, "sample_period": 0.01}, "above 25 Hz"),
+    ({"observer_bandwidth_hz": -1.0}, "observer_bandwidth_hz = -1.0: must be a finite number > 0"),
+    ({"adaptation_bounds": ((0.0, 10.0), (-1, 1), (-1, 1), (0, 10))},
+     "adaptation_bounds for m = (0.0, 10.0) exclude the payload's true m = 15.7"),
+    ({"adaptation_bounds": ((0.0, 100.0), (1, -1), (-1, 1), (0, 10))}, "adaptation_bounds for c_x = (1.0, -1.0)"),
+    ({"adaptation_bounds": ((0.0, 100.0),)}, "four (low, high) pairs"),
+    ({"adaptation_bounds": ((1.0, 100.0), (-1, 1), (-1, 1), (0, 10)), "a_hat_initial": (0.0, 0.0, 0.0, 0.0)},
+     "a_hat_initial for m = 0.0 lies outside adaptation_bounds (1.0, 100.0)"),
 ])
 def test_bad_configuration_is_rejected(changes, message):
     with pytest.raises(ConfigurationError) as info:
@@ -160,9 +171,15 @@ def test_non_finite_measurements_are_refused_without_touching_the_state(implemen
 COMPILED_CASES = {
     "adaptive, C1 = 0.3": {"mode": "adaptive", "load_share": 0.3},
     "pd, mu = 0.5": {"mode": "pd", "mu": 0.5},
-    "fixed, 3 modes in the model": {"mode": "fixed", "modes_per_beam": 3},
-    "fixed, rigid model": {"mode": "fixed", "modes_per_beam": 0},
+    # a model of other than two modes per beam is unstable with the observer (coflex stability)
+    "fixed, 3 modes in the model, derivative estimator": {"mode": "fixed", "modes_per_beam": 3,
+                                                           "estimator": "derivative"},
+    "fixed, rigid model, derivative estimator": {"mode": "fixed", "modes_per_beam": 0, "estimator": "derivative"},
+    "adaptive, derivative estimator": {"mode": "adaptive", "estimator": "derivative", "load_share": 0.4},
     "adaptive, ideal payload sensor": {"mode": "adaptive", "ideal_payload_sensor": True, "load_share": 0.7},
+    "adaptive, bounded and frozen when saturated": {
+        "mode": "adaptive", "torque_limit": 1.0, "freeze_adaptation_when_saturated": True,
+        "adaptation_bounds": ((0.0, 18.0), (-0.5, 0.5), (-0.5, 0.5), (0.0, 3.0))},
 }
 OUTPUT_FIELDS = ("tau", "tau_hat", "desired_pose", "estimated_pose", "estimated_rate", "mu_pose", "s_mu", "a_hat")
 
@@ -202,10 +219,10 @@ def test_compiled_law_agrees_with_the_python_reference_along_a_closed_loop_run(c
         outputs[1].append(compiled.step(measurements))
         plant.step(0.002, outputs[0][-1].tau)
     assert_same_outputs(*outputs)
-    # at rest with deformed beams: the first sample's elastic rate is 0 by definition (no sample
-    # before it), the second's is not
+    # at rest with deformed beams: the first sample's rate is 0 by definition (no sample before
+    # it), the next ones are not (the observer predicts from the samples before: from the third)
     assert np.all(outputs[0][0].estimated_rate == 0.0)
-    assert np.abs(outputs[0][1].estimated_rate).max() > 1e-4
+    assert np.abs(outputs[0][2].estimated_rate).max() > 1e-4
     if config.mode == "adaptive":
         assert np.ptp(np.array([o.a_hat for o in outputs[0]]), axis=0).max() > 1e-3  # the adaptation moved
     else:
@@ -253,3 +270,41 @@ def test_ideal_payload_sensor_refuses_missing_or_non_finite_values_without_touch
     with pytest.raises(ControllerError, match="non-finite payload_rate"):
         controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose, rate))
     np.testing.assert_array_equal(controller.get_state(), saved)
+
+
+def _run_from_deformed_beams(config: ControllerConfig, samples: int = 1000) -> list:
+    plant = Plant(default_parameters(modes_per_beam=2))
+    plant.reset(elastic=1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2]))
+    controller = Controller(config)
+    outputs = []
+    for _ in range(samples):
+        out = plant.outputs()
+        outputs.append(controller.step(Measurements(out.theta, out.omega, out.strain)))
+        plant.step(config.sample_period, outputs[-1].tau)
+    return outputs
+
+
+BOUNDS = ((0.0, 18.0), (-0.5, 0.5), (-0.5, 0.5), (0.0, 3.0))
+
+
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_projection_keeps_a_hat_in_its_bounds(implementation):
+    """a_hat never leaves the bounds, and one is reached where the paper's law alone crosses it."""
+    config = ControllerConfig(adaptation_bounds=BOUNDS, implementation=implementation)
+    a_hat = np.array([o.a_hat for o in _run_from_deformed_beams(config)])
+    low, high = np.array(BOUNDS).T
+    assert np.all(a_hat >= low) and np.all(a_hat <= high)
+    assert np.sum(a_hat[:, 0] == high[0]) > 10
+    free = np.array([o.a_hat for o in _run_from_deformed_beams(config.replace(adaptation_bounds=None))])
+    assert free[:, 0].max() > high[0]
+
+
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_no_adaptation_step_follows_a_saturated_sample(implementation):
+    config = ControllerConfig(torque_limit=1.0, freeze_adaptation_when_saturated=True, implementation=implementation)
+    outputs = _run_from_deformed_beams(config)
+    saturated = [k for k, o in enumerate(outputs[:-1]) if o.saturated]
+    moving = [k for k, o in enumerate(outputs[:-1]) if not o.saturated and np.any(outputs[k + 1].a_hat != o.a_hat)]
+    assert len(saturated) > 10 and len(moving) > 10
+    for k in saturated:
+        np.testing.assert_array_equal(outputs[k + 1].a_hat, outputs[k].a_hat)

@@ -11,7 +11,7 @@ import pytest
 from fmpy import instantiate_fmu, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 
-from coflex.closed_loop import run_closed_loop, scenario_config
+from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 from controller.config import IMPLEMENTATIONS
 from fmus.build import build_fmus, vendored_name
 from fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted, release
@@ -197,6 +197,9 @@ def test_ssp_archive_holds_the_system_and_the_fmus(fmus, tmp_path):
 
 
 def test_coflex_run_writes_tables_metrics_and_figures(tmp_path):
+    """Both settings: the paper's (true pose fed back, exact signals) under "scenarios" and
+    the testbed's (sensed, the sensor model in Plant.fmu) under "testbed", each equal to the
+    direct loop with the same sensor model and noise."""
     import json
     import subprocess
 
@@ -204,20 +207,25 @@ def test_coflex_run_writes_tables_metrics_and_figures(tmp_path):
     completed = subprocess.run([sys.executable, "-m", "coflex.cli", "run", "--scenario", "fixed", "--stop-time",
                                 "0.4", "--quiet", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-2000:]
-    assert "fixed" in completed.stdout
+    assert "fixed" in completed.stdout and "testbed" in completed.stdout
     data = json.loads((out / "metrics.json").read_text())
-    fixed = data["scenarios"]["fixed"]
-    for key in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad",
-                "peak_torque_nm", "residual_strain_rms", "final_a_hat"):
-        assert key in fixed
-    direct = run_closed_loop(scenario_config("fixed"), stop_time=0.4).metrics()
-    for key in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad"):
-        assert fixed[key] == pytest.approx(direct[key], rel=1e-9)
-    assert fixed["final_a_hat"] == pytest.approx(direct["final_a_hat"])
-    for name in ("fixed.csv", "fixed.json", "fig3_4_payload_paths.png", "fig5_tracking_errors.png"):
+    assert set(data) == {"scenarios", "testbed"}
+    for key, setting in (("scenarios", "paper"), ("testbed", "testbed")):
+        fixed = data[key]["fixed"]
+        for name in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad",
+                     "peak_torque_nm", "residual_strain_rms", "final_a_hat"):
+            assert name in fixed
+        direct = run_scenario("fixed", setting, stop_time=0.4).metrics()
+        for name in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad"):
+            assert fixed[name] == pytest.approx(direct[name], rel=1e-9), (setting, name)
+        assert fixed["final_a_hat"] == pytest.approx(direct["final_a_hat"])
+        for name in ("fixed.csv", "fixed.json"):
+            assert (out / setting / name).stat().st_size > 0
+        rows = np.loadtxt(out / setting / "fixed.csv", delimiter=",", skiprows=1)
+        assert rows.shape[0] == 201
+    assert data["testbed"]["fixed"]["max_position_error_mm"] != data["scenarios"]["fixed"]["max_position_error_mm"]
+    for name in ("fig3_4_payload_paths.png", "fig5_tracking_errors.png"):
         assert (out / name).stat().st_size > 0
-    rows = np.loadtxt(out / "fixed.csv", delimiter=",", skiprows=1)
-    assert rows.shape[0] == 201
 
 
 def test_reset_returns_the_fmu_to_its_initial_state(fmus, cache):

@@ -37,10 +37,7 @@ FD_CHANNEL = os.environ.get("COFLEX_VCANFD_CHANNEL", "vcanfd0")
 FAULT_CYCLE = 20
 MAX_MISSED = 3
 DEADLINE = 0.5  # s: lockstep, so only the fault cases ever wait for it
-# At 500 Hz the adaptive closed loop amplifies perturbations as small as the bus's rounding
-# (README, "HIL"): it follows the co-simulation for about 2 s, then its own path. At 1 kHz
-# (the CAN FD variant) it follows it through the whole scenario.
-SCENARIO_TIME = 2.0
+SCENARIO_TIME = 2.0  # the in-process rig's share of the scenario; the whole 22 s: the commands' test
 FD_SCENARIO_TIME = 1.0  # the whole 22 s at 1 kHz without the bus: tests/test_bus_rounding.py
 WATCHDOG = 1.0  # s: the emulated drives' wall-clock watchdog in the fault cases
 
@@ -169,6 +166,44 @@ def test_adaptive_scenario_over_vcan_tracks_like_the_cosimulation(testbed, contr
     torques = [f for f in frames if f.arbitration_id == bed.protocol.torque_messages[0].frame_id]
     assert len(syncs) == cycles and len(torques) >= cycles
     assert {f.arbitration_id for f in frames} >= {m.frame_id for m in bed.protocol.sensor_messages}
+
+
+def test_the_whole_adaptive_scenario_through_coflex_emulate_and_coflex_hil(controller_fmu, tmp_path):
+    """As a user starts them: ``coflex emulate`` (the testbed's sensors) and ``coflex hil`` in
+    two processes on vcan0, lockstep at 500 Hz, classic CAN, the whole 22 s. The payload's path
+    equals the direct loop with the same sensor noise and the DBC's rounding, written from the
+    DBC alone, to 1e-9 m."""
+    import sys
+
+    from plant import SensorModel
+
+    coflex = [sys.executable, "-m", "coflex.cli"]
+    trace = tmp_path / "trace.csv"
+    emulator = subprocess.Popen([*coflex, "emulate", "--interface", INTERFACE, "--channel", CHANNEL, "--clock",
+                                 "lockstep", "--trace", str(trace), "--idle-timeout", "120", "--quiet"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        hil = subprocess.run([*coflex, "hil", "--interface", INTERFACE, "--channel", CHANNEL, "--clock", "lockstep",
+                              "--controller-fmu", str(controller_fmu), "--out", str(tmp_path / "hil"), "--quiet",
+                              "--ready-timeout", "600"],  # the emulator starts slowly in an emulated guest
+                             capture_output=True, text=True, timeout=3000)
+        emulator.send_signal(signal.SIGTERM)
+        _, emulator_err = emulator.communicate(timeout=120)
+    finally:
+        emulator.kill()
+    assert hil.returncode == 0, hil.stdout + hil.stderr
+    cycles = round(22.0 / 0.002) + 1
+    table = np.loadtxt(trace, delimiter=",", skiprows=1)
+    assert table.shape[0] >= cycles, emulator_err[-2000:]
+    poses = table[:cycles, 2:5]
+    np.testing.assert_allclose(table[:cycles, 1], np.arange(cycles) * 0.002, atol=1e-9)
+    config = scenario_config("adaptive", implementation="compiled")
+    expected = rounded_loop(Protocol.load("classic"), config, cycles, sensors=SensorModel.testbed())
+    np.testing.assert_allclose(poses, expected, atol=1e-9)
+    desired = run_closed_loop(config, stop_time=22.0).desired_pose
+    error = 1e3 * np.hypot(*(poses[:, :2] - desired[:, :2]).T)
+    print(f"whole scenario over vcan0: tracking error rms {np.sqrt(np.mean(error[:10001] ** 2)):.2f} mm")
+    assert np.sqrt(np.mean(error[:10001] ** 2)) < 5.0  # the sensed adaptive loop tracks to about 3.6 mm
 
 
 def test_fd_variant_at_1_khz_over_vcan_tracks_like_the_cosimulation(testbed, controller_fmu, fd_channel):

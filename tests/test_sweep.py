@@ -24,8 +24,9 @@ from coflex.sweep import (
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
-# a small study: three controllers, one other mu, a coarse sample period that diverges after
-# about 1 s, and a task whose 2 ms communication step exceeds its 1 ms sample period (the
+# a small study: three controllers, one other mu, a coarse sample period with the first (derivative)
+# estimator that diverges after about 0.75 s, and a task whose 2 ms communication step exceeds its
+# 1 ms sample period (the
 # controller FMU refuses its first step: recorded as failed)
 SMALL = """
 name = "ci"
@@ -49,7 +50,8 @@ mu = 0.7
 [[sweeps]]
 name = "coarse"
 [sweeps.parameters]
-sample_period = 0.02
+sample_period = 0.03
+estimator = "derivative"
 
 [[sweeps]]
 name = "bad"
@@ -109,10 +111,11 @@ def test_defaults_follow_coflex_run_and_the_fmus():
     for component, values in expected.items():
         assert {k: parameters[component][k] for k in values} == values
     assert task.values["stop_time"] == RunSettings().stop_time and task.values["step"] == RunSettings().step
+    run_defaults = component_parameters("fixed", RunSettings())  # coflex run's, then the FMUs' own
     for name, p in PARAMETERS.items():
         table = {"Plant": plant_fmu.PARAMETERS, "Controller": controller_fmu.PARAMETERS}.get(p.target)
         if table is not None and p.default is not None:
-            default = table[p.fmu_name][0] if p.target == "Plant" else table[p.fmu_name][1]
+            default = run_defaults[p.target].get(p.fmu_name, table[p.fmu_name][1])
             assert p.default == default, name
 
 
@@ -299,13 +302,13 @@ def test_result_tables_are_written_by_the_workers_to_the_shared_folder(study):
 @pytest.mark.parametrize("arguments, key", [
     ([], "modes:adaptive"),
     (["--mu", "0.7"], "mu"),
-    (["--step", "0.02"], "coarse"),  # diverges: the partial run's metrics
+    (["--step", "0.03", "--estimator", "derivative"], "coarse"),  # diverges: the partial run's metrics
 ])
 def test_a_tasks_metrics_equal_the_same_run_through_coflex_run(study, tmp_path, fmu_process, arguments, key):
     from coflex.cli import main
 
     main(["run", "--scenario", "adaptive", "--stop-time", "1.5", "--out", str(tmp_path), "--quiet", *arguments])
-    alone = json.loads((tmp_path / "metrics.json").read_text())["scenarios"]["adaptive"]
+    alone = json.loads((tmp_path / "metrics.json").read_text())["testbed"]["adaptive"]  # a study's default
     row = rows_by_sweep(study["rows"])[key]
     assert row["simulated_time"] == alone["simulated_time"]
     assert (row["status"] == "completed") == alone["completed"]

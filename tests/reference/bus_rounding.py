@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller import Controller, Measurements
-from plant import Plant, default_parameters
+from plant import Plant, SensorModel, Sensors, default_parameters
 
 
 def rounding(protocol):
@@ -21,18 +21,22 @@ def rounding(protocol):
     return functions
 
 
-def rounded_loop(protocol, config, cycles: int, torque_limit: float = 20.0) -> np.ndarray:
-    """The payload pose at each of ``cycles`` samples (as the emulator records it at SYNC)."""
+def rounded_loop(protocol, config, cycles: int, torque_limit: float = 20.0,
+                 sensors: SensorModel | None = None) -> np.ndarray:
+    """The payload pose at each of ``cycles`` samples (as the emulator records it at SYNC);
+    ``sensors`` (default exact) measure the plant's signals before the bus carries them."""
     r = rounding(protocol)
     plant = Plant(default_parameters(modes_per_beam=2))
     controller = Controller(config)
+    measure = Sensors(SensorModel.exact() if sensors is None else sensors)
     poses = []
-    for _ in range(cycles):
+    for k in range(cycles):
         out = plant.outputs()
         poses.append(out.payload_pose)
-        theta = np.array([r[f"theta_{n + 1}"](v) for n, v in enumerate(out.theta)])
-        omega = np.array([r[f"omega_{n + 1}"](v) for n, v in enumerate(out.omega)])
-        strain = np.array([r[f"strain_{k + 1}"](v) for k, v in enumerate(out.strain)])
+        measured = measure.measure(k, out.theta, out.omega, out.strain)
+        theta = np.array([r[f"theta_{n + 1}"](v) for n, v in enumerate(measured[0])])
+        omega = np.array([r[f"omega_{n + 1}"](v) for n, v in enumerate(measured[1])])
+        strain = np.array([r[f"strain_{k + 1}"](v) for k, v in enumerate(measured[2])])
         command = controller.step(Measurements(theta, omega, strain, np.zeros(3), np.zeros(3)))
         tau = np.clip(command.tau, -torque_limit, torque_limit)
         plant.step(config.sample_period, [r[f"tau_{n + 1}"](v) for n, v in enumerate(tau)])

@@ -1,0 +1,137 @@
+"""The testbed's sensors as a seeded model: encoders, the drives' joint rates, strain gauges.
+
+The paper's simulations assume exact signals; the testbed quantizes its encoders, reports
+joint rates at a finite resolution and has noisy strain gauges (testbed.md, "Sensor
+imperfections for the testbed setting"). :class:`SensorModel` holds those imperfections,
+each a parameter; :class:`Sensors` applies them to the plant's exact signals, sample by
+sample. The direct closed loop, ``Plant.fmu`` and the drive emulator all use it, so the
+three see the same signals for the same seed.
+
+The noise of sample k is a function of (seed, k) alone (drawn in blocks from a generator
+seeded with both), not of a generator's running state: a run rolled back and repeated, or
+an FMU whose state was restored, measures exactly the same noise again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from . import testbed
+from .errors import ParameterError
+
+_BLOCK = 1024  # samples per block of drawn noise
+_CHANNELS = 6 + 8  # joint-rate noise, then strain noise
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Sensor imperfections; the defaults are testbed.md's (``exact()``: the paper's setting).
+
+    ``encoder_counts_per_rev``: encoder angles are rounded to whole counts (0: exact).
+    ``rate_resolution`` (rad/s): joint rates are rounded to it (0: exact), after adding
+    white noise of ``rate_noise_rms``. ``strain_noise_rms``: white noise on every gauge, per
+    sample; ``strain_offset``: a constant added to every gauge (one value, or eight);
+    ``strain_resolution``: gauges rounded to it (0: exact). ``torque_resolution`` (N m): the
+    drives apply torques rounded to it (0: exact). ``seed`` selects the noise.
+    """
+
+    encoder_counts_per_rev: int = testbed.ENCODER_COUNTS_PER_REV
+    rate_resolution: float = testbed.JOINT_RATE_RESOLUTION
+    rate_noise_rms: float = 0.0
+    strain_noise_rms: float = testbed.STRAIN_NOISE_RMS
+    strain_offset: float | tuple[float, ...] = 0.0
+    strain_resolution: float = 0.0
+    torque_resolution: float = testbed.TORQUE_RESOLUTION
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        problems = []
+        counts = self.encoder_counts_per_rev
+        if not (isinstance(counts, (int, np.integer)) and not isinstance(counts, bool) and counts >= 0):
+            problems.append(f"encoder_counts_per_rev = {counts!r}: a whole number >= 0 (0: exact angles)")
+        for name in ("rate_resolution", "rate_noise_rms", "strain_noise_rms", "strain_resolution",
+                     "torque_resolution"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                problems.append(f"{name} = {value!r}: must be a finite number >= 0")
+        offset = np.atleast_1d(np.asarray(self.strain_offset, dtype=float))
+        if offset.shape not in ((1,), (8,)) or not np.isfinite(offset).all():
+            problems.append(f"strain_offset = {self.strain_offset!r}: one finite value or eight")
+        if not (isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool) and self.seed >= 0):
+            problems.append(f"seed = {self.seed!r}: a whole number >= 0")
+        if problems:
+            raise ParameterError("invalid sensor model: " + "; ".join(problems))
+
+    @classmethod
+    def testbed(cls, **changes) -> SensorModel:
+        """testbed.md's sensor imperfections (the defaults), with ``changes``."""
+        return cls(**changes)
+
+    @classmethod
+    def exact(cls) -> SensorModel:
+        """Exact signals: the paper's simulation setting."""
+        return cls(encoder_counts_per_rev=0, rate_resolution=0.0, strain_noise_rms=0.0, torque_resolution=0.0)
+
+    @property
+    def is_exact(self) -> bool:
+        return self == replace(SensorModel.exact(), seed=self.seed)
+
+    def replace(self, **changes) -> SensorModel:
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class Sensors:
+    """The sensor model applied to exact signals; sample ``k`` is the k-th control sample."""
+
+    def __init__(self, model: SensorModel | None = None):
+        self.model = SensorModel() if model is None else model
+        m = self.model
+        self._angle_step = 2.0 * math.pi / m.encoder_counts_per_rev if m.encoder_counts_per_rev else 0.0
+        self._offset = np.broadcast_to(np.asarray(m.strain_offset, dtype=float), (8,)).copy()
+        self._block_index = -1
+        self._block = np.zeros((_BLOCK, _CHANNELS))
+
+    def noise(self, sample: int) -> np.ndarray:
+        """Standard normal numbers of sample ``sample``: 6 for the joint rates, then 8 for the gauges."""
+        if sample < 0:
+            raise ParameterError(f"sample = {sample}: sample indices start at 0")
+        block, row = divmod(int(sample), _BLOCK)
+        if block != self._block_index:
+            generator = np.random.Generator(np.random.PCG64([self.model.seed, block]))
+            self._block = generator.standard_normal((_BLOCK, _CHANNELS))
+            self._block_index = block
+        return self._block[row]
+
+    def measure(self, sample: int, theta, omega, strain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Encoder angles, joint rates and gauges as the testbed's sensors report them."""
+        m = self.model
+        theta = np.array(theta, dtype=float)
+        omega = np.array(omega, dtype=float)
+        strain = np.array(strain, dtype=float)
+        if m.rate_noise_rms or m.strain_noise_rms:
+            drawn = self.noise(sample)
+            omega += m.rate_noise_rms * drawn[:6]
+            strain += m.strain_noise_rms * drawn[6:]
+        if self._angle_step:
+            theta = np.round(theta / self._angle_step) * self._angle_step
+        if m.rate_resolution:
+            omega = np.round(omega / m.rate_resolution) * m.rate_resolution
+        strain += self._offset
+        if m.strain_resolution:
+            strain = np.round(strain / m.strain_resolution) * m.strain_resolution
+        return theta, omega, strain
+
+    def actuate(self, tau) -> np.ndarray:
+        """Joint torques as the drives apply them."""
+        tau = np.array(tau, dtype=float)
+        step = self.model.torque_resolution
+        return np.round(tau / step) * step if step else tau
+
+
+__all__ = ["SensorModel", "Sensors"]

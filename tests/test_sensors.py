@@ -1,0 +1,76 @@
+"""The sensor model: what the testbed's encoders, drives and gauges report (testbed.md)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from plant import ParameterError, SensorModel, Sensors, testbed
+
+THETA = np.array([1.0911, 0.9575, 1.0930, -1.0997, -0.9421, 2.0418])
+OMEGA = np.array([0.123456789, -0.5, 0.00004, 0.99999, -0.00006, 0.3])
+STRAIN = np.array([3e-4, -2e-4, 1e-5, 0.0, -5e-6, 6e-4, 1e-6, -1e-6])
+
+
+def test_exact_sensors_report_the_plants_signals_unchanged():
+    sensors = Sensors(SensorModel.exact())
+    theta, omega, strain = sensors.measure(17, THETA, OMEGA, STRAIN)
+    np.testing.assert_array_equal(theta, THETA)
+    np.testing.assert_array_equal(omega, OMEGA)
+    np.testing.assert_array_equal(strain, STRAIN)
+    np.testing.assert_array_equal(sensors.actuate([1.23456, -0.5]), [1.23456, -0.5])
+    assert SensorModel.exact().is_exact and not SensorModel.testbed().is_exact
+
+
+def test_encoders_count_whole_steps_and_the_drives_round_rates_and_torques():
+    model = SensorModel.testbed(strain_noise_rms=0.0)
+    theta, omega, _ = Sensors(model).measure(0, THETA, OMEGA, STRAIN)
+    count = 2 * math.pi / testbed.ENCODER_COUNTS_PER_REV
+    np.testing.assert_allclose(theta / count, np.round(theta / count), atol=1e-6)
+    assert np.all(np.abs(theta - THETA) <= 0.5 * count + 1e-15)
+    np.testing.assert_allclose(omega, [0.1235, -0.5, 0.0, 1.0, -0.0001, 0.3], atol=1e-15)
+    np.testing.assert_allclose(Sensors(model).actuate([1.23456, -0.0004, 19.9996]), [1.235, -0.0, 20.0], atol=1e-15)
+
+
+def test_gauge_noise_is_white_with_the_set_rms_and_no_offset():
+    sensors = Sensors(SensorModel.testbed())
+    noise = np.array([sensors.measure(k, THETA, OMEGA, STRAIN)[2] - STRAIN for k in range(20_000)])
+    assert np.sqrt(np.mean(noise**2)) == pytest.approx(testbed.STRAIN_NOISE_RMS, rel=0.02)
+    assert abs(noise.mean()) < 3 * testbed.STRAIN_NOISE_RMS / np.sqrt(noise.size)
+    correlation = np.corrcoef(noise.T)
+    assert np.abs(correlation - np.eye(8)).max() < 0.05  # gauges independent
+    lagged = np.mean(noise[1:] * noise[:-1]) / np.mean(noise**2)
+    assert abs(lagged) < 0.03  # samples independent
+
+
+def test_the_noise_of_a_sample_depends_on_the_seed_and_the_sample_alone():
+    """A rolled-back run measures the same noise again, in whatever order samples are taken."""
+    first = Sensors(SensorModel.testbed(seed=3))
+    forward = [first.measure(k, THETA, OMEGA, STRAIN)[2] for k in (5000, 3, 1023, 1024)]
+    again = Sensors(SensorModel.testbed(seed=3))
+    backward = [again.measure(k, THETA, OMEGA, STRAIN)[2] for k in (1024, 1023, 3, 5000)][::-1]
+    for a, b in zip(forward, backward):
+        np.testing.assert_array_equal(a, b)
+    other = Sensors(SensorModel.testbed(seed=4)).measure(3, THETA, OMEGA, STRAIN)[2]
+    assert np.all(other != forward[1])
+
+
+def test_offsets_resolution_and_rate_noise_apply():
+    model = SensorModel.exact().replace(strain_offset=tuple(range(8)), strain_resolution=1e-6, rate_noise_rms=0.01)
+    _, omega, strain = Sensors(model).measure(0, THETA, OMEGA, STRAIN)
+    np.testing.assert_allclose(strain, np.round((STRAIN + np.arange(8)) / 1e-6) * 1e-6, atol=1e-15)
+    assert 0.0 < np.abs(omega - OMEGA).max() < 0.1
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"strain_noise_rms": -1e-6}, "strain_noise_rms = -1e-06: must be a finite number >= 0"),
+    ({"rate_resolution": float("nan")}, "rate_resolution = nan"),
+    ({"encoder_counts_per_rev": 1.5}, "encoder_counts_per_rev = 1.5: a whole number >= 0"),
+    ({"strain_offset": (1.0, 2.0)}, "strain_offset = (1.0, 2.0): one finite value or eight"),
+    ({"seed": -1}, "seed = -1: a whole number >= 0"),
+])
+def test_bad_sensor_parameters_are_named(changes, message):
+    with pytest.raises(ParameterError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        SensorModel.testbed(**changes)
