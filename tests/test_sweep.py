@@ -26,8 +26,7 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 # a small study: three controllers, one other mu, a coarse sample period with the first (derivative)
 # estimator that diverges after about 0.75 s, and a task whose 2 ms communication step exceeds its
-# 1 ms sample period (the
-# controller FMU refuses its first step: recorded as failed)
+# 1 ms sample period (the controller FMU refuses its first step: recorded as failed)
 SMALL = """
 name = "ci"
 save_tables = true
