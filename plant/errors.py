@@ -24,8 +24,22 @@ class ConfigurationError(PlantError, ValueError):
 
 
 class StepError(PlantError, RuntimeError):
-    """An integration step did not converge; the plant keeps its state from before the step."""
+    """An integration step did not converge; the plant keeps its state from before the step.
 
-    def __init__(self, message: str, time: float):
+    ``theta``: the joint angles 1..6 (rad) of the kept state, where known.
+    """
+
+    def __init__(self, message: str, time: float, theta=None):
         self.time = time
+        self.theta = theta
         super().__init__(f"t = {time:.6f} s: {message}")
+
+
+class MechanismSingularityError(StepError):
+    """The chain lost its mobility: its six joints came to lie on one line (both arms
+    stretched or folded along the line through the shoulders). ``turning_sines``: sin of the
+    loop's turn at joints 1..6 (all near 0)."""
+
+    def __init__(self, message: str, time: float, theta, turning_sines):
+        self.turning_sines = turning_sines
+        super().__init__(message, time, theta)

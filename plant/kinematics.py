@@ -11,6 +11,12 @@ From the shoulder, each body's base-side part and beam reach out along the body'
 angle, the beam's tip deflects by tip_phi . q and turns by tip_slope . q, the far-side part
 continues along the turned tip, and the payload's midpoint lies half its length beyond the
 wrist.
+
+The closed chain's coordinate charts (:mod:`plant.chain`) are built from two more pieces here:
+:func:`link`, each body's transform from its base-side joint to its far-side joint, and
+:func:`solve_dyad`, the closed-form solution of three consecutive joints of a planar chain
+whose end frame is known (two-link inverse kinematics on the chords of the deformed bodies);
+:func:`inverse` is that solution for one arm reaching a payload pose.
 """
 
 from __future__ import annotations
@@ -109,6 +115,88 @@ def forward(geometry, theta, q, flexible, phi_reference, pose, jacobian_theta, j
                 jacobian_elastic[0, k * n + j] = -w * tips[k, 3] - w_slope * (my - tips[k, 1])
                 jacobian_elastic[1, k * n + j] = w * tips[k, 2] + w_slope * (mx - tips[k, 0])
                 jacobian_elastic[2, k * n + j] = w_slope
+
+
+@njit(cache=True)
+def link(geometry, k, q):
+    """Body ``k`` (0 or 1) of the arm from its base-side joint to its far-side joint, in its own
+    frame (x along the body's base-side part): the far-side joint at (x, y) and the far-side
+    part turned by the beam's tip slope, as a planar transform (x, y, turn). ``q``: the arm's
+    2n modal coordinates."""
+    n = geometry.tip_phi.shape[1]
+    deflection = 0.0
+    slope = 0.0
+    for j in range(n):
+        deflection += geometry.tip_phi[k, j] * q[k * n + j]
+        slope += geometry.tip_slope[k, j] * q[k * n + j]
+    far = geometry.far_length[k]
+    return (geometry.reach[k] + far * math.cos(slope), deflection + far * math.sin(slope), slope)
+
+
+@njit(cache=True)
+def compose(a, b):
+    """The planar transform a then b: each is (x, y, angle), b expressed in a's frame."""
+    c = math.cos(a[2])
+    s = math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
+
+
+@njit(cache=True)
+def invert(a):
+    """The inverse of the planar transform a = (x, y, angle)."""
+    c = math.cos(a[2])
+    s = math.sin(a[2])
+    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2])
+
+
+@njit(cache=True)
+def wrap(angle):
+    """``angle`` on (-pi, pi]."""
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+@njit(cache=True)
+def solve_dyad(first, second, target, branch):
+    """Three consecutive joint angles (a, b, c) with R(a) first R(b) second R(c) = target.
+
+    ``first`` and ``second`` are the links between the joints, ``target`` the known transform
+    from the frame before joint a to the frame after joint c (planar transforms (x, y, angle)).
+    Joint b is the pivot of the triangle joint a - joint b - joint c: ``branch`` (+1 or -1)
+    is the side it turns to. Returns (a, b, c, s, reached): s = sin of the turn at the pivot
+    (0: the triangle is flat, the solution singular), ``reached`` False when the triangle
+    cannot close (joint c out of reach).
+    """
+    r0 = math.hypot(first[0], first[1])
+    r1 = math.hypot(second[0], second[1])
+    distance_squared = target[0] * target[0] + target[1] * target[1]
+    cos_turn = (distance_squared - r0 * r0 - r1 * r1) / (2.0 * r0 * r1)
+    if not (abs(cos_turn) <= 1.0 + 1e-12):  # beyond rounding of a flat triangle
+        return 0.0, 0.0, 0.0, 0.0, False
+    cos_turn = min(1.0, max(-1.0, cos_turn))
+    turn = branch * math.acos(cos_turn)
+    sin_turn = math.sin(turn)
+    direction_first = math.atan2(first[1], first[0])
+    angle_b = turn - first[2] - math.atan2(second[1], second[0]) + direction_first
+    chord = direction_first + math.atan2(r1 * sin_turn, r0 + r1 * cos_turn)
+    angle_a = math.atan2(target[1], target[0]) - chord
+    angle_c = target[2] - angle_a - first[2] - angle_b - second[2]
+    return wrap(angle_a), wrap(angle_b), wrap(angle_c), sin_turn, True
+
+
+@njit(cache=True)
+def inverse(geometry, pose, q, branch, theta):
+    """Joint angles ``theta`` (3, arm order) that put the arm's wrist on the payload pose
+    ``pose`` with modal coordinates ``q`` (2n), the elbow turning to ``branch`` (+1 / -1).
+    Returns (reached, s), s the sine of the elbow's turn (0 = fully stretched or folded)."""
+    psi = pose[2] + geometry.wrist_offset
+    half = geometry.half_length
+    target = (pose[0] - half * math.cos(psi) - geometry.base[0],
+              pose[1] - half * math.sin(psi) - geometry.base[1], psi)
+    a, b, c, s, reached = solve_dyad(link(geometry, 0, q), link(geometry, 1, q), target, branch)
+    theta[0] = a
+    theta[1] = b
+    theta[2] = c
+    return reached, s
 
 
 @dataclass(frozen=True)

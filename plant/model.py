@@ -7,9 +7,9 @@ is converted with :meth:`RigidPart.reversed` and its sub-body order is reversed:
 stator (at joint 6), beam, rotor (at joint 5); B4 runs stator (at joint 5), beam, rotor
 (at joint 4).
 
-Generalized coordinates z = (x, y, phi, q_B1, q_B2, q_B5, q_B4): the payload pose rho and the
-elastic coordinates. Every joint angle follows from them in closed form (the arms' inverse
-kinematics), so the loop closure holds exactly at every instant.
+The modal coordinates of the four beams are ordered q_B1, q_B2, q_B5, q_B4 (each arm from its
+base outwards); :mod:`plant.chain` and :mod:`plant.arm_terms` turn these arrays into the
+compiled kernel's named structures.
 """
 
 from __future__ import annotations
@@ -63,13 +63,8 @@ class Model:
     def dof(self) -> int:
         return 3 + 4 * self.n
 
-    def kernel_args(self) -> tuple:
-        return (self.geometry, self.gauss_s, self.gauss_m, self.gauss_phi, self.tip_phi,
-                self.tip_slope, self.stiffness, self.damping, self.rotor, self.base, self.elbow,
-                self.payload, self.wrist_offset)
-
     def elastic_slice(self, body: int) -> slice:
-        """Positions of body ``body`` (0..3 = B1, B2, B5, B4) in z."""
+        """Positions of body ``body`` (0..3 = B1, B2, B5, B4) in the plant's z (in every chart)."""
         return slice(3 + body * self.n, 3 + (body + 1) * self.n)
 
 

@@ -137,7 +137,9 @@ class PlantParameters:
     ``bodies`` maps "B1", "B2", "B4", "B5" to their Table 1 data; ``rotor_inertia`` holds
     Table 2 for joints 1..6. ``modes_per_beam`` = 0 gives the rigid model. Integration
     tolerances ``rtol`` / ``atol_position`` / ``atol_velocity`` control the plant's
-    error-controlled integrator.
+    error-controlled integrator. ``joint_limits`` (off by default): six (lower, upper) pairs of
+    joint angles in rad (joints 1..6, within [-pi, pi]) where stiff spring-damper end stops
+    (``joint_stop_stiffness`` N m/rad, ``joint_stop_damping`` N m s/rad) push back.
     """
 
     bodies: Mapping[str, FlexibleBody]
@@ -154,6 +156,9 @@ class PlantParameters:
     rtol: float = 1e-6
     atol_position: float = 1e-8
     atol_velocity: float = 1e-6
+    joint_limits: tuple[tuple[float, float], ...] | None = None
+    joint_stop_stiffness: float = 1e4
+    joint_stop_damping: float = 20.0
     max_modes_per_beam: int = field(default=8, repr=False)
 
     def __post_init__(self) -> None:
@@ -251,6 +256,19 @@ class PlantParameters:
                 problems.append(f"{name} = {getattr(self, name)!r}: must be > 0")
         if tuple(abs(s) for s in self.elbow_signs) != (1.0, 1.0):
             problems.append(f"elbow_signs = {self.elbow_signs!r}: each must be +1 or -1")
+        if self.joint_limits is not None:
+            limits = self.joint_limits
+            if len(limits) != 6 or not all(len(pair) == 2 for pair in limits):
+                problems.append(f"joint_limits = {limits!r}: six (lower, upper) pairs expected, joints 1..6")
+            else:
+                for joint, (lower, upper) in enumerate(limits, start=1):
+                    if not (-math.pi <= lower < upper <= math.pi):
+                        problems.append(f"joint_limits of joint {joint} = ({lower!r}, {upper!r}) rad: "
+                                        "need -pi <= lower < upper <= pi")
+            if not (math.isfinite(self.joint_stop_stiffness) and self.joint_stop_stiffness > 0.0):
+                problems.append(f"joint_stop_stiffness = {self.joint_stop_stiffness!r} N m/rad: must be > 0")
+            if not (math.isfinite(self.joint_stop_damping) and self.joint_stop_damping >= 0.0):
+                problems.append(f"joint_stop_damping = {self.joint_stop_damping!r} N m s/rad: must be >= 0")
         return problems
 
     def validate(self) -> None:

@@ -1,9 +1,10 @@
 """The plant: the testbed's closed-chain flexible dynamics behind a small stepping interface.
 
 ``Plant.step(dt, tau)`` advances with the joint torques held (zero-order hold) by the
-error-controlled Rosenbrock-W integrator of :mod:`plant.kernel`; ``outputs()`` returns the
+error-controlled Rosenbrock-W integrator of :mod:`plant.integrator`; ``outputs()`` returns the
 signals of testbed.md's signal table; ``get_state()`` / ``set_state()`` restore everything,
-including the integrator's step size, so a rolled-back run repeats bit for bit.
+including the coordinate chart and the integrator's step size, so a rolled-back run repeats
+bit for bit.
 """
 
 from __future__ import annotations
@@ -13,24 +14,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import kernel
-from .errors import ConfigurationError, ParameterError, StepError
+from . import chain, integrator, kernel
+from .chain import Chart
+from .errors import ConfigurationError, MechanismSingularityError, ParameterError, StepError
 from .model import Model, build_model
 from .parameters import PlantParameters
-from .testbed import default_parameters
+from .testbed import ARM_BODIES, default_parameters
 
 # the first internal step; later ones come from the error control
 INITIAL_STEP = 2.5e-4
 MAX_INTERNAL_STEPS = 200_000
+COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "chart_changes")
 
 
 @dataclass(frozen=True)
 class PlantOutputs:
     """The plant's signals at one instant (testbed.md "Signals"), in SI units.
 
-    theta / omega are in joint order 1..6, strain in gauge order 1..8 (B1, B2, B5, B4).
-    ``closure_error`` is arm 1's payload pose minus arm 2's (m, m, rad); ``energy`` is
-    the mechanical (kinetic plus elastic) energy in J.
+    theta / omega are in joint order 1..6 (theta on (-pi, pi]), strain in gauge order 1..8
+    (B1, B2, B5, B4), payload_phi on (-pi, pi]. ``closure_error`` is arm 1's payload pose minus
+    arm 2's (m, m, rad); ``energy`` is the mechanical (kinetic plus elastic, plus end stops')
+    energy in J.
     """
 
     time: float
@@ -45,50 +49,57 @@ class PlantOutputs:
 
 @dataclass
 class PlantState:
-    """Everything needed to continue a run exactly: time, z, z', step size, counters."""
+    """Everything needed to continue a run exactly: time, the chart and its coordinates z, z'
+    (:class:`plant.chain.Chart`), the step size and the counters."""
 
     time: float
     z: np.ndarray
     z_rate: np.ndarray
     step_size: float
-    counters: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))
+    chart: Chart
+    counters: np.ndarray = field(default_factory=lambda: np.zeros(len(COUNTERS), dtype=np.int64))
 
     def copy(self) -> PlantState:
-        return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.counters.copy())
+        return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.chart,
+                          self.counters.copy())
 
     def to_array(self) -> np.ndarray:
         """A flat float64 array (for FMU state serialization)."""
-        return np.concatenate(([self.time, self.step_size], self.z, self.z_rate,
-                               self.counters.astype(np.float64)))
+        return np.concatenate(([self.time, self.step_size, self.chart.pivot, self.chart.branch], self.z,
+                               self.z_rate, self.counters.astype(np.float64)))
 
     @classmethod
     def from_array(cls, data: np.ndarray, dof: int) -> PlantState:
         data = np.asarray(data, dtype=np.float64)
-        if data.shape != (2 + 2 * dof + 4,):
-            raise ParameterError(f"plant state of shape {data.shape}: expected ({2 + 2 * dof + 4},) "
+        size = 4 + 2 * dof + len(COUNTERS)
+        if data.shape != (size,):
+            raise ParameterError(f"plant state of shape {data.shape}: expected ({size},) "
                                  f"for {dof} degrees of freedom")
-        return cls(float(data[0]), data[2:2 + dof].copy(), data[2 + dof:2 + 2 * dof].copy(),
-                   float(data[1]), data[2 + 2 * dof:].astype(np.int64))
+        return cls(float(data[0]), data[4:4 + dof].copy(), data[4 + dof:4 + 2 * dof].copy(),
+                   float(data[1]), Chart(int(data[2]), int(data[3])), data[4 + 2 * dof:].astype(np.int64))
 
 
 class Plant:
     """Two flexible three-joint arms holding one rigid payload (testbed.md).
 
-    Generalized coordinates z = (x, y, phi, q_B1, q_B2, q_B5, q_B4): the payload pose and
-    each beam's modal coordinates (tip deflections in m). The joint angles follow from
-    them exactly, so the loop closes at every output.
+    Generalized coordinates z = (three joint angles, q_B1, q_B2, q_B5, q_B4) in a coordinate
+    chart (:mod:`plant.chain`): the angles of three consecutive joints of the closed loop and
+    each beam's modal coordinates (tip deflections in m); the other three joint angles follow
+    in closed form, so the loop closes at every output. The chart is part of the state
+    (``get_state().chart``, :meth:`coordinate_names`) and changes during a run before its
+    coordinates become singular; a run starts with arm 1's joint angles wherever those are
+    well conditioned.
     """
 
     def __init__(self, parameters: PlantParameters | None = None):
         self.parameters = default_parameters() if parameters is None else parameters
         self.model: Model = build_model(self.parameters)
-        self._args = self.model.kernel_args()
-        self._work = kernel.workspace(self.model.n, self.model.gauss_s.shape[1])
-        self._stiffness, self._damping = kernel.elastic_matrices(self.model.n, self.model.stiffness,
-                                                                  self.model.damping)
+        p = self.parameters
+        self._chain = chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
+                                        p.joint_stop_damping)
+        self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
         self._zero_torque = np.zeros(6)
-        self._scratch_mass = np.zeros((self.dof, self.dof))
-        self._scratch_force = np.zeros(self.dof)
+        self._zero_rate = np.zeros(self.dof)
         self._state: PlantState
         self.reset()
 
@@ -102,31 +113,69 @@ class Plant:
         return self._state.time
 
     @property
+    def chart(self) -> Chart:
+        """The coordinate chart z is expressed in."""
+        return self._state.chart
+
+    @property
     def counters(self) -> dict[str, int]:
-        """Right-hand-side evaluations, accepted / rejected steps, W factorizations."""
-        c = self._state.counters
-        return {"rhs_evaluations": int(c[0]), "steps": int(c[1]), "rejected_steps": int(c[2]),
-                "factorizations": int(c[3])}
+        """Right-hand-side evaluations, accepted / rejected steps, W factorizations, chart changes."""
+        return {name: int(value) for name, value in zip(COUNTERS, self._state.counters)}
+
+    def coordinate_names(self) -> list[str]:
+        """What each entry of z means in the current chart: theta_j (rad), q_<body>_<mode> (m)."""
+        modes = [f"q_{body}_{k}" for arm in ARM_BODIES for body in arm for k in range(1, self.model.n + 1)]
+        return [f"theta_{j}" for j in self.chart.independent_joints] + modes
 
     def reset(self, payload_pose=None, elastic=None, payload_rate=None, elastic_rate=None,
               time: float = 0.0) -> None:
-        """A consistent state: the payload pose, elastic coordinates and their rates.
+        """A consistent state: the payload pose, elastic coordinates and their rates, each
+        arm's elbow on the side ``parameters.elbow_signs`` says.
 
         Defaults: testbed.md's initial configuration at rest, beams undeformed.
         """
         n = self.model.n
+        pose = (np.array(self.parameters.initial_payload_pose, dtype=float) if payload_pose is None
+                else _vector(payload_pose, 3, "payload_pose"))
+        q = np.zeros(4 * n) if elastic is None else _vector(elastic, 4 * n, "elastic")
+        pose_rate = np.zeros(3) if payload_rate is None else _vector(payload_rate, 3, "payload_rate")
+        q_rate = np.zeros(4 * n) if elastic_rate is None else _vector(elastic_rate, 4 * n, "elastic_rate")
         z = np.zeros(self.dof)
         v = np.zeros(self.dof)
-        z[0:3] = self.parameters.initial_payload_pose if payload_pose is None else _vector(payload_pose, 3, "payload_pose")
-        if elastic is not None:
-            z[3:] = _vector(elastic, 4 * n, "elastic")
-        if payload_rate is not None:
-            v[0:3] = _vector(payload_rate, 3, "payload_rate")
-        if elastic_rate is not None:
-            v[3:] = _vector(elastic_rate, 4 * n, "elastic_rate")
-        state = PlantState(float(time), z, v, INITIAL_STEP)
-        self._evaluate(state.z, state.z_rate)  # raises ConfigurationError if out of reach
+        status, arm, pivot, branch, theta, sines = chain.from_payload(
+            self._chain, pose, pose_rate, q, q_rate, np.array(self.parameters.elbow_signs, dtype=float), z, v)
+        where = f"payload pose {pose.tolist()} with these elastic coordinates"
+        if status == 1:
+            raise ConfigurationError(f"{where} is outside the workspace: arm {arm + 1} cannot reach it "
+                                     "(wrist distance from the shoulder beyond the arm's reach)")
+        if status == 2:
+            raise ConfigurationError(f"{where}: arm {arm + 1} is fully stretched or folded there, so the "
+                                     f"payload rate {pose_rate.tolist()} does not determine its joint rates")
+        if status == 3:
+            raise ConfigurationError(f"{where}: {_mechanism_text(_joint_order(theta), sines)}")
+        state = PlantState(float(time), z, v, INITIAL_STEP, Chart(int(pivot) + 1, int(branch)))
+        self._snapshot(state.z, state.z_rate, state.chart)  # raises ConfigurationError if it cannot close
         self._state = state
+
+    def set_chart(self, pivot: int) -> None:
+        """Express the current state in the chart whose pivot is joint ``pivot`` (1..6); the
+        physical state does not change. Refused where the loop runs (nearly) straight through
+        that joint: that chart is singular there."""
+        if pivot not in range(1, 7):
+            raise ParameterError(f"pivot = {pivot!r}: expected a joint number 1..6")
+        s = self._state
+        _, _, theta, omega, *_, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        if abs(sines[pivot - 1]) < chain.MECHANISM_SINGULAR_BELOW:
+            raise ConfigurationError(f"the chart with pivot joint {pivot} is singular here: the loop "
+                                     f"turns there by asin({sines[pivot - 1]:.1e})")
+        chart_ = Chart(pivot, 1 if sines[pivot - 1] > 0.0 else -1)
+        joints = [j - 1 for j in chart_.independent_joints]
+        z = s.z.copy()
+        v = s.z_rate.copy()
+        z[0:3] = theta[joints]
+        v[0:3] = omega[joints]
+        self._snapshot(z, v, chart_)
+        self._state = PlantState(s.time, z, v, s.step_size, chart_, s.counters.copy())
 
     def get_state(self) -> PlantState:
         return self._state.copy()
@@ -135,6 +184,9 @@ class Plant:
         if state.z.shape != (self.dof,) or state.z_rate.shape != (self.dof,):
             raise ParameterError(f"state with z of shape {state.z.shape}: this plant has "
                                  f"{self.dof} degrees of freedom")
+        chart_ = state.chart
+        if not (isinstance(chart_, Chart) and chart_.pivot in range(1, 7) and chart_.branch in (-1, 1)):
+            raise ParameterError(f"state with chart {chart_!r}: expected Chart(pivot 1..6, branch +1 or -1)")
         self._state = state.copy()
 
     # -- stepping ---------------------------------------------------------------------------
@@ -146,84 +198,94 @@ class Plant:
         s = self._state
         p = self.parameters
         counters = s.counters.copy()
-        z, v, status, h_next = kernel.advance(
-            s.z, s.z_rate, float(dt), s.step_size, tau, p.rtol, p.atol_position, p.atol_velocity,
-            MAX_INTERNAL_STEPS, counters, self._stiffness, self._damping, self.model.n,
-            *self._args)
+        z, v, pivot, branch, status, h_next = integrator.advance(
+            self._chain, s.chart.pivot - 1, float(s.chart.branch), s.z, s.z_rate, float(dt), s.step_size,
+            tau, p.rtol, p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters)
         if status != kernel.OK:
-            theta = self.outputs().theta
-            raise StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; elbow angles "
-                            f"theta_2 = {math.degrees(theta[1]):.2f} deg, theta_5 = "
-                            f"{math.degrees(theta[4]):.2f} deg (0 = fully stretched); the state is kept "
-                            "from before the step", s.time)
-        self._state = PlantState(s.time + dt, z, v, h_next, counters)
+            raise self._step_error(status, dt)
+        chart_ = s.chart if (pivot + 1, branch) == s.chart else Chart(int(pivot) + 1, int(branch))
+        self._state = PlantState(s.time + dt, z, v, h_next, chart_, counters)
 
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
         s = self._state
-        # M(z) is needed here only for the energy: the kernel writes it into scratch arrays
-        mass, _, theta, omega, closure = self._evaluate(s.z, s.z_rate, mass=self._scratch_mass,
-                                                        force=self._scratch_force)
+        _, _, theta, omega, pose, rate, closure, energy, _, _ = self._snapshot(s.z, s.z_rate, s.chart)
         n = self.model.n
         # (h/2) kappa at the two gauges of each beam: (4, 2, n) curvature rows times (4, n) q
         strain = (0.5 * self.parameters.beam_thickness
                   * np.matmul(self.model.gauge_curvature, s.z[3:].reshape(4, n, 1))).reshape(8)
-        return PlantOutputs(
-            time=s.time, theta=theta, omega=omega, strain=strain,
-            payload_pose=s.z[0:3].copy(), payload_rate=s.z_rate[0:3].copy(),
-            closure_error=closure, energy=self._energy(mass, s.z, s.z_rate))
+        return PlantOutputs(time=s.time, theta=theta, omega=omega, strain=strain, payload_pose=pose,
+                            payload_rate=rate, closure_error=closure, energy=energy)
 
     def mass_matrix(self, z=None) -> np.ndarray:
-        """M(z), symmetric positive definite (default: the current configuration)."""
+        """M(z) in the current chart, symmetric positive definite (default: the current z)."""
         z = self._state.z if z is None else _vector(z, self.dof, "z")
-        return self._evaluate(z, np.zeros(self.dof))[0]
+        return self._snapshot(z, self._zero_rate, self.chart)[0].copy()
 
     def stiffness_matrix(self) -> np.ndarray:
-        """The elastic stiffness in z (zero on the payload pose)."""
+        """The elastic stiffness in z (zero on the joint angles; the same in every chart)."""
         return self._stiffness.copy()
 
     def damping_matrix(self) -> np.ndarray:
         return self._damping.copy()
 
     def joint_jacobian(self, z=None) -> np.ndarray:
-        """d theta / d z (6 x dof) at z, joints in order 1..6."""
+        """d theta / d z (6 x dof) at z in the current chart, joints in order 1..6."""
         z = self._state.z if z is None else _vector(z, self.dof, "z")
-        return np.column_stack([self._evaluate(z, e)[3] for e in np.eye(self.dof)])
+        return self._snapshot(z, self._zero_rate, self.chart)[8].copy()
 
     def acceleration(self, tau, z=None, z_rate=None) -> np.ndarray:
-        """z'' for the given torques at (z, z') (default: the current state)."""
+        """z'' for the given torques at (z, z') in the current chart (default: the current state)."""
         s = self._state
         z = s.z if z is None else _vector(z, self.dof, "z")
         v = s.z_rate if z_rate is None else _vector(z_rate, self.dof, "z_rate")
-        mass, force, *_ = self._evaluate(z, v, _vector(tau, 6, "tau"))
+        mass, force, *_ = self._snapshot(z, v, s.chart, _vector(tau, 6, "tau"))
         return np.linalg.solve(mass, force)
 
     def energy(self) -> float:
         s = self._state
-        return self._energy(self.mass_matrix(), s.z, s.z_rate)
+        return self._snapshot(s.z, s.z_rate, s.chart)[7]
 
     # -- internals --------------------------------------------------------------------------
-    def _energy(self, mass, z, v) -> float:
-        return float(0.5 * v @ mass @ v + 0.5 * z @ self._stiffness @ z)
+    def _snapshot(self, z, v, chart_: Chart, tau=None):
+        """The kernel's (M, f, theta, omega, pose, rate, closure, energy, d theta / dz, turning
+        sines) at (z, z') in ``chart_``."""
+        status, *values = kernel.snapshot(self._chain, chart_.pivot - 1, float(chart_.branch),
+                                          np.ascontiguousarray(z, dtype=float),
+                                          np.ascontiguousarray(v, dtype=float),
+                                          self._zero_torque if tau is None else tau)
+        if status != kernel.OK:
+            raise ConfigurationError(f"z = {np.asarray(z).tolist()} in the chart with pivot joint "
+                                     f"{chart_.pivot}: {kernel.STATUS_TEXT[status]}")
+        return values
 
-    def _evaluate(self, z, v, tau=None, mass=None, force=None):
-        """The kernel's M(z) and generalized force at (z, z', tau) (into ``mass`` and ``force``
-        if given), joint angles and rates and the closure error."""
-        ndof = self.dof
-        mass = np.zeros((ndof, ndof)) if mass is None else mass
-        force = np.zeros(ndof) if force is None else force
-        theta = np.zeros(6)
-        omega = np.zeros(6)
-        closure = np.zeros(3)
-        tau = self._zero_torque if tau is None else tau
-        ok = kernel.evaluate(np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(v, dtype=float),
-                             tau, self.model.n, *self._args, mass, force, theta, omega, closure,
-                             self._work)
-        if not ok:
-            raise ConfigurationError(f"payload pose {np.asarray(z)[0:3].tolist()} with these elastic "
-                                     "coordinates is outside the workspace: an arm cannot reach it "
-                                     "(wrist distance from the shoulder beyond the arm's reach)")
-        return mass, force, theta, omega, closure
+    def _step_error(self, status: int, dt: float) -> StepError:
+        s = self._state
+        _, _, theta, _, _, _, _, _, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        if status == kernel.MECHANISM_SINGULAR:
+            return MechanismSingularityError(f"plant step of {dt} s stopped: {_mechanism_text(theta, sines)}; "
+                                             "the state is kept from before the step", s.time, theta, sines)
+        angles = ", ".join(f"{math.degrees(a):.2f}" for a in theta)
+        return StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; joint angles "
+                         f"theta_1..theta_6 = ({angles}) deg, coordinates {self.coordinate_names()[:3]}; "
+                         "the state is kept from before the step", s.time, theta)
+
+
+def _joint_order(theta_arms) -> np.ndarray:
+    """Joint angles 1..6 from the two arms' angles (2 x 3, arm order)."""
+    return np.array([theta_arms[0][0], theta_arms[0][1], theta_arms[0][2],
+                     theta_arms[1][2], theta_arms[1][1], theta_arms[1][0]])
+
+
+def _mechanism_text(theta, sines) -> str:
+    """The mechanism singularity, naming both arms and their angles."""
+    degrees = np.degrees(theta)
+    return (f"{kernel.STATUS_TEXT[kernel.MECHANISM_SINGULAR]}: arm 1 (theta_1, theta_2, theta_3) = "
+            f"({degrees[0]:.2f}, {degrees[1]:.2f}, {degrees[2]:.2f}) deg, arm 2 (theta_6, theta_5, theta_4) = "
+            f"({degrees[5]:.2f}, {degrees[4]:.2f}, {degrees[3]:.2f}) deg (elbows theta_2, theta_5: 0 = "
+            f"stretched, +-180 = folded); the loop runs within "
+            f"{math.degrees(math.asin(min(1.0, float(np.max(np.abs(sines)))))):.3f} deg of straight or "
+            "folded back at every joint")
 
 
 def _vector(value, size: int, name: str) -> np.ndarray:

@@ -17,13 +17,14 @@ TIGHT = {"rtol": 1e-9, "atol_position": 1e-11, "atol_velocity": 1e-9}
 def test_energy_is_conserved_without_damping_and_torque(modes):
     params = default_parameters(modes_per_beam=modes, damping_ratio=0.0, **TIGHT)
     plant = Plant(params)
-    # perturbed along the three lowest elastic modes (joints free), 2 mm at the largest tip
-    shape = np.zeros(plant.dof)
+    # perturbed along the three lowest elastic modes (joints free; in the plant's own chart),
+    # 2 mm at the largest tip
+    plant.reset(payload_rate=(0.05, -0.03, 0.1))
     if modes:
         shape = modal_analysis(params, "free").mode_shapes[:, :3].sum(axis=1)
-        shape *= 2e-3 / np.max(np.abs(shape[3:]))
-    plant.reset(payload_pose=np.array(params.initial_payload_pose) + shape[:3], elastic=shape[3:],
-                payload_rate=(0.05, -0.03, 0.1))
+        state = plant.get_state()
+        state.z += shape * 2e-3 / np.max(np.abs(shape[3:]))
+        plant.set_state(state)
     e0 = plant.energy()
     energies = []
     for _ in range(250):  # 5 s at 20 ms

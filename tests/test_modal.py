@@ -91,8 +91,8 @@ def test_mass_matrix_is_symmetric_positive_definite_on_the_reference_trajectory(
     plant = Plant(default_parameters(modes_per_beam=3))
     rng = np.random.default_rng(0)
     for t in np.linspace(0.0, 20.0, 81):
-        z = np.concatenate((circle_pose(t), rng.normal(scale=5e-3, size=12)))
-        mass = plant.mass_matrix(z)
+        plant.reset(payload_pose=circle_pose(t), elastic=rng.normal(scale=5e-3, size=12))
+        mass = plant.mass_matrix()
         assert np.max(np.abs(mass - mass.T)) <= 1e-14 * np.max(np.abs(mass))
         assert np.linalg.eigvalsh(mass)[0] > 0.0
 

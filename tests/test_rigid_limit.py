@@ -2,7 +2,8 @@
 
 The reference (tests/reference/rigid_chain.py) was written from testbed.md alone: joint
 coordinates, Lagrange's equations with numerically differentiated Jacobians and Christoffel
-symbols, loop closure by multipliers. The plant uses payload-pose coordinates instead.
+symbols, loop closure by multipliers. The plant uses minimal coordinates instead: three joint
+angles of the loop (which three: its chart) with the other three in closed form.
 """
 
 from __future__ import annotations
@@ -35,11 +36,14 @@ def test_accelerations_match(reference, rigid_plant, seed):
     out = rigid_plant.outputs()
     np.testing.assert_allclose(out.theta, reference.joint_angles(pose), atol=1e-12)
     np.testing.assert_allclose(reference.payload_velocity(out.theta, out.omega), rate, atol=1e-9)
-    expected = reference.payload_acceleration(out.theta, out.omega, tau)
-    actual = rigid_plant.acceleration(tau)[0:3]
-    np.testing.assert_allclose(actual, expected, rtol=1e-6, atol=1e-6 * np.max(np.abs(expected)))
+    expected = reference.acceleration(out.theta, out.omega, tau)
     kinetic = reference.kinetic_energy(out.theta, out.omega)
-    assert rigid_plant.energy() == pytest.approx(kinetic, rel=1e-8)
+    for pivot in range(1, 7):  # in every chart: z'' holds the independent joints' accelerations
+        rigid_plant.set_chart(pivot)
+        joints = [j - 1 for j in rigid_plant.chart.independent_joints]
+        actual = rigid_plant.acceleration(tau)[0:3]
+        np.testing.assert_allclose(actual, expected[joints], rtol=1e-6, atol=1e-6 * np.max(np.abs(expected)))
+        assert rigid_plant.energy() == pytest.approx(kinetic, rel=1e-8)
 
 
 def test_trajectories_match(reference, rigid_plant):

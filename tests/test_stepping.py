@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant import ParameterError, Plant, PlantState, StepError, default_parameters, kernel
+from plant import ParameterError, Plant, PlantState, StepError, default_parameters, integrator
+from tests.test_full_stretch import drive_into_the_mechanism_singularity
 
 AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
 FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
@@ -33,22 +34,24 @@ def test_state_round_trips_through_a_flat_array(plant2):
     state = plant2.get_state()
     restored = PlantState.from_array(state.to_array(), plant2.dof)
     np.testing.assert_array_equal(restored.z, state.z)
+    np.testing.assert_array_equal(restored.z_rate, state.z_rate)
+    np.testing.assert_array_equal(restored.counters, state.counters)
     assert restored.step_size == state.step_size and restored.time == state.time
+    assert restored.chart == state.chart
     with pytest.raises(ParameterError, match="expected"):
         PlantState.from_array(np.zeros(5), plant2.dof)
 
 
-def test_a_step_that_cannot_succeed_raises_and_keeps_the_state(plant2):
-    # a large constant torque stretches arm 1 to its singular, fully extended configuration
-    with pytest.raises(StepError) as info:
-        for _ in range(2000):
-            before = plant2.get_state()
-            plant2.step(0.01, [20.0, -20.0, 0.0, 0.0, 0.0, 0.0])
+def test_a_step_that_cannot_succeed_raises_and_keeps_the_state():
+    # a joint-space PD pulls the chain onto the line through the shoulders, where it loses mobility
+    plant, before, info = drive_into_the_mechanism_singularity(modes=0)
+    assert isinstance(info.value, StepError)
     assert info.value.time == pytest.approx(before.time)
-    after = plant2.get_state()
+    after = plant.get_state()
     np.testing.assert_array_equal(after.z, before.z)
-    assert after.time == before.time
-    assert np.all(np.isfinite(plant2.outputs().theta))
+    np.testing.assert_array_equal(after.z_rate, before.z_rate)
+    assert after.time == before.time and after.chart == before.chart
+    assert np.all(np.isfinite(plant.outputs().theta))
 
 
 @pytest.mark.parametrize("dt, tau, message", [
@@ -66,11 +69,11 @@ def test_bad_step_input_names_the_value(plant2, dt, tau, message):
 
 def test_rosenbrock_coefficients_satisfy_the_order_conditions():
     """Hairer and Wanner's order conditions of Rosenbrock methods, from the tableau."""
-    gamma = kernel._GAMMA
-    beta = kernel._ALPHA + kernel._GAMMA_MATRIX - np.diag(np.full(4, gamma))
-    alpha_sums = kernel._ALPHA.sum(axis=1)
+    gamma = integrator.GAMMA
+    beta = integrator.ALPHA + integrator.GAMMA_MATRIX - np.diag(np.full(4, gamma))
+    alpha_sums = integrator.ALPHA.sum(axis=1)
     beta_sums = beta.sum(axis=1)
-    for b, order in ((kernel._B, 3), (kernel._B_HAT, 2)):
+    for b, order in ((integrator.B, 3), (integrator.B_HAT, 2)):
         assert b.sum() == pytest.approx(1.0, abs=1e-14)
         assert b @ beta_sums == pytest.approx(0.5 - gamma, abs=1e-14)
         if order == 3:

@@ -1,0 +1,328 @@
+"""The closed chain's kinematics in coordinate charts.
+
+The chain is one loop of six revolute joints: ground -j1- B1 -j2- B2 -j3- payload -j4- B4 -j5-
+B5 -j6- ground. Going round it (loop order j1, j2, ..., j6), each joint turns by its angle
+phi (theta_1, theta_2, theta_3 for arm 1; -theta_4, -theta_5, -theta_6 for arm 2, whose angles
+run from its own base outwards) and each link carries the next joint at a planar transform
+(:func:`plant.kinematics.link` for the flexible bodies, whose chords follow their modal
+coordinates); the product round the loop is the identity.
+
+A chart takes three consecutive joints of the loop as dependent: the *pivot* and its two
+neighbours. The other three joint angles and all modal coordinates are the chart's
+coordinates z = (theta of the independent joints in joint order, q_B1, q_B2, q_B5, q_B4).
+The dependent three close the loop in closed form (:func:`plant.kinematics.solve_dyad`: the
+triangle of the pivot and its neighbours), on the side ``branch`` the loop turns at the
+pivot. A chart is singular only where that triangle is flat: where the loop runs straight
+through the pivot (sin of its turn = 0). The chain itself loses mobility only where it runs
+straight through every joint (all six on one line); anywhere else some pivot is well bent,
+and the plant moves the pivot there before its triangle flattens (:func:`best_pivot`). With
+the pivot at arm 2's elbow (j5) the coordinates are arm 1's joint angles; at arm 1's elbow
+(j2), arm 2's.
+
+Rates: with the loop closure Phi(x) = pose_1(x_1) - pose_2(x_2) = 0 (the payload pose as each
+arm reaches it), A x' = 0 with A = [G_1, -G_2], and the dependent rates are
+theta_D' = B z', B = -A_D^-1 [A_I, A_q]; at z'' = 0 the dependent accelerations are
+-A_D^-1 (h_1 - h_2), h_i the velocity-product acceleration of the payload frame through arm i.
+
+Indices: a joint's *loop index* is its number minus one (0..5); the pivot is given by its loop
+index in the compiled functions and by its joint number in :class:`Chart`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from .arm_terms import Arm, JointStops, arm_model
+from .kinematics import compose, forward, inverse, invert, link, solve_dyad, wrap
+from .model import Model
+
+# below this |sin| of the turn at the pivot the plant moves the pivot
+SWITCH_BELOW = 0.25
+# a chart whose pivot turns by at least this much is taken when a run starts
+PREFERRED_ABOVE = 0.5
+# below this |sin| at every joint the six joints lie on one line: the chain loses mobility
+MECHANISM_SINGULAR_BELOW = 1e-3
+
+
+class ChainModel(NamedTuple):
+    """The two arms (arm 1 carrying the payload on its wrist) and the modes per beam."""
+
+    arms: tuple[Arm, Arm]
+    n: int
+
+
+class Chart(NamedTuple):
+    """A coordinate chart: the pivot joint (number 1..6) and the side the loop turns there."""
+
+    pivot: int
+    branch: int  # +1: counter-clockwise turn at the pivot (going j1 -> j6), -1: clockwise
+
+    @property
+    def dependent_joints(self) -> tuple[int, int, int]:
+        """The joints (numbers) that follow from the coordinates: the pivot and its neighbours."""
+        return tuple((self.pivot - 2 + k) % 6 + 1 for k in range(3))
+
+    @property
+    def independent_joints(self) -> tuple[int, ...]:
+        """The joints (numbers) whose angles are z[0:3], in this order."""
+        return tuple(sorted((self.pivot + 1 + k) % 6 + 1 for k in range(3)))
+
+
+def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
+                stop_damping: float = 0.0) -> ChainModel:
+    """The kernel's view of ``model``: arm 1 carries the payload; optional end stops
+    (``joint_limits``: six (lower, upper) pairs in rad, joints 1..6)."""
+    p = model.payload  # m, c_x / m, c_y / m, J about the mass centre, half length
+    # the payload's frame has its x axis from j4 to j3; arm 1's wrist frame sits at j3 with its
+    # x axis towards j4, so the mass centre (c_x, c_y) / m lies at (half - c_x / m, -c_y / m) there
+    stops = [None, None]
+    if joint_limits is not None:
+        limits = np.asarray(joint_limits, dtype=np.float64).reshape(6, 2)
+        for arm, joints in enumerate(((1, 2, 3), (6, 5, 4))):
+            rows = limits[[j - 1 for j in joints]]
+            stops[arm] = JointStops(np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1]),
+                                    float(stop_stiffness), float(stop_damping))
+    arm1 = arm_model(model, 0, end_mass=p[0], end_centroid=(p[4] - p[1], -p[2]), end_inertia=p[3],
+                     stops=stops[0])
+    arm2 = arm_model(model, 1, stops=stops[1])
+    return ChainModel((arm1, arm2), model.n)
+
+
+@njit(cache=True)
+def arm_and_index(joint):
+    """Arm (0, 1) and position in that arm's angles (arm order) of loop joint ``joint``."""
+    if joint < 3:
+        return 0, joint
+    return 1, 5 - joint
+
+
+@njit(cache=True)
+def independent_joint(pivot, k):
+    """Loop index of z[k] (k = 0, 1, 2) in the chart with ``pivot``: ascending joint order."""
+    a = (pivot + 2) % 6
+    b = (pivot + 3) % 6
+    c = (pivot + 4) % 6
+    lo = min(a, min(b, c))
+    hi = max(a, max(b, c))
+    if k == 0:
+        return lo
+    if k == 2:
+        return hi
+    return a + b + c - lo - hi
+
+
+@njit(cache=True)
+def loop_links(chain, z, links):
+    """The six links' transforms round the loop (6 x 3: x, y, angle) at modal coordinates z[3:]."""
+    n = chain.n
+    arm1 = chain.arms[0].geometry
+    arm2 = chain.arms[1].geometry
+    q1 = z[3:3 + 2 * n]
+    q2 = z[3 + 2 * n:3 + 4 * n]
+    links[0, :] = link(arm1, 0, q1)
+    links[1, :] = link(arm1, 1, q1)
+    links[2, 0] = 2.0 * arm1.half_length  # the payload, from j3 to j4, turning its axis by pi
+    links[2, 1] = 0.0
+    links[2, 2] = math.pi
+    links[3, :] = invert(link(arm2, 1, q2))  # arm 2's bodies run against the loop
+    links[4, :] = invert(link(arm2, 0, q2))
+    links[5, 0] = arm1.base[0] - arm2.base[0]  # ground, from j6 to j1
+    links[5, 1] = arm1.base[1] - arm2.base[1]
+    links[5, 2] = 0.0
+
+
+@njit(cache=True)
+def _link(links, i):
+    return (links[i, 0], links[i, 1], links[i, 2])
+
+
+@njit(cache=True)
+def loop_angles(pivot, branch, z, links, phi):
+    """The six loop angles ``phi`` in the chart (pivot, branch) at z; returns (reached, s),
+    s the sine of the turn at the pivot."""
+    for k in range(3):
+        joint = independent_joint(pivot, k)
+        phi[joint] = z[k] if joint < 3 else -z[k]
+    first = (pivot + 5) % 6  # the dependent joints: first, pivot, last
+    last = (pivot + 1) % 6
+    # the rest of the loop, from after the last dependent joint round to before the first
+    rest = _link(links, last)
+    for m in range(1, 4):
+        joint = (last + m) % 6
+        rest = compose(rest, (0.0, 0.0, phi[joint]))
+        rest = compose(rest, _link(links, joint))
+    a, b, c, s, reached = solve_dyad(_link(links, first), _link(links, pivot), invert(rest), branch)
+    phi[first] = a
+    phi[pivot] = b
+    phi[last] = c
+    return reached, s
+
+
+@njit(cache=True)
+def turning_sines(links, phi, base, out):
+    """sin of the loop's turn at each joint (loop order): the triangle of a joint and its two
+    neighbours is flat where it is 0. ``base``: joint 1's position."""
+    points = np.empty((6, 2))
+    frame = (base[0], base[1], 0.0)
+    for j in range(6):
+        points[j, 0] = frame[0]
+        points[j, 1] = frame[1]
+        frame = compose(frame, (0.0, 0.0, phi[j]))
+        frame = compose(frame, _link(links, j))
+    for j in range(6):
+        before = (j + 5) % 6
+        after = (j + 1) % 6
+        ix = points[j, 0] - points[before, 0]
+        iy = points[j, 1] - points[before, 1]
+        ox = points[after, 0] - points[j, 0]
+        oy = points[after, 1] - points[j, 1]
+        out[j] = (ix * oy - iy * ox) / (math.hypot(ix, iy) * math.hypot(ox, oy))
+
+
+@njit(cache=True)
+def arm_angles(phi, theta):
+    """Loop angles to each arm's joint angles (2 x 3, arm order), on (-pi, pi]."""
+    for joint in range(6):
+        arm, k = arm_and_index(joint)
+        theta[arm, k] = wrap(phi[joint] if arm == 0 else -phi[joint])
+
+
+@njit(cache=True)
+def best_pivot(sines):
+    """The joint (loop index) where the loop turns most sharply."""
+    best = 0
+    for j in range(1, 6):
+        if abs(sines[j]) > abs(sines[best]):
+            best = j
+    return best
+
+
+@njit(cache=True)
+def preferred_pivot(sines):
+    """The pivot a run starts with: arm 2's elbow (z = arm 1's angles), else arm 1's elbow
+    (z = arm 2's angles), if the loop turns there by PREFERRED_ABOVE; else the best."""
+    if abs(sines[4]) >= PREFERRED_ABOVE:
+        return 4
+    if abs(sines[1]) >= PREFERRED_ABOVE:
+        return 1
+    return best_pivot(sines)
+
+
+@njit(cache=True)
+def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
+    """B = d theta_D / dz (3 x dof) of the chart, and A_D^-1 (3 x 3) for the accelerations,
+    from each arm's payload-frame Jacobians G_i = [g_theta_i, g_elastic_i]. Returns False where
+    the chart is singular (the pivot's triangle flat)."""
+    a_dep = np.empty((3, 3))
+    for k in range(3):
+        arm, index = arm_and_index((pivot + 5 + k) % 6)
+        sign = 1.0 if arm == 0 else -1.0
+        for r in range(3):
+            a_dep[r, k] = sign * g_theta[arm, r, index]
+    det = (a_dep[0, 0] * (a_dep[1, 1] * a_dep[2, 2] - a_dep[1, 2] * a_dep[2, 1])
+           - a_dep[0, 1] * (a_dep[1, 0] * a_dep[2, 2] - a_dep[1, 2] * a_dep[2, 0])
+           + a_dep[0, 2] * (a_dep[1, 0] * a_dep[2, 1] - a_dep[1, 1] * a_dep[2, 0]))
+    if not (abs(det) > 1e-14):
+        return False
+    inv = dependent_inverse
+    inv[0, 0] = (a_dep[1, 1] * a_dep[2, 2] - a_dep[1, 2] * a_dep[2, 1]) / det
+    inv[0, 1] = (a_dep[0, 2] * a_dep[2, 1] - a_dep[0, 1] * a_dep[2, 2]) / det
+    inv[0, 2] = (a_dep[0, 1] * a_dep[1, 2] - a_dep[0, 2] * a_dep[1, 1]) / det
+    inv[1, 0] = (a_dep[1, 2] * a_dep[2, 0] - a_dep[1, 0] * a_dep[2, 2]) / det
+    inv[1, 1] = (a_dep[0, 0] * a_dep[2, 2] - a_dep[0, 2] * a_dep[2, 0]) / det
+    inv[1, 2] = (a_dep[0, 2] * a_dep[1, 0] - a_dep[0, 0] * a_dep[1, 2]) / det
+    inv[2, 0] = (a_dep[1, 0] * a_dep[2, 1] - a_dep[1, 1] * a_dep[2, 0]) / det
+    inv[2, 1] = (a_dep[0, 1] * a_dep[2, 0] - a_dep[0, 0] * a_dep[2, 1]) / det
+    inv[2, 2] = (a_dep[0, 0] * a_dep[1, 1] - a_dep[0, 1] * a_dep[1, 0]) / det
+    # A's columns for z: the independent joints, then arm 1's modes (G_1q), arm 2's (-G_2q)
+    ndof = 3 + 4 * n
+    column = np.empty(3)
+    for c in range(ndof):
+        if c < 3:
+            arm, index = arm_and_index(independent_joint(pivot, c))
+            sign = 1.0 if arm == 0 else -1.0
+            for r in range(3):
+                column[r] = sign * g_theta[arm, r, index]
+        else:
+            arm = 0 if c < 3 + 2 * n else 1
+            sign = 1.0 if arm == 0 else -1.0
+            for r in range(3):
+                column[r] = sign * g_elastic[arm, r, c - 3 - 2 * n * arm]
+        for k in range(3):
+            b[k, c] = -(inv[k, 0] * column[0] + inv[k, 1] * column[1] + inv[k, 2] * column[2])
+    return True
+
+
+@njit(cache=True)
+def joint_rates(pivot, z_rate, b, theta_rate):
+    """Each arm's joint rates (2 x 3, arm order) from z' in the chart (B from velocity_map)."""
+    for k in range(3):
+        arm, index = arm_and_index(independent_joint(pivot, k))
+        theta_rate[arm, index] = z_rate[k]
+        arm, index = arm_and_index((pivot + 5 + k) % 6)
+        acc = 0.0
+        for c in range(z_rate.shape[0]):
+            acc += b[k, c] * z_rate[c]
+        theta_rate[arm, index] = acc
+
+
+@njit(cache=True)
+def chart_coordinates(pivot, theta, theta_rate, z, z_rate):
+    """Overwrite z[0:3], z'[0:3] with the joint angles and rates that are the coordinates of
+    the chart with ``pivot`` (q and q' stay)."""
+    for k in range(3):
+        arm, index = arm_and_index(independent_joint(pivot, k))
+        z[k] = theta[arm, index]
+        z_rate[k] = theta_rate[arm, index]
+
+
+@njit(cache=True)
+def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rate):
+    """A chart and its coordinates from the payload pose and rate and the modal coordinates
+    and rates, each arm's elbow on the side ``elbows`` (+1 / -1 per arm) says.
+
+    Returns (status, arm, pivot, branch, theta, sines): status 0 = OK, 1 = arm ``arm`` cannot
+    reach the payload, 2 = arm ``arm`` is fully stretched or folded and the payload rate does
+    not fix its joint rates, 3 = the six joints lie on one line. ``theta``: the joint angles
+    (2 x 3, arm order), ``sines``: the loop's turning sines. ``z``, ``z_rate`` are filled.
+    """
+    n = chain.n
+    theta = np.zeros((2, 3))
+    theta_rate = np.zeros((2, 3))
+    sines = np.zeros(6)
+    g_theta = np.empty((3, 3))
+    g_elastic = np.zeros((3, 2 * n))
+    pose_out = np.empty(3)
+    for i in range(2):
+        geometry = chain.arms[i].geometry
+        q = elastic[2 * n * i:2 * n * (i + 1)]
+        reached, _ = inverse(geometry, pose, q, elbows[i], theta[i])
+        if not reached:
+            return 1, i, 0, 0.0, theta, sines
+        forward(geometry, theta[i], q, True, 0.0, pose_out, g_theta, g_elastic)
+        rhs = pose_rate.copy()
+        for r in range(3):
+            for c in range(2 * n):
+                rhs[r] -= g_elastic[r, c] * elastic_rate[2 * n * i + c]
+        if abs(np.linalg.det(g_theta)) > 1e-12:
+            theta_rate[i] = np.linalg.solve(g_theta, rhs)
+        elif np.max(np.abs(rhs)) > 0.0:
+            return 2, i, 0, 0.0, theta, sines
+    links = np.empty((6, 3))
+    z[3:] = elastic
+    z_rate[3:] = elastic_rate
+    loop_links(chain, z, links)
+    phi = np.empty(6)
+    for j in range(6):
+        arm, index = arm_and_index(j)
+        phi[j] = theta[arm, index] if arm == 0 else -theta[arm, index]
+    turning_sines(links, phi, chain.arms[0].geometry.base, sines)
+    pivot = preferred_pivot(sines)
+    if abs(sines[pivot]) < MECHANISM_SINGULAR_BELOW:
+        return 3, 0, pivot, 0.0, theta, sines
+    chart_coordinates(pivot, theta, theta_rate, z, z_rate)
+    return 0, 0, pivot, 1.0 if sines[pivot] > 0.0 else -1.0, theta, sines

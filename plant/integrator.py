@@ -1,0 +1,243 @@
+"""The plant's integrator: the Rosenbrock-W method ROS34PW2 with step-size control (compiled).
+
+ROS34PW2 (Rang and Angermann 2005) has order 3 with an embedded order-2 solution, is
+L-stable and stiffly accurate. Being a W-method it keeps its order with an approximate
+Jacobian; the one used here, [[0, 1], [-M^-1 K, -M^-1 D]] with M frozen at the step start,
+holds all of the stiffness of the elastic modes, and reduces each stage's linear system to
+one Cholesky factor of g^2 M + g D + K of the size of z. K and D act on the modal coordinates,
+which every chart shares, so they are the same in every chart.
+
+Between steps the chart follows the chain (:mod:`plant.chain`): after an accepted step whose
+pivot turns by less than SWITCH_BELOW, the state is re-expressed in the chart of the joint
+where the loop turns most, the acceleration and M are evaluated there, and the next step
+starts from them (a one-step method needs nothing else).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .chain import SWITCH_BELOW, best_pivot, chart_coordinates
+from .kernel import (
+    MECHANISM_SINGULAR,
+    NOT_FINITE,
+    NOT_POSITIVE_DEFINITE,
+    OK,
+    STEP_UNDERFLOW,
+    TOO_MANY_STEPS,
+    acceleration,
+    elastic_matrices,
+    workspace,
+)
+from .linalg import cholesky, cholesky_solve
+
+# ROS34PW2: stage coupling alpha, Gamma (diagonal gamma), weights b and embedded b_hat.
+GAMMA = 4.3586652150845900e-01
+ALPHA = np.array([
+    [0.0, 0.0, 0.0, 0.0],
+    [8.7173304301691801e-01, 0.0, 0.0, 0.0],
+    [8.4457060015369423e-01, -1.1299064236484185e-01, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+])
+GAMMA_MATRIX = np.array([
+    [GAMMA, 0.0, 0.0, 0.0],
+    [-8.7173304301691801e-01, GAMMA, 0.0, 0.0],
+    [-9.0338057013044082e-01, 5.4180672388095326e-02, GAMMA, 0.0],
+    [2.4212380706095346e-01, -1.2232505839045147e+00, 5.4526025533510214e-01, GAMMA],
+])
+B = np.array([2.4212380706095346e-01, -1.2232505839045147e+00, 1.5452602553351020e+00,
+              4.3586652150845900e-01])
+B_HAT = np.array([3.7810903145819369e-01, -9.6042292212423178e-02, 0.5, 2.1793326075422950e-01])
+# Transformed to stage variables u_i = sum_j Gamma_ij k_j (Hairer and Wanner, Sec. IV.7):
+# (1/(h gamma) - J) u_i = f(y0 + sum_j A_ij u_j) + sum_j C_ij / h u_j, y1 = y0 + sum_i m_i u_i.
+_GAMMA_INV = np.linalg.inv(GAMMA_MATRIX)
+ROS_A = ALPHA @ _GAMMA_INV
+ROS_C = np.diag(np.diag(_GAMMA_INV)) - _GAMMA_INV
+ROS_M = B @ _GAMMA_INV
+ROS_E = (B - B_HAT) @ _GAMMA_INV
+ORDER_EMBEDDED = 2
+
+# counters: right-hand sides, accepted steps, rejected steps, W factorizations, chart changes
+RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES = range(5)
+
+
+@njit(cache=True)
+def follow_chart(chain, pivot, branch, z, v, tau, ws, a, counters):
+    """After an evaluation at (z, z') that left ``ws`` and z'' in ``a``: if the pivot's turn
+    fell below SWITCH_BELOW, move to the best pivot (z, z', a and ws.mass re-expressed there).
+    Returns (status, pivot, branch)."""
+    if abs(ws.sines[pivot]) >= SWITCH_BELOW:
+        return OK, pivot, branch
+    best = best_pivot(ws.sines)
+    if abs(ws.sines[best]) <= abs(ws.sines[pivot]):
+        return OK, pivot, branch
+    chart_coordinates(best, ws.theta, ws.theta_rate, z, v)
+    branch = 1.0 if ws.sines[best] > 0.0 else -1.0
+    counters[CHART_CHANGES] += 1
+    counters[RHS] += 1
+    return acceleration(chain, best, branch, z, v, tau, ws, a), best, branch
+
+
+@njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
+def advance(chain, pivot, branch, z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters):
+    """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch).
+
+    Returns (z, z', pivot, branch, status, next step size). ``counters`` (int64[5]) accumulates
+    right-hand-side evaluations, accepted and rejected steps, W factorizations and chart
+    changes. On failure the inputs come back unchanged. The workspace is allocated here:
+    unboxing one passed from Python costs more than that.
+    """
+    ndof = z.shape[0]
+    ws = workspace(chain.n)
+    kf, df = elastic_matrices(chain)
+    mass0 = np.empty((ndof, ndof))
+    wmat = np.empty((ndof, ndof))
+    wlow = np.empty((ndof, ndof))
+    uz = np.zeros((4, ndof))
+    uv = np.zeros((4, ndof))
+    zs = np.empty(ndof)
+    vs = np.empty(ndof)
+    fv = np.empty(ndof)
+    rz = np.empty(ndof)
+    rv = np.empty(ndof)
+    rhs = np.empty(ndof)
+    sol = np.empty(ndof)
+    z0 = z.copy()
+    v0 = v.copy()
+    a0 = np.empty(ndof)
+    t = 0.0
+    h = min(h_start, duration)
+    h_min = 1e-12 + 1e-12 * duration
+    status = acceleration(chain, pivot, branch, z0, v0, tau, ws, a0)
+    counters[RHS] += 1
+    pivot_now = pivot
+    branch_now = branch
+    if status == OK:
+        status, pivot_now, branch_now = follow_chart(chain, pivot, branch, z0, v0, tau, ws, a0, counters)
+    if status != OK:
+        return z, v, pivot, branch, status, h_start
+    mass0[:, :] = ws.mass
+    h_next = h_start
+    steps = 0
+    while t < duration:
+        steps += 1
+        if steps > max_steps:
+            return z, v, pivot, branch, TOO_MANY_STEPS, h_start
+        last = False
+        h_untruncated = h
+        if t + h >= duration * (1.0 - 1e-13):
+            h = duration - t
+            last = True
+        gi = 1.0 / (h * GAMMA)
+        for r in range(ndof):
+            for c in range(ndof):
+                wmat[r, c] = gi * gi * mass0[r, c] + gi * df[r, c] + kf[r, c]
+        counters[FACTORIZATIONS] += 1
+        if not cholesky(wmat, wlow):
+            return z, v, pivot, branch, NOT_POSITIVE_DEFINITE, h_start
+        failed = False
+        for s in range(4):
+            if s == 0:
+                zs[:] = z0
+                vs[:] = v0
+                fv[:] = a0
+            else:
+                for r in range(ndof):
+                    accz = z0[r]
+                    accv = v0[r]
+                    for j in range(s):
+                        accz += ROS_A[s, j] * uz[j, r]
+                        accv += ROS_A[s, j] * uv[j, r]
+                    zs[r] = accz
+                    vs[r] = accv
+                st = acceleration(chain, pivot_now, branch_now, zs, vs, tau, ws, fv)
+                counters[RHS] += 1
+                if st != OK:
+                    failed = True
+                    status = st
+                    break
+            # r = f + sum_j C_sj / h u_j; then (g^2 M + g D + K) u_z = M r_v + (g M + D) r_z
+            # and u_v = g u_z - r_z
+            for r in range(ndof):
+                accz = vs[r]
+                accv = fv[r]
+                for j in range(s):
+                    accz += (ROS_C[s, j] / h) * uz[j, r]
+                    accv += (ROS_C[s, j] / h) * uv[j, r]
+                rz[r] = accz
+                rv[r] = accv
+            for r in range(ndof):
+                acc = 0.0
+                for c in range(ndof):
+                    acc += mass0[r, c] * (rv[c] + gi * rz[c]) + df[r, c] * rz[c]
+                rhs[r] = acc
+            cholesky_solve(wlow, rhs, sol)
+            for r in range(ndof):
+                uz[s, r] = sol[r]
+                uv[s, r] = gi * sol[r] - rz[r]
+        err = 0.0
+        z1 = z0.copy()
+        v1 = v0.copy()
+        if not failed:
+            for s in range(4):
+                z1 += ROS_M[s] * uz[s]
+                v1 += ROS_M[s] * uv[s]
+            for r in range(ndof):
+                ez = 0.0
+                ev = 0.0
+                for s in range(4):
+                    ez += ROS_E[s] * uz[s, r]
+                    ev += ROS_E[s] * uv[s, r]
+                sz = atol_z + rtol * max(abs(z0[r]), abs(z1[r]))
+                sv = atol_v + rtol * max(abs(v0[r]), abs(v1[r]))
+                err += (ez / sz) ** 2 + (ev / sv) ** 2
+            err = math.sqrt(err / (2 * ndof))
+            if not math.isfinite(err):
+                failed = True
+                status = NOT_FINITE
+        if failed:
+            counters[REJECTED] += 1
+            h *= 0.25
+            if h < h_min:
+                return z, v, pivot, branch, status, h_start
+            continue
+        factor = 0.9 * err ** (-1.0 / (ORDER_EMBEDDED + 1)) if err > 0.0 else 4.0
+        factor = min(4.0, max(0.2, factor))
+        if err <= 1.0:
+            a1 = np.empty(ndof)
+            pivot_next = pivot_now
+            branch_next = branch_now
+            st = acceleration(chain, pivot_now, branch_now, z1, v1, tau, ws, a1)
+            counters[RHS] += 1
+            if st == OK:
+                st, pivot_next, branch_next = follow_chart(chain, pivot_now, branch_now, z1, v1, tau, ws,
+                                                           a1, counters)
+            if st == MECHANISM_SINGULAR:
+                return z, v, pivot, branch, st, h_start
+            if st != OK:
+                counters[REJECTED] += 1
+                h *= 0.25
+                if h < h_min:
+                    return z, v, pivot, branch, st, h_start
+                continue
+            counters[ACCEPTED] += 1
+            t = duration if last else t + h
+            z0 = z1
+            v0 = v1
+            a0 = a1
+            pivot_now = pivot_next
+            branch_now = branch_next
+            mass0[:, :] = ws.mass
+            h_new = h * factor
+            if last:
+                h_next = max(h_new, h_untruncated) if factor >= 1.0 else h_new
+            h = h_new
+        else:
+            counters[REJECTED] += 1
+            h *= factor
+            if h < h_min:
+                return z, v, pivot, branch, STEP_UNDERFLOW, h_start
+    return z0, v0, pivot_now, branch_now, OK, h_next

@@ -1,0 +1,47 @@
+"""Small dense linear algebra for the compiled kernel (matrices of a few to a few dozen rows,
+where LAPACK's call overhead would exceed the arithmetic)."""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+
+@njit(cache=True)
+def cholesky(a, lower):
+    """The lower Cholesky factor of the symmetric ``a`` into ``lower``; False if ``a`` is not
+    positive definite."""
+    size = a.shape[0]
+    for j in range(size):
+        s = a[j, j]
+        for k in range(j):
+            s -= lower[j, k] * lower[j, k]
+        if not (s > 0.0):
+            return False
+        diagonal = math.sqrt(s)
+        lower[j, j] = diagonal
+        for r in range(j + 1, size):
+            t = a[r, j]
+            for k in range(j):
+                t -= lower[r, k] * lower[j, k]
+            lower[r, j] = t / diagonal
+        for r in range(j):
+            lower[r, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def cholesky_solve(lower, b, x):
+    """x = A^-1 b for A = lower lower^T (``x`` may be ``b``)."""
+    size = b.shape[0]
+    for r in range(size):
+        s = b[r]
+        for k in range(r):
+            s -= lower[r, k] * x[k]
+        x[r] = s / lower[r, r]
+    for r in range(size - 1, -1, -1):
+        s = x[r]
+        for k in range(r + 1, size):
+            s -= lower[k, r] * x[k]
+        x[r] = s / lower[r, r]
