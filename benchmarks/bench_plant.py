@@ -1,24 +1,36 @@
-"""Plant benchmark: 2 modes per beam, 2 ms steps, the sinusoidal torque profile of issue 2.
+"""Plant benchmark: this plant against the payload-pose formulation it replaced, side by side.
 
-tau_n = A_n sin(2 pi f_n t) (or cos, see below), A = (0.5, -0.4, 0.2, -0.2, 0.4, -0.5) N m,
-f = (0.5, ..., 1.5) Hz. Prints wall time (median of repeats), real-time factor, right-hand-side
-evaluations and internal steps per 2 ms step, and where the time goes.
+2 modes per beam, 2 ms steps, 20 s of the sinusoidal torque profile of issue 2:
+tau_n = A_n sin(2 pi f_n t) (or cos), A = (0.5, -0.4, 0.2, -0.2, 0.4, -0.5) N m,
+f = (0.5, ..., 1.5) Hz. Sin-phase torques have a non-zero mean impulse, so the payload drifts
+upwards and arm 1 comes within a few degrees of full stretch at about t = 4 s (the old
+formulation's coordinates are ill-conditioned there); the cos phase stays well inside the
+workspace. Each formulation runs at its default tolerances on the same profile, alternating
+repeat by repeat so that both see the same machine load; the figures are medians.
 
-The chain has no stiffness on its rigid motion: sin-phase torques have a non-zero mean
-impulse, so the payload drifts upwards (the profile is mirror-symmetric between the arms)
-and arm 1 comes within a few degrees of full stretch at about t = 4 s, where payload-pose
-coordinates are ill-conditioned; with tight tolerances the plant stops there with a
-StepError. The profile is therefore also run with cos phase (zero mean impulse), which stays
-well inside the workspace for the whole 20 s.
+Measured per formulation: wall time of ``step`` alone and of ``step`` plus ``outputs`` (the
+closed loop's and the FMU's pattern), real-time factor, right-hand sides and internal steps
+per 2 ms step, and the accuracy that buys: the largest error of theta, omega, the payload
+pose and the strains every 0.2 s against this plant at tolerances 1e-5 times tighter.
 
-Run: python benchmarks/bench_plant.py [--repeats 3] [--modes-per-beam 2]
+The old formulation is read from git (``--baseline``, default: the landed main before issue
+14), exported to ~/.cache/coflex/bench_plant/<commit>/ and imported as ``plant_baseline``
+(its numba kernel is compiled there once).
+
+Run: python benchmarks/bench_plant.py [--repeats 3] [--modes-per-beam 2] [--baseline COMMIT]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import io
 import statistics
+import subprocess
+import sys
+import tarfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -26,83 +38,123 @@ AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
 FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
 DT = 0.002
 DURATION = 20.0
+BASELINE = "d88fb3ceaa2c83318edc196d4c50e325f04a0695"  # payload-pose coordinates (main before issue 14)
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE_EVERY = 100  # steps: accuracy every 0.2 s
+OUTPUTS = ("theta", "omega", "payload_pose", "strain")
 
 
-def run(modes: int, phase: str):
-    from plant import Plant, StepError, default_parameters
+def baseline_plant(commit: str):
+    """The ``plant`` package at ``commit``, imported as ``plant_baseline``."""
+    target = Path.home() / ".cache" / "coflex" / "bench_plant" / commit
+    package = target / "plant_baseline"
+    if not package.exists():
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "plant"], capture_output=True,
+                                 check=True).stdout
+        target.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(target, filter="data")
+        (target / "plant").rename(package)
+    sys.path.insert(0, str(target))
+    try:
+        return importlib.import_module("plant_baseline")
+    finally:
+        sys.path.remove(str(target))
 
-    plant = Plant(default_parameters(modes_per_beam=modes))
+
+def torques(phase: str) -> np.ndarray:
     wave = np.sin if phase == "sin" else np.cos
-    steps = round(DURATION / DT)
+    return AMPLITUDE * wave(2 * np.pi * FREQUENCY * (np.arange(round(DURATION / DT)) * DT)[:, None])
+
+
+def run(package, modes: int, profile: np.ndarray, with_outputs: bool, **tolerances):
+    """One 20 s run; returns (wall time, plant, failure or None)."""
+    plant = package.Plant(package.default_parameters(modes_per_beam=modes, **tolerances))
     failure = None
     start = time.perf_counter()
-    for k in range(steps):
+    for tau in profile:
         try:
-            plant.step(DT, AMPLITUDE * wave(2 * np.pi * FREQUENCY * k * DT))
-        except StepError as error:
+            plant.step(DT, tau)
+        except package.StepError as error:
             failure = str(error)
             break
+        if with_outputs:
+            plant.outputs()
     wall = time.perf_counter() - start
-    return plant, wall, failure
+    return wall, plant, failure
 
 
-def kernel_only(modes: int, phase: str) -> float:
-    """Wall time of the same cos/sin run calling the compiled kernel directly (no wrapper)."""
-    from plant import Plant, default_parameters, kernel
+def sampled(package, modes: int, profile: np.ndarray, **tolerances) -> list:
+    plant = package.Plant(package.default_parameters(modes_per_beam=modes, **tolerances))
+    samples = []
+    for k, tau in enumerate(profile):
+        plant.step(DT, tau)
+        if k % SAMPLE_EVERY == SAMPLE_EVERY - 1:
+            samples.append(plant.outputs())
+    return samples
 
-    plant = Plant(default_parameters(modes_per_beam=modes))
-    p = plant.parameters
-    state = plant.get_state()
-    z, v, h = state.z, state.z_rate, state.step_size
-    counters = np.zeros(4, dtype=np.int64)
-    wave = np.sin if phase == "sin" else np.cos
-    taus = AMPLITUDE * wave(2 * np.pi * FREQUENCY * (np.arange(round(DURATION / DT)) * DT)[:, None])
-    start = time.perf_counter()
-    for tau in taus:
-        z, v, status, h = kernel.advance(z, v, DT, h, tau, p.rtol, p.atol_position, p.atol_velocity,
-                                         200_000, counters, plant._stiffness, plant._damping,
-                                         modes, *plant._args)
-        if status != kernel.OK:
-            break
-    return time.perf_counter() - start
+
+def errors(samples, reference) -> dict[str, float]:
+    out = {}
+    for name in OUTPUTS:
+        difference = np.array([getattr(s, name) - getattr(r, name) for s, r in zip(samples, reference)])
+        if name in ("theta", "payload_pose"):  # angles on (-pi, pi]
+            columns = slice(None) if name == "theta" else slice(2, 3)
+            difference[:, columns] = np.angle(np.exp(1j * difference[:, columns]))
+        out[name] = float(np.max(np.abs(difference)))
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes-per-beam", type=int, default=2)
+    parser.add_argument("--baseline", default=BASELINE, help="git commit of the formulation to compare with")
     args = parser.parse_args()
+    modes = args.modes_per_beam
 
     start = time.perf_counter()
-    import plant  # noqa: F401  (compiles or loads the cached kernel)
-    from plant import Plant, default_parameters
-    Plant(default_parameters(modes_per_beam=args.modes_per_beam)).step(DT, np.zeros(6))
-    print(f"import + first step (kernel compile or cache load): {time.perf_counter() - start:.2f} s")
+    import plant
+    packages = {"old": baseline_plant(args.baseline), "new": plant}
+    for package in packages.values():  # compile or load the cached kernels
+        p = package.Plant(package.default_parameters(modes_per_beam=modes))
+        p.step(DT, np.zeros(6))
+        p.outputs()
+    print(f"import + first steps (kernel compile or cache load): {time.perf_counter() - start:.1f} s")
+    print(f"old = plant at {args.baseline[:10]} (payload-pose coordinates), new = this plant (joint-angle charts)")
 
     for phase in ("sin", "cos"):
-        walls = []
+        profile = torques(phase)
+        tight = {"rtol": 1e-11, "atol_position": 1e-13, "atol_velocity": 1e-11, "atol_joint_rate": 1e-11}
+        reference = sampled(plant, modes, profile, **tight)
+        print(f"\nprofile {phase}(2 pi f t), {modes} modes per beam, dt = {DT * 1e3:g} ms, {DURATION:g} s")
+        walls = {(name, mode): [] for name in packages for mode in ("step", "step+outputs")}
+        result = {}
         for _ in range(args.repeats):
-            p, wall, failure = run(args.modes_per_beam, phase)
-            walls.append(wall)
-        median = statistics.median(walls)
-        simulated = p.time
-        counters = p.counters
-        comm_steps = simulated / DT
-        print(f"\nprofile {phase}(2 pi f t), {args.modes_per_beam} modes per beam, dt = {DT * 1e3:g} ms")
-        print(f"  simulated          {simulated:8.3f} s" + (f"   (stopped: {failure})" if failure else ""))
-        print(f"  wall time (median of {args.repeats}) {median:8.3f} s   runs: "
-              + ", ".join(f"{w:.3f}" for w in walls))
-        print(f"  real-time factor   {simulated / median:8.1f}")
-        print(f"  rhs evaluations / step  {counters['rhs_evaluations'] / comm_steps:6.2f}")
-        print(f"  internal steps / step   {counters['steps'] / comm_steps:6.2f}   "
-              f"(rejected: {counters['rejected_steps']})")
-        print(f"  wall per 2 ms step      {median / comm_steps * 1e6:6.1f} us")
-    kernel_wall = statistics.median(kernel_only(args.modes_per_beam, "cos") for _ in range(args.repeats))
-    print(f"\nwhere the time goes (cos run): compiled kernel {kernel_wall:.3f} s "
-          f"({kernel_wall / median:.0%}: {counters['rhs_evaluations']} right-hand sides with their mass "
-          f"matrices and Cholesky solves, {counters['factorizations']} W factorizations), "
-          f"Python step()/input checks {median - kernel_wall:.3f} s ({1 - kernel_wall / median:.0%})")
-    print(f"  per right-hand side, all kernel work included: {kernel_wall / counters['rhs_evaluations'] * 1e6:.1f} us")
+            for mode in ("step", "step+outputs"):
+                for name, package in packages.items():
+                    wall, p, failure = run(package, modes, profile, mode == "step+outputs")
+                    walls[name, mode].append(wall)
+                    result[name] = (p, failure)
+        accuracy = {name: errors(sampled(package, modes, profile), reference) for name, package in packages.items()}
+        print(f"  {'':22s} {'old':>12s} {'new':>12s}   new/old")
+        for mode in ("step", "step+outputs"):
+            old, new = (statistics.median(walls[name, mode]) for name in packages)
+            print(f"  wall, {mode:15s} {old:10.3f} s {new:10.3f} s   speed x{old / new:.2f}   "
+                  f"(runs old {', '.join(f'{w:.3f}' for w in walls['old', mode])}; "
+                  f"new {', '.join(f'{w:.3f}' for w in walls['new', mode])})")
+            print(f"  real-time factor      {DURATION / old:10.1f}   {DURATION / new:10.1f}")
+        steps = len(profile)
+        for label, key in (("rhs / step", "rhs_evaluations"), ("internal steps / step", "steps"),
+                           ("rejected steps", "rejected_steps")):
+            old, new = (result[name][0].counters[key] / (steps if "/" in label else 1) for name in packages)
+            print(f"  {label:22s}{old:10.2f}   {new:10.2f}")
+        print(f"  chart changes         {'-':>10s}   {result['new'][0].counters['chart_changes']:10d}")
+        for name in OUTPUTS:
+            print(f"  max error {name:12s} {accuracy['old'][name]:10.2e}   {accuracy['new'][name]:10.2e}")
+        for name in packages:
+            if result[name][1]:
+                print(f"  {name} stopped: {result[name][1]}")
 
 
 if __name__ == "__main__":

@@ -1,17 +1,30 @@
 """One arm as a tree in its own coordinates x = (theta, q): mass matrix and forces.
 
 The arm runs from its shoulder outwards through its two flexible bodies to its wrist; each
-body is a rigid base-side part, an Euler-Bernoulli beam whose mass sits at Gauss points that
-integrate the kinetic energy exactly (no rotary inertia), and a rigid far-side part that turns
-with the beam's tip slope. An optional rigid end body rides on the wrist: arm 1 carries the
-payload that way (the closed chain is arm 1 with the payload, and arm 2, see
-:mod:`plant.kernel`). Table 2's rotor inertias act on the relative joint rates.
+body is a rigid base-side part, an Euler-Bernoulli beam (no rotary inertia) and a rigid
+far-side part that turns with the beam's tip slope. An optional rigid end body rides on the
+wrist: arm 1 carries the payload that way (the closed chain is arm 1 with the payload, and
+arm 2, see :mod:`plant.kernel`). Table 2's rotor inertias act on the relative joint rates.
 
-For every mass element the pass below computes its position Jacobian J_p = dp/dx and its
-velocity-product acceleration a_p = p''|_{x''=0}; then
+Each group of mass moving with one frame enters through its inertia invariants (Shabana's
+floating frame of reference): in the body frame at a joint, the base-side part and the beam
+have mass m, axial first moment s_x, second moment I_xx (with the rotary inertia), and the
+modal integrals Phi = int phi dm, Psi = int x phi dm, M_q = int phi phi^T dm, taken with the
+beam's Gauss points, which integrate them exactly; the lateral first moment is Phi . q and the
+second moment I_xx + q^T M_q q. The far-side part (in its beam's tip frame) and the end body
+(in the wrist frame) are rigid: m, first moment, second moment. With the frame's origin
+Jacobian J_o (2 x nx), angle Jacobian j_a, angular velocity w, velocity-product acceleration
+a_o, the rotated first moment c and s = (-c_y, c_x), the body's axis e and normal n (a beam
+point's velocity-product acceleration is a_o - w^2 R u - 2 w (phi . q') e):
 
-    M_tree = sum m J_p^T J_p + J J_a^T J_a + diag(rotors),
-    f_tree = Q - sum m J_p^T a_p,     Q = (tau + end stops, -K q - D q').
+    M += m J_o^T J_o + J_o^T s j_a^T + j_a s^T J_o + I j_a j_a^T
+         + J_o^T n Phi^T P + P^T Phi n^T J_o + j_a Psi^T P + P^T Psi j_a^T + P^T M_q P,
+    c += J_o^T (m a_o - w^2 c - 2 w (Phi . q') e) + j_a (s . a_o + 2 w q'^T M_q q)
+         + P^T (Phi (n . a_o) - w^2 M_q q),
+
+P selecting the body's modal coordinates in x; then f_tree = Q - c with Q = (end stops,
+-K q - D q') (the joint torques enter the closed chain through its joint Jacobian, see
+:mod:`plant.kernel`).
 """
 
 from __future__ import annotations
@@ -29,19 +42,18 @@ from .model import J_BASE, J_FAR, L_BASE, M_BASE, M_FAR, X_BASE, X_FAR, Model
 class ArmInertia(NamedTuple):
     """The mass data of one arm from its base outwards, per body (index 0, 1)."""
 
-    base_length: np.ndarray  # (2,) base-side part, m (the beam starts there)
-    base_mass: np.ndarray  # (2,) kg
-    base_centroid: np.ndarray  # (2,) from the body's base-side joint, m
-    base_inertia: np.ndarray  # (2,) about its mass centre, kg m^2
-    beam_points: np.ndarray  # (2, G) Gauss points along the beam from its base, m
-    beam_masses: np.ndarray  # (2, G) beam mass each point carries, kg
-    beam_shapes: np.ndarray  # (2, G, n) mode shapes at the points, m per unit q
+    body_mass: np.ndarray  # (2,) base-side part and beam, kg
+    axial_moment: np.ndarray  # (2,) their first moment along the body from its base-side joint, kg m
+    axial_second_moment: np.ndarray  # (2,) int x^2 dm plus the rigid part's centroidal inertia, kg m^2
+    modal_moment: np.ndarray  # (2, n) Phi = int phi dm, kg
+    modal_axial_moment: np.ndarray  # (2, n) Psi = int x phi dm, kg m
+    modal_mass: np.ndarray  # (2, n, n) M_q = int phi phi^T dm, kg
     far_mass: np.ndarray  # (2,) kg
-    far_centroid: np.ndarray  # (2,) from the beam's tip along the turned tip, m
-    far_inertia: np.ndarray  # (2,) about its mass centre, kg m^2
+    far_moment: np.ndarray  # (2,) along the turned tip from the beam's tip, kg m
+    far_second_moment: np.ndarray  # (2,) about the beam's tip, kg m^2
     end_mass: float  # the body on the wrist (arm 1: the payload; arm 2: none), kg
-    end_centroid: np.ndarray  # (2,) its mass centre in the wrist frame, m
-    end_inertia: float  # about its mass centre, kg m^2
+    end_moment: np.ndarray  # (2,) its first moment in the wrist frame, kg m
+    end_second_moment: float  # about the wrist joint, kg m^2
     rotor: np.ndarray  # (3,) rotor inertias on the joints, arm order, kg m^2
     stiffness: np.ndarray  # (2, n, n) modal stiffness per body
     damping: np.ndarray  # (2, n, n) modal damping per body
@@ -56,6 +68,22 @@ class JointStops(NamedTuple):
     damping: float  # N m s / rad
 
 
+class FrameScratch(NamedTuple):
+    """The frames' Jacobians during :func:`tree_terms` (separate arrays: numba's reference
+    counts on views of one array serialize, and cost more than the arithmetic here)."""
+
+    joint: np.ndarray  # (2, nx) origin of the current joint frame
+    joint_angle: np.ndarray  # (nx,)
+    tip: np.ndarray  # (2, nx) a beam's tip
+    tip_angle: np.ndarray  # (nx,)
+
+
+@njit(cache=True)
+def frame_scratch(n):
+    nx = 3 + 2 * n
+    return FrameScratch(np.zeros((2, nx)), np.zeros(nx), np.zeros((2, nx)), np.zeros(nx))
+
+
 class Arm(NamedTuple):
     """Everything the kernel needs of one arm."""
 
@@ -66,50 +94,106 @@ class Arm(NamedTuple):
 
 def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 0.0),
               end_inertia: float = 0.0, stops: JointStops | None = None) -> Arm:
-    """Arm ``arm`` (0 or 1) of ``model`` with an optional end body on its wrist."""
+    """Arm ``arm`` (0 or 1) of ``model`` with an optional end body on its wrist (mass centre
+    ``end_centroid`` in the wrist frame, centroidal inertia ``end_inertia``)."""
     bodies = [2 * arm, 2 * arm + 1]
     g = model.geometry[bodies]
     n = model.n
-
-    def column(c):
-        return np.ascontiguousarray(g[:, c], dtype=np.float64)
-
+    x = g[:, L_BASE:L_BASE + 1] + model.gauss_s[bodies]  # Gauss points from the base-side joint
+    m = model.gauss_m[bodies]
+    phi = model.gauss_phi[bodies].reshape(2, model.gauss_s.shape[1], n)
+    far_moment = g[:, M_FAR] * g[:, X_FAR]
+    end_centroid = np.array(end_centroid, dtype=np.float64)
     inertia = ArmInertia(
-        base_length=column(L_BASE), base_mass=column(M_BASE), base_centroid=column(X_BASE),
-        base_inertia=column(J_BASE),
-        beam_points=np.ascontiguousarray(model.gauss_s[bodies]),
-        beam_masses=np.ascontiguousarray(model.gauss_m[bodies]),
-        beam_shapes=np.ascontiguousarray(model.gauss_phi[bodies]).reshape(2, model.gauss_s.shape[1], n),
-        far_mass=column(M_FAR), far_centroid=column(X_FAR), far_inertia=column(J_FAR),
-        end_mass=float(end_mass), end_centroid=np.array(end_centroid, dtype=np.float64),
-        end_inertia=float(end_inertia),
+        body_mass=g[:, M_BASE] + m.sum(axis=1),
+        axial_moment=g[:, M_BASE] * g[:, X_BASE] + (m * x).sum(axis=1),
+        axial_second_moment=g[:, M_BASE] * g[:, X_BASE] ** 2 + g[:, J_BASE] + (m * x * x).sum(axis=1),
+        modal_moment=np.einsum("bg,bgj->bj", m, phi),
+        modal_axial_moment=np.einsum("bg,bgj->bj", m * x, phi),
+        modal_mass=np.einsum("bg,bgj,bgk->bjk", m, phi, phi),
+        far_mass=np.ascontiguousarray(g[:, M_FAR]),
+        far_moment=np.ascontiguousarray(far_moment),
+        far_second_moment=far_moment * g[:, X_FAR] + g[:, J_FAR],
+        end_mass=float(end_mass),
+        end_moment=end_mass * end_centroid,
+        end_second_moment=float(end_mass * end_centroid @ end_centroid + end_inertia),
         rotor=np.ascontiguousarray(model.rotor[arm], dtype=np.float64),
         stiffness=np.ascontiguousarray(model.stiffness[bodies]).reshape(2, n, n),
         damping=np.ascontiguousarray(model.damping[bodies]).reshape(2, n, n),
     )
+    inertia = ArmInertia(*(np.ascontiguousarray(f, dtype=np.float64) if isinstance(f, np.ndarray) else f
+                           for f in inertia))
     if stops is None:
         stops = JointStops(np.full(3, -np.inf), np.full(3, np.inf), 0.0, 0.0)
     return Arm(arm_geometry(model, arm), inertia, stops)
 
 
 @njit(cache=True)
-def _add_point(mass, force, m, inertia, jp, ja, ax, ay):
-    """A mass element: m at a point with position Jacobian ``jp`` (2 x nx) and velocity-product
-    acceleration (ax, ay), centroidal inertia ``inertia`` turning with angle Jacobian ``ja``."""
-    nx = mass.shape[0]
-    for r in range(nx):
-        force[r] += m * (jp[0, r] * ax + jp[1, r] * ay)
-        for c in range(r, nx):
-            mass[r, c] += m * (jp[0, r] * jp[0, c] + jp[1, r] * jp[1, c]) + inertia * ja[r] * ja[c]
+def _add_rigid(mass, force, m, cx, cy, second, jo, ja, aox, aoy, w, joints, modes):
+    """Mass m with first moment (cx, cy) (world axes, about the frame's origin) and second
+    moment ``second`` moving with a frame (origin Jacobian ``jo``, angle Jacobian ``ja``,
+    origin acceleration (aox, aoy) at x'' = 0, angular velocity w). Only the first ``joints``
+    joint angles and the first ``modes`` modal coordinates move the frame: its Jacobians are
+    0 in the other columns of x = (theta, q)."""
+    sx = -cy
+    sy = cx
+    fx = m * aox - w * w * cx
+    fy = m * aoy - w * w * cy
+    fa = sx * aox + sy * aoy
+    count = joints + modes
+    for i in range(count):
+        r = i if i < joints else 3 + i - joints
+        force[r] += jo[0, r] * fx + jo[1, r] * fy + ja[r] * fa
+        cr = jo[0, r] * sx + jo[1, r] * sy  # J_o^T s: translation and rotation coupled
+        for j in range(i, count):
+            c = j if j < joints else 3 + j - joints
+            mass[r, c] += (m * (jo[0, r] * jo[0, c] + jo[1, r] * jo[1, c]) + cr * ja[c]
+                           + ja[r] * (jo[0, c] * sx + jo[1, c] * sy) + second * ja[r] * ja[c])
 
 
 @njit(cache=True)
-def _point_jacobian(jp, jo, ja, rx, ry):
-    """jp = jo + d(R u)/dx for a point at R u = (rx, ry) from a frame with origin Jacobian
-    ``jo`` (2 x nx) and angle Jacobian ``ja``."""
-    for c in range(jp.shape[1]):
-        jp[0, c] = jo[0, c] - ry * ja[c]
-        jp[1, c] = jo[1, c] + rx * ja[c]
+def _add_elastic(mass, force, inertia, k, qc, q, q_rate, jo, ja, ca, sa, aox, aoy, w):
+    """The beam's modal terms on body k (modes at x[qc:qc + n]) in its frame at angle (ca, sa):
+    axis e = (ca, sa), normal n = (-sa, ca)."""
+    n = q.shape[0] // 2
+    phi = inertia.modal_moment[k]
+    psi = inertia.modal_axial_moment[k]
+    mq = inertia.modal_mass[k]
+    phi_rate = 0.0  # Phi . q'
+    gyroscopic = 0.0  # q'^T M_q q
+    for j in range(n):
+        phi_rate += phi[j] * q_rate[k * n + j]
+        for i in range(n):
+            gyroscopic += q_rate[k * n + j] * mq[j, i] * q[k * n + i]
+    normal_accel = -sa * aox + ca * aoy
+    nxm = mass.shape[0]
+    for r in range(nxm):
+        force[r] += -2.0 * w * phi_rate * (jo[0, r] * ca + jo[1, r] * sa) + 2.0 * w * gyroscopic * ja[r]
+    for j in range(n):
+        acc = phi[j] * normal_accel
+        for i in range(n):
+            acc -= w * w * mq[j, i] * q[k * n + i]
+        force[qc + j] += acc
+        # J_o^T n Phi^T P + j_a Psi^T P and its transpose, into the upper triangle (mirrored later)
+        c = qc + j
+        for r in range(nxm):
+            value = (-jo[0, r] * sa + jo[1, r] * ca) * phi[j] + ja[r] * psi[j]
+            if r < c:
+                mass[r, c] += value
+            elif r > c:
+                mass[c, r] += value
+            else:
+                mass[c, c] += 2.0 * value
+        for i in range(j, n):
+            mass[c, qc + i] += mq[j, i]
+
+
+@njit(cache=True)
+def _translate(jo_out, jo, ja, rx, ry):
+    """jo_out = the Jacobian of a point at (rx, ry) (world axes) from a frame (jo, ja)."""
+    for c in range(jo.shape[1]):
+        jo_out[0, c] = jo[0, c] - ry * ja[c]
+        jo_out[1, c] = jo[1, c] + rx * ja[c]
 
 
 @njit(cache=True)
@@ -126,29 +210,32 @@ def stop_torque(stops, k, angle, rate):
 
 
 @njit(cache=True)
-def tree_terms(arm, theta, theta_rate, q, q_rate, tau, mass, force, frame_bias, scratch):
-    """M_tree (nx x nx) into ``mass``, f_tree (nx) into ``force`` and the payload frame's
-    velocity-product acceleration (x, y, phi at x'' = 0) into ``frame_bias``.
+def tree_terms(arm, theta, theta_rate, q, q_rate, mass, force, frame_bias, frames):
+    """M_tree (nx x nx) into ``mass``, f_tree without the joint torques (nx) into ``force`` and
+    the payload frame's velocity-product acceleration (x, y, phi at x'' = 0) into ``frame_bias``.
 
-    ``theta``, ``theta_rate``, ``tau``: arm order (3); ``theta`` on (-pi, pi] for the end stops.
-    ``q``, ``q_rate``: the arm's 2n modal coordinates and rates. ``scratch``: (8, nx).
+    ``theta``, ``theta_rate``: arm order (3); ``theta`` on (-pi, pi] for the end stops.
+    ``q``, ``q_rate``: the arm's 2n modal coordinates and rates. ``frames``: :class:`FrameScratch`.
     """
     geometry = arm.geometry
     inertia = arm.inertia
-    n = geometry.tip_phi.shape[1]
+    tip_phi = geometry.tip_phi
+    tip_slope = geometry.tip_slope
+    reach = geometry.reach
+    far_length = geometry.far_length
+    modal_moment = inertia.modal_moment
+    modal_mass = inertia.modal_mass
+    n = tip_phi.shape[1]
     nx = 3 + 2 * n
     mass[:, :] = 0.0
-    force[:] = 0.0
-    jo = scratch[0:2]  # the current joint frame: origin Jacobian
-    ja = scratch[2]  # its angle Jacobian
-    jt = scratch[3:5]  # a beam's tip: origin Jacobian
-    jat = scratch[5]  # its angle Jacobian (with the tip slope)
-    jp = scratch[6:8]  # a mass element's position Jacobian
+    force[:] = 0.0  # the velocity-product forces c first
+    jo = frames.joint  # the current joint frame: origin Jacobian
+    ja = frames.joint_angle  # its angle Jacobian
+    jt = frames.tip  # a beam's tip: origin Jacobian
+    jat = frames.tip_angle  # its angle Jacobian (with the tip slope)
     jo[:, :] = 0.0
     ja[:] = 0.0
     ja[0] = 1.0
-    ox = geometry.base[0]
-    oy = geometry.base[1]
     aox = 0.0  # the frame origin's velocity-product acceleration
     aoy = 0.0
     angle = theta[0]
@@ -157,50 +244,36 @@ def tree_terms(arm, theta, theta_rate, q, q_rate, tau, mass, force, frame_bias, 
         qc = 3 + k * n  # this body's modes in x
         ca = math.cos(angle)
         sa = math.sin(angle)
-        # base-side rigid part
-        rx = ca * inertia.base_centroid[k]
-        ry = sa * inertia.base_centroid[k]
-        _point_jacobian(jp, jo, ja, rx, ry)
-        _add_point(mass, force, inertia.base_mass[k], inertia.base_inertia[k], jp, ja,
-                   aox - w * w * rx, aoy - w * w * ry)
-        # beam mass at the Gauss points: deflection u_y = phi . q normal to the body
-        for gi in range(inertia.beam_points.shape[1]):
-            ux = inertia.base_length[k] + inertia.beam_points[k, gi]
-            uy = 0.0
-            uy_rate = 0.0
-            for j in range(n):
-                uy += inertia.beam_shapes[k, gi, j] * q[k * n + j]
-                uy_rate += inertia.beam_shapes[k, gi, j] * q_rate[k * n + j]
-            rx = ca * ux - sa * uy
-            ry = sa * ux + ca * uy
-            _point_jacobian(jp, jo, ja, rx, ry)
-            for j in range(n):
-                jp[0, qc + j] += -sa * inertia.beam_shapes[k, gi, j]
-                jp[1, qc + j] += ca * inertia.beam_shapes[k, gi, j]
-            # centripetal -w^2 R u and Coriolis 2 w x R (0, u_y')
-            _add_point(mass, force, inertia.beam_masses[k, gi], 0.0, jp, ja,
-                       aox - w * w * rx - 2.0 * w * ca * uy_rate, aoy - w * w * ry - 2.0 * w * sa * uy_rate)
+        # base-side part and beam in the body frame: first moment (s_x, Phi . q), rotated
+        lateral = 0.0
+        second = inertia.axial_second_moment[k]
+        for j in range(n):
+            lateral += modal_moment[k, j] * q[k * n + j]
+            for i in range(n):
+                second += q[k * n + j] * modal_mass[k, j, i] * q[k * n + i]
+        sx = inertia.axial_moment[k]
+        _add_rigid(mass, force, inertia.body_mass[k], ca * sx - sa * lateral, sa * sx + ca * lateral, second,
+                   jo, ja, aox, aoy, w, k + 1, k * n)
+        _add_elastic(mass, force, inertia, k, qc, q, q_rate, jo, ja, ca, sa, aox, aoy, w)
         # the beam's tip, where the far-side part starts, turned by the tip slope
-        ux = geometry.reach[k]
+        ux = reach[k]
         uy = 0.0
         uy_rate = 0.0
         slope = 0.0
         slope_rate = 0.0
         for j in range(n):
-            uy += geometry.tip_phi[k, j] * q[k * n + j]
-            uy_rate += geometry.tip_phi[k, j] * q_rate[k * n + j]
-            slope += geometry.tip_slope[k, j] * q[k * n + j]
-            slope_rate += geometry.tip_slope[k, j] * q_rate[k * n + j]
+            uy += tip_phi[k, j] * q[k * n + j]
+            uy_rate += tip_phi[k, j] * q_rate[k * n + j]
+            slope += tip_slope[k, j] * q[k * n + j]
+            slope_rate += tip_slope[k, j] * q_rate[k * n + j]
         rx = ca * ux - sa * uy
         ry = sa * ux + ca * uy
-        tx = ox + rx
-        ty = oy + ry
-        _point_jacobian(jt, jo, ja, rx, ry)
+        _translate(jt, jo, ja, rx, ry)
         jat[:] = ja
         for j in range(n):
-            jt[0, qc + j] += -sa * geometry.tip_phi[k, j]
-            jt[1, qc + j] += ca * geometry.tip_phi[k, j]
-            jat[qc + j] += geometry.tip_slope[k, j]
+            jt[0, qc + j] += -sa * tip_phi[k, j]
+            jt[1, qc + j] += ca * tip_phi[k, j]
+            jat[qc + j] += tip_slope[k, j]
         atx = aox - w * w * rx - 2.0 * w * ca * uy_rate
         aty = aoy - w * w * ry - 2.0 * w * sa * uy_rate
         tip_angle = angle + slope
@@ -208,17 +281,12 @@ def tree_terms(arm, theta, theta_rate, q, q_rate, tau, mass, force, frame_bias, 
         ct = math.cos(tip_angle)
         st = math.sin(tip_angle)
         # far-side rigid part
-        rx = ct * inertia.far_centroid[k]
-        ry = st * inertia.far_centroid[k]
-        _point_jacobian(jp, jt, jat, rx, ry)
-        _add_point(mass, force, inertia.far_mass[k], inertia.far_inertia[k], jp, jat,
-                   atx - wt * wt * rx, aty - wt * wt * ry)
+        _add_rigid(mass, force, inertia.far_mass[k], ct * inertia.far_moment[k], st * inertia.far_moment[k],
+                   inertia.far_second_moment[k], jt, jat, atx, aty, wt, k + 1, (k + 1) * n)
         # the next joint: the next frame
-        rx = ct * geometry.far_length[k]
-        ry = st * geometry.far_length[k]
-        ox = tx + rx
-        oy = ty + ry
-        _point_jacobian(jo, jt, jat, rx, ry)
+        rx = ct * far_length[k]
+        ry = st * far_length[k]
+        _translate(jo, jt, jat, rx, ry)
         ja[:] = jat
         ja[k + 1] += 1.0
         aox = atx - wt * wt * rx
@@ -229,11 +297,10 @@ def tree_terms(arm, theta, theta_rate, q, q_rate, tau, mass, force, frame_bias, 
     ca = math.cos(angle)
     sa = math.sin(angle)
     if inertia.end_mass > 0.0:
-        rx = ca * inertia.end_centroid[0] - sa * inertia.end_centroid[1]
-        ry = sa * inertia.end_centroid[0] + ca * inertia.end_centroid[1]
-        _point_jacobian(jp, jo, ja, rx, ry)
-        _add_point(mass, force, inertia.end_mass, inertia.end_inertia, jp, ja,
-                   aox - w * w * rx, aoy - w * w * ry)
+        ex = inertia.end_moment[0]
+        ey = inertia.end_moment[1]
+        _add_rigid(mass, force, inertia.end_mass, ca * ex - sa * ey, sa * ex + ca * ey,
+                   inertia.end_second_moment, jo, ja, aox, aoy, w, 3, 2 * n)
     half = geometry.half_length
     frame_bias[0] = aox - w * w * ca * half
     frame_bias[1] = aoy - w * w * sa * half
@@ -241,11 +308,11 @@ def tree_terms(arm, theta, theta_rate, q, q_rate, tau, mass, force, frame_bias, 
     for r in range(nx):
         for c in range(r):
             mass[r, c] = mass[c, r]
-    # f = Q - (velocity products): joint torques with the end stops, elastic and damping forces
+    # f = Q - c: the end stops, elastic and damping forces
     for k in range(3):
         mass[k, k] += inertia.rotor[k]
         torque, _ = stop_torque(arm.stops, k, theta[k], theta_rate[k])
-        force[k] = tau[k] + torque - force[k]
+        force[k] = torque - force[k]
     for k in range(2):
         for r in range(n):
             acc = 0.0

@@ -36,8 +36,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .arm_terms import Arm, JointStops, arm_model
-from .kinematics import compose, forward, inverse, invert, link, solve_dyad, wrap
+from .arm_terms import Arm, ArmInertia, JointStops, arm_model
+from .kinematics import ArmGeometry, compose, forward, inverse, invert, link, solve_dyad, wrap
 from .model import Model
 
 # below this |sin| of the turn at the pivot the plant moves the pivot
@@ -90,6 +90,77 @@ def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
                      stops=stops[0])
     arm2 = arm_model(model, 1, stops=stops[1])
     return ChainModel((arm1, arm2), model.n)
+
+
+def pack(chain: ChainModel) -> np.ndarray:
+    """The chain model as one flat float64 array for the compiled entry points: numba unboxes
+    one array in well under a microsecond, the named tuples of some fifty arrays in about ten.
+    Layout: n, then every field of both arms in declaration order (:func:`unpack` reads it
+    back)."""
+    values = [float(chain.n)]
+
+    def flatten(item):
+        if isinstance(item, tuple):  # the named tuples, in field order
+            for field in item:
+                flatten(field)
+        else:
+            values.extend(np.asarray(item, dtype=np.float64).ravel().tolist())
+
+    for arm in chain.arms:
+        flatten(arm)
+    return np.array(values, dtype=np.float64)
+
+
+@njit(cache=True)
+def _vector(data, offset, size, copy):
+    view = data[offset:offset + size]
+    return (view.copy() if copy else view), offset + size
+
+
+@njit(cache=True)
+def _unpack_arm(data, o, n, copy):
+    base, o = _vector(data, o, 2, copy)
+    reach, o = _vector(data, o, 2, copy)
+    far_length, o = _vector(data, o, 2, copy)
+    tip_phi, o = _vector(data, o, 2 * n, copy)
+    tip_slope, o = _vector(data, o, 2 * n, copy)
+    geometry = ArmGeometry(base, reach, far_length, tip_phi.reshape(2, n), tip_slope.reshape(2, n),
+                           data[o], data[o + 1])
+    o += 2
+    body_mass, o = _vector(data, o, 2, copy)
+    axial_moment, o = _vector(data, o, 2, copy)
+    axial_second_moment, o = _vector(data, o, 2, copy)
+    modal_moment, o = _vector(data, o, 2 * n, copy)
+    modal_axial_moment, o = _vector(data, o, 2 * n, copy)
+    modal_mass, o = _vector(data, o, 2 * n * n, copy)
+    far_mass, o = _vector(data, o, 2, copy)
+    far_moment, o = _vector(data, o, 2, copy)
+    far_second_moment, o = _vector(data, o, 2, copy)
+    end_mass = data[o]
+    end_moment, o = _vector(data, o + 1, 2, copy)
+    end_second_moment = data[o]
+    rotor, o = _vector(data, o + 1, 3, copy)
+    stiffness, o = _vector(data, o, 2 * n * n, copy)
+    damping, o = _vector(data, o, 2 * n * n, copy)
+    inertia = ArmInertia(body_mass, axial_moment, axial_second_moment, modal_moment.reshape(2, n),
+                         modal_axial_moment.reshape(2, n), modal_mass.reshape(2, n, n), far_mass, far_moment,
+                         far_second_moment, end_mass, end_moment, end_second_moment, rotor,
+                         stiffness.reshape(2, n, n), damping.reshape(2, n, n))
+    lower, o = _vector(data, o, 3, copy)
+    upper, o = _vector(data, o, 3, copy)
+    stops = JointStops(lower, upper, data[o], data[o + 1])
+    return Arm(geometry, inertia, stops), o + 2
+
+
+@njit(cache=True)
+def unpack(data, copy):
+    """The :class:`ChainModel` that :func:`pack` flattened into ``data``: views into it, or
+    (``copy``) arrays of its own, which the kernel works on some 20 % faster (worth it for the
+    integrator's several evaluations per call)."""
+    n = int(data[0])
+    arm1, o = _unpack_arm(data, 1, n, copy)
+    arm2, o = _unpack_arm(data, o, n, copy)
+    return ChainModel((arm1, arm2), n)
 
 
 @njit(cache=True)

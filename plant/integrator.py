@@ -11,6 +11,16 @@ Between steps the chart follows the chain (:mod:`plant.chain`): after an accepte
 pivot turns by less than SWITCH_BELOW, the state is re-expressed in the chart of the joint
 where the loop turns most, the acceleration and M are evaluated there, and the next step
 starts from them (a one-step method needs nothing else).
+
+Each step ends with an evaluation at its end point (the next step's first stage). Since the
+generalized force is affine in the held torques (:mod:`plant.kernel`), that evaluation is kept
+in a memo across calls: the next call, with new torques, starts from it instead of evaluating
+the same state again, and the plant's outputs are read from it. It is exactly what evaluating
+there again would give, so a run restored from a saved state repeats bit for bit.
+
+The error norm weights each coordinate's error by atol + rtol |value|: the joint angles and
+the modal coordinates with ``atol_position``, the modal rates with ``atol_velocity``, the joint
+rates with ``atol_joint_rate`` (they carry the beams' vibration through the rotors).
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .chain import SWITCH_BELOW, best_pivot, chart_coordinates
+from .chain import SWITCH_BELOW, best_pivot, chart_coordinates, unpack
 from .kernel import (
     MECHANISM_SINGULAR,
     NOT_FINITE,
@@ -30,6 +40,9 @@ from .kernel import (
     TOO_MANY_STEPS,
     acceleration,
     elastic_matrices,
+    memo_parts,
+    remember,
+    solve_acceleration,
     workspace,
 )
 from .linalg import cholesky, cholesky_solve
@@ -82,14 +95,19 @@ def follow_chart(chain, pivot, branch, z, v, tau, ws, a, counters):
 
 
 @njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
-def advance(chain, pivot, branch, z, v, duration, h_start, tau, rtol, atol_z, atol_v, max_steps, counters):
-    """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch).
+def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_position, atol_velocity,
+            atol_joint_rate, max_steps, counters, memo):
+    """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch);
+    ``model``: the chain model packed by :func:`plant.chain.pack`.
 
     Returns (z, z', pivot, branch, status, next step size). ``counters`` (int64[5]) accumulates
     right-hand-side evaluations, accepted and rejected steps, W factorizations and chart
-    changes. On failure the inputs come back unchanged. The workspace is allocated here:
-    unboxing one passed from Python costs more than that.
+    changes. ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at
+    (z, z') to start from; on success it holds the evaluation at the result. On failure the
+    inputs come back unchanged and the memo is marked invalid. The workspace is allocated
+    here: unboxing one passed from Python costs more than that.
     """
+    chain = unpack(model, True)
     ndof = z.shape[0]
     ws = workspace(chain.n)
     kf, df = elastic_matrices(chain)
@@ -105,21 +123,29 @@ def advance(chain, pivot, branch, z, v, duration, h_start, tau, rtol, atol_z, at
     rv = np.empty(ndof)
     rhs = np.empty(ndof)
     sol = np.empty(ndof)
+    atol_v = np.full(ndof, atol_velocity)
+    atol_v[0:3] = atol_joint_rate
     z0 = z.copy()
     v0 = v.copy()
     a0 = np.empty(ndof)
     t = 0.0
     h = min(h_start, duration)
     h_min = 1e-12 + 1e-12 * duration
-    status = acceleration(chain, pivot, branch, z0, v0, tau, ws, a0)
-    counters[RHS] += 1
     pivot_now = pivot
     branch_now = branch
-    if status == OK:
-        status, pivot_now, branch_now = follow_chart(chain, pivot, branch, z0, v0, tau, ws, a0, counters)
+    if memo[0] == 1.0:
+        mass_m, force_m, jacobian_m, _ = memo_parts(memo, ndof)
+        mass0[:, :] = mass_m
+        status = solve_acceleration(mass_m, force_m, jacobian_m, tau, ws.lower, ws.applied, a0)
+    else:
+        status = acceleration(chain, pivot, branch, z0, v0, tau, ws, a0)
+        counters[RHS] += 1
+        if status == OK:
+            status, pivot_now, branch_now = follow_chart(chain, pivot, branch, z0, v0, tau, ws, a0, counters)
+        mass0[:, :] = ws.mass
+    memo[0] = 0.0
     if status != OK:
         return z, v, pivot, branch, status, h_start
-    mass0[:, :] = ws.mass
     h_next = h_start
     steps = 0
     while t < duration:
@@ -191,8 +217,8 @@ def advance(chain, pivot, branch, z, v, duration, h_start, tau, rtol, atol_z, at
                 for s in range(4):
                     ez += ROS_E[s] * uz[s, r]
                     ev += ROS_E[s] * uv[s, r]
-                sz = atol_z + rtol * max(abs(z0[r]), abs(z1[r]))
-                sv = atol_v + rtol * max(abs(v0[r]), abs(v1[r]))
+                sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
+                sv = atol_v[r] + rtol * max(abs(v0[r]), abs(v1[r]))
                 err += (ez / sz) ** 2 + (ev / sv) ** 2
             err = math.sqrt(err / (2 * ndof))
             if not math.isfinite(err):
@@ -240,4 +266,5 @@ def advance(chain, pivot, branch, z, v, duration, h_start, tau, rtol, atol_z, at
             h *= factor
             if h < h_min:
                 return z, v, pivot, branch, STEP_UNDERFLOW, h_start
+    remember(chain, ws, z0, v0, memo)  # ws holds the evaluation at (z0, v0): the last one
     return z0, v0, pivot_now, branch_now, OK, h_next

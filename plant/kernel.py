@@ -7,10 +7,13 @@ transformation X' = T z': identity rows for the independent joint angles and the
 coordinates, rows B = d theta_D / dz for the three dependent joint angles. With X''|_{z''=0}
 the dependent accelerations at z'' = 0,
 
-    M(z) = T^T M_X T,    f(z, z', tau) = T^T (f_X - M_X X''|_{z''=0}),    M(z) z'' = f,
+    M(z) = T^T M_X T,   f(z, z', tau) = T^T (f_X - M_X X''|_{z''=0}) + J^T tau,   M(z) z'' = f,
 
-M_X = diag(M_tree,1, M_tree,2). The loop closes exactly at every evaluation: the dependent
-angles solve it in closed form.
+M_X = diag(M_tree,1, M_tree,2), J = d theta / dz (6 x dof) the joint Jacobian: the joint
+torques do the virtual work tau . J dz. f is affine in tau, so one evaluation at a state
+serves any torque; the integrator uses that to start each step from the evaluation that
+ended the previous one (:data:`MEMO` below). The loop closes exactly at every evaluation:
+the dependent angles solve it in closed form.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .arm_terms import stop_torque, tree_terms
+from .arm_terms import FrameScratch, frame_scratch, stop_torque, tree_terms
 from .chain import (
     MECHANISM_SINGULAR_BELOW,
     arm_and_index,
@@ -31,6 +34,7 @@ from .chain import (
     loop_angles,
     loop_links,
     turning_sines,
+    unpack,
     velocity_map,
 )
 from .kinematics import forward, wrap
@@ -66,9 +70,11 @@ class Workspace(NamedTuple):
     b: np.ndarray  # (3, dof) d theta_D / dz
     z_columns: np.ndarray  # (2, nx) int: where each arm's x sits in z, -1 - k for dependent angle k
     row: np.ndarray  # (dof,) one row of M_X T
-    scratch: np.ndarray  # (8, nx) for the tree terms
+    frames: FrameScratch  # for the tree terms
     mass: np.ndarray  # (dof, dof) M(z)
-    force: np.ndarray  # (dof,) f(z, z', tau)
+    force: np.ndarray  # (dof,) f(z, z', 0): without the joint torques
+    jacobian: np.ndarray  # (6, dof) d theta / dz, joints 1..6
+    applied: np.ndarray  # (dof,) f(z, z', tau)
     lower: np.ndarray  # (dof, dof) Cholesky factor of M(z)
 
 
@@ -79,8 +85,8 @@ def workspace(n):
     return Workspace(np.zeros((6, 3)), np.zeros(6), np.zeros(6), np.zeros((2, 3)), np.zeros((2, 3)),
                      np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros((2, 3, 2 * n)), np.zeros((2, 3)),
                      np.zeros((2, nx, nx)), np.zeros((2, nx)), np.zeros((3, 3)), np.zeros((3, ndof)),
-                     np.zeros((2, nx), dtype=np.int64), np.zeros(ndof), np.zeros((8, nx)), np.zeros((ndof, ndof)), np.zeros(ndof),
-                     np.zeros((ndof, ndof)))
+                     np.zeros((2, nx), dtype=np.int64), np.zeros(ndof), frame_scratch(n), np.zeros((ndof, ndof)),
+                     np.zeros(ndof), np.zeros((6, ndof)), np.zeros(ndof), np.zeros((ndof, ndof)))
 
 
 @njit(cache=True)
@@ -98,9 +104,9 @@ def z_columns(pivot, n, out):
 
 
 @njit(cache=True)
-def evaluate(chain, pivot, branch, z, v, tau, ws):
-    """M(z) into ``ws.mass`` and f(z, z', tau) into ``ws.force`` in the chart (pivot, branch);
-    the configuration, joint rates and turning sines into ``ws``. Returns a status."""
+def evaluate(chain, pivot, branch, z, v, ws):
+    """M(z), f(z, z', 0) and J = d theta / dz into ``ws`` in the chart (pivot, branch), with
+    the configuration, joint rates and turning sines. Returns a status."""
     n = chain.n
     nx = 3 + 2 * n
     ndof = 3 + 4 * n
@@ -118,13 +124,10 @@ def evaluate(chain, pivot, branch, z, v, tau, ws):
     if not velocity_map(pivot, n, ws.g_theta, ws.g_elastic, ws.dependent_inverse, ws.b):
         return OUT_OF_CHART
     joint_rates(pivot, v, ws.b, ws.theta_rate)
-    arm_tau = np.empty(3)
     for i in range(2):
-        for k in range(3):
-            arm_tau[k] = tau[k] if i == 0 else tau[5 - k]
         tree_terms(chain.arms[i], ws.theta[i], ws.theta_rate[i], z[3 + 2 * n * i:3 + 2 * n * (i + 1)],
-                   v[3 + 2 * n * i:3 + 2 * n * (i + 1)], arm_tau, ws.tree_mass[i], ws.tree_force[i],
-                   ws.frame_bias[i], ws.scratch)
+                   v[3 + 2 * n * i:3 + 2 * n * (i + 1)], ws.tree_mass[i], ws.tree_force[i],
+                   ws.frame_bias[i], ws.frames)
     # the dependent accelerations at z'' = 0 move the trees' forces: f_X - M_X X''|_{z''=0}
     for k in range(3):
         acc = 0.0
@@ -160,19 +163,35 @@ def evaluate(chain, pivot, branch, z, v, tau, ws):
                     for c in range(ndof):
                         ws.mass[rr, c] += weight * row[c]
                     ws.force[rr] += weight * ws.tree_force[i, r]
+    # J: unit rows for the independent joints, B's for the dependent ones
+    ws.jacobian[:, :] = 0.0
+    for k in range(3):
+        ws.jacobian[independent_joint(pivot, k), k] = 1.0
+        ws.jacobian[(pivot + 5 + k) % 6, :] = ws.b[k]
+    return OK
+
+
+@njit(cache=True)
+def solve_acceleration(mass, force, jacobian, tau, lower, applied, out):
+    """z'' = M^-1 (f + J^T tau) into ``out`` from an evaluation's M, f(z, z', 0) and J."""
+    for c in range(force.shape[0]):
+        acc = force[c]
+        for j in range(6):
+            acc += jacobian[j, c] * tau[j]
+        applied[c] = acc
+    if not cholesky(mass, lower):
+        return NOT_POSITIVE_DEFINITE
+    cholesky_solve(lower, applied, out)
     return OK
 
 
 @njit(cache=True)
 def acceleration(chain, pivot, branch, z, v, tau, ws, out):
-    """z'' into ``out`` at (z, z', tau), with M(z) left in ``ws.mass``; returns a status."""
-    status = evaluate(chain, pivot, branch, z, v, tau, ws)
+    """z'' into ``out`` at (z, z', tau), with the evaluation left in ``ws``; returns a status."""
+    status = evaluate(chain, pivot, branch, z, v, ws)
     if status != OK:
         return status
-    if not cholesky(ws.mass, ws.lower):
-        return NOT_POSITIVE_DEFINITE
-    cholesky_solve(ws.lower, ws.force, out)
-    return OK
+    return solve_acceleration(ws.mass, ws.force, ws.jacobian, tau, ws.lower, ws.applied, out)
 
 
 @njit(cache=True)
@@ -193,49 +212,93 @@ def elastic_matrices(chain):
     return stiffness, damping
 
 
+# The plant's outputs from an evaluation, in one array: theta 1..6, omega 1..6, payload pose,
+# payload rate, closure error (arm 1's pose minus arm 2's), mechanical energy.
+THETA, OMEGA, POSE, RATE, CLOSURE, ENERGY, OUTPUTS = 0, 6, 12, 15, 18, 21, 22
+
+
 @njit(cache=True)
-def snapshot(chain, pivot, branch, z, v, tau):
-    """What the plant's methods read at one state, in one call: (status, M, f, theta, omega
-    (joint order 1..6), payload pose and rate, closure error, energy, d theta / dz (6 x dof),
-    turning sines (joint order))."""
+def fill_outputs(chain, ws, z, v, out):
+    """The outputs (layout above) at the state ``ws`` was evaluated at."""
     n = chain.n
     ndof = 3 + 4 * n
-    ws = workspace(n)
-    theta = np.zeros(6)
-    omega = np.zeros(6)
-    rate = np.zeros(3)
-    closure = np.zeros(3)
-    jacobian = np.zeros((6, ndof))
-    status = evaluate(chain, pivot, branch, z, v, tau, ws)
-    if status != OK:
-        return status, ws.mass, ws.force, theta, omega, ws.pose[0].copy(), rate, closure, 0.0, jacobian, ws.sines
     for joint in range(6):
         arm, index = arm_and_index(joint)
-        theta[joint] = ws.theta[arm, index]
-        omega[joint] = ws.theta_rate[arm, index]
-    for k in range(3):
-        jacobian[independent_joint(pivot, k), k] = 1.0
-        jacobian[(pivot + 5 + k) % 6, :] = ws.b[k]
+        out[THETA + joint] = ws.theta[arm, index]
+        out[OMEGA + joint] = ws.theta_rate[arm, index]
     for r in range(3):
         acc = 0.0
         for c in range(3):
             acc += ws.g_theta[0, r, c] * ws.theta_rate[0, c]
         for c in range(2 * n):
             acc += ws.g_elastic[0, r, c] * v[3 + c]
-        rate[r] = acc
-        closure[r] = ws.pose[0, r] - ws.pose[1, r]
-    closure[2] = wrap(closure[2])
+        out[POSE + r] = ws.pose[0, r]
+        out[RATE + r] = acc
+        out[CLOSURE + r] = ws.pose[0, r] - ws.pose[1, r]
+    out[CLOSURE + 2] = wrap(out[CLOSURE + 2])
     energy = 0.0
     for r in range(ndof):
         for c in range(ndof):
             energy += 0.5 * v[r] * ws.mass[r, c] * v[c]
-    stiffness, _ = elastic_matrices(chain)
-    for r in range(3, ndof):
-        for c in range(3, ndof):
-            energy += 0.5 * z[r] * stiffness[r, c] * z[c]
     for i in range(2):
+        inertia = chain.arms[i].inertia
+        for k in range(2):
+            o = 3 + (2 * i + k) * n
+            for r in range(n):
+                for c in range(n):
+                    energy += 0.5 * z[o + r] * inertia.stiffness[k, r, c] * z[o + c]
         for k in range(3):
             _, potential = stop_torque(chain.arms[i].stops, k, ws.theta[i, k], ws.theta_rate[i, k])
             energy += potential
-    return status, ws.mass, ws.force, theta, omega, ws.pose[0].copy(), rate, closure, energy, jacobian, ws.sines
+    out[ENERGY] = energy
 
+
+# The memo of an evaluation, in one array: a valid flag, M (dof x dof), f(z, z', 0) (dof),
+# J (6 x dof) and the outputs. advance() fills it from its last evaluation and, when told it
+# is valid, starts from it: it holds exactly what evaluating at that state again would give.
+@njit(cache=True)
+def memo_size(ndof):
+    return 1 + ndof * ndof + ndof + 6 * ndof + OUTPUTS
+
+
+@njit(cache=True)
+def memo_parts(memo, ndof):
+    """Views of the memo: (M, f, J, outputs)."""
+    o = 1
+    mass = memo[o:o + ndof * ndof].reshape(ndof, ndof)
+    o += ndof * ndof
+    force = memo[o:o + ndof]
+    o += ndof
+    jacobian = memo[o:o + 6 * ndof].reshape(6, ndof)
+    o += 6 * ndof
+    return mass, force, jacobian, memo[o:o + OUTPUTS]
+
+
+@njit(cache=True)
+def remember(chain, ws, z, v, memo):
+    """Store the evaluation in ``ws`` (at z, z') in the memo and mark it valid."""
+    mass, force, jacobian, outputs = memo_parts(memo, z.shape[0])
+    mass[:, :] = ws.mass
+    force[:] = ws.force
+    jacobian[:, :] = ws.jacobian
+    fill_outputs(chain, ws, z, v, outputs)
+    memo[0] = 1.0
+
+
+@njit(cache=True)
+def snapshot(model, pivot, branch, z, v, tau):
+    """What the plant's methods read at one state, in one call: (status, M, f(z, z', tau),
+    outputs (layout above), d theta / dz (6 x dof), turning sines (joint order)).
+    ``model``: the chain model packed by :func:`plant.chain.pack`."""
+    chain = unpack(model, False)
+    ws = workspace(chain.n)
+    outputs = np.zeros(OUTPUTS)
+    status = evaluate(chain, pivot, branch, z, v, ws)
+    if status == OK:
+        fill_outputs(chain, ws, z, v, outputs)
+        for c in range(z.shape[0]):
+            acc = ws.force[c]
+            for j in range(6):
+                acc += ws.jacobian[j, c] * tau[j]
+            ws.applied[c] = acc
+    return status, ws.mass, ws.applied, outputs, ws.jacobian, ws.sines

@@ -97,9 +97,13 @@ class Plant:
         p = self.parameters
         self._chain = chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
                                         p.joint_stop_damping)
+        self._packed = chain.pack(self._chain)
         self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
         self._zero_torque = np.zeros(6)
         self._zero_rate = np.zeros(self.dof)
+        # the integrator's last evaluation, valid for the state it produced (see plant.integrator)
+        self._memo = np.zeros(kernel.memo_size(self.dof))
+        self._memo_state: PlantState | None = None
         self._state: PlantState
         self.reset()
 
@@ -164,7 +168,9 @@ class Plant:
         if pivot not in range(1, 7):
             raise ParameterError(f"pivot = {pivot!r}: expected a joint number 1..6")
         s = self._state
-        _, _, theta, omega, *_, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        theta = values[kernel.THETA:kernel.THETA + 6]
+        omega = values[kernel.OMEGA:kernel.OMEGA + 6]
         if abs(sines[pivot - 1]) < chain.MECHANISM_SINGULAR_BELOW:
             raise ConfigurationError(f"the chart with pivot joint {pivot} is singular here: the loop "
                                      f"turns there by asin({sines[pivot - 1]:.1e})")
@@ -198,24 +204,35 @@ class Plant:
         s = self._state
         p = self.parameters
         counters = s.counters.copy()
+        if self._memo_state is not s:
+            self._memo[0] = 0.0
         z, v, pivot, branch, status, h_next = integrator.advance(
-            self._chain, s.chart.pivot - 1, float(s.chart.branch), s.z, s.z_rate, float(dt), s.step_size,
-            tau, p.rtol, p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters)
+            self._packed, s.chart.pivot - 1, float(s.chart.branch), s.z, s.z_rate, float(dt), s.step_size,
+            tau, p.rtol, p.atol_position, p.atol_velocity, p.atol_joint_rate, MAX_INTERNAL_STEPS, counters,
+            self._memo)
         if status != kernel.OK:
             raise self._step_error(status, dt)
         chart_ = s.chart if (pivot + 1, branch) == s.chart else Chart(int(pivot) + 1, int(branch))
         self._state = PlantState(s.time + dt, z, v, h_next, chart_, counters)
+        self._memo_state = self._state
 
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
         s = self._state
-        _, _, theta, omega, pose, rate, closure, energy, _, _ = self._snapshot(s.z, s.z_rate, s.chart)
+        if self._memo_state is s and self._memo[0] == 1.0:
+            values = self._memo[-kernel.OUTPUTS:].copy()  # the step's last evaluation
+        else:
+            values = self._snapshot(s.z, s.z_rate, s.chart)[2]
         n = self.model.n
         # (h/2) kappa at the two gauges of each beam: (4, 2, n) curvature rows times (4, n) q
         strain = (0.5 * self.parameters.beam_thickness
                   * np.matmul(self.model.gauge_curvature, s.z[3:].reshape(4, n, 1))).reshape(8)
-        return PlantOutputs(time=s.time, theta=theta, omega=omega, strain=strain, payload_pose=pose,
-                            payload_rate=rate, closure_error=closure, energy=energy)
+        return PlantOutputs(time=s.time, theta=values[kernel.THETA:kernel.THETA + 6],
+                            omega=values[kernel.OMEGA:kernel.OMEGA + 6], strain=strain,
+                            payload_pose=values[kernel.POSE:kernel.POSE + 3],
+                            payload_rate=values[kernel.RATE:kernel.RATE + 3],
+                            closure_error=values[kernel.CLOSURE:kernel.CLOSURE + 3],
+                            energy=float(values[kernel.ENERGY]))
 
     def mass_matrix(self, z=None) -> np.ndarray:
         """M(z) in the current chart, symmetric positive definite (default: the current z)."""
@@ -232,7 +249,7 @@ class Plant:
     def joint_jacobian(self, z=None) -> np.ndarray:
         """d theta / d z (6 x dof) at z in the current chart, joints in order 1..6."""
         z = self._state.z if z is None else _vector(z, self.dof, "z")
-        return self._snapshot(z, self._zero_rate, self.chart)[8].copy()
+        return self._snapshot(z, self._zero_rate, self.chart)[3].copy()
 
     def acceleration(self, tau, z=None, z_rate=None) -> np.ndarray:
         """z'' for the given torques at (z, z') in the current chart (default: the current state)."""
@@ -243,14 +260,13 @@ class Plant:
         return np.linalg.solve(mass, force)
 
     def energy(self) -> float:
-        s = self._state
-        return self._snapshot(s.z, s.z_rate, s.chart)[7]
+        return self.outputs().energy
 
     # -- internals --------------------------------------------------------------------------
     def _snapshot(self, z, v, chart_: Chart, tau=None):
-        """The kernel's (M, f, theta, omega, pose, rate, closure, energy, d theta / dz, turning
-        sines) at (z, z') in ``chart_``."""
-        status, *values = kernel.snapshot(self._chain, chart_.pivot - 1, float(chart_.branch),
+        """The kernel's (M, f(z, z', tau), outputs (plant.kernel's layout), d theta / dz,
+        turning sines) at (z, z') in ``chart_``."""
+        status, *values = kernel.snapshot(self._packed, chart_.pivot - 1, float(chart_.branch),
                                           np.ascontiguousarray(z, dtype=float),
                                           np.ascontiguousarray(v, dtype=float),
                                           self._zero_torque if tau is None else tau)
@@ -261,7 +277,8 @@ class Plant:
 
     def _step_error(self, status: int, dt: float) -> StepError:
         s = self._state
-        _, _, theta, _, _, _, _, _, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        theta = values[kernel.THETA:kernel.THETA + 6]
         if status == kernel.MECHANISM_SINGULAR:
             return MechanismSingularityError(f"plant step of {dt} s stopped: {_mechanism_text(theta, sines)}; "
                                              "the state is kept from before the step", s.time, theta, sines)
