@@ -35,26 +35,27 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .kinematics import ArmGeometry, arm_geometry
+from .kinematics import ArmGeometry, arm_geometry, wrap
 from .model import J_BASE, J_FAR, L_BASE, M_BASE, M_FAR, X_BASE, X_FAR, Model
 
 
 class ArmInertia(NamedTuple):
-    """The mass data of one arm from its base outwards, per body (index 0, 1)."""
+    """The mass data of one arm from its base outwards, per body (index 0, 1). Scalars per body
+    are tuples of floats: values to numba, where arrays are reference-counted on every use."""
 
-    body_mass: np.ndarray  # (2,) base-side part and beam, kg
-    axial_moment: np.ndarray  # (2,) their first moment along the body from its base-side joint, kg m
-    axial_second_moment: np.ndarray  # (2,) int x^2 dm plus the rigid part's centroidal inertia, kg m^2
+    body_mass: tuple[float, float]  # base-side part and beam, kg
+    axial_moment: tuple[float, float]  # their first moment along the body from its base-side joint, kg m
+    axial_second_moment: tuple[float, float]  # int x^2 dm plus the rigid part's centroidal inertia, kg m^2
     modal_moment: np.ndarray  # (2, n) Phi = int phi dm, kg
     modal_axial_moment: np.ndarray  # (2, n) Psi = int x phi dm, kg m
     modal_mass: np.ndarray  # (2, n, n) M_q = int phi phi^T dm, kg
-    far_mass: np.ndarray  # (2,) kg
-    far_moment: np.ndarray  # (2,) along the turned tip from the beam's tip, kg m
-    far_second_moment: np.ndarray  # (2,) about the beam's tip, kg m^2
+    far_mass: tuple[float, float]  # kg
+    far_moment: tuple[float, float]  # along the turned tip from the beam's tip, kg m
+    far_second_moment: tuple[float, float]  # about the beam's tip, kg m^2
     end_mass: float  # the body on the wrist (arm 1: the payload; arm 2: none), kg
-    end_moment: np.ndarray  # (2,) its first moment in the wrist frame, kg m
+    end_moment: tuple[float, float]  # its first moment in the wrist frame, kg m
     end_second_moment: float  # about the wrist joint, kg m^2
-    rotor: np.ndarray  # (3,) rotor inertias on the joints, arm order, kg m^2
+    rotor: tuple[float, float, float]  # rotor inertias on the joints, arm order, kg m^2
     stiffness: np.ndarray  # (2, n, n) modal stiffness per body
     damping: np.ndarray  # (2, n, n) modal damping per body
 
@@ -62,8 +63,8 @@ class ArmInertia(NamedTuple):
 class JointStops(NamedTuple):
     """Spring-damper end stops on the joint angles of one arm (arm order)."""
 
-    lower: np.ndarray  # (3,) rad; -inf: none
-    upper: np.ndarray  # (3,) rad; +inf: none
+    lower: tuple[float, float, float]  # rad; -inf: none
+    upper: tuple[float, float, float]  # rad; +inf: none
     stiffness: float  # N m / rad
     damping: float  # N m s / rad
 
@@ -90,10 +91,11 @@ class Arm(NamedTuple):
     geometry: ArmGeometry
     inertia: ArmInertia
     stops: JointStops
+    angle_reference: tuple[float, float, float]  # joint angles are reported within pi of these, rad
 
 
 def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 0.0),
-              end_inertia: float = 0.0, stops: JointStops | None = None) -> Arm:
+              end_inertia: float = 0.0, stops: JointStops | None = None, angle_reference=(0.0, 0.0, 0.0)) -> Arm:
     """Arm ``arm`` (0 or 1) of ``model`` with an optional end body on its wrist (mass centre
     ``end_centroid`` in the wrist frame, centroidal inertia ``end_inertia``)."""
     bodies = [2 * arm, 2 * arm + 1]
@@ -104,28 +106,33 @@ def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 
     phi = model.gauss_phi[bodies].reshape(2, model.gauss_s.shape[1], n)
     far_moment = g[:, M_FAR] * g[:, X_FAR]
     end_centroid = np.array(end_centroid, dtype=np.float64)
+
+    def pair(values):
+        return (float(values[0]), float(values[1]))
+
+    def array(values):
+        return np.ascontiguousarray(values, dtype=np.float64)
+
     inertia = ArmInertia(
-        body_mass=g[:, M_BASE] + m.sum(axis=1),
-        axial_moment=g[:, M_BASE] * g[:, X_BASE] + (m * x).sum(axis=1),
-        axial_second_moment=g[:, M_BASE] * g[:, X_BASE] ** 2 + g[:, J_BASE] + (m * x * x).sum(axis=1),
-        modal_moment=np.einsum("bg,bgj->bj", m, phi),
-        modal_axial_moment=np.einsum("bg,bgj->bj", m * x, phi),
-        modal_mass=np.einsum("bg,bgj,bgk->bjk", m, phi, phi),
-        far_mass=np.ascontiguousarray(g[:, M_FAR]),
-        far_moment=np.ascontiguousarray(far_moment),
-        far_second_moment=far_moment * g[:, X_FAR] + g[:, J_FAR],
+        body_mass=pair(g[:, M_BASE] + m.sum(axis=1)),
+        axial_moment=pair(g[:, M_BASE] * g[:, X_BASE] + (m * x).sum(axis=1)),
+        axial_second_moment=pair(g[:, M_BASE] * g[:, X_BASE] ** 2 + g[:, J_BASE] + (m * x * x).sum(axis=1)),
+        modal_moment=array(np.einsum("bg,bgj->bj", m, phi)),
+        modal_axial_moment=array(np.einsum("bg,bgj->bj", m * x, phi)),
+        modal_mass=array(np.einsum("bg,bgj,bgk->bjk", m, phi, phi)),
+        far_mass=pair(g[:, M_FAR]),
+        far_moment=pair(far_moment),
+        far_second_moment=pair(far_moment * g[:, X_FAR] + g[:, J_FAR]),
         end_mass=float(end_mass),
-        end_moment=end_mass * end_centroid,
+        end_moment=pair(end_mass * end_centroid),
         end_second_moment=float(end_mass * end_centroid @ end_centroid + end_inertia),
-        rotor=np.ascontiguousarray(model.rotor[arm], dtype=np.float64),
-        stiffness=np.ascontiguousarray(model.stiffness[bodies]).reshape(2, n, n),
-        damping=np.ascontiguousarray(model.damping[bodies]).reshape(2, n, n),
+        rotor=tuple(float(r) for r in model.rotor[arm]),
+        stiffness=array(model.stiffness[bodies]).reshape(2, n, n),
+        damping=array(model.damping[bodies]).reshape(2, n, n),
     )
-    inertia = ArmInertia(*(np.ascontiguousarray(f, dtype=np.float64) if isinstance(f, np.ndarray) else f
-                           for f in inertia))
     if stops is None:
-        stops = JointStops(np.full(3, -np.inf), np.full(3, np.inf), 0.0, 0.0)
-    return Arm(arm_geometry(model, arm), inertia, stops)
+        stops = JointStops((-np.inf,) * 3, (np.inf,) * 3, 0.0, 0.0)
+    return Arm(arm_geometry(model, arm), inertia, stops, tuple(float(a) for a in angle_reference))
 
 
 @njit(cache=True)
@@ -198,8 +205,10 @@ def _translate(jo_out, jo, ja, rx, ry):
 
 @njit(cache=True)
 def stop_torque(stops, k, angle, rate):
-    """The end stop's torque on joint k (arm order) at ``angle`` (rad, on (-pi, pi]) and ``rate``,
-    and its potential energy: a spring-damper while the angle is beyond a limit, pushing only."""
+    """The end stop's torque on joint k (arm order) at ``angle`` (rad, taken on (-pi, pi]) and
+    ``rate``, and its potential energy: a spring-damper while the angle is beyond a limit,
+    pushing only."""
+    angle = wrap(angle)
     if angle > stops.upper[k]:
         depth = angle - stops.upper[k]
         return -max(0.0, stops.stiffness * depth + stops.damping * rate), 0.5 * stops.stiffness * depth * depth
@@ -214,7 +223,7 @@ def tree_terms(arm, theta, theta_rate, q, q_rate, mass, force, frame_bias, frame
     """M_tree (nx x nx) into ``mass``, f_tree without the joint torques (nx) into ``force`` and
     the payload frame's velocity-product acceleration (x, y, phi at x'' = 0) into ``frame_bias``.
 
-    ``theta``, ``theta_rate``: arm order (3); ``theta`` on (-pi, pi] for the end stops.
+    ``theta``, ``theta_rate``: arm order (3).
     ``q``, ``q_rate``: the arm's 2n modal coordinates and rates. ``frames``: :class:`FrameScratch`.
     """
     geometry = arm.geometry

@@ -5,27 +5,35 @@ B5 -j6- ground. Going round it (loop order j1, j2, ..., j6), each joint turns by
 phi (theta_1, theta_2, theta_3 for arm 1; -theta_4, -theta_5, -theta_6 for arm 2, whose angles
 run from its own base outwards) and each link carries the next joint at a planar transform
 (:func:`plant.kinematics.link` for the flexible bodies, whose chords follow their modal
-coordinates); the product round the loop is the identity.
+coordinates); the product round the loop is the identity. Every chart keeps the modal
+coordinates q = (q_B1, q_B2, q_B5, q_B4) as z[3:]; they differ in z[0:3]:
 
-A chart takes three consecutive joints of the loop as dependent: the *pivot* and its two
-neighbours. The other three joint angles and all modal coordinates are the chart's
-coordinates z = (theta of the independent joints in joint order, q_B1, q_B2, q_B5, q_B4).
-The dependent three close the loop in closed form (:func:`plant.kinematics.solve_dyad`: the
-triangle of the pivot and its neighbours), on the side ``branch`` the loop turns at the
-pivot. A chart is singular only where that triangle is flat: where the loop runs straight
-through the pivot (sin of its turn = 0). The chain itself loses mobility only where it runs
-straight through every joint (all six on one line); anywhere else some pivot is well bent,
-and the plant moves the pivot there before its triangle flattens (:func:`best_pivot`). With
-the pivot at arm 2's elbow (j5) the coordinates are arm 1's joint angles; at arm 1's elbow
-(j2), arm 2's.
+- The *payload chart* (home): z[0:3] = the payload pose rho. Each arm's three joint angles
+  follow from rho by its inverse kinematics (:func:`plant.kinematics.inverse`), the elbows on
+  the sides ``branch`` (arm 1) and ``second_branch`` (arm 2) say. Singular where either elbow
+  is fully stretched or folded.
+- A *joint chart*: z[0:3] = the angles of three consecutive joints of the loop (in joint
+  order); the other three, the *pivot* and its neighbours, close the loop in closed form
+  (:func:`plant.kinematics.solve_dyad`: the triangle of the pivot and its neighbours), on the
+  side ``branch`` the loop turns at the pivot. Singular only where that triangle is flat,
+  where the loop runs straight through the pivot.
+
+The chain itself loses mobility only where it runs straight through every joint (all six on
+one line); anywhere else some pivot is well bent. The plant leaves the payload chart when an
+elbow's turn falls below SWITCH_BELOW (|sin|), for the joint chart whose pivot turns most,
+moves the pivot likewise, and comes home once both elbows turn by HOME_ABOVE again
+(:func:`next_chart`).
 
 Rates: with the loop closure Phi(x) = pose_1(x_1) - pose_2(x_2) = 0 (the payload pose as each
-arm reaches it), A x' = 0 with A = [G_1, -G_2], and the dependent rates are
-theta_D' = B z', B = -A_D^-1 [A_I, A_q]; at z'' = 0 the dependent accelerations are
--A_D^-1 (h_1 - h_2), h_i the velocity-product acceleration of the payload frame through arm i.
+arm reaches it, G_i = d pose_i / d x_i), a joint chart's dependent rates are
+theta_D' = B z', B = -A_D^-1 [A_I, A_q] with A = [G_1, -G_2], and at z'' = 0 its dependent
+accelerations are -A_D^-1 (h_1 - h_2), h_i the velocity-product acceleration of the payload
+frame through arm i; in the payload chart each arm's theta_i' = G_itheta^-1 (rho' - G_iq q_i')
+and theta_i''|_{z''=0} = -G_itheta^-1 h_i.
 
-Indices: a joint's *loop index* is its number minus one (0..5); the pivot is given by its loop
-index in the compiled functions and by its joint number in :class:`Chart`.
+Indices: a joint's *loop index* is its number minus one (0..5). In the compiled functions a
+chart is (pivot, branch, second_branch) with pivot the pivot's loop index or PAYLOAD; in
+:class:`Chart` the pivot is the joint's number, 0 for the payload chart.
 """
 
 from __future__ import annotations
@@ -37,15 +45,17 @@ import numpy as np
 from numba import njit
 
 from .arm_terms import Arm, ArmInertia, JointStops, arm_model
-from .kinematics import ArmGeometry, compose, forward, inverse, invert, link, solve_dyad, wrap
+from .kinematics import ArmGeometry, compose, forward, inverse, invert, link, solve_dyad, wrap, wrist_target
 from .model import Model
 
-# below this |sin| of the turn at the pivot the plant moves the pivot
+# leave a chart where its pivot's (an elbow's, for the payload chart) |sin| of turn falls below this
 SWITCH_BELOW = 0.25
-# a chart whose pivot turns by at least this much is taken when a run starts
-PREFERRED_ABOVE = 0.5
+# back to the payload chart where both elbows turn by at least this much (|sin|: 30 deg)
+HOME_ABOVE = 0.5
 # below this |sin| at every joint the six joints lie on one line: the chain loses mobility
 MECHANISM_SINGULAR_BELOW = 1e-3
+PAYLOAD = -1  # the payload chart's pivot code in the compiled functions
+ELBOWS = (1, 4)  # loop indices of arm 1's and arm 2's elbows (j2, j5)
 
 
 class ChainModel(NamedTuple):
@@ -56,26 +66,45 @@ class ChainModel(NamedTuple):
 
 
 class Chart(NamedTuple):
-    """A coordinate chart: the pivot joint (number 1..6) and the side the loop turns there."""
+    """A coordinate chart (see the module's description).
+
+    ``pivot`` 0: the payload chart; ``branch``, ``second_branch``: the sides arm 1's and
+    arm 2's elbows turn to (+1: counter-clockwise from the arm's upper arm to its forearm,
+    as ``PlantParameters.elbow_signs``). ``pivot`` 1..6: the joint chart with that pivot
+    joint; ``branch``: +1 where the loop turns counter-clockwise there (going j1 -> j6).
+    """
 
     pivot: int
-    branch: int  # +1: counter-clockwise turn at the pivot (going j1 -> j6), -1: clockwise
+    branch: int
+    second_branch: int = 0
 
     @property
-    def dependent_joints(self) -> tuple[int, int, int]:
-        """The joints (numbers) that follow from the coordinates: the pivot and its neighbours."""
+    def dependent_joints(self) -> tuple[int, ...]:
+        """The joints (numbers) whose angles follow from z."""
+        if self.pivot == 0:
+            return (1, 2, 3, 4, 5, 6)
         return tuple((self.pivot - 2 + k) % 6 + 1 for k in range(3))
 
     @property
     def independent_joints(self) -> tuple[int, ...]:
-        """The joints (numbers) whose angles are z[0:3], in this order."""
+        """The joints (numbers) whose angles are z[0:3], in this order (none: the payload chart)."""
+        if self.pivot == 0:
+            return ()
         return tuple(sorted((self.pivot + 1 + k) % 6 + 1 for k in range(3)))
+
+    @property
+    def coordinates(self) -> tuple[str, str, str]:
+        """What z[0:3] are: payload_x, payload_y, payload_phi (m, m, rad) or theta_j (rad)."""
+        if self.pivot == 0:
+            return ("payload_x", "payload_y", "payload_phi")
+        return tuple(f"theta_{j}" for j in self.independent_joints)
 
 
 def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
-                stop_damping: float = 0.0) -> ChainModel:
+                stop_damping: float = 0.0, angle_reference=None) -> ChainModel:
     """The kernel's view of ``model``: arm 1 carries the payload; optional end stops
-    (``joint_limits``: six (lower, upper) pairs in rad, joints 1..6)."""
+    (``joint_limits``: six (lower, upper) pairs in rad, joints 1..6); joint angles reported
+    within pi of ``angle_reference`` (joints 1..6; default 0)."""
     p = model.payload  # m, c_x / m, c_y / m, J about the mass centre, half length
     # the payload's frame has its x axis from j4 to j3; arm 1's wrist frame sits at j3 with its
     # x axis towards j4, so the mass centre (c_x, c_y) / m lies at (half - c_x / m, -c_y / m) there
@@ -84,11 +113,12 @@ def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
         limits = np.asarray(joint_limits, dtype=np.float64).reshape(6, 2)
         for arm, joints in enumerate(((1, 2, 3), (6, 5, 4))):
             rows = limits[[j - 1 for j in joints]]
-            stops[arm] = JointStops(np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1]),
+            stops[arm] = JointStops(tuple(rows[:, 0].tolist()), tuple(rows[:, 1].tolist()),
                                     float(stop_stiffness), float(stop_damping))
+    reference = np.zeros(6) if angle_reference is None else np.asarray(angle_reference, dtype=np.float64)
     arm1 = arm_model(model, 0, end_mass=p[0], end_centroid=(p[4] - p[1], -p[2]), end_inertia=p[3],
-                     stops=stops[0])
-    arm2 = arm_model(model, 1, stops=stops[1])
+                     stops=stops[0], angle_reference=reference[[0, 1, 2]])
+    arm2 = arm_model(model, 1, stops=stops[1], angle_reference=reference[[5, 4, 3]])
     return ChainModel((arm1, arm2), model.n)
 
 
@@ -127,29 +157,29 @@ def _unpack_arm(data, o, n, copy):
     geometry = ArmGeometry(base, reach, far_length, tip_phi.reshape(2, n), tip_slope.reshape(2, n),
                            data[o], data[o + 1])
     o += 2
-    body_mass, o = _vector(data, o, 2, copy)
-    axial_moment, o = _vector(data, o, 2, copy)
-    axial_second_moment, o = _vector(data, o, 2, copy)
-    modal_moment, o = _vector(data, o, 2 * n, copy)
+    body_mass = (data[o], data[o + 1])
+    axial_moment = (data[o + 2], data[o + 3])
+    axial_second_moment = (data[o + 4], data[o + 5])
+    modal_moment, o = _vector(data, o + 6, 2 * n, copy)
     modal_axial_moment, o = _vector(data, o, 2 * n, copy)
     modal_mass, o = _vector(data, o, 2 * n * n, copy)
-    far_mass, o = _vector(data, o, 2, copy)
-    far_moment, o = _vector(data, o, 2, copy)
-    far_second_moment, o = _vector(data, o, 2, copy)
-    end_mass = data[o]
-    end_moment, o = _vector(data, o + 1, 2, copy)
-    end_second_moment = data[o]
-    rotor, o = _vector(data, o + 1, 3, copy)
-    stiffness, o = _vector(data, o, 2 * n * n, copy)
+    far_mass = (data[o], data[o + 1])
+    far_moment = (data[o + 2], data[o + 3])
+    far_second_moment = (data[o + 4], data[o + 5])
+    end_mass = data[o + 6]
+    end_moment = (data[o + 7], data[o + 8])
+    end_second_moment = data[o + 9]
+    rotor = (data[o + 10], data[o + 11], data[o + 12])
+    stiffness, o = _vector(data, o + 13, 2 * n * n, copy)
     damping, o = _vector(data, o, 2 * n * n, copy)
     inertia = ArmInertia(body_mass, axial_moment, axial_second_moment, modal_moment.reshape(2, n),
                          modal_axial_moment.reshape(2, n), modal_mass.reshape(2, n, n), far_mass, far_moment,
                          far_second_moment, end_mass, end_moment, end_second_moment, rotor,
                          stiffness.reshape(2, n, n), damping.reshape(2, n, n))
-    lower, o = _vector(data, o, 3, copy)
-    upper, o = _vector(data, o, 3, copy)
-    stops = JointStops(lower, upper, data[o], data[o + 1])
-    return Arm(geometry, inertia, stops), o + 2
+    stops = JointStops((data[o], data[o + 1], data[o + 2]), (data[o + 3], data[o + 4], data[o + 5]),
+                       data[o + 6], data[o + 7])
+    reference = (data[o + 8], data[o + 9], data[o + 10])
+    return Arm(geometry, inertia, stops, reference), o + 11
 
 
 @njit(cache=True)
@@ -172,8 +202,20 @@ def arm_and_index(joint):
 
 
 @njit(cache=True)
+def dependent_count(pivot):
+    return 6 if pivot == PAYLOAD else 3
+
+
+@njit(cache=True)
+def dependent_joint(pivot, k):
+    """Loop index of the chart's dependent angle k: all six in loop order for the payload
+    chart, (pivot - 1, pivot, pivot + 1) for a joint chart."""
+    return k if pivot == PAYLOAD else (pivot + 5 + k) % 6
+
+
+@njit(cache=True)
 def independent_joint(pivot, k):
-    """Loop index of z[k] (k = 0, 1, 2) in the chart with ``pivot``: ascending joint order."""
+    """Loop index of z[k] (k = 0, 1, 2) in the joint chart with ``pivot``: ascending joint order."""
     a = (pivot + 2) % 6
     b = (pivot + 3) % 6
     c = (pivot + 4) % 6
@@ -212,9 +254,21 @@ def _link(links, i):
 
 
 @njit(cache=True)
-def loop_angles(pivot, branch, z, links, phi):
-    """The six loop angles ``phi`` in the chart (pivot, branch) at z; returns (reached, s),
-    s the sine of the turn at the pivot."""
+def loop_angles(chain, pivot, branch, second_branch, z, links, phi):
+    """The six loop angles ``phi`` in the chart (pivot, branch, second_branch) at z; returns
+    False where the loop cannot close there."""
+    if pivot == PAYLOAD:  # each arm's inverse kinematics on its links (arm 2's run against the loop)
+        a, b, c, _, reached = solve_dyad(_link(links, 0), _link(links, 1),
+                                         wrist_target(chain.arms[0].geometry, z), branch)
+        phi[0] = a
+        phi[1] = b
+        phi[2] = c
+        a, b, c, _, reached_2 = solve_dyad(invert(_link(links, 4)), invert(_link(links, 3)),
+                                           wrist_target(chain.arms[1].geometry, z), second_branch)
+        phi[5] = -a
+        phi[4] = -b
+        phi[3] = -c
+        return reached and reached_2
     for k in range(3):
         joint = independent_joint(pivot, k)
         phi[joint] = z[k] if joint < 3 else -z[k]
@@ -226,11 +280,11 @@ def loop_angles(pivot, branch, z, links, phi):
         joint = (last + m) % 6
         rest = compose(rest, (0.0, 0.0, phi[joint]))
         rest = compose(rest, _link(links, joint))
-    a, b, c, s, reached = solve_dyad(_link(links, first), _link(links, pivot), invert(rest), branch)
+    a, b, c, _, reached = solve_dyad(_link(links, first), _link(links, pivot), invert(rest), branch)
     phi[first] = a
     phi[pivot] = b
     phi[last] = c
-    return reached, s
+    return reached
 
 
 @njit(cache=True)
@@ -255,11 +309,14 @@ def turning_sines(links, phi, base, out):
 
 
 @njit(cache=True)
-def arm_angles(phi, theta):
-    """Loop angles to each arm's joint angles (2 x 3, arm order), on (-pi, pi]."""
+def arm_angles(chain, phi, theta):
+    """Loop angles to each arm's joint angles (2 x 3, arm order), each within pi of its
+    reference (the plant's initial configuration: continuous wherever a joint stays within
+    180 deg of where it started)."""
     for joint in range(6):
         arm, k = arm_and_index(joint)
-        theta[arm, k] = wrap(phi[joint] if arm == 0 else -phi[joint])
+        reference = chain.arms[arm].angle_reference[k]
+        theta[arm, k] = reference + wrap((phi[joint] if arm == 0 else -phi[joint]) - reference)
 
 
 @njit(cache=True)
@@ -273,44 +330,69 @@ def best_pivot(sines):
 
 
 @njit(cache=True)
-def preferred_pivot(sines):
-    """The pivot a run starts with: arm 2's elbow (z = arm 1's angles), else arm 1's elbow
-    (z = arm 2's angles), if the loop turns there by PREFERRED_ABOVE; else the best."""
-    if abs(sines[4]) >= PREFERRED_ABOVE:
-        return 4
-    if abs(sines[1]) >= PREFERRED_ABOVE:
-        return 1
-    return best_pivot(sines)
+def chart_measure(pivot, sines):
+    """How far the chart is from singular: |sin| of the turn at its pivot (the payload chart:
+    at the less bent elbow)."""
+    if pivot == PAYLOAD:
+        return min(abs(sines[ELBOWS[0]]), abs(sines[ELBOWS[1]]))
+    return abs(sines[pivot])
+
+
+@njit(cache=True)
+def chart_branches(pivot, sines):
+    """(branch, second_branch) of the chart with ``pivot`` at a configuration with these sines."""
+    if pivot == PAYLOAD:  # the elbows' sides, each seen from its own arm's base outwards
+        return (1.0 if sines[ELBOWS[0]] > 0.0 else -1.0), (-1.0 if sines[ELBOWS[1]] > 0.0 else 1.0)
+    return (1.0 if sines[pivot] > 0.0 else -1.0), 0.0
+
+
+@njit(cache=True)
+def next_chart(pivot, sines):
+    """The chart to continue in from the chart with ``pivot`` at a configuration with these
+    turning sines: home where both elbows are well bent, else away from a degenerating pivot."""
+    if pivot != PAYLOAD and chart_measure(PAYLOAD, sines) >= HOME_ABOVE:
+        return PAYLOAD
+    measure = chart_measure(pivot, sines)
+    if measure >= SWITCH_BELOW:
+        return pivot
+    best = best_pivot(sines)
+    return best if abs(sines[best]) > measure else pivot
 
 
 @njit(cache=True)
 def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
-    """B = d theta_D / dz (3 x dof) of the chart, and A_D^-1 (3 x 3) for the accelerations,
-    from each arm's payload-frame Jacobians G_i = [g_theta_i, g_elastic_i]. Returns False where
-    the chart is singular (the pivot's triangle flat)."""
+    """B = d theta_D / dz (dependent_count x dof) of the chart and the inverses its
+    accelerations need (joint chart: A_D^-1 in ``dependent_inverse[0]``; payload chart:
+    G_itheta^-1 in ``dependent_inverse[i]``), from each arm's payload-frame Jacobians
+    G_i = [g_theta_i, g_elastic_i]. Returns False where the chart is singular."""
+    ndof = 3 + 4 * n
+    if pivot == PAYLOAD:
+        for i in range(2):
+            if not _inverse3(g_theta[i], dependent_inverse[i]):
+                return False
+        for k in range(6):
+            arm, index = arm_and_index(k)
+            inv = dependent_inverse[arm]
+            for c in range(ndof):
+                b[k, c] = 0.0
+            for r in range(3):
+                b[k, r] = inv[index, r]
+            for c in range(2 * n):
+                acc = 0.0
+                for r in range(3):
+                    acc -= inv[index, r] * g_elastic[arm, r, c]
+                b[k, 3 + 2 * n * arm + c] = acc
+        return True
     a_dep = np.empty((3, 3))
     for k in range(3):
-        arm, index = arm_and_index((pivot + 5 + k) % 6)
+        arm, index = arm_and_index(dependent_joint(pivot, k))
         sign = 1.0 if arm == 0 else -1.0
         for r in range(3):
             a_dep[r, k] = sign * g_theta[arm, r, index]
-    det = (a_dep[0, 0] * (a_dep[1, 1] * a_dep[2, 2] - a_dep[1, 2] * a_dep[2, 1])
-           - a_dep[0, 1] * (a_dep[1, 0] * a_dep[2, 2] - a_dep[1, 2] * a_dep[2, 0])
-           + a_dep[0, 2] * (a_dep[1, 0] * a_dep[2, 1] - a_dep[1, 1] * a_dep[2, 0]))
-    if not (abs(det) > 1e-14):
+    inv = dependent_inverse[0]
+    if not _inverse3(a_dep, inv):
         return False
-    inv = dependent_inverse
-    inv[0, 0] = (a_dep[1, 1] * a_dep[2, 2] - a_dep[1, 2] * a_dep[2, 1]) / det
-    inv[0, 1] = (a_dep[0, 2] * a_dep[2, 1] - a_dep[0, 1] * a_dep[2, 2]) / det
-    inv[0, 2] = (a_dep[0, 1] * a_dep[1, 2] - a_dep[0, 2] * a_dep[1, 1]) / det
-    inv[1, 0] = (a_dep[1, 2] * a_dep[2, 0] - a_dep[1, 0] * a_dep[2, 2]) / det
-    inv[1, 1] = (a_dep[0, 0] * a_dep[2, 2] - a_dep[0, 2] * a_dep[2, 0]) / det
-    inv[1, 2] = (a_dep[0, 2] * a_dep[1, 0] - a_dep[0, 0] * a_dep[1, 2]) / det
-    inv[2, 0] = (a_dep[1, 0] * a_dep[2, 1] - a_dep[1, 1] * a_dep[2, 0]) / det
-    inv[2, 1] = (a_dep[0, 1] * a_dep[2, 0] - a_dep[0, 0] * a_dep[2, 1]) / det
-    inv[2, 2] = (a_dep[0, 0] * a_dep[1, 1] - a_dep[0, 1] * a_dep[1, 0]) / det
     # A's columns for z: the independent joints, then arm 1's modes (G_1q), arm 2's (-G_2q)
-    ndof = 3 + 4 * n
     column = np.empty(3)
     for c in range(ndof):
         if c < 3:
@@ -329,12 +411,53 @@ def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
 
 
 @njit(cache=True)
+def _inverse3(a, out):
+    """out = a^-1 for a 3 x 3 matrix (adjugate); False where it is (numerically) singular."""
+    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+           - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+    if not (abs(det) > 1e-14):
+        return False
+    out[0, 0] = (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) / det
+    out[0, 1] = (a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]) / det
+    out[0, 2] = (a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]) / det
+    out[1, 0] = (a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]) / det
+    out[1, 1] = (a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]) / det
+    out[1, 2] = (a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]) / det
+    out[2, 0] = (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]) / det
+    out[2, 1] = (a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]) / det
+    out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) / det
+    return True
+
+
+@njit(cache=True)
+def dependent_accelerations(pivot, frame_bias, dependent_inverse, out):
+    """The dependent angles' accelerations at z'' = 0 (dependent_count) from the payload
+    frame's velocity-product accelerations through each arm (velocity_map's inverses)."""
+    if pivot == PAYLOAD:
+        for k in range(6):
+            arm, index = arm_and_index(k)
+            acc = 0.0
+            for r in range(3):
+                acc -= dependent_inverse[arm, index, r] * frame_bias[arm, r]
+            out[k] = acc
+        return
+    for k in range(3):
+        acc = 0.0
+        for r in range(3):
+            acc -= dependent_inverse[0, k, r] * (frame_bias[0, r] - frame_bias[1, r])
+        out[k] = acc
+
+
+@njit(cache=True)
 def joint_rates(pivot, z_rate, b, theta_rate):
     """Each arm's joint rates (2 x 3, arm order) from z' in the chart (B from velocity_map)."""
-    for k in range(3):
-        arm, index = arm_and_index(independent_joint(pivot, k))
-        theta_rate[arm, index] = z_rate[k]
-        arm, index = arm_and_index((pivot + 5 + k) % 6)
+    if pivot != PAYLOAD:
+        for k in range(3):
+            arm, index = arm_and_index(independent_joint(pivot, k))
+            theta_rate[arm, index] = z_rate[k]
+    for k in range(dependent_count(pivot)):
+        arm, index = arm_and_index(dependent_joint(pivot, k))
         acc = 0.0
         for c in range(z_rate.shape[0]):
             acc += b[k, c] * z_rate[c]
@@ -342,13 +465,17 @@ def joint_rates(pivot, z_rate, b, theta_rate):
 
 
 @njit(cache=True)
-def chart_coordinates(pivot, theta, theta_rate, z, z_rate):
-    """Overwrite z[0:3], z'[0:3] with the joint angles and rates that are the coordinates of
-    the chart with ``pivot`` (q and q' stay)."""
+def chart_coordinates(pivot, theta, theta_rate, pose, pose_rate, z, z_rate):
+    """Overwrite z[0:3], z'[0:3] with the chart's coordinates: the payload pose and rate, or
+    the independent joints' angles and rates (q and q' stay)."""
     for k in range(3):
-        arm, index = arm_and_index(independent_joint(pivot, k))
-        z[k] = theta[arm, index]
-        z_rate[k] = theta_rate[arm, index]
+        if pivot == PAYLOAD:
+            z[k] = pose[k]
+            z_rate[k] = pose_rate[k]
+        else:
+            arm, index = arm_and_index(independent_joint(pivot, k))
+            z[k] = theta[arm, index]
+            z_rate[k] = theta_rate[arm, index]
 
 
 @njit(cache=True)
@@ -356,10 +483,12 @@ def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rat
     """A chart and its coordinates from the payload pose and rate and the modal coordinates
     and rates, each arm's elbow on the side ``elbows`` (+1 / -1 per arm) says.
 
-    Returns (status, arm, pivot, branch, theta, sines): status 0 = OK, 1 = arm ``arm`` cannot
-    reach the payload, 2 = arm ``arm`` is fully stretched or folded and the payload rate does
-    not fix its joint rates, 3 = the six joints lie on one line. ``theta``: the joint angles
-    (2 x 3, arm order), ``sines``: the loop's turning sines. ``z``, ``z_rate`` are filled.
+    Returns (status, arm, pivot, branch, second_branch, theta, sines): status 0 = OK, 1 = arm
+    ``arm`` cannot reach the payload, 2 = arm ``arm`` is fully stretched or folded and the
+    payload rate does not fix its joint rates, 3 = the six joints lie on one line. ``theta``:
+    the joint angles (2 x 3, arm order), ``sines``: the loop's turning sines. The chart is the
+    payload chart unless an elbow is too close to stretched or folded for it. ``z``,
+    ``z_rate`` are filled.
     """
     n = chain.n
     theta = np.zeros((2, 3))
@@ -373,7 +502,10 @@ def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rat
         q = elastic[2 * n * i:2 * n * (i + 1)]
         reached, _ = inverse(geometry, pose, q, elbows[i], theta[i])
         if not reached:
-            return 1, i, 0, 0.0, theta, sines
+            return 1, i, 0, 0.0, 0.0, theta, sines
+        for k in range(3):
+            reference = chain.arms[i].angle_reference[k]
+            theta[i, k] = reference + wrap(theta[i, k] - reference)
         forward(geometry, theta[i], q, True, 0.0, pose_out, g_theta, g_elastic)
         rhs = pose_rate.copy()
         for r in range(3):
@@ -382,7 +514,7 @@ def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rat
         if abs(np.linalg.det(g_theta)) > 1e-12:
             theta_rate[i] = np.linalg.solve(g_theta, rhs)
         elif np.max(np.abs(rhs)) > 0.0:
-            return 2, i, 0, 0.0, theta, sines
+            return 2, i, 0, 0.0, 0.0, theta, sines
     links = np.empty((6, 3))
     z[3:] = elastic
     z_rate[3:] = elastic_rate
@@ -392,8 +524,11 @@ def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rat
         arm, index = arm_and_index(j)
         phi[j] = theta[arm, index] if arm == 0 else -theta[arm, index]
     turning_sines(links, phi, chain.arms[0].geometry.base, sines)
-    pivot = preferred_pivot(sines)
-    if abs(sines[pivot]) < MECHANISM_SINGULAR_BELOW:
-        return 3, 0, pivot, 0.0, theta, sines
-    chart_coordinates(pivot, theta, theta_rate, z, z_rate)
-    return 0, 0, pivot, 1.0 if sines[pivot] > 0.0 else -1.0, theta, sines
+    pivot = PAYLOAD
+    if chart_measure(PAYLOAD, sines) < SWITCH_BELOW:
+        pivot = best_pivot(sines)
+    if abs(sines[best_pivot(sines)]) < MECHANISM_SINGULAR_BELOW:
+        return 3, 0, pivot, 0.0, 0.0, theta, sines
+    chart_coordinates(pivot, theta, theta_rate, pose, pose_rate, z, z_rate)
+    branch, second_branch = chart_branches(pivot, sines)
+    return 0, 0, pivot, branch, second_branch, theta, sines

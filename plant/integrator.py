@@ -30,7 +30,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .chain import SWITCH_BELOW, best_pivot, chart_coordinates, unpack
+from .chain import next_chart, unpack
 from .kernel import (
     MECHANISM_SINGULAR,
     NOT_FINITE,
@@ -39,6 +39,7 @@ from .kernel import (
     STEP_UNDERFLOW,
     TOO_MANY_STEPS,
     acceleration,
+    change_chart,
     elastic_matrices,
     memo_parts,
     remember,
@@ -78,29 +79,26 @@ RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES = range(5)
 
 
 @njit(cache=True)
-def follow_chart(chain, pivot, branch, z, v, tau, ws, a, counters):
-    """After an evaluation at (z, z') that left ``ws`` and z'' in ``a``: if the pivot's turn
-    fell below SWITCH_BELOW, move to the best pivot (z, z', a and ws.mass re-expressed there).
-    Returns (status, pivot, branch)."""
-    if abs(ws.sines[pivot]) >= SWITCH_BELOW:
-        return OK, pivot, branch
-    best = best_pivot(ws.sines)
-    if abs(ws.sines[best]) <= abs(ws.sines[pivot]):
-        return OK, pivot, branch
-    chart_coordinates(best, ws.theta, ws.theta_rate, z, v)
-    branch = 1.0 if ws.sines[best] > 0.0 else -1.0
+def follow_chart(chain, pivot, branch, second_branch, z, v, tau, ws, a, counters):
+    """After an evaluation at (z, z') that left ``ws`` and z'' in ``a``: continue in the chart
+    :func:`plant.chain.next_chart` picks (z, z', a and ws re-expressed there if it changes).
+    Returns (status, pivot, branch, second_branch)."""
+    new = next_chart(pivot, ws.sines)
+    if new == pivot:
+        return OK, pivot, branch, second_branch
+    branch, second_branch = change_chart(new, ws, z, v)
     counters[CHART_CHANGES] += 1
     counters[RHS] += 1
-    return acceleration(chain, best, branch, z, v, tau, ws, a), best, branch
+    return acceleration(chain, new, branch, second_branch, z, v, tau, ws, a), new, branch, second_branch
 
 
 @njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
-def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_position, atol_velocity,
-            atol_joint_rate, max_steps, counters, memo):
-    """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch);
-    ``model``: the chain model packed by :func:`plant.chain.pack`.
+def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, rtol, atol_position,
+            atol_velocity, atol_joint_rate, max_steps, counters, memo):
+    """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch,
+    second_branch); ``model``: the chain model packed by :func:`plant.chain.pack`.
 
-    Returns (z, z', pivot, branch, status, next step size). ``counters`` (int64[5]) accumulates
+    Returns (z, z', (pivot, branch, second_branch), status, next step size). ``counters`` (int64[5]) accumulates
     right-hand-side evaluations, accepted and rejected steps, W factorizations and chart
     changes. ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at
     (z, z') to start from; on success it holds the evaluation at the result. On failure the
@@ -131,27 +129,28 @@ def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_posit
     t = 0.0
     h = min(h_start, duration)
     h_min = 1e-12 + 1e-12 * duration
-    pivot_now = pivot
-    branch_now = branch
+    chart = (pivot, branch, second_branch)
+    chart_now = chart
     if memo[0] == 1.0:
         mass_m, force_m, jacobian_m, _ = memo_parts(memo, ndof)
         mass0[:, :] = mass_m
         status = solve_acceleration(mass_m, force_m, jacobian_m, tau, ws.lower, ws.applied, a0)
     else:
-        status = acceleration(chain, pivot, branch, z0, v0, tau, ws, a0)
+        status = acceleration(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0)
         counters[RHS] += 1
         if status == OK:
-            status, pivot_now, branch_now = follow_chart(chain, pivot, branch, z0, v0, tau, ws, a0, counters)
+            status, p, b, b2 = follow_chart(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0, counters)
+            chart_now = (p, b, b2)
         mass0[:, :] = ws.mass
     memo[0] = 0.0
     if status != OK:
-        return z, v, pivot, branch, status, h_start
+        return z, v, chart, status, h_start
     h_next = h_start
     steps = 0
     while t < duration:
         steps += 1
         if steps > max_steps:
-            return z, v, pivot, branch, TOO_MANY_STEPS, h_start
+            return z, v, chart, TOO_MANY_STEPS, h_start
         last = False
         h_untruncated = h
         if t + h >= duration * (1.0 - 1e-13):
@@ -163,7 +162,7 @@ def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_posit
                 wmat[r, c] = gi * gi * mass0[r, c] + gi * df[r, c] + kf[r, c]
         counters[FACTORIZATIONS] += 1
         if not cholesky(wmat, wlow):
-            return z, v, pivot, branch, NOT_POSITIVE_DEFINITE, h_start
+            return z, v, chart, NOT_POSITIVE_DEFINITE, h_start
         failed = False
         for s in range(4):
             if s == 0:
@@ -179,7 +178,7 @@ def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_posit
                         accv += ROS_A[s, j] * uv[j, r]
                     zs[r] = accz
                     vs[r] = accv
-                st = acceleration(chain, pivot_now, branch_now, zs, vs, tau, ws, fv)
+                st = acceleration(chain, chart_now[0], chart_now[1], chart_now[2], zs, vs, tau, ws, fv)
                 counters[RHS] += 1
                 if st != OK:
                     failed = True
@@ -228,34 +227,33 @@ def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_posit
             counters[REJECTED] += 1
             h *= 0.25
             if h < h_min:
-                return z, v, pivot, branch, status, h_start
+                return z, v, chart, status, h_start
             continue
         factor = 0.9 * err ** (-1.0 / (ORDER_EMBEDDED + 1)) if err > 0.0 else 4.0
         factor = min(4.0, max(0.2, factor))
         if err <= 1.0:
             a1 = np.empty(ndof)
-            pivot_next = pivot_now
-            branch_next = branch_now
-            st = acceleration(chain, pivot_now, branch_now, z1, v1, tau, ws, a1)
+            chart_next = chart_now
+            st = acceleration(chain, chart_now[0], chart_now[1], chart_now[2], z1, v1, tau, ws, a1)
             counters[RHS] += 1
             if st == OK:
-                st, pivot_next, branch_next = follow_chart(chain, pivot_now, branch_now, z1, v1, tau, ws,
-                                                           a1, counters)
+                st, p, b, b2 = follow_chart(chain, chart_now[0], chart_now[1], chart_now[2], z1, v1, tau, ws,
+                                            a1, counters)
+                chart_next = (p, b, b2)
             if st == MECHANISM_SINGULAR:
-                return z, v, pivot, branch, st, h_start
+                return z, v, chart, st, h_start
             if st != OK:
                 counters[REJECTED] += 1
                 h *= 0.25
                 if h < h_min:
-                    return z, v, pivot, branch, st, h_start
+                    return z, v, chart, st, h_start
                 continue
             counters[ACCEPTED] += 1
             t = duration if last else t + h
             z0 = z1
             v0 = v1
             a0 = a1
-            pivot_now = pivot_next
-            branch_now = branch_next
+            chart_now = chart_next
             mass0[:, :] = ws.mass
             h_new = h * factor
             if last:
@@ -265,6 +263,6 @@ def advance(model, pivot, branch, z, v, duration, h_start, tau, rtol, atol_posit
             counters[REJECTED] += 1
             h *= factor
             if h < h_min:
-                return z, v, pivot, branch, STEP_UNDERFLOW, h_start
+                return z, v, chart, STEP_UNDERFLOW, h_start
     remember(chain, ws, z0, v0, memo)  # ws holds the evaluation at (z0, v0): the last one
-    return z0, v0, pivot_now, branch_now, OK, h_next
+    return z0, v0, chart_now, OK, h_next

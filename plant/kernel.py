@@ -3,8 +3,9 @@
 The two arms are trees in their own coordinates x_i = (theta_i, q_i) (:mod:`plant.arm_terms`;
 arm 1 carries the payload on its wrist), each with M_tree,i and f_tree,i. A chart
 (:mod:`plant.chain`) maps its coordinates z to X = (x_1, x_2) by the exact velocity
-transformation X' = T z': identity rows for the independent joint angles and the modal
-coordinates, rows B = d theta_D / dz for the three dependent joint angles. With X''|_{z''=0}
+transformation X' = T z': identity rows for the modal coordinates and any independent joint
+angles, rows B = d theta_D / dz for the dependent joint angles (three, or all six in the
+payload chart). With X''|_{z''=0}
 the dependent accelerations at z'' = 0,
 
     M(z) = T^T M_X T,   f(z, z', tau) = T^T (f_X - M_X X''|_{z''=0}) + J^T tau,   M(z) z'' = f,
@@ -26,9 +27,15 @@ from numba import njit
 from .arm_terms import FrameScratch, frame_scratch, stop_torque, tree_terms
 from .chain import (
     MECHANISM_SINGULAR_BELOW,
+    PAYLOAD,
     arm_and_index,
     arm_angles,
     best_pivot,
+    chart_branches,
+    chart_coordinates,
+    dependent_accelerations,
+    dependent_count,
+    dependent_joint,
     independent_joint,
     joint_rates,
     loop_angles,
@@ -58,7 +65,7 @@ class Workspace(NamedTuple):
     links: np.ndarray  # (6, 3) the loop's links (x, y, angle)
     phi: np.ndarray  # (6,) loop angles
     sines: np.ndarray  # (6,) sin of the loop's turn at each joint (loop order)
-    theta: np.ndarray  # (2, 3) joint angles per arm, arm order, on (-pi, pi]
+    theta: np.ndarray  # (2, 3) joint angles per arm, arm order, within pi of the references
     theta_rate: np.ndarray  # (2, 3)
     pose: np.ndarray  # (2, 3) payload pose as each arm reaches it
     g_theta: np.ndarray  # (2, 3, 3) d pose_i / d theta_i
@@ -66,10 +73,12 @@ class Workspace(NamedTuple):
     frame_bias: np.ndarray  # (2, 3) the payload frame's acceleration at x'' = 0 through each arm
     tree_mass: np.ndarray  # (2, nx, nx)
     tree_force: np.ndarray  # (2, nx)
-    dependent_inverse: np.ndarray  # (3, 3) A_D^-1
-    b: np.ndarray  # (3, dof) d theta_D / dz
-    z_columns: np.ndarray  # (2, nx) int: where each arm's x sits in z, -1 - k for dependent angle k
-    row: np.ndarray  # (dof,) one row of M_X T
+    dependent_inverse: np.ndarray  # (2, 3, 3) A_D^-1 (joint chart) or each G_itheta^-1 (payload chart)
+    b: np.ndarray  # (6, dof) d theta_D / dz (the first dependent_count rows)
+    dependent_bias: np.ndarray  # (6,) the dependent angles' accelerations at z'' = 0
+    arm_jacobian: np.ndarray  # (3, dof) one arm's rows of the joint Jacobian, arm order
+    weighted: np.ndarray  # (3, dof) M_tt times those
+    columns: np.ndarray  # (dof,) int: the columns of z where they are not 0
     frames: FrameScratch  # for the tree terms
     mass: np.ndarray  # (dof, dof) M(z)
     force: np.ndarray  # (dof,) f(z, z', 0): without the joint torques
@@ -84,37 +93,61 @@ def workspace(n):
     ndof = 3 + 4 * n
     return Workspace(np.zeros((6, 3)), np.zeros(6), np.zeros(6), np.zeros((2, 3)), np.zeros((2, 3)),
                      np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros((2, 3, 2 * n)), np.zeros((2, 3)),
-                     np.zeros((2, nx, nx)), np.zeros((2, nx)), np.zeros((3, 3)), np.zeros((3, ndof)),
-                     np.zeros((2, nx), dtype=np.int64), np.zeros(ndof), frame_scratch(n), np.zeros((ndof, ndof)),
+                     np.zeros((2, nx, nx)), np.zeros((2, nx)), np.zeros((2, 3, 3)), np.zeros((6, ndof)), np.zeros(6),
+                     np.zeros((3, ndof)), np.zeros((3, ndof)), np.zeros(ndof, dtype=np.int64), frame_scratch(n), np.zeros((ndof, ndof)),
                      np.zeros(ndof), np.zeros((6, ndof)), np.zeros(ndof), np.zeros((ndof, ndof)))
 
 
 @njit(cache=True)
-def z_columns(pivot, n, out):
-    """Where each arm's x = (theta, q) sits in z in the chart with ``pivot`` (2 x nx): a column
-    of z, or -1 - k for the chart's dependent angle k."""
-    for arm in range(2):
-        for r in range(3, 3 + 2 * n):
-            out[arm, r] = 3 + 2 * n * arm + r - 3
-    for k in range(3):
-        arm, index = arm_and_index(independent_joint(pivot, k))
-        out[arm, index] = k
-        arm, index = arm_and_index((pivot + 5 + k) % 6)
-        out[arm, index] = -1 - k
+def project_arm(ws, i, n):
+    """Add arm i's tree (ws.tree_mass[i], ws.tree_force[i]) to M(z) and f through T."""
+    ndof = ws.mass.shape[0]
+    mt = ws.tree_mass[i]
+    ft = ws.tree_force[i]
+    rows = ws.arm_jacobian  # (3, dof): d theta_i / dz, arm order
+    columns = ws.columns  # the columns of z where they are not 0
+    count = 0
+    for c in range(ndof):
+        moving = False
+        for k in range(3):
+            rows[k, c] = ws.jacobian[5 - k if i == 1 else k, c]
+            moving = moving or rows[k, c] != 0.0
+        if moving:
+            columns[count] = c
+            count += 1
+    weighted = ws.weighted  # (3, dof): M_tt J_i
+    for a in range(count):
+        c = columns[a]
+        for k in range(3):
+            weighted[k, c] = mt[k, 0] * rows[0, c] + mt[k, 1] * rows[1, c] + mt[k, 2] * rows[2, c]
+    q0 = 3 + 2 * n * i  # arm i's modes in z; in x they follow its three angles
+    for a in range(count):
+        c1 = columns[a]
+        ws.force[c1] += rows[0, c1] * ft[0] + rows[1, c1] * ft[1] + rows[2, c1] * ft[2]
+        for b in range(count):
+            c2 = columns[b]
+            ws.mass[c1, c2] += rows[0, c1] * weighted[0, c2] + rows[1, c1] * weighted[1, c2] \
+                + rows[2, c1] * weighted[2, c2]
+        for j in range(2 * n):
+            value = rows[0, c1] * mt[0, 3 + j] + rows[1, c1] * mt[1, 3 + j] + rows[2, c1] * mt[2, 3 + j]
+            ws.mass[c1, q0 + j] += value
+            ws.mass[q0 + j, c1] += value
+    for j in range(2 * n):
+        ws.force[q0 + j] += ft[3 + j]
+        for jj in range(2 * n):
+            ws.mass[q0 + j, q0 + jj] += mt[3 + j, 3 + jj]
 
 
 @njit(cache=True)
-def evaluate(chain, pivot, branch, z, v, ws):
-    """M(z), f(z, z', 0) and J = d theta / dz into ``ws`` in the chart (pivot, branch), with
-    the configuration, joint rates and turning sines. Returns a status."""
+def evaluate(chain, pivot, branch, second_branch, z, v, ws):
+    """M(z), f(z, z', 0) and J = d theta / dz into ``ws`` in the chart (pivot, branch,
+    second_branch), with the configuration, joint rates and turning sines. Returns a status."""
     n = chain.n
     nx = 3 + 2 * n
-    ndof = 3 + 4 * n
     loop_links(chain, z, ws.links)
-    reached, _ = loop_angles(pivot, branch, z, ws.links, ws.phi)
-    if not reached:
+    if not loop_angles(chain, pivot, branch, second_branch, z, ws.links, ws.phi):
         return OUT_OF_CHART
-    arm_angles(ws.phi, ws.theta)
+    arm_angles(chain, ws.phi, ws.theta)
     turning_sines(ws.links, ws.phi, chain.arms[0].geometry.base, ws.sines)
     if abs(ws.sines[best_pivot(ws.sines)]) < MECHANISM_SINGULAR_BELOW:
         return MECHANISM_SINGULAR
@@ -129,45 +162,25 @@ def evaluate(chain, pivot, branch, z, v, ws):
                    v[3 + 2 * n * i:3 + 2 * n * (i + 1)], ws.tree_mass[i], ws.tree_force[i],
                    ws.frame_bias[i], ws.frames)
     # the dependent accelerations at z'' = 0 move the trees' forces: f_X - M_X X''|_{z''=0}
-    for k in range(3):
-        acc = 0.0
-        for r in range(3):
-            acc -= ws.dependent_inverse[k, r] * (ws.frame_bias[0, r] - ws.frame_bias[1, r])
-        arm, index = arm_and_index((pivot + 5 + k) % 6)
+    dependent_accelerations(pivot, ws.frame_bias, ws.dependent_inverse, ws.dependent_bias)
+    for k in range(dependent_count(pivot)):
+        arm, index = arm_and_index(dependent_joint(pivot, k))
         for r in range(nx):
-            ws.tree_force[arm, r] -= ws.tree_mass[arm, r, index] * acc
-    # M = T^T M_X T and f = T^T f_X, one row of M_X T at a time
-    z_columns(pivot, n, ws.z_columns)
-    ws.mass[:, :] = 0.0
-    ws.force[:] = 0.0
-    row = ws.row
-    for i in range(2):
-        for r in range(nx):
-            row[:] = 0.0
-            for s in range(nx):
-                m = ws.tree_mass[i, r, s]
-                col = ws.z_columns[i, s]
-                if col >= 0:
-                    row[col] += m
-                else:
-                    for c in range(ndof):
-                        row[c] += m * ws.b[-1 - col, c]
-            col = ws.z_columns[i, r]
-            if col >= 0:
-                for c in range(ndof):
-                    ws.mass[col, c] += row[c]
-                ws.force[col] += ws.tree_force[i, r]
-            else:
-                for rr in range(ndof):
-                    weight = ws.b[-1 - col, rr]
-                    for c in range(ndof):
-                        ws.mass[rr, c] += weight * row[c]
-                    ws.force[rr] += weight * ws.tree_force[i, r]
+            ws.tree_force[arm, r] -= ws.tree_mass[arm, r, index] * ws.dependent_bias[k]
     # J: unit rows for the independent joints, B's for the dependent ones
     ws.jacobian[:, :] = 0.0
-    for k in range(3):
-        ws.jacobian[independent_joint(pivot, k), k] = 1.0
-        ws.jacobian[(pivot + 5 + k) % 6, :] = ws.b[k]
+    if pivot != PAYLOAD:
+        for k in range(3):
+            ws.jacobian[independent_joint(pivot, k), k] = 1.0
+    for k in range(dependent_count(pivot)):
+        ws.jacobian[dependent_joint(pivot, k), :] = ws.b[k]
+    # M = T^T M_X T and f = T^T f_X: T's rows for arm i's angles are its rows of J (J_i), those
+    # for its modes select them (E_i), so per arm J_i^T M_tt J_i + J_i^T M_tq E_i + E_i^T M_qt J_i
+    # + E_i^T M_qq E_i, over the columns of z that move arm i's angles
+    ws.mass[:, :] = 0.0
+    ws.force[:] = 0.0
+    for i in range(2):
+        project_arm(ws, i, n)
     return OK
 
 
@@ -186,9 +199,9 @@ def solve_acceleration(mass, force, jacobian, tau, lower, applied, out):
 
 
 @njit(cache=True)
-def acceleration(chain, pivot, branch, z, v, tau, ws, out):
+def acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, out):
     """z'' into ``out`` at (z, z', tau), with the evaluation left in ``ws``; returns a status."""
-    status = evaluate(chain, pivot, branch, z, v, ws)
+    status = evaluate(chain, pivot, branch, second_branch, z, v, ws)
     if status != OK:
         return status
     return solve_acceleration(ws.mass, ws.force, ws.jacobian, tau, ws.lower, ws.applied, out)
@@ -218,6 +231,29 @@ THETA, OMEGA, POSE, RATE, CLOSURE, ENERGY, OUTPUTS = 0, 6, 12, 15, 18, 21, 22
 
 
 @njit(cache=True)
+def payload_rate(ws, v, out):
+    """rho' = G_1 x_1' at the state ``ws`` was evaluated at."""
+    n = ws.g_elastic.shape[2] // 2
+    for r in range(3):
+        acc = 0.0
+        for c in range(3):
+            acc += ws.g_theta[0, r, c] * ws.theta_rate[0, c]
+        for c in range(2 * n):
+            acc += ws.g_elastic[0, r, c] * v[3 + c]
+        out[r] = acc
+
+
+@njit(cache=True)
+def change_chart(pivot, ws, z, v):
+    """Re-express (z, z'), evaluated in ``ws``, in the chart with ``pivot`` (in place); returns
+    its (branch, second_branch)."""
+    rate = np.empty(3)
+    payload_rate(ws, v, rate)
+    chart_coordinates(pivot, ws.theta, ws.theta_rate, ws.pose[0], rate, z, v)
+    return chart_branches(pivot, ws.sines)
+
+
+@njit(cache=True)
 def fill_outputs(chain, ws, z, v, out):
     """The outputs (layout above) at the state ``ws`` was evaluated at."""
     n = chain.n
@@ -226,14 +262,9 @@ def fill_outputs(chain, ws, z, v, out):
         arm, index = arm_and_index(joint)
         out[THETA + joint] = ws.theta[arm, index]
         out[OMEGA + joint] = ws.theta_rate[arm, index]
+    payload_rate(ws, v, out[RATE:RATE + 3])
     for r in range(3):
-        acc = 0.0
-        for c in range(3):
-            acc += ws.g_theta[0, r, c] * ws.theta_rate[0, c]
-        for c in range(2 * n):
-            acc += ws.g_elastic[0, r, c] * v[3 + c]
         out[POSE + r] = ws.pose[0, r]
-        out[RATE + r] = acc
         out[CLOSURE + r] = ws.pose[0, r] - ws.pose[1, r]
     out[CLOSURE + 2] = wrap(out[CLOSURE + 2])
     energy = 0.0
@@ -286,14 +317,14 @@ def remember(chain, ws, z, v, memo):
 
 
 @njit(cache=True)
-def snapshot(model, pivot, branch, z, v, tau):
+def snapshot(model, pivot, branch, second_branch, z, v, tau):
     """What the plant's methods read at one state, in one call: (status, M, f(z, z', tau),
     outputs (layout above), d theta / dz (6 x dof), turning sines (joint order)).
     ``model``: the chain model packed by :func:`plant.chain.pack`."""
     chain = unpack(model, False)
     ws = workspace(chain.n)
     outputs = np.zeros(OUTPUTS)
-    status = evaluate(chain, pivot, branch, z, v, ws)
+    status = evaluate(chain, pivot, branch, second_branch, z, v, ws)
     if status == OK:
         fill_outputs(chain, ws, z, v, outputs)
         for c in range(z.shape[0]):

@@ -151,8 +151,8 @@ def invert(a):
 
 @njit(cache=True)
 def wrap(angle):
-    """``angle`` on (-pi, pi]."""
-    return math.atan2(math.sin(angle), math.cos(angle))
+    """``angle`` on [-pi, pi)."""
+    return angle - 2.0 * math.pi * math.floor((angle + math.pi) / (2.0 * math.pi))
 
 
 @njit(cache=True)
@@ -184,15 +184,21 @@ def solve_dyad(first, second, target, branch):
 
 
 @njit(cache=True)
+def wrist_target(geometry, pose):
+    """The arm's wrist frame for the payload pose ``pose``, from its shoulder (x, y, angle)."""
+    psi = pose[2] + geometry.wrist_offset
+    half = geometry.half_length
+    return (pose[0] - half * math.cos(psi) - geometry.base[0], pose[1] - half * math.sin(psi) - geometry.base[1],
+            psi)
+
+
+@njit(cache=True)
 def inverse(geometry, pose, q, branch, theta):
     """Joint angles ``theta`` (3, arm order) that put the arm's wrist on the payload pose
     ``pose`` with modal coordinates ``q`` (2n), the elbow turning to ``branch`` (+1 / -1).
     Returns (reached, s), s the sine of the elbow's turn (0 = fully stretched or folded)."""
-    psi = pose[2] + geometry.wrist_offset
-    half = geometry.half_length
-    target = (pose[0] - half * math.cos(psi) - geometry.base[0],
-              pose[1] - half * math.sin(psi) - geometry.base[1], psi)
-    a, b, c, s, reached = solve_dyad(link(geometry, 0, q), link(geometry, 1, q), target, branch)
+    a, b, c, s, reached = solve_dyad(link(geometry, 0, q), link(geometry, 1, q), wrist_target(geometry, pose),
+                                     branch)
     theta[0] = a
     theta[1] = b
     theta[2] = c

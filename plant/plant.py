@@ -31,8 +31,9 @@ COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "cha
 class PlantOutputs:
     """The plant's signals at one instant (testbed.md "Signals"), in SI units.
 
-    theta / omega are in joint order 1..6 (theta on (-pi, pi]), strain in gauge order 1..8
-    (B1, B2, B5, B4), payload_phi on (-pi, pi]. ``closure_error`` is arm 1's payload pose minus
+    theta / omega are in joint order 1..6, each angle within 180 deg of its value in the
+    plant's initial configuration (``parameters.initial_payload_pose``), strain in gauge order
+    1..8 (B1, B2, B5, B4), payload_phi on (-pi, pi]. ``closure_error`` is arm 1's payload pose minus
     arm 2's (m, m, rad); ``energy`` is the mechanical (kinetic plus elastic, plus end stops')
     energy in J.
     """
@@ -49,46 +50,53 @@ class PlantOutputs:
 
 @dataclass
 class PlantState:
-    """Everything needed to continue a run exactly: time, the chart and its coordinates z, z'
-    (:class:`plant.chain.Chart`), the step size and the counters."""
+    """Everything needed to continue a run exactly: time, the coordinates z, z' in ``chart``
+    (:class:`plant.chain.Chart`), the step size and the counters.
+
+    A state built with ``chart=None`` is in the chart the plant is in when it is set
+    (for perturbing z of a state taken with :meth:`Plant.get_state`).
+    """
 
     time: float
     z: np.ndarray
     z_rate: np.ndarray
     step_size: float
-    chart: Chart
     counters: np.ndarray = field(default_factory=lambda: np.zeros(len(COUNTERS), dtype=np.int64))
+    chart: Chart | None = None
 
     def copy(self) -> PlantState:
-        return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.chart,
-                          self.counters.copy())
+        return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.counters.copy(),
+                          self.chart)
 
     def to_array(self) -> np.ndarray:
-        """A flat float64 array (for FMU state serialization)."""
-        return np.concatenate(([self.time, self.step_size, self.chart.pivot, self.chart.branch], self.z,
-                               self.z_rate, self.counters.astype(np.float64)))
+        """A flat float64 array (for FMU state serialization); the chart must be known."""
+        if self.chart is None:
+            raise ParameterError("a plant state without its chart cannot be serialized: take it from "
+                                 "Plant.get_state()")
+        chart_ = self.chart
+        return np.concatenate(([self.time, self.step_size, chart_.pivot, chart_.branch, chart_.second_branch],
+                               self.z, self.z_rate, self.counters.astype(np.float64)))
 
     @classmethod
     def from_array(cls, data: np.ndarray, dof: int) -> PlantState:
         data = np.asarray(data, dtype=np.float64)
-        size = 4 + 2 * dof + len(COUNTERS)
+        size = 5 + 2 * dof + len(COUNTERS)
         if data.shape != (size,):
             raise ParameterError(f"plant state of shape {data.shape}: expected ({size},) "
                                  f"for {dof} degrees of freedom")
-        return cls(float(data[0]), data[4:4 + dof].copy(), data[4 + dof:4 + 2 * dof].copy(),
-                   float(data[1]), Chart(int(data[2]), int(data[3])), data[4 + 2 * dof:].astype(np.int64))
+        return cls(float(data[0]), data[5:5 + dof].copy(), data[5 + dof:5 + 2 * dof].copy(), float(data[1]),
+                   data[5 + 2 * dof:].astype(np.int64), Chart(int(data[2]), int(data[3]), int(data[4])))
 
 
 class Plant:
     """Two flexible three-joint arms holding one rigid payload (testbed.md).
 
-    Generalized coordinates z = (three joint angles, q_B1, q_B2, q_B5, q_B4) in a coordinate
-    chart (:mod:`plant.chain`): the angles of three consecutive joints of the closed loop and
-    each beam's modal coordinates (tip deflections in m); the other three joint angles follow
-    in closed form, so the loop closes at every output. The chart is part of the state
-    (``get_state().chart``, :meth:`coordinate_names`) and changes during a run before its
-    coordinates become singular; a run starts with arm 1's joint angles wherever those are
-    well conditioned.
+    Generalized coordinates z = (three coordinates of the chart, q_B1, q_B2, q_B5, q_B4): each
+    beam's modal coordinates (tip deflections in m) after three that depend on the coordinate
+    chart (:mod:`plant.chain`, ``get_state().chart``, :meth:`coordinate_names`): the payload
+    pose (x, y, phi) wherever both elbows are well bent, else three joint angles of the loop.
+    The other joint angles follow in closed form, so the loop closes at every output. The
+    plant changes charts between integration steps, before the current one degenerates.
     """
 
     def __init__(self, parameters: PlantParameters | None = None):
@@ -96,7 +104,7 @@ class Plant:
         self.model: Model = build_model(self.parameters)
         p = self.parameters
         self._chain = chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
-                                        p.joint_stop_damping)
+                                        p.joint_stop_damping, self._initial_angles())
         self._packed = chain.pack(self._chain)
         self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
         self._zero_torque = np.zeros(6)
@@ -127,9 +135,10 @@ class Plant:
         return {name: int(value) for name, value in zip(COUNTERS, self._state.counters)}
 
     def coordinate_names(self) -> list[str]:
-        """What each entry of z means in the current chart: theta_j (rad), q_<body>_<mode> (m)."""
+        """What each entry of z means in the current chart: payload_x, payload_y, payload_phi
+        (m, rad) or theta_j (rad), then q_<body>_<mode> (m)."""
         modes = [f"q_{body}_{k}" for arm in ARM_BODIES for body in arm for k in range(1, self.model.n + 1)]
-        return [f"theta_{j}" for j in self.chart.independent_joints] + modes
+        return list(self.chart.coordinates) + modes
 
     def reset(self, payload_pose=None, elastic=None, payload_rate=None, elastic_rate=None,
               time: float = 0.0) -> None:
@@ -146,7 +155,7 @@ class Plant:
         q_rate = np.zeros(4 * n) if elastic_rate is None else _vector(elastic_rate, 4 * n, "elastic_rate")
         z = np.zeros(self.dof)
         v = np.zeros(self.dof)
-        status, arm, pivot, branch, theta, sines = chain.from_payload(
+        status, arm, pivot, branch, second_branch, theta, sines = chain.from_payload(
             self._chain, pose, pose_rate, q, q_rate, np.array(self.parameters.elbow_signs, dtype=float), z, v)
         where = f"payload pose {pose.tolist()} with these elastic coordinates"
         if status == 1:
@@ -157,31 +166,34 @@ class Plant:
                                      f"payload rate {pose_rate.tolist()} does not determine its joint rates")
         if status == 3:
             raise ConfigurationError(f"{where}: {_mechanism_text(_joint_order(theta), sines)}")
-        state = PlantState(float(time), z, v, INITIAL_STEP, Chart(int(pivot) + 1, int(branch)))
+        state = PlantState(float(time), z, v, INITIAL_STEP, chart=_chart(pivot, branch, second_branch))
         self._snapshot(state.z, state.z_rate, state.chart)  # raises ConfigurationError if it cannot close
         self._state = state
 
     def set_chart(self, pivot: int) -> None:
-        """Express the current state in the chart whose pivot is joint ``pivot`` (1..6); the
-        physical state does not change. Refused where the loop runs (nearly) straight through
-        that joint: that chart is singular there."""
-        if pivot not in range(1, 7):
-            raise ParameterError(f"pivot = {pivot!r}: expected a joint number 1..6")
+        """Express the current state in another chart: 0 the payload pose, 1..6 the joint chart
+        with that pivot joint; the physical state does not change. Refused where that chart is
+        singular (an elbow, for the payload chart, or the pivot stretched or folded)."""
+        if pivot not in range(7):
+            raise ParameterError(f"pivot = {pivot!r}: expected 0 (the payload chart) or a joint number 1..6")
         s = self._state
         _, _, values, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
-        theta = values[kernel.THETA:kernel.THETA + 6]
-        omega = values[kernel.OMEGA:kernel.OMEGA + 6]
-        if abs(sines[pivot - 1]) < chain.MECHANISM_SINGULAR_BELOW:
-            raise ConfigurationError(f"the chart with pivot joint {pivot} is singular here: the loop "
-                                     f"turns there by asin({sines[pivot - 1]:.1e})")
-        chart_ = Chart(pivot, 1 if sines[pivot - 1] > 0.0 else -1)
-        joints = [j - 1 for j in chart_.independent_joints]
+        code = chain.PAYLOAD if pivot == 0 else pivot - 1
+        if chain.chart_measure(code, sines) < chain.MECHANISM_SINGULAR_BELOW:
+            raise ConfigurationError(f"the chart {pivot} is singular here: turning sines at joints 1..6 "
+                                     f"{np.round(sines, 4).tolist()}")
+        chart_ = _chart(code, *chain.chart_branches(code, sines))
         z = s.z.copy()
         v = s.z_rate.copy()
-        z[0:3] = theta[joints]
-        v[0:3] = omega[joints]
+        if pivot == 0:
+            z[0:3] = values[kernel.POSE:kernel.POSE + 3]
+            v[0:3] = values[kernel.RATE:kernel.RATE + 3]
+        else:
+            joints = [j - 1 for j in chart_.independent_joints]
+            z[0:3] = values[kernel.THETA:kernel.THETA + 6][joints]
+            v[0:3] = values[kernel.OMEGA:kernel.OMEGA + 6][joints]
         self._snapshot(z, v, chart_)
-        self._state = PlantState(s.time, z, v, s.step_size, chart_, s.counters.copy())
+        self._state = PlantState(s.time, z, v, s.step_size, s.counters.copy(), chart_)
 
     def get_state(self) -> PlantState:
         return self._state.copy()
@@ -190,10 +202,15 @@ class Plant:
         if state.z.shape != (self.dof,) or state.z_rate.shape != (self.dof,):
             raise ParameterError(f"state with z of shape {state.z.shape}: this plant has "
                                  f"{self.dof} degrees of freedom")
-        chart_ = state.chart
-        if not (isinstance(chart_, Chart) and chart_.pivot in range(1, 7) and chart_.branch in (-1, 1)):
-            raise ParameterError(f"state with chart {chart_!r}: expected Chart(pivot 1..6, branch +1 or -1)")
-        self._state = state.copy()
+        chart_ = self.chart if state.chart is None else state.chart
+        if not (isinstance(chart_, Chart) and chart_.pivot in range(7) and chart_.branch in (-1, 1)
+                and chart_.second_branch in ((-1, 1) if chart_.pivot == 0 else (0,))):
+            raise ParameterError(f"state with chart {chart_!r}: expected Chart(0, +-1, +-1) (the payload "
+                                 "pose) or Chart(pivot 1..6, +-1)")
+        counters = np.zeros(len(COUNTERS), dtype=np.int64)
+        counters[:min(len(COUNTERS), state.counters.size)] = state.counters[:len(COUNTERS)]
+        self._state = PlantState(float(state.time), np.array(state.z, dtype=float), np.array(state.z_rate, dtype=float),
+                                 float(state.step_size), counters, chart_)
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self, dt: float, tau) -> None:
@@ -206,14 +223,15 @@ class Plant:
         counters = s.counters.copy()
         if self._memo_state is not s:
             self._memo[0] = 0.0
-        z, v, pivot, branch, status, h_next = integrator.advance(
-            self._packed, s.chart.pivot - 1, float(s.chart.branch), s.z, s.z_rate, float(dt), s.step_size,
+        z, v, (pivot, branch, second_branch), status, h_next = integrator.advance(
+            self._packed, s.chart.pivot - 1, float(s.chart.branch), float(s.chart.second_branch), s.z, s.z_rate,
+            float(dt), s.step_size,
             tau, p.rtol, p.atol_position, p.atol_velocity, p.atol_joint_rate, MAX_INTERNAL_STEPS, counters,
             self._memo)
         if status != kernel.OK:
             raise self._step_error(status, dt)
-        chart_ = s.chart if (pivot + 1, branch) == s.chart else Chart(int(pivot) + 1, int(branch))
-        self._state = PlantState(s.time + dt, z, v, h_next, chart_, counters)
+        chart_ = s.chart if (pivot + 1, branch, second_branch) == s.chart else _chart(pivot, branch, second_branch)
+        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_)
         self._memo_state = self._state
 
     # -- outputs ----------------------------------------------------------------------------
@@ -263,10 +281,21 @@ class Plant:
         return self.outputs().energy
 
     # -- internals --------------------------------------------------------------------------
+    def _initial_angles(self) -> np.ndarray | None:
+        """Joint angles 1..6 at the initial payload pose (None if it is out of reach: reset
+        will say so), the references the reported angles stay within pi of."""
+        z = np.zeros(self.dof)
+        status, _, _, _, _, theta, _ = chain.from_payload(
+            chain.chain_model(self.model), np.array(self.parameters.initial_payload_pose, dtype=float),
+            np.zeros(3), np.zeros(4 * self.model.n), np.zeros(4 * self.model.n),
+            np.array(self.parameters.elbow_signs, dtype=float), z, z.copy())
+        return _joint_order(theta) if status == 0 else None
+
     def _snapshot(self, z, v, chart_: Chart, tau=None):
         """The kernel's (M, f(z, z', tau), outputs (plant.kernel's layout), d theta / dz,
         turning sines) at (z, z') in ``chart_``."""
         status, *values = kernel.snapshot(self._packed, chart_.pivot - 1, float(chart_.branch),
+                                          float(chart_.second_branch),
                                           np.ascontiguousarray(z, dtype=float),
                                           np.ascontiguousarray(v, dtype=float),
                                           self._zero_torque if tau is None else tau)
@@ -286,6 +315,11 @@ class Plant:
         return StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; joint angles "
                          f"theta_1..theta_6 = ({angles}) deg, coordinates {self.coordinate_names()[:3]}; "
                          "the state is kept from before the step", s.time, theta)
+
+
+def _chart(code: int, branch: float, second_branch: float) -> Chart:
+    """The :class:`Chart` of the kernel's (pivot code, branch, second_branch)."""
+    return Chart(0 if code == chain.PAYLOAD else int(code) + 1, int(branch), int(second_branch))
 
 
 def _joint_order(theta_arms) -> np.ndarray:

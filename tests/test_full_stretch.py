@@ -122,22 +122,25 @@ def test_the_loop_stays_closed_through_the_passage(rigid_passage):
 
 
 def test_the_chart_follows_arm_2_through_its_stretch():
-    """Arm 2's elbow is dependent in the starting chart (z = arm 1's angles): the plant moves
-    the pivot before that chart degenerates, and the run repeats bit for bit from a state
+    """The plant starts in the payload chart, leaves it before arm 2's stretch degenerates it,
+    comes back once both elbows are bent again, and the run repeats bit for bit from a state
     saved just before the change."""
     plant = Plant(default_parameters(modes_per_beam=2))
-    assert plant.chart.pivot == 5 and plant.coordinate_names()[:3] == ["theta_1", "theta_2", "theta_3"]
+    assert plant.chart.pivot == 0 and plant.coordinate_names()[:3] == ["payload_x", "payload_y", "payload_phi"]
+    np.testing.assert_array_equal(plant.get_state().z[0:3], plant.parameters.initial_payload_pose)
     states, outputs = [], []
     for k in range(750):
         states.append(plant.get_state())
         plant.step(0.002, stretch_torque(2, (k + 0.5) * 0.002))
         outputs.append(plant.outputs())
+    states.append(plant.get_state())
     charts = [s.chart for s in states]
-    change = next(k for k in range(1, len(charts)) if charts[k] != charts[k - 1])
-    assert plant.counters["chart_changes"] >= 1 and charts[change].pivot != 5
-    # where the chart changed, arm 2's elbow (joint 5) was near full stretch; theta_5 crosses 0
-    assert abs(outputs[change - 1].theta[4]) < np.radians(20)
+    changes = [k for k in range(1, len(charts)) if charts[k] != charts[k - 1]]
+    assert len(changes) >= 2 and charts[changes[0]].pivot != 0 and charts[-1].pivot == 0
+    # where it left the payload chart, arm 2's elbow (joint 5) was near full stretch; theta_5 crosses 0
+    assert abs(outputs[changes[0] - 1].theta[4]) < np.radians(20)
     assert np.count_nonzero(np.diff(np.sign([o.theta[4] for o in outputs]))) >= 2
+    change = changes[0]
     plant.set_state(states[change - 5])
     for k in range(change - 5, change + 20):
         plant.step(0.002, stretch_torque(2, (k + 0.5) * 0.002))
@@ -168,11 +171,11 @@ def test_set_chart_changes_coordinates_not_the_state():
     plant = Plant(default_parameters(modes_per_beam=2))
     plant.reset(elastic=np.linspace(-2e-3, 2e-3, 8), payload_rate=(0.05, -0.02, 0.1))
     before = plant.outputs()
-    for pivot in (1, 2, 3, 4, 6, 5):
+    for pivot in (1, 2, 3, 4, 6, 5, 0):
         plant.set_chart(pivot)
         out = plant.outputs()
         assert plant.chart.pivot == pivot
-        assert plant.coordinate_names()[:3] == [f"theta_{j}" for j in Chart(pivot, 1).independent_joints]
+        assert tuple(plant.coordinate_names()[:3]) == Chart(pivot, 1).coordinates
         np.testing.assert_allclose(out.theta, before.theta, atol=1e-13)
         np.testing.assert_allclose(out.omega, before.omega, atol=1e-12)
         assert out.energy == pytest.approx(before.energy, rel=1e-12)
@@ -229,7 +232,7 @@ def test_a_collinear_configuration_is_refused_at_reset():
 
 def test_one_arm_fully_stretched_is_a_regular_configuration():
     """Exactly stretched at reset (arm 1's wrist at its full reach): the plant starts there
-    in a chart with arm 1 independent, and moves on."""
+    in a joint chart (the payload chart is singular there), and moves on."""
     plant = Plant(default_parameters(modes_per_beam=2))
     model = plant.model
     reach = model.geometry[0, :3].sum() + model.geometry[1, :3].sum()
@@ -238,7 +241,7 @@ def test_one_arm_fully_stretched_is_a_regular_configuration():
     pose = (wrist_3[0] - model.payload[4] * np.cos(phi), wrist_3[1] - model.payload[4] * np.sin(phi), phi)
     plant.reset(payload_pose=pose)
     assert abs(plant.outputs().theta[1]) < 1e-6
-    assert 2 not in plant.chart.dependent_joints
+    assert plant.chart.pivot not in (0, 2)
     for k in range(100):
         plant.step(0.002, [0.0, -1.0, 0.0, 0.0, 0.0, 0.0])
     assert plant.outputs().theta[1] < -1e-3  # through to the other side

@@ -2,8 +2,8 @@
 
 The reference (tests/reference/rigid_chain.py) was written from testbed.md alone: joint
 coordinates, Lagrange's equations with numerically differentiated Jacobians and Christoffel
-symbols, loop closure by multipliers. The plant uses minimal coordinates instead: three joint
-angles of the loop (which three: its chart) with the other three in closed form.
+symbols, loop closure by multipliers. The plant uses minimal coordinates instead: the payload
+pose or three joint angles of the loop (its chart), the other angles in closed form.
 """
 
 from __future__ import annotations
@@ -36,13 +36,18 @@ def test_accelerations_match(reference, rigid_plant, seed):
     out = rigid_plant.outputs()
     np.testing.assert_allclose(out.theta, reference.joint_angles(pose), atol=1e-12)
     np.testing.assert_allclose(reference.payload_velocity(out.theta, out.omega), rate, atol=1e-9)
-    expected = reference.acceleration(out.theta, out.omega, tau)
+    joint_acceleration = reference.acceleration(out.theta, out.omega, tau)
+    payload_acceleration = reference.payload_acceleration(out.theta, out.omega, tau)
     kinetic = reference.kinetic_energy(out.theta, out.omega)
-    for pivot in range(1, 7):  # in every chart: z'' holds the independent joints' accelerations
+    # in every chart z'' holds the payload's (chart 0) or the independent joints' accelerations
+    for pivot in (0, 1, 2, 3, 4, 5, 6):
         rigid_plant.set_chart(pivot)
-        joints = [j - 1 for j in rigid_plant.chart.independent_joints]
+        if pivot == 0:
+            expected = payload_acceleration
+        else:
+            expected = joint_acceleration[[j - 1 for j in rigid_plant.chart.independent_joints]]
         actual = rigid_plant.acceleration(tau)[0:3]
-        np.testing.assert_allclose(actual, expected[joints], rtol=1e-6, atol=1e-6 * np.max(np.abs(expected)))
+        np.testing.assert_allclose(actual, expected, rtol=1e-6, atol=1e-6 * np.max(np.abs(expected)))
         assert rigid_plant.energy() == pytest.approx(kinetic, rel=1e-8)
 
 
