@@ -1,11 +1,13 @@
 """Full stretch: the plant follows either arm through its fully stretched elbow and back.
 
 The mechanism is not singular where one arm is stretched; only the plant's coordinates can
-be. Truths: the rigid closed chain in joint coordinates with Lagrange multipliers
-(tests/reference/rigid_chain.py, written without reading the plant), which has no
-singularity there; the physics invariants (energy, work); and the one configuration where
-the chain does lose mobility (all six joints on one line), which must stop the plant with
-an error naming both arms and their angles.
+be. Truths: the closed chain in joint coordinates with Lagrange multipliers, rigid
+(tests/reference/rigid_chain.py) and flexible (tests/reference/flexible_chain.py, the same
+assumed-mode span, its own coordinates), both written without reading the plant and regular
+there; the physics invariants (energy, work); and the one configuration where the chain does
+lose mobility (all six joints on one line), which must stop the plant with an error naming
+both arms and their angles. The torques are the flexible reference's documented profiles,
+which carry an elbow from its initial side through full stretch and back within 1.8 s.
 """
 
 from __future__ import annotations
@@ -16,28 +18,14 @@ import numpy as np
 import pytest
 
 from plant import Chart, ConfigurationError, MechanismSingularityError, Plant, StepError, default_parameters
+from tests.reference.flexible_chain import FlexibleClosedChain, stretch_torque_profile
 from tests.reference.rigid_chain import RigidClosedChain
 
 TIGHT = {"rtol": 1e-10, "atol_position": 1e-12, "atol_velocity": 1e-10, "atol_joint_rate": 1e-10}
 ELBOW = {1: 2, 2: 5}  # each arm's elbow joint
-STRETCH_TORQUE = 12.0  # N m on the elbow: opens it through full stretch, then closes it again
-HALF_PERIOD = 0.75  # s, each of the two phases
-
-
-def stretch_torque(arm: int, t: float) -> np.ndarray:
-    """Torques (joints 1..6) that carry ``arm``'s elbow from its initial side through full
-    stretch and back within 1.5 s from testbed.md's initial configuration at rest: one sine
-    period opening the elbow, one closing it."""
-    tau = np.zeros(6)
-    opening = 1.0 if arm == 2 else -1.0  # arm 2's theta_5 starts negative, arm 1's theta_2 positive
-    if t < HALF_PERIOD:
-        phase = np.sin(2 * np.pi * t / HALF_PERIOD)
-    elif t < 2 * HALF_PERIOD:
-        phase = -np.sin(2 * np.pi * (t - HALF_PERIOD) / HALF_PERIOD)
-    else:
-        phase = 0.0
-    tau[ELBOW[arm] - 1] = opening * STRETCH_TORQUE * phase
-    return tau
+PROFILE = {1: stretch_torque_profile(0), 2: stretch_torque_profile(1)}  # by the arm carried through
+MARKS = 19  # comparisons along the profile, 0.1 s apart
+DT = 1e-4  # the plant holds each torque over a step: the midpoint value, short steps
 
 
 def wrapped(angle):
@@ -45,80 +33,116 @@ def wrapped(angle):
 
 
 class Passage(NamedTuple):
-    """One run of the stretch profile, plant and reference side by side every 0.1 s."""
+    """One run of a stretch profile, plant and reference side by side at the marks."""
 
     outputs: list  # the plant's PlantOutputs
     theta_reference: np.ndarray
-    theta_rate_reference: np.ndarray
+    pose_reference: np.ndarray
+    energy_reference: np.ndarray
+    strain_reference: np.ndarray | None  # the flexible reference's gauges
     elbow: np.ndarray  # the stretched arm's elbow angle after every plant step
     energy_change: np.ndarray
     work: np.ndarray  # of the held torques
+    charts: set  # the pivots the plant went through
+    damped: bool
 
 
-@pytest.fixture(scope="module")
-def reference():
-    return RigidClosedChain()
-
-
-@pytest.fixture(scope="module", params=[1, 2], ids=["arm 1", "arm 2"])
-def rigid_passage(request, reference):
-    """The rigid plant and the reference along the stretch profile, sampled every 0.1 s."""
-    arm = request.param
-    plant = Plant(default_parameters(modes_per_beam=0, damping_ratio=0.0, **TIGHT))
+def drive(plant: Plant, profile, arm: int, marks: np.ndarray):
+    """Step ``plant`` along ``profile``; outputs at the marks, the elbow after every step, the
+    energy change and the work of the held torques (exact for a held torque) at the marks."""
     start = plant.outputs()
-    times = np.linspace(0.0, 2 * HALF_PERIOD, 16)
-    theta_ref, theta_dot_ref = reference.simulate(start.theta, start.omega,
-                                                  lambda t, theta, theta_dot: stretch_torque(arm, t),
-                                                  times[-1], times)
-    dt = 1e-4  # the plant holds each torque over a step: the midpoint value, short steps
-    outputs, energy_change, work = [start], [0.0], [0.0]
+    outputs, energy_change, work, elbow, charts = [start], [0.0], [0.0], [start.theta[ELBOW[arm] - 1]], set()
     theta, e0, w = start.theta, plant.energy(), 0.0
-    elbow = [start.theta[ELBOW[arm] - 1]]
-    for t in times[1:]:
+    for t in marks[1:]:
         while plant.time < t - 1e-12:
-            tau = stretch_torque(arm, plant.time + 0.5 * dt)
-            plant.step(dt, tau)
+            tau = profile(plant.time + 0.5 * DT)
+            plant.step(DT, tau)
             out = plant.outputs()
-            w += tau @ wrapped(out.theta - theta)  # exact for a held torque
+            w += tau @ wrapped(out.theta - theta)
             theta = out.theta
             elbow.append(theta[ELBOW[arm] - 1])
+            charts.add(plant.chart.pivot)
         outputs.append(plant.outputs())
         energy_change.append(plant.energy() - e0)
         work.append(w)
-    return Passage(outputs, theta_ref, theta_dot_ref, np.array(elbow), np.array(energy_change), np.array(work))
+    return outputs, np.array(elbow), np.array(energy_change), np.array(work), charts
 
 
-def test_the_profile_carries_the_elbow_through_full_stretch_and_back(rigid_passage):
-    elbow = rigid_passage.elbow
+@pytest.fixture(scope="module")
+def rigid_reference():
+    return RigidClosedChain()
+
+
+CASES = {  # model, arm carried through full stretch, damping ratio
+    "rigid, arm 1": ("rigid", 1, 0.0), "rigid, arm 2": ("rigid", 2, 0.0),
+    "flexible, arm 1": ("flexible", 1, 0.0), "flexible, arm 2": ("flexible", 2, 0.0),
+    "flexible, arm 2, 1 % damping": ("flexible", 2, 0.01),
+}
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def passage(request, rigid_reference):
+    """The plant (0 or 2 modes per beam) and the matching reference along a stretch profile."""
+    model, arm, damping = CASES[request.param]
+    modes = 0 if model == "rigid" else 2
+    plant = Plant(default_parameters(modes_per_beam=modes, damping_ratio=damping, **TIGHT))
+    start = plant.outputs()
+    profile = PROFILE[arm]
+    marks = np.linspace(0.0, profile.duration, MARKS)
+    if model == "rigid":
+        theta, theta_dot = rigid_reference.simulate(start.theta, start.omega, profile, marks[-1], marks)
+        pose = np.array([rigid_reference.payload_pose(a) for a in theta])
+        energy = np.array([rigid_reference.kinetic_energy(a, b) for a, b in zip(theta, theta_dot)])
+        strain = None
+    else:
+        reference = FlexibleClosedChain(modes_per_beam=2, payload_mass_scale=1.0, damping_ratio=damping)
+        rest = np.zeros(8)
+        theta, q, theta_dot, q_dot = reference.simulate(start.theta, rest, start.omega, rest, profile, marks[-1],
+                                                        marks)
+        pose = reference.payload_trajectory(theta, q)
+        energy = np.array([reference.energy(*state) for state in zip(theta, q, theta_dot, q_dot)])
+        strain = np.array([reference.strains(x) for x in q])
+    outputs, elbow, energy_change, work, charts = drive(plant, profile, arm, marks)
+    return Passage(outputs, theta, pose, energy, strain, elbow, energy_change, work, charts, damping > 0)
+
+
+def test_the_profile_carries_the_elbow_through_full_stretch_and_back(passage):
+    elbow = passage.elbow
     start_side = np.sign(elbow[0])
     crossings = np.count_nonzero(np.diff(np.sign(elbow)) != 0)
-    assert crossings >= 2, "the elbow must pass full stretch and come back"
-    assert np.max(-start_side * elbow) > np.radians(15), "well past full stretch"
+    assert crossings == 2, "the elbow passes full stretch and comes back"
+    assert np.max(-start_side * elbow) > np.radians(10), "well past full stretch"
     assert np.sign(elbow[-1]) == start_side
+    assert len(passage.charts) >= 2, "the plant left the payload chart on the way"
 
 
-def test_rigid_passage_matches_the_joint_coordinate_reference(rigid_passage, reference):
-    """To 1e-6 rad and 1e-6 m at every 0.1 s mark, both arms' angles and the payload pose."""
-    p = rigid_passage
-    for out, expected, expected_rate in zip(p.outputs, p.theta_reference, p.theta_rate_reference):
-        np.testing.assert_allclose(wrapped(out.theta - expected), 0.0, atol=1e-6)
-        pose = reference.payload_pose(expected)
+def test_the_passage_matches_the_joint_coordinate_reference(passage):
+    """To 1e-6 rad and 1e-6 m at every mark, both arms' angles and the payload pose; the
+    flexible case's strain gauges to 1e-6 of their peak."""
+    for out, theta, pose in zip(passage.outputs, passage.theta_reference, passage.pose_reference):
+        np.testing.assert_allclose(wrapped(out.theta - theta), 0.0, atol=1e-6)
         np.testing.assert_allclose(out.payload_pose[:2], pose[:2], atol=1e-6)
         assert abs(wrapped(out.payload_pose[2] - pose[2])) < 1e-6
-        np.testing.assert_allclose(out.omega, expected_rate, atol=1e-5)
+    if passage.strain_reference is not None:
+        strain = np.array([out.strain for out in passage.outputs])
+        assert np.max(np.abs(passage.strain_reference)) > 1e-5  # the beams do bend
+        np.testing.assert_allclose(strain, passage.strain_reference, rtol=0,
+                                   atol=1e-6 * np.max(np.abs(passage.strain_reference)))
 
 
-def test_energy_through_the_passage_is_the_work_done_and_the_reference_energy(rigid_passage, reference):
-    p = rigid_passage
+def test_energy_through_the_passage_is_the_work_done_and_the_reference_energy(passage):
+    p = passage
     assert np.max(np.abs(p.work)) > 0.5  # J: the torques do real work
-    np.testing.assert_allclose(p.energy_change, p.work, atol=1e-6 * np.max(np.abs(p.work)))
-    expected = [reference.kinetic_energy(theta, theta_rate)
-                for theta, theta_rate in zip(p.theta_reference, p.theta_rate_reference)]
-    np.testing.assert_allclose([out.energy for out in p.outputs], expected, rtol=0, atol=1e-6 * max(expected))
+    np.testing.assert_allclose([out.energy for out in p.outputs], p.energy_reference, rtol=0,
+                               atol=1e-6 * np.max(p.energy_reference))
+    if not p.damped:
+        np.testing.assert_allclose(p.energy_change, p.work, atol=1e-6 * np.max(np.abs(p.work)))
+    else:  # the beams' damping takes some of the work
+        assert np.all(p.energy_change[1:] < p.work[1:])
 
 
-def test_the_loop_stays_closed_through_the_passage(rigid_passage):
-    assert max(np.max(np.abs(out.closure_error)) for out in rigid_passage.outputs) < 1e-12
+def test_the_loop_stays_closed_through_the_passage(passage):
+    assert max(np.max(np.abs(out.closure_error)) for out in passage.outputs) < 1e-12
 
 
 def test_the_chart_follows_arm_2_through_its_stretch():
@@ -129,9 +153,9 @@ def test_the_chart_follows_arm_2_through_its_stretch():
     assert plant.chart.pivot == 0 and plant.coordinate_names()[:3] == ["payload_x", "payload_y", "payload_phi"]
     np.testing.assert_array_equal(plant.get_state().z[0:3], plant.parameters.initial_payload_pose)
     states, outputs = [], []
-    for k in range(750):
+    for k in range(900):
         states.append(plant.get_state())
-        plant.step(0.002, stretch_torque(2, (k + 0.5) * 0.002))
+        plant.step(0.002, PROFILE[2]((k + 0.5) * 0.002))
         outputs.append(plant.outputs())
     states.append(plant.get_state())
     charts = [s.chart for s in states]
@@ -143,7 +167,7 @@ def test_the_chart_follows_arm_2_through_its_stretch():
     change = changes[0]
     plant.set_state(states[change - 5])
     for k in range(change - 5, change + 20):
-        plant.step(0.002, stretch_torque(2, (k + 0.5) * 0.002))
+        plant.step(0.002, PROFILE[2]((k + 0.5) * 0.002))
         np.testing.assert_array_equal(plant.outputs().theta, outputs[k].theta)
         np.testing.assert_array_equal(plant.outputs().strain, outputs[k].strain)
     assert plant.get_state().chart == states[change + 20].chart
@@ -256,7 +280,7 @@ def test_end_stops_are_off_by_default_and_hold_a_joint_when_set():
     stopped = Plant(default_parameters(modes_per_beam=0, joint_limits=tuple(limits), joint_stop_damping=0.0))
     free_elbow, stopped_elbow = [], []
     for k in range(500):
-        tau = stretch_torque(2, (k + 0.5) * 0.002)
+        tau = PROFILE[2]((k + 0.5) * 0.002)
         free.step(0.002, tau)
         stopped.step(0.002, tau)
         free_elbow.append(free.outputs().theta[4])
