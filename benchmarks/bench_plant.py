@@ -125,7 +125,7 @@ def main() -> None:
 
     for phase in ("sin", "cos"):
         profile = torques(phase)
-        tight = {"rtol": 1e-11, "atol_position": 1e-13, "atol_velocity": 1e-11, "atol_joint_rate": 1e-11}
+        tight = {"rtol": 1e-11, "atol_position": 1e-13, "atol_velocity": 1e-11}
         reference = sampled(plant, modes, profile, **tight)
         print(f"\nprofile {phase}(2 pi f t), {modes} modes per beam, dt = {DT * 1e3:g} ms, {DURATION:g} s")
         walls = {(name, mode): [] for name in packages for mode in ("step", "step+outputs")}

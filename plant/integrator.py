@@ -17,10 +17,6 @@ generalized force is affine in the held torques (:mod:`plant.kernel`), that eval
 in a memo across calls: the next call, with new torques, starts from it instead of evaluating
 the same state again, and the plant's outputs are read from it. It is exactly what evaluating
 there again would give, so a run restored from a saved state repeats bit for bit.
-
-The error norm weights each coordinate's error by atol + rtol |value|: the joint angles and
-the modal coordinates with ``atol_position``, the modal rates with ``atol_velocity``, the joint
-rates with ``atol_joint_rate`` (they carry the beams' vibration through the rotors).
 """
 
 from __future__ import annotations
@@ -94,7 +90,7 @@ def follow_chart(chain, pivot, branch, second_branch, z, v, tau, ws, a, counters
 
 @njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
 def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, rtol, atol_position,
-            atol_velocity, atol_joint_rate, max_steps, counters, memo):
+            atol_velocity, max_steps, counters, memo):
     """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch,
     second_branch); ``model``: the chain model packed by :func:`plant.chain.pack`.
 
@@ -121,8 +117,6 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     rv = np.empty(ndof)
     rhs = np.empty(ndof)
     sol = np.empty(ndof)
-    atol_v = np.full(ndof, atol_velocity)
-    atol_v[0:3] = atol_joint_rate
     z0 = z.copy()
     v0 = v.copy()
     a0 = np.empty(ndof)
@@ -217,7 +211,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                     ez += ROS_E[s] * uz[s, r]
                     ev += ROS_E[s] * uv[s, r]
                 sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
-                sv = atol_v[r] + rtol * max(abs(v0[r]), abs(v1[r]))
+                sv = atol_velocity + rtol * max(abs(v0[r]), abs(v1[r]))
                 err += (ez / sz) ** 2 + (ev / sv) ** 2
             err = math.sqrt(err / (2 * ndof))
             if not math.isfinite(err):

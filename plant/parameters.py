@@ -136,10 +136,11 @@ class PlantParameters:
 
     ``bodies`` maps "B1", "B2", "B4", "B5" to their Table 1 data; ``rotor_inertia`` holds
     Table 2 for joints 1..6. ``modes_per_beam`` = 0 gives the rigid model. Integration
-    tolerances ``rtol`` / ``atol_position`` (m, rad) / ``atol_velocity`` (m/s: the modal
-    rates) / ``atol_joint_rate`` (rad/s) control the plant's error-controlled integrator. ``joint_limits`` (off by default): six (lower, upper) pairs of
-    joint angles in rad (joints 1..6, within [-pi, pi]) where stiff spring-damper end stops
-    (``joint_stop_stiffness`` N m/rad, ``joint_stop_damping`` N m s/rad) push back.
+    tolerances ``rtol`` / ``atol_position`` / ``atol_velocity`` control the plant's
+    error-controlled integrator (absolute tolerances in m or rad, m/s or rad/s).
+    ``joint_limits`` (off by default): six (lower, upper) pairs of joint angles in rad (joints
+    1..6, within [-pi, pi]) where stiff spring-damper end stops (``joint_stop_stiffness``
+    N m/rad, ``joint_stop_damping`` N m s/rad) push back.
     """
 
     bodies: Mapping[str, FlexibleBody]
@@ -156,7 +157,6 @@ class PlantParameters:
     rtol: float = 1e-6
     atol_position: float = 1e-8
     atol_velocity: float = 1e-6
-    atol_joint_rate: float = 3e-6
     joint_limits: tuple[tuple[float, float], ...] | None = None
     joint_stop_stiffness: float = 1e4
     joint_stop_damping: float = 20.0
@@ -252,7 +252,7 @@ class PlantParameters:
             problems.append(f"beam_thickness = {self.beam_thickness!r} m: must be > 0")
         if len(self.gauge_fractions) != 2 or not all(0.0 <= g <= 1.0 for g in self.gauge_fractions):
             problems.append(f"gauge_fractions = {self.gauge_fractions!r}: two fractions in [0, 1] expected")
-        for name in ("rtol", "atol_position", "atol_velocity", "atol_joint_rate"):
+        for name in ("rtol", "atol_position", "atol_velocity"):
             if not getattr(self, name) > 0.0:
                 problems.append(f"{name} = {getattr(self, name)!r}: must be > 0")
         if tuple(abs(s) for s in self.elbow_signs) != (1.0, 1.0):

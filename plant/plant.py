@@ -226,7 +226,7 @@ class Plant:
         z, v, (pivot, branch, second_branch), status, h_next = integrator.advance(
             self._packed, s.chart.pivot - 1, float(s.chart.branch), float(s.chart.second_branch), s.z, s.z_rate,
             float(dt), s.step_size,
-            tau, p.rtol, p.atol_position, p.atol_velocity, p.atol_joint_rate, MAX_INTERNAL_STEPS, counters,
+            tau, p.rtol, p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters,
             self._memo)
         if status != kernel.OK:
             raise self._step_error(status, dt)

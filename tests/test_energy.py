@@ -10,7 +10,7 @@ from plant.modal import modal_analysis
 
 # The Rosenbrock-W integrator is L-stable and so slightly dissipative; its energy error
 # scales with the tolerance (about 1e-5 per 1e-8 of rtol when all modes ring).
-TIGHT = {"rtol": 1e-9, "atol_position": 1e-11, "atol_velocity": 1e-9, "atol_joint_rate": 1e-9}
+TIGHT = {"rtol": 1e-9, "atol_position": 1e-11, "atol_velocity": 1e-9}
 
 
 @pytest.mark.parametrize("modes", [0, 2, 3])

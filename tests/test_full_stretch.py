@@ -21,7 +21,7 @@ from plant import Chart, ConfigurationError, MechanismSingularityError, Plant, S
 from tests.reference.flexible_chain import FlexibleClosedChain, stretch_torque_profile
 from tests.reference.rigid_chain import RigidClosedChain
 
-TIGHT = {"rtol": 1e-10, "atol_position": 1e-12, "atol_velocity": 1e-10, "atol_joint_rate": 1e-10}
+TIGHT = {"rtol": 1e-10, "atol_position": 1e-12, "atol_velocity": 1e-10}
 ELBOW = {1: 2, 2: 5}  # each arm's elbow joint
 PROFILE = {1: stretch_torque_profile(0), 2: stretch_torque_profile(1)}  # by the arm carried through
 MARKS = 19  # comparisons along the profile, 0.1 s apart
@@ -177,7 +177,7 @@ def test_energy_is_conserved_through_a_free_passage_of_the_stretch():
     """No torque, no damping, three modes ringing: the payload's initial rate carries arm 2
     through full stretch (a chart change on the way); the energy drifts by less than 1e-6."""
     params = default_parameters(modes_per_beam=3, damping_ratio=0.0, rtol=1e-9, atol_position=1e-11,
-                                atol_velocity=1e-9, atol_joint_rate=1e-9)
+                                atol_velocity=1e-9)
     plant = Plant(params)
     plant.reset(elastic=np.full(12, 1e-3), payload_rate=(0.25, 0.15, -0.3))
     e0 = plant.energy()

@@ -23,7 +23,7 @@ def reference():
 @pytest.fixture
 def rigid_plant():
     return Plant(default_parameters(modes_per_beam=0, rtol=1e-10, atol_position=1e-12,
-                                    atol_velocity=1e-10, atol_joint_rate=1e-10))
+                                    atol_velocity=1e-10))
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -84,7 +84,7 @@ def test_rosenbrock_coefficients_satisfy_the_order_conditions():
 def test_error_falls_with_the_tolerance():
     def final_strain(rtol):
         plant = Plant(default_parameters(modes_per_beam=2, rtol=rtol, atol_position=rtol * 1e-2,
-                                         atol_velocity=rtol, atol_joint_rate=rtol))
+                                         atol_velocity=rtol))
         return _run(plant, 500)
 
     reference = final_strain(1e-11)
