@@ -121,7 +121,7 @@ def main() -> None:
         p.step(DT, np.zeros(6))
         p.outputs()
     print(f"import + first steps (kernel compile or cache load): {time.perf_counter() - start:.1f} s")
-    print(f"old = plant at {args.baseline[:10]} (payload-pose coordinates), new = this plant (joint-angle charts)")
+    print(f"old = plant at {args.baseline[:10]} (payload-pose coordinates), new = this plant (coordinate charts)")
 
     for phase in ("sin", "cos"):
         profile = torques(phase)

@@ -37,6 +37,7 @@ from .kernel import (
     acceleration,
     change_chart,
     elastic_matrices,
+    inspect,
     memo_parts,
     remember,
     solve_acceleration,
@@ -76,9 +77,12 @@ RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES = range(5)
 
 @njit(cache=True)
 def follow_chart(chain, pivot, branch, second_branch, z, v, tau, ws, a, counters):
-    """After an evaluation at (z, z') that left ``ws`` and z'' in ``a``: continue in the chart
-    :func:`plant.chain.next_chart` picks (z, z', a and ws re-expressed there if it changes).
-    Returns (status, pivot, branch, second_branch)."""
+    """After an evaluation at (z, z') that left ``ws`` and z'' in ``a``: stop where the chain
+    loses mobility, else continue in the chart :func:`plant.chain.next_chart` picks (z, z', a
+    and ws re-expressed there if it changes). Returns (status, pivot, branch, second_branch)."""
+    status = inspect(chain, ws)
+    if status != OK:
+        return status, pivot, branch, second_branch
     new = next_chart(pivot, ws.sines)
     if new == pivot:
         return OK, pivot, branch, second_branch

@@ -141,16 +141,13 @@ def project_arm(ws, i, n):
 @njit(cache=True)
 def evaluate(chain, pivot, branch, second_branch, z, v, ws):
     """M(z), f(z, z', 0) and J = d theta / dz into ``ws`` in the chart (pivot, branch,
-    second_branch), with the configuration, joint rates and turning sines. Returns a status."""
+    second_branch), with the configuration and joint rates. Returns a status."""
     n = chain.n
     nx = 3 + 2 * n
     loop_links(chain, z, ws.links)
     if not loop_angles(chain, pivot, branch, second_branch, z, ws.links, ws.phi):
         return OUT_OF_CHART
     arm_angles(chain, ws.phi, ws.theta)
-    turning_sines(ws.links, ws.phi, chain.arms[0].geometry.base, ws.sines)
-    if abs(ws.sines[best_pivot(ws.sines)]) < MECHANISM_SINGULAR_BELOW:
-        return MECHANISM_SINGULAR
     for i in range(2):
         q = z[3 + 2 * n * i:3 + 2 * n * (i + 1)]
         forward(chain.arms[i].geometry, ws.theta[i], q, True, 0.0, ws.pose[i], ws.g_theta[i], ws.g_elastic[i])
@@ -181,6 +178,16 @@ def evaluate(chain, pivot, branch, second_branch, z, v, ws):
     ws.force[:] = 0.0
     for i in range(2):
         project_arm(ws, i, n)
+    return OK
+
+
+@njit(cache=True)
+def inspect(chain, ws):
+    """After :func:`evaluate`: the loop's turning sines into ``ws.sines`` (what the charts are
+    chosen by); MECHANISM_SINGULAR where the six joints lie on one line, else OK."""
+    turning_sines(ws.links, ws.phi, chain.arms[0].geometry.base, ws.sines)
+    if abs(ws.sines[best_pivot(ws.sines)]) < MECHANISM_SINGULAR_BELOW:
+        return MECHANISM_SINGULAR
     return OK
 
 
@@ -325,6 +332,8 @@ def snapshot(model, pivot, branch, second_branch, z, v, tau):
     ws = workspace(chain.n)
     outputs = np.zeros(OUTPUTS)
     status = evaluate(chain, pivot, branch, second_branch, z, v, ws)
+    if status == OK:
+        status = inspect(chain, ws)
     if status == OK:
         fill_outputs(chain, ws, z, v, outputs)
         for c in range(z.shape[0]):

@@ -217,7 +217,9 @@ class Plant:
         """Advance by ``dt`` seconds with the joint torques ``tau`` (N m, joints 1..6) held."""
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ParameterError(f"dt = {dt!r}: must be a finite number of seconds > 0")
-        tau = _vector(tau, 6, "tau")
+        if not (type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == (6,)
+                and tau.flags.c_contiguous and math.isfinite(tau.sum())):  # else convert and check
+            tau = _vector(tau, 6, "tau")
         s = self._state
         p = self.parameters
         counters = s.counters.copy()
