@@ -278,13 +278,11 @@ def fill_outputs(chain, ws, z, v, out):
     for r in range(ndof):
         for c in range(ndof):
             energy += 0.5 * v[r] * ws.mass[r, c] * v[c]
+    stiffness, _ = elastic_matrices(chain)
+    for r in range(3, ndof):
+        for c in range(3, ndof):
+            energy += 0.5 * z[r] * stiffness[r, c] * z[c]
     for i in range(2):
-        inertia = chain.arms[i].inertia
-        for k in range(2):
-            o = 3 + (2 * i + k) * n
-            for r in range(n):
-                for c in range(n):
-                    energy += 0.5 * z[o + r] * inertia.stiffness[k, r, c] * z[o + c]
         for k in range(3):
             _, potential = stop_torque(chain.arms[i].stops, k, ws.theta[i, k], ws.theta_rate[i, k])
             energy += potential

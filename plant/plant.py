@@ -314,9 +314,10 @@ class Plant:
             return MechanismSingularityError(f"plant step of {dt} s stopped: {_mechanism_text(theta, sines)}; "
                                              "the state is kept from before the step", s.time, theta, sines)
         angles = ", ".join(f"{math.degrees(a):.2f}" for a in theta)
-        return StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; joint angles "
-                         f"theta_1..theta_6 = ({angles}) deg, coordinates {self.coordinate_names()[:3]}; "
-                         "the state is kept from before the step", s.time, theta)
+        return StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; elbow angles theta_2 = "
+                         f"{math.degrees(theta[1]):.2f} deg, theta_5 = {math.degrees(theta[4]):.2f} deg (0 = fully "
+                         f"stretched), joint angles theta_1..theta_6 = ({angles}) deg, coordinates "
+                         f"{self.coordinate_names()[:3]}; the state is kept from before the step", s.time, theta)
 
 
 def _chart(code: int, branch: float, second_branch: float) -> Chart:
