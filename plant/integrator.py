@@ -7,10 +7,12 @@ holds all of the stiffness of the elastic modes, and reduces each stage's linear
 one Cholesky factor of g^2 M + g D + K of the size of z. K and D act on the modal coordinates,
 which every chart shares, so they are the same in every chart.
 
-Between steps the chart follows the chain (:mod:`plant.chain`): after an accepted step whose
-pivot turns by less than SWITCH_BELOW, the state is re-expressed in the chart of the joint
-where the loop turns most, the acceleration and M are evaluated there, and the next step
-starts from them (a one-step method needs nothing else).
+Between steps the chart follows the chain (:mod:`plant.chain`): after each accepted step the
+chart :func:`plant.chain.next_chart` picks (away from a degenerating pivot or elbow, back home
+to the payload pose once both elbows are bent again) takes over: the state is re-expressed
+there, the acceleration and M are evaluated there, and the next step starts from them (a
+one-step method needs nothing else). Where all six joints come to lie on one line the step
+stops with MECHANISM_SINGULAR.
 
 Each step ends with an evaluation at its end point (the next step's first stage). Since the
 generalized force is affine in the held torques (:mod:`plant.kernel`), that evaluation is kept
