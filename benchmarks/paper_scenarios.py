@@ -1,5 +1,7 @@
-"""The paper's four scenarios in the direct closed loop (plant with 2 modes per beam, 22 s),
-plus the second load sharing at 1 ms; prints the README's table (markdown) and wall times.
+"""The paper's four scenarios in the direct closed loop (plant with 2 modes per beam, 22 s, 2 ms)
+in both settings: the paper's (the true payload pose fed back, exact signals) and the
+testbed's (estimated from encoders and gauges, testbed.md's sensor imperfections); prints the
+README's table (markdown) and wall times.
 
 Run: python benchmarks/paper_scenarios.py
 """
@@ -8,38 +10,30 @@ from __future__ import annotations
 
 import time
 
-from coflex.closed_loop import run_closed_loop, scenario_config
-
-RUNS = [
-    ("pd", {}),
-    ("fixed", {}),
-    ("adaptive", {}),
-    ("adaptive_c1_0.25", {}),
-    ("adaptive_c1_0.25", {"sample_period": 0.001}),
-]
+from coflex.closed_loop import SCENARIOS, SETTINGS, run_scenario
 
 
 def main() -> None:
-    header = ("| scenario | period | completed | RMS pos. err. (mm) | max pos. err. (mm) | RMS orient. err. (mrad) "
+    header = ("| scenario | setting | completed | RMS pos. err. (mm) | max pos. err. (mm) | RMS orient. err. (mrad) "
               "| residual strain RMS, last 2 s (B1 B2 B5 B4) | peak strain, last 2 s | peak torque (N m) "
               "| final a_hat (m, c_x, c_y, J_zz) | wall (s) |")
     print(header)
     print("|---" * 11 + "|")
-    for name, overrides in RUNS:
-        config = scenario_config(name, **overrides)
-        start = time.perf_counter()
-        result = run_closed_loop(config)
-        wall = time.perf_counter() - start
-        m = result.metrics()
-        done = "yes" if result.error is None else f"no, stopped at {m['simulated_time']:.2f} s"
-        rms = " ".join(f"{v:.1e}" for v in m["residual_strain_rms"].values())
-        peak = " ".join(f"{v:.1e}" for v in m["residual_strain_peak"].values())
-        a_hat = ", ".join(f"{v:.3g}" for v in m["final_a_hat"])
-        print(f"| {name} | {config.sample_period * 1e3:g} ms | {done} | {m['rms_position_error_mm']:.2f} "
-              f"| {m['max_position_error_mm']:.2f} | {m['rms_orientation_error_mrad']:.2f} | {rms} | {peak} "
-              f"| {m['peak_torque_nm']:.2f} | {a_hat} | {wall:.1f} |")
-        if result.error:
-            print(f"<!-- {name}: {result.error} -->")
+    for name in SCENARIOS:
+        for setting in SETTINGS:
+            start = time.perf_counter()
+            result = run_scenario(name, setting)
+            wall = time.perf_counter() - start
+            m = result.metrics()
+            done = "yes" if result.error is None else f"no, stopped at {m['simulated_time']:.2f} s"
+            rms = " ".join(f"{v:.1e}" for v in m["residual_strain_rms"].values())
+            peak = " ".join(f"{v:.1e}" for v in m["residual_strain_peak"].values())
+            a_hat = ", ".join(f"{v:.3g}" for v in m["final_a_hat"])
+            print(f"| {name} | {setting} | {done} | {m['rms_position_error_mm']:.2f} "
+                  f"| {m['max_position_error_mm']:.2f} | {m['rms_orientation_error_mrad']:.2f} | {rms} | {peak} "
+                  f"| {m['peak_torque_nm']:.2f} | {a_hat} | {wall:.1f} |")
+            if result.error:
+                print(f"<!-- {name}: {result.error} -->")
 
 
 if __name__ == "__main__":

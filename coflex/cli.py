@@ -52,7 +52,7 @@ def _run(args: argparse.Namespace) -> int:
         stop_time=args.stop_time, step=args.step, modes_per_beam=args.modes_per_beam, mu=args.mu,
         omega_c=args.omega_c, load_share=args.load_share, ordering=args.ordering,
         settings=tuple(args.setting) if args.setting else tuple(SETTINGS), seed=args.seed,
-        estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth)
+        estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth, torque_limit=args.torque_limit)
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
     # pythonfmu 0.7 leaves objects behind that crash the cyclic garbage collector; this
@@ -135,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="paper (true payload pose, exact signals) or testbed (estimated from encoders and "
                      "gauges with the testbed's sensor imperfections); repeatable (default: both)")
     run.add_argument("--seed", type=int, default=0, help="the testbed setting's sensor noise seed (default: 0)")
+    run.add_argument("--torque-limit", type=float, default=20.0, help="joint torque saturation, N m (default: 20)")
     run.add_argument("--estimator", choices=("observer", "derivative"), default="observer",
                      help="the payload rate estimator (default: observer; see coflex stability)")
     run.add_argument("--observer-bandwidth", type=float, default=20.0,

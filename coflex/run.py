@@ -47,6 +47,7 @@ class RunSettings:
     seed: int = 0  # the testbed setting's sensor noise
     estimator: str = "observer"
     observer_bandwidth_hz: float = 20.0
+    torque_limit: float = 20.0  # N m
 
 
 def component_parameters(name: str, settings: RunSettings, setting: str = "testbed") -> dict[str, dict]:
@@ -61,6 +62,7 @@ def component_parameters(name: str, settings: RunSettings, setting: str = "testb
                        "omega_c": settings.omega_c, "sample_period": settings.step,
                        "trajectory_period": settings.trajectory_period,
                        "estimator": settings.estimator, "observer_bandwidth_hz": settings.observer_bandwidth_hz,
+                       "torque_limit": settings.torque_limit,
                        **chosen["controller"]},
     }
 

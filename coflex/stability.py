@@ -232,7 +232,10 @@ def linearize(plant: Plant, controller: Controller) -> LinearizedLoop:
     n = plant.dof
     modes = (n - 3) // 4
     beams = ("B1", "B2", "B5", "B4")
-    groups = [("payload", slice(0, 3)), ("payload rate", slice(n, n + 3))]
+    # the chart's three coordinates: the payload pose, or three joint angles near an arm's stretch
+    names = plant.coordinate_names()[:3]
+    chart = "payload" if names[0].startswith("payload") else "joints " + ",".join(name.split("_")[-1] for name in names)
+    groups = [(chart, slice(0, 3)), (f"{chart} rate", slice(n, n + 3))]
     for b_index, name in enumerate(beams):
         groups.append((f"{name}", slice(3 + b_index * modes, 3 + (b_index + 1) * modes)))
         groups.append((f"{name} rate", slice(n + 3 + b_index * modes, n + 3 + (b_index + 1) * modes)))
@@ -362,9 +365,10 @@ def table(report: StabilityReport) -> str:
     return "\n".join(lines)
 
 
-def plot(reports: dict[str, StabilityReport], path, x: str = "time") -> None:
+def plot(reports: dict[str, StabilityReport], path, x: str = "time", held_only: bool = False) -> None:
     """Eigenvalues on the unit circle (left) and the spectral radius of each report against
-    ``x`` ("time" or "m_hat") (right), one colour per report."""
+    ``x`` ("time" or "m_hat") (right), one colour per report; ``held_only``: only the loop with
+    a_hat held (at rest the two agree)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -382,8 +386,9 @@ def plot(reports: dict[str, StabilityReport], path, x: str = "time") -> None:
         xs = [p.time if x == "time" else p.a_hat[0] for p in report.points]
         ax_radius.plot(xs, [p.held_radius for p in report.points], "o-", color=colour, ms=3,
                        label=f"{label}, a_hat held")
-        ax_radius.plot(xs, [p.spectral_radius for p in report.points], "x:", color=colour, ms=3,
-                       label=f"{label}, with the adaptation")
+        if not held_only:
+            ax_radius.plot(xs, [p.spectral_radius for p in report.points], "x:", color=colour, ms=3,
+                           label=f"{label}, with the adaptation")
     ax_circle.set_aspect("equal")
     ax_circle.set_xlabel("Re lambda")
     ax_circle.set_ylabel("Im lambda")

@@ -16,9 +16,10 @@ its own checked to have the same content) and unpacks them into the shared cache
 carry parameters and return metrics; full result tables, when asked for, are written by the
 worker to a folder all workers share, never sent through the scheduler.
 
-Outcomes: ``completed``; ``diverged`` (the co-simulation advanced and then an FMU step
-failed, typically the plant at the arms' full stretch: the metrics are those of the partial
-run, as ``coflex run`` reports them); ``failed`` (the run could not start or the task broke:
+Outcomes: ``completed`` (the whole way: a run whose payload strayed is told by its metrics);
+``diverged`` (the co-simulation advanced and then an FMU step failed, say the plant under
+torques it cannot follow: the metrics are those of the partial run, as ``coflex run`` reports
+them); ``failed`` (the run could not start or the task broke:
 no metrics, the message in ``error``). Neither stops the study. Every finished task is
 appended to ``journal.jsonl`` at once, so a study interrupted at any point resumes where it
 stopped: rerunning skips every task already recorded (failed ones too, unless asked to retry).

@@ -157,7 +157,8 @@ def test_two_plant_instances_stay_independent(fmus, cache):
 def test_failed_step_stops_with_an_error_naming_fmu_call_and_time_and_keeps_rows(fmus, cache):
     description = SystemDescription("plant", {"Plant": "Plant.fmu"}, ())
     simulation = CoSimulation({"Plant": fmus["Plant"]}, system=description, cache=cache,
-                              parameters={"Plant": {"tau_1": 20.0, "tau_2": -20.0}}, step=0.01)
+                              # torques the plant cannot follow: its integrator's step size underflows
+                              parameters={"Plant": {"tau_1": 1e5, "tau_2": -1e5}}, step=0.01)
     with pytest.raises(CoSimulationError) as info:
         simulation.run(2.0)
     simulation.terminate()

@@ -25,8 +25,9 @@ from coflex.sweep import (
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 # a small study: three controllers, one other mu, a coarse sample period with the first (derivative)
-# estimator that diverges after about 0.75 s, and a task whose 2 ms communication step exceeds its
-# 1 ms sample period (the controller FMU refuses its first step: recorded as failed)
+# estimator and torques up to 10 kN m (the plant fails after about 0.3 s: diverged), and a task
+# whose 2 ms communication step exceeds its 1 ms sample period (the controller FMU refuses its
+# first step: recorded as failed)
 SMALL = """
 name = "ci"
 save_tables = true
@@ -51,6 +52,7 @@ name = "coarse"
 [sweeps.parameters]
 sample_period = 0.03
 estimator = "derivative"
+torque_limit = 1e4
 
 [[sweeps]]
 name = "bad"
@@ -281,7 +283,7 @@ def test_a_diverged_task_keeps_the_partial_runs_metrics(study):
     diverged = rows_by_sweep(study["rows"])["coarse"]
     assert diverged["status"] == "diverged"
     assert diverged["error"].startswith("Plant: doStep failed")
-    assert 0.5 < diverged["simulated_time"] < 1.5
+    assert 0.1 < diverged["simulated_time"] < 1.5
     assert math.isfinite(diverged["rms_position_error_mm"])
 
 
@@ -301,7 +303,7 @@ def test_result_tables_are_written_by_the_workers_to_the_shared_folder(study):
 @pytest.mark.parametrize("arguments, key", [
     ([], "modes:adaptive"),
     (["--mu", "0.7"], "mu"),
-    (["--step", "0.03", "--estimator", "derivative"], "coarse"),  # diverges: the partial run's metrics
+    (["--step", "0.03", "--estimator", "derivative", "--torque-limit", "1e4"], "coarse"),  # the partial run's
 ])
 def test_a_tasks_metrics_equal_the_same_run_through_coflex_run(study, tmp_path, fmu_process, arguments, key):
     from coflex.cli import main

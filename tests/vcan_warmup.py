@@ -23,16 +23,19 @@ def main(fmu_dir: str) -> None:
 
     fmus = build_fmus(Path(fmu_dir))
     protocol = Protocol.load("classic")
-    buses = [open_bus("virtual", "warmup") for _ in range(2)]
-    emulator = DriveEmulator(buses[0], protocol)
-    stop = threading.Event()
-    thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
-    thread.start()
-    run = HilAdapter(buses[1], protocol, fmus["Controller"], {"mode": "adaptive"},
-                     AdapterSettings(clock="lockstep")).run(cycles=3)
-    stop.set()
-    thread.join()
-    assert run.summary.stop_reason == "completed", run.summary.text()
+    for implementation in ("python", "compiled"):  # the rig's and `coflex hil`'s (compiled by default)
+        buses = [open_bus("virtual", f"warmup-{implementation}") for _ in range(2)]
+        emulator = DriveEmulator(buses[0], protocol)
+        stop = threading.Event()
+        thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
+        thread.start()
+        run = HilAdapter(buses[1], protocol, fmus["Controller"], {"mode": "adaptive", "implementation": implementation},
+                         AdapterSettings(clock="lockstep")).run(cycles=3)
+        stop.set()
+        thread.join()
+        for bus in buses:
+            bus.shutdown()
+        assert run.summary.stop_reason == "completed", run.summary.text()
     out = emulator.plant.outputs()
     Controller(scenario_config("adaptive")).step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
                                                               out.payload_rate))
