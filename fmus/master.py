@@ -32,7 +32,7 @@ from xml.etree import ElementTree
 import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import FMU2Slave, fmi2Warning
+from fmpy.fmi2 import FMU2Slave, fmi2Fatal, fmi2Warning
 
 SSD = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
 DEFAULT_SSD = Path(__file__).with_name("SystemStructure.ssd")
@@ -156,6 +156,7 @@ class Component:
     messages: list = field(default_factory=list)
     callbacks: object = None
     failed: bool = False
+    fatal: bool = False
 
     def instantiate(self) -> None:
         """Load the FMU's library and instantiate it as ``name``, with callbacks whose logger
@@ -183,10 +184,15 @@ class Component:
 
     def free(self, terminate: bool = True) -> None:
         """fmi2Terminate where FMI 2.0 allows it (``terminate`` and no error), then free the
-        instance; the library stays loaded (see :func:`release`)."""
+        instance; the library stays loaded (see :func:`release`).
+
+        After fmi2Fatal no call is allowed at all (FMI 2.0, section 2.1.3), fmi2FreeInstance
+        included, and pythonfmu means it: its fatal path has already released the instance's
+        Python objects and its destructor releases them again, which crashes the process at a
+        later garbage collection. A fatal instance is therefore dropped, not freed."""
         if self.slave is None:
             return
-        if self.slave.component is not None:
+        if self.slave.component is not None and not self.fatal:
             if terminate and not self.failed:
                 try:
                     self.slave.terminate()
@@ -205,6 +211,7 @@ class Component:
     def _failure(self, call: str, error: Exception) -> CoSimulationError:
         """The one error path: the FMU, the call, the time, the FMU's last log messages."""
         self.failed = True
+        self.fatal = self.fatal or getattr(error, "status", None) == fmi2Fatal
         log = "; ".join(self.messages[-5:])
         detail = f"{error}" + (f" (FMU log: {log})" if log else "")
         return CoSimulationError(self.name, call, self.time, detail)

@@ -288,6 +288,34 @@ def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
     assert "did not start" in completed.stdout and "mu = 1.0" in completed.stdout
 
 
+_FATAL_AGAIN_AND_AGAIN = """
+import gc, sys
+from pathlib import Path
+from fmus.master import CoSimulation, CoSimulationError
+fmus = {"Plant": Path(sys.argv[1]), "Controller": Path(sys.argv[2])}
+for attempt in range(6):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"mu": 1.0}}, cache=Path(sys.argv[3]))
+    try:
+        simulation.run(0.004)
+    except CoSimulationError as error:
+        assert simulation.components["Controller"].fatal, error
+    simulation.terminate()
+    gc.collect()
+print("survived")
+"""
+
+
+def test_a_process_survives_fmus_that_end_fatal(fmus, cache):
+    """pythonfmu releases an instance's Python objects on its fatal path and again when the
+    instance is freed; three such instances crashed the process (SIGSEGV in a garbage
+    collection) until the master stopped freeing fatal instances, as FMI 2.0 asks."""
+    import subprocess
+
+    completed = subprocess.run([sys.executable, "-c", _FATAL_AGAIN_AND_AGAIN, str(fmus["Plant"]),
+                                str(fmus["Controller"]), str(cache)], capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 0 and "survived" in completed.stdout, completed.stderr[-2000:]
+
+
 @pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 def test_controller_fmu_refuses_a_non_finite_measurement(fmus, cache, implementation):
     simulation = CoSimulation(fmus, parameters={"Controller": {"implementation": implementation}}, cache=cache)
