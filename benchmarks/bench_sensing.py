@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from coflex.closed_loop import run_closed_loop, scenario_config
 from plant import SensorModel
+from plant.testbed import PAYLOAD_MASS
 
 EXACT = SensorModel.exact()
 PERTURBATIONS = {
@@ -28,6 +29,9 @@ PERTURBATIONS = {
     "the testbed's (testbed.md)": SensorModel.testbed(),
 }
 ESTIMATORS = ("derivative", "observer")
+# an estimate ten times the payload's mass is no estimate: the adaptation has run away (the
+# plant follows the arms anywhere now, so such a run reaches 22 s; it used to fail)
+RUNAWAY_MASS = 10 * PAYLOAD_MASS
 
 
 def _run(job):
@@ -60,7 +64,9 @@ def main() -> None:
             cells = []
             for estimator in ESTIMATORS:
                 r = results[scenario, estimator, perturbation]
-                if r["completed"]:
+                if r["completed"] and r["m_hat"] > RUNAWAY_MASS:
+                    cells.append(f"runs away: m_hat {r['m_hat']:.3g} kg, {r['rms']:.0f} mm RMS")
+                elif r["completed"]:
                     ratio = r["rms"] / ideal[scenario]
                     cells.append(f"completes, {r['rms']:.2f} mm ({ratio:.2f} x ideal), m_hat {r['m_hat']:.1f} kg")
                 else:

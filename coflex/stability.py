@@ -366,9 +366,10 @@ def table(report: StabilityReport) -> str:
 
 
 def plot(reports: dict[str, StabilityReport], path, x: str = "time", held_only: bool = False) -> None:
-    """Eigenvalues on the unit circle (left) and the spectral radius of each report against
-    ``x`` ("time" or "m_hat") (right), one colour per report; ``held_only``: only the loop with
-    a_hat held (at rest the two agree)."""
+    """Eigenvalues on the unit circle (left) and the growth rate of each report's least stable
+    mode, ln(spectral radius) / period, against ``x`` ("time" or "m_hat") (right; symmetric log
+    axis, so that the few per second around zero stay legible beside hundreds), one colour
+    per report; ``held_only``: only the loop with a_hat held (at rest the two agree)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -384,21 +385,21 @@ def plot(reports: dict[str, StabilityReport], path, x: str = "time", held_only: 
             values = np.concatenate((values, values * [1, -1]))
             ax_circle.plot(values[:, 0], values[:, 1], ".", color=colour, ms=3, label=label)
         xs = [p.time if x == "time" else p.a_hat[0] for p in report.points]
-        ax_radius.plot(xs, [p.held_radius for p in report.points], "o-", color=colour, ms=3,
-                       label=f"{label}, a_hat held")
+        growth = np.log([p.held_radius for p in report.points]) * report.sample_rate_hz
+        ax_radius.plot(xs, growth, "o-", color=colour, ms=3, label=f"{label}, a_hat held")
         if not held_only:
-            ax_radius.plot(xs, [p.spectral_radius for p in report.points], "x:", color=colour, ms=3,
-                           label=f"{label}, with the adaptation")
+            ax_radius.plot(xs, np.log([p.spectral_radius for p in report.points]) * report.sample_rate_hz, "x:",
+                           color=colour, ms=3, label=f"{label}, with the adaptation")
     ax_circle.set_aspect("equal")
     ax_circle.set_xlabel("Re lambda")
     ax_circle.set_ylabel("Im lambda")
     ax_circle.set_title("eigenvalues of the one-period map")
     ax_circle.legend(fontsize=8, loc="lower left")
-    ax_radius.axhline(1.0, color="k", lw=0.8)
+    ax_radius.axhline(0.0, color="k", lw=0.8)
     ax_radius.set_xlabel("t (s)" if x == "time" else "m_hat (kg), held")
-    ax_radius.set_ylabel("spectral radius (per period)")
-    ax_radius.set_yscale("log")
-    ax_radius.set_title("largest |lambda| (above 1: unstable)")
+    ax_radius.set_ylabel("ln(spectral radius) / period (1/s)")
+    ax_radius.set_yscale("symlog", linthresh=1.0)
+    ax_radius.set_title("growth rate of the least stable mode (above 0: unstable)")
     ax_radius.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

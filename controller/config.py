@@ -20,6 +20,18 @@ IMPLEMENTATIONS = ("python", "compiled")
 ESTIMATORS = ("observer", "derivative")
 # the observer's bandwidth may not exceed this fraction of the sample rate
 MAX_OBSERVER_BANDWIDTH_FRACTION = 0.25
+# The default projection of a_hat (the paper's law inside it). Without it, the testbed's gauge
+# noise makes m_hat creep while the payload holds still (about 2 kg/s at the observer's 20 Hz)
+# and the adaptation runs away after about a minute (m_hat 100 kg at 60 s, 4e4 kg at 150 s,
+# the payload 0.3 m off): the paper's law cannot stay stable there. The loop at rest is stable
+# up to m_hat of about 150 kg on a plant with three modes per beam (`coflex stability
+# --m-hat 150,160 --plant-modes 3`): m stays within 100 kg, and c and J_zz within what a body
+# of that mass within one payload length of the grasp can have (|c| <= m l, J_zz <= m l^2).
+MAX_ADAPTED_MASS = 100.0  # kg
+_REACH = testbed.PAYLOAD_LENGTH
+DEFAULT_ADAPTATION_BOUNDS = ((0.0, MAX_ADAPTED_MASS), (-MAX_ADAPTED_MASS * _REACH, MAX_ADAPTED_MASS * _REACH),
+                             (-MAX_ADAPTED_MASS * _REACH, MAX_ADAPTED_MASS * _REACH),
+                             (0.0, MAX_ADAPTED_MASS * _REACH ** 2))
 
 
 @dataclass(frozen=True)
@@ -37,7 +49,8 @@ class ControllerConfig:
     "derivative" (joint rates plus the elastic estimates' derivative filtered at
     ``rate_filter_hz``; unstable at 2 ms once m_hat exceeds about 50 kg).
     ``adaptation_bounds``: four (low, high) pairs for (m, c_x, c_y, J_zz); a_hat is projected
-    onto them each sample (None: the paper's law). ``freeze_adaptation_when_saturated``: no
+    onto them each sample (default :data:`DEFAULT_ADAPTATION_BOUNDS`, why there; None: the
+    paper's law unbounded). ``freeze_adaptation_when_saturated``: no
     adaptation step in a sample whose torques saturate. ``implementation``: "python" (the
     reference) or "compiled" (numba, a tenth of the time per sample, for the HIL loop; agrees
     to rounding, see :mod:`controller.law`).
@@ -56,7 +69,7 @@ class ControllerConfig:
     estimator: str = "observer"
     observer_bandwidth_hz: float = 20.0
     rate_filter_hz: float = 50.0
-    adaptation_bounds: tuple[tuple[float, float], ...] | None = None
+    adaptation_bounds: tuple[tuple[float, float], ...] | None = DEFAULT_ADAPTATION_BOUNDS
     freeze_adaptation_when_saturated: bool = False
     trajectory: CircleTrajectory = dataclasses.field(default_factory=CircleTrajectory)
     implementation: str = "python"

@@ -14,13 +14,13 @@ from pythonfmu.enums import Fmi2Status
 
 from controller import ConfigurationError, ControllerConfig, ControllerError, Measurements
 from controller import Controller as ControllerModel
+from controller.config import DEFAULT_ADAPTATION_BOUNDS
 from controller.trajectory import CircleTrajectory
 from fmus.slave_rules import SlaveRules
 from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
 
-# bounds of the projection when it is on: physically possible values by default (m and J_zz
-# not negative); an upper bound a user would set below them
-PROJECTION_DEFAULTS = ((0.0, 1e3), (-1e3, 1e3), (-1e3, 1e3), (0.0, 1e3))
+# the projection's bounds: the controller's (see controller.config.DEFAULT_ADAPTATION_BOUNDS)
+PROJECTION_DEFAULTS = DEFAULT_ADAPTATION_BOUNDS
 PARAMETERS = {
     # name: (FMI type, default, description)
     "mode": (String, "adaptive", "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
@@ -38,7 +38,8 @@ PARAMETERS = {
                                        "derivative (joint rates plus the gauges' filtered derivative)")),
     "observer_bandwidth_hz": (Real, 20.0, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
     "freeze_adaptation_when_saturated": (Boolean, False, "no adaptation step in a sample whose torques saturate"),
-    "adaptation_projection": (Boolean, False, "project a_hat onto the bounds below each sample"),
+    "adaptation_projection": (Boolean, True, ("project a_hat onto the bounds below each sample (off: the "
+                                              "paper's law unbounded, which drifts at rest under sensor noise)")),
     **{f"{name}_{end}": (Real, value, (f"{'lower' if end == 'min' else 'upper'} bound of a_hat's {name} "
                                        "(with adaptation_projection)"))
        for name, bounds in zip(("m", "c_x", "c_y", "j_zz"), PROJECTION_DEFAULTS)

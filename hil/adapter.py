@@ -352,7 +352,7 @@ class HilAdapter:
                 raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
             if s.clock == "realtime":
                 self._idle_until(start + k * s.period)
-            self._heartbeat("running")
+            self._heartbeat("running", k)
             self._cycle = k
             self._summary.cycles = k + 1
             row = self._rows[k]
@@ -521,8 +521,13 @@ class HilAdapter:
                 self._writer.on_message_received(frame)
         self._pending_log.clear()
 
-    def _heartbeat(self, state: str) -> None:
-        """HEARTBEAT_CTRL at its DBC cycle time, so that the nodes can see the controller alive."""
+    def _heartbeat(self, state: str, cycle: int | None = None) -> None:
+        """HEARTBEAT_CTRL at its DBC cycle time, so that the nodes can see the controller alive;
+        in lockstep the running loop's time is its cycles', not the wall clock's."""
+        if cycle is not None and self.settings.clock == "lockstep":
+            if cycle % max(1, round(self._heartbeat_period / self.settings.period)) == 0:
+                self._send(self.protocol.frame(self.protocol.heartbeat, {"state": CONTROLLER_STATES[state]}))
+            return
         now = time.perf_counter()
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + self._heartbeat_period

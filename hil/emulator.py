@@ -143,6 +143,11 @@ class DriveEmulator:
         self.watchdog_timeout = watchdog_timeout if watchdog_timeout is not None else \
             (watchdog_cycles * self.period if clock == "realtime" else None)
         self.status_period = status_period
+        # lockstep: the status frames follow the served cycles (plant time), as the torques and
+        # the sensors do, so a slow host gets the same traffic per cycle as a fast one; the
+        # wall clock only while no SYNC comes (before the run, after it)
+        self._status_cycles = max(1, round(status_period / self.period))
+        self._last_sync: float | None = None
         owner = {}
         for message in protocol.sensor_messages:
             for signal in message.signals:
@@ -216,7 +221,7 @@ class DriveEmulator:
         a quiet bus moves the plant on)."""
         now = self.timer()
         self._flush_delayed(now)
-        if now >= self._next_status:
+        if now >= self._next_status and not self._serving_lockstep(now):
             self._send_status_all()
         if self.watchdog_timeout is not None:
             self._wall_watchdog(now)
@@ -226,6 +231,9 @@ class DriveEmulator:
         if self.clock == "realtime":
             timeout = min(timeout, self.period)
         return timeout
+
+    def _serving_lockstep(self, now: float) -> bool:
+        return self.clock == "lockstep" and self._last_sync is not None and now - self._last_sync < self.status_period
 
     def _idle(self, now: float) -> None:
         """Real time, the bus quiet for a while (the controller stalled): the plant goes on, a
@@ -314,6 +322,10 @@ class DriveEmulator:
             frames, row = self._sensor_frames(out, self.cycle), self._history_row(out, self.cycle)
         self._send_sensors(frames)
         time.sleep(0)  # yield: an adapter in this interpreter takes the frames now, not after the bookkeeping
+        if self.clock == "lockstep":
+            self._last_sync = now
+            if self.cycle % self._status_cycles == 0:
+                self._send_status_all()
         self.history.append(row)
         self.pending = self.cycle
         for unit in self.units.values():

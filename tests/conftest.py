@@ -54,7 +54,12 @@ def pytest_unconfigure(config):
     pythonfmu's binaries hold Python objects in C++ statics; with several instances loaded
     (and their libraries kept mapped, see fmus.master.release) their destructors run after
     Python has finalized and crash the process at exit, after every test has reported.
+    A vcan guest still running (the session ended early: -x, ^C) is powered off first.
     """
+    thread = getattr(config, "_coflex_guest_thread", None)
+    if thread is not None and thread.is_alive():
+        config._coflex_guest_cancel.set()
+        thread.join(timeout=30)
     if "fmus.master" in sys.modules:
         sys.stdout.flush()
         sys.stderr.flush()
@@ -130,6 +135,32 @@ def pytest_collection_modifyitems(session, config, items):
     for index, item in enumerate(items):
         if item.get_closest_marker("vcan"):
             items[index] = GuestItem.from_parent(item.parent, name=item.name, original=item)
+    # the guest runs beside the host's own tests; the modules with wall-clock tests come
+    # first, before it boots (pytest_runtest_setup), and the guest's items last, so that they
+    # wait for it only when nothing else is left
+    realtime = {item.module for item in items if item.get_closest_marker("realtime")}
+    items.sort(key=lambda item: 2 if isinstance(item, GuestItem) else 0 if item.module in realtime else 1)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtestloop(session):
+    """Prepare the guest (build, compile, reference paths: on the host, at low priority) from
+    the start; it boots once the first test that is not a wall-clock one begins."""
+    config = session.config
+    if getattr(config, "_coflex_guest_ids", None) and not config.option.collectonly:
+        import threading
+
+        config._coflex_guest_cancel = threading.Event()
+        config._coflex_guest_boot = threading.Event()
+        config._coflex_guest_thread = threading.Thread(target=_run_guest, args=(config,), daemon=True,
+                                                       name="vcan-guest")
+        config._coflex_guest_thread.start()
+
+
+def pytest_runtest_setup(item):
+    boot = getattr(item.config, "_coflex_guest_boot", None)
+    if boot is not None and not item.get_closest_marker("realtime"):
+        boot.set()
 
 
 class GuestFailure(Exception):
@@ -162,9 +193,23 @@ class GuestItem(pytest.Item):
 
 
 def _guest_outcomes(config) -> dict:
-    """Run every selected vcan test in one guest boot (once per session); outcome by test id."""
-    if hasattr(config, "_coflex_guest_outcomes"):
-        return config._coflex_guest_outcomes
+    """The outcome of every vcan test run in the guest, by test id (waits for the guest)."""
+    config._coflex_guest_thread.join()
+    return config._coflex_guest_outcomes
+
+
+def _run_guest(config) -> None:
+    """Run every selected vcan test in one guest boot; keeps the outcomes and the console's tail."""
+    config._coflex_guest_outcomes, config._coflex_guest_tail = {}, ""
+    try:
+        _run_guest_tests(config)
+    except Exception as error:  # noqa: BLE001 - reported by every guest item
+        import traceback
+
+        config._coflex_guest_tail = "".join(traceback.format_exception(error))[-6000:]
+
+
+def _run_guest_tests(config) -> None:
     import subprocess
     import tempfile
     from pathlib import Path
@@ -183,9 +228,15 @@ def _guest_outcomes(config) -> dict:
         "NUMBA_CACHE_DIR": str(share / "numba"),
         "NUMBA_CPU_NAME": "generic",
         "PYTHONDONTWRITEBYTECODE": "1",
+        "COFLEX_REFERENCE_DIR": str(share / "references"),
     }
-    subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share / "fmus")], cwd=root,
-                   env={**os.environ, **env}, check=True)
+    warmup = subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share / "fmus")], cwd=root,
+                            env={**os.environ, **env}, capture_output=True, text=True, check=False,
+                            preexec_fn=lambda: os.nice(19))  # beside the host's tests: what they leave
+    if warmup.returncode != 0:
+        raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
+    while not (config._coflex_guest_boot.wait(0.5) or config._coflex_guest_cancel.is_set()):
+        pass
     junit = share / "junit.xml"
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=-ra",
                "--durations=8", f"--junitxml={junit}", *config._coflex_guest_ids]
@@ -194,7 +245,8 @@ def _guest_outcomes(config) -> dict:
     try:
         run = run_in_guest(command, cwd=root, env={**{k: v for k, v in os.environ.items()
                                                       if k in ("PATH", "VIRTUAL_ENV", "LANG")}, **env},
-                           share=share, timeout=float(os.environ.get("COFLEX_GUEST_TIMEOUT", "2400")))
+                           share=share, timeout=float(os.environ.get("COFLEX_GUEST_TIMEOUT", "2400")),
+                           cancel=config._coflex_guest_cancel)
         config._coflex_guest_tail = run.output[-6000:]
         durations = run.output[run.output.find("slowest"):] if "slowest" in run.output else ""
         sys.__stderr__.write(f"\nvcan guest: exit status {run.returncode}, {run.wall_seconds:.0f} s "
@@ -211,4 +263,3 @@ def _guest_outcomes(config) -> dict:
                 outcomes[nodeid] = ({"failure": "failed", "error": "error", "skipped": "skipped"}[problem.tag],
                                     (problem.get("message") or "") + "\n" + (problem.text or ""))
     config._coflex_guest_outcomes = outcomes
-    return outcomes

@@ -24,9 +24,15 @@ def group() -> str:
 
 
 def start_emulator(channel: str, *extra: str) -> subprocess.Popen:
+    """The emulator in its own process; each test ends it with SIGTERM (the idle timeout only
+    reaps one a failed test left behind, so a slow start of the adapter never meets it)."""
     return subprocess.Popen([*COFLEX, "emulate", "--interface", "udp_multicast", "--channel", channel,
-                             "--idle-timeout", "20", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             "--idle-timeout", "600", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
+
+
+# the adapter waits this long for the emulator's nodes (its start takes seconds, more on a busy machine)
+READY = ("--ready-timeout", "300")
 
 
 def finish(process: subprocess.Popen, timeout: float = 60) -> tuple[int, str, str]:
@@ -50,7 +56,8 @@ def test_lockstep_run_through_the_commands_writes_its_results(controller_fmu, tm
     emulator = start_emulator(channel, "--clock", "lockstep", "--trace", str(tmp_path / "trace.csv"))
     hil = subprocess.run([*COFLEX, "hil", "--interface", "udp_multicast", "--channel", channel, "--clock",
                           "lockstep", "--stop-time", "0.2", "--controller-fmu", str(controller_fmu),
-                          "--out", str(tmp_path / "hil")], capture_output=True, text=True, timeout=120)
+                          "--out", str(tmp_path / "hil"), *READY], capture_output=True, text=True, timeout=600)
+    emulator.send_signal(signal.SIGTERM)
     code, out, err = finish(emulator)
     assert hil.returncode == 0, hil.stdout + hil.stderr
     assert "stop: completed" in hil.stdout
@@ -73,9 +80,9 @@ def test_sigterm_to_the_adapter_ends_in_zero_torque_and_disabled_drives(controll
     emulator = start_emulator(channel, "--clock", "lockstep")
     hil = subprocess.Popen([*COFLEX, "hil", "--interface", "udp_multicast", "--channel", channel, "--clock",
                             "lockstep", "--stop-time", "600", "--controller-fmu", str(controller_fmu),
-                            "--out", str(tmp_path / "hil")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
-    deadline = time.monotonic() + 60
+                            "--out", str(tmp_path / "hil"), *READY], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 600
     traffic = tmp_path / "hil" / "traffic.asc"
     while time.monotonic() < deadline and (not traffic.exists() or traffic.stat().st_size < 20_000):
         time.sleep(0.1)  # running: the traffic log grows cycle by cycle
@@ -95,6 +102,7 @@ def test_sigterm_to_the_adapter_ends_in_zero_torque_and_disabled_drives(controll
     assert all(state == 3 for state in snapshot["states"].values()), snapshot  # emergency stop latched
 
 
+@pytest.mark.realtime
 def test_realtime_clocks_follow_the_wall_clock(controller_fmu, tmp_path):
     """Real time between two processes: the emulated plant's time at each SYNC follows the
     wall clock (one period apart on average), and the paced run completes. A slow rate, so
@@ -107,8 +115,8 @@ def test_realtime_clocks_follow_the_wall_clock(controller_fmu, tmp_path):
     start = time.monotonic()
     hil = subprocess.run([*COFLEX, "hil", "--interface", "udp_multicast", "--channel", channel, "--rate", str(rate),
                           "--stop-time", "1.0", "--max-missed", "10", "--scenario", "pd",
-                          "--controller-fmu", str(controller_fmu), "--out", str(tmp_path / "hil")],
-                         capture_output=True, text=True, timeout=120)
+                          "--controller-fmu", str(controller_fmu), "--out", str(tmp_path / "hil"), *READY],
+                         capture_output=True, text=True, timeout=600)
     elapsed = time.monotonic() - start
     emulator.send_signal(signal.SIGTERM)
     finish(emulator)

@@ -194,6 +194,7 @@ def test_a_repeated_torque_frame_is_stale_in_real_time(drives):
     assert np.all(drives.emulator.snapshot()["tau"] == 0.5)
 
 
+@pytest.mark.realtime
 def test_realtime_emulator_without_commands_follows_the_wall_clock():
     drives = Drives("rt-idle")
     try:
@@ -208,6 +209,7 @@ def test_realtime_emulator_without_commands_follows_the_wall_clock():
         drives.close()
 
 
+@pytest.mark.realtime
 def test_the_wall_watchdog_fires_when_only_syncs_arrive():
     """A SYNC master without torque commands: the serving loop goes straight back to the bus
     after each answer, but its housekeeping still runs at least once a period, so the drives'
@@ -293,6 +295,7 @@ class SlowPlant(Plant):
         time.sleep(40 * (time.perf_counter() - start))
 
 
+@pytest.mark.realtime
 def test_an_emulator_too_slow_for_real_time_stays_responsive():
     """A controller at full rate against a plant that cannot keep up: the serving loop never
     integrates more than the lost time allows, so it stops promptly when told, and its

@@ -9,6 +9,7 @@ result from there.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -21,11 +22,11 @@ import can
 import numpy as np
 import pytest
 
-from coflex.closed_loop import run_closed_loop, scenario_config
+from coflex.closed_loop import scenario_config
 from hil import AdapterSettings, DriveEmulator, Fault, HilAdapter, Protocol, open_bus
 from hil.protocol import DRIVE_STATES
 from plant import Plant, default_parameters
-from tests.reference.bus_rounding import rounded_loop
+from tests.reference.hil_references import FD_CYCLES, SCENARIO_CYCLES, reference
 
 pytestmark = pytest.mark.vcan
 
@@ -37,8 +38,6 @@ FD_CHANNEL = os.environ.get("COFLEX_VCANFD_CHANNEL", "vcanfd0")
 FAULT_CYCLE = 20
 MAX_MISSED = 3
 DEADLINE = 0.5  # s: lockstep, so only the fault cases ever wait for it
-SCENARIO_TIME = 2.0  # the in-process rig's share of the scenario; the whole 22 s: the commands' test
-FD_SCENARIO_TIME = 1.0  # the whole 22 s at 1 kHz without the bus: tests/test_bus_rounding.py
 WATCHDOG = 1.0  # s: the emulated drives' wall-clock watchdog in the fault cases
 
 
@@ -132,50 +131,12 @@ def assert_safe_end(run, bed, reason, within_cycles, start=FAULT_CYCLE):
 
 # -- the scenario ------------------------------------------------------------------------
 
-def test_adaptive_scenario_over_vcan_tracks_like_the_cosimulation(testbed, controller_fmu, tmp_path):
-    """Lockstep over vcan0: the payload path equals the direct loop with the bus's rounding
-    (the FMU adds no error: test_fmus), and differs from the unrounded co-simulation only by
-    the signals' quantization."""
-    stop_time = SCENARIO_TIME
-    bed = testbed()
-    log = tmp_path / "traffic.asc"
-    run = bed.run(controller_fmu, stop_time=stop_time, log=log)
-    summary = run.summary
-    assert summary.stop_reason == "completed", summary.text()
-    cycles = round(stop_time / 0.002) + 1
-    assert summary.cycles == summary.controlled_cycles == cycles
-    assert summary.deadline_misses == 0 and summary.drives_disabled
-    trace = bed.emulator.trace()
-    assert len(trace["time"]) == cycles
-    np.testing.assert_allclose(trace["time"], np.arange(cycles) * 0.002, atol=1e-9)
-
-    config = scenario_config("adaptive")
-    rounded = rounded_loop(bed.protocol, config, cycles)
-    np.testing.assert_allclose(trace["payload_pose"], rounded, atol=1e-9)
-
-    exact = run_closed_loop(config, stop_time=stop_time)
-    distance = np.hypot(*(trace["payload_pose"][:, :2] - exact.payload_pose[:, :2]).T)
-    tracking = np.hypot(*(exact.payload_pose[:, :2] - exact.desired_pose[:, :2]).T)
-    print(f"HIL vs co-simulation: max {1e3 * distance.max():.4f} mm, rms "
-          f"{1e3 * np.sqrt(np.mean(distance ** 2)):.4f} mm; tracking error rms {1e3 * np.sqrt(np.mean(tracking ** 2)):.3f} mm")
-    assert distance.max() < 0.05 * np.sqrt(np.mean(tracking ** 2))
-
-    # the traffic log holds every frame both ways
-    frames = list(can.ASCReader(str(log)))
-    syncs = [f for f in frames if f.arbitration_id == bed.protocol.sync.frame_id]
-    torques = [f for f in frames if f.arbitration_id == bed.protocol.torque_messages[0].frame_id]
-    assert len(syncs) == cycles and len(torques) >= cycles
-    assert {f.arbitration_id for f in frames} >= {m.frame_id for m in bed.protocol.sensor_messages}
-
-
 def test_the_whole_adaptive_scenario_through_coflex_emulate_and_coflex_hil(controller_fmu, tmp_path):
     """As a user starts them: ``coflex emulate`` (the testbed's sensors) and ``coflex hil`` in
     two processes on vcan0, lockstep at 500 Hz, classic CAN, the whole 22 s. The payload's path
     equals the direct loop with the same sensor noise and the DBC's rounding, written from the
     DBC alone, to 1e-9 m."""
     import sys
-
-    from plant import SensorModel
 
     coflex = [sys.executable, "-m", "coflex.cli"]
     trace = tmp_path / "trace.csv"
@@ -192,33 +153,41 @@ def test_the_whole_adaptive_scenario_through_coflex_emulate_and_coflex_hil(contr
     finally:
         emulator.kill()
     assert hil.returncode == 0, hil.stdout + hil.stderr
-    cycles = round(22.0 / 0.002) + 1
+    cycles = SCENARIO_CYCLES
+    summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
+    assert summary["stop_reason"] == "completed" and summary["drives_disabled"], summary
+    assert summary["cycles"] == summary["controlled_cycles"] == cycles and summary["deadline_misses"] == 0
     table = np.loadtxt(trace, delimiter=",", skiprows=1)
     assert table.shape[0] >= cycles, emulator_err[-2000:]
     poses = table[:cycles, 2:5]
     np.testing.assert_allclose(table[:cycles, 1], np.arange(cycles) * 0.002, atol=1e-9)
-    config = scenario_config("adaptive", implementation="compiled")
-    expected = rounded_loop(Protocol.load("classic"), config, cycles, sensors=SensorModel.testbed())
-    np.testing.assert_allclose(poses, expected, atol=1e-9)
-    desired = run_closed_loop(config, stop_time=22.0).desired_pose
+    np.testing.assert_allclose(poses, reference("classic_500hz_testbed_sensors"), atol=1e-9)
+    trajectory = scenario_config("adaptive").trajectory
+    desired = np.array([trajectory(t).pose for t in table[:cycles, 1]])
     error = 1e3 * np.hypot(*(poses[:, :2] - desired[:, :2]).T)
     print(f"whole scenario over vcan0: tracking error rms {np.sqrt(np.mean(error[:10001] ** 2)):.2f} mm")
     assert np.sqrt(np.mean(error[:10001] ** 2)) < 5.0  # the sensed adaptive loop tracks to about 3.6 mm
 
+    # the traffic log holds every frame both ways
+    protocol = Protocol.load("classic")
+    frames = list(can.ASCReader(str(tmp_path / "hil" / "traffic.asc")))
+    syncs = [f for f in frames if f.arbitration_id == protocol.sync.frame_id]
+    torques = [f for f in frames if f.arbitration_id == protocol.torque_messages[0].frame_id]
+    assert len(syncs) == cycles and len(torques) >= cycles
+    assert {f.arbitration_id for f in frames} >= {m.frame_id for m in protocol.sensor_messages}
+
 
 def test_fd_variant_at_1_khz_over_vcan_tracks_like_the_cosimulation(testbed, controller_fmu, fd_channel):
     bed = testbed(channel=fd_channel, protocol="fd", period=0.001)
-    cycles = round(FD_SCENARIO_TIME / 0.001) + 1
+    cycles = FD_CYCLES
     run = bed.run(controller_fmu, cycles=cycles, parameters={"mode": "adaptive", "sample_period": 0.001},
                   period=0.001)
     assert run.summary.stop_reason == "completed", run.summary.text()
     assert run.summary.controlled_cycles == cycles
-    config = scenario_config("adaptive", sample_period=0.001)
     poses = bed.emulator.trace()["payload_pose"]
-    np.testing.assert_allclose(poses, rounded_loop(bed.protocol, config, cycles), atol=1e-9)
-    exact = run_closed_loop(config, stop_time=FD_SCENARIO_TIME)
-    distance = np.hypot(*(poses[:, :2] - exact.payload_pose[:, :2]).T)
-    print(f"HIL (CAN FD, 1 kHz) vs co-simulation over {FD_SCENARIO_TIME} s: max {1e3 * distance.max():.4f} mm")
+    np.testing.assert_allclose(poses, reference("fd_1khz_rounded"), atol=1e-9)
+    distance = np.hypot(*(poses[:, :2] - reference("fd_1khz_exact")[:, :2]).T)
+    print(f"HIL (CAN FD, 1 kHz) vs co-simulation over {cycles - 1} ms: max {1e3 * distance.max():.4f} mm")
     assert distance.max() < 1e-4
 
 

@@ -527,7 +527,7 @@ def _exposed_paths(command: Sequence[str], cwd: Path, env: Mapping[str, str], sh
 
 def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | None = None,
                  timeout: float = 900, share: Path | None = None, image: GuestImage | None = None,
-                 echo_console: bool | TextIO = False) -> GuestRun:
+                 echo_console: bool | TextIO = False, cancel: threading.Event | None = None) -> GuestRun:
     """Boot the guest, run ``command`` in ``cwd`` with vcan0 up, and return its exit status.
 
     The command sees the host's root read-only, tmpfs at /tmp, /run, /var/tmp, /dev/shm (and
@@ -535,7 +535,8 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
     they lie under these, and ``share`` (default: a fresh temp dir, kept and returned as
     ``GuestRun.share``; also in $VCAN_GUEST_SHARE) writable at its own path.
     It gets exactly ``env`` plus PATH, HOME and VCAN_GUEST_SHARE when ``env`` lacks them.
-    ``echo_console`` streams the console to stderr (True) or to the given stream.
+    ``echo_console`` streams the console to stderr (True) or to the given stream; setting
+    ``cancel`` (from another thread) powers the guest off and raises GuestError.
     Raises GuestTimeout (with the console's tail) after ``timeout`` seconds, GuestError when
     the guest fails before or while setting up.
     """
@@ -580,13 +581,19 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
         reader = threading.Thread(target=console.pump, args=(proc, start), daemon=True)
         reader.start()
         try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            reader.join(timeout=5)
-            raise GuestTimeout(f"vcan guest timed out after {timeout:g} s running "
-                               f"{shlex.join(command)}; console tail:\n{console.tail()}") from None
+            deadline = start + timeout
+            while proc.poll() is None:
+                if cancel is not None and cancel.is_set():
+                    raise GuestError(f"vcan guest cancelled while running {shlex.join(command)}")
+                try:
+                    proc.wait(timeout=max(0.0, min(0.5, deadline - time.monotonic())))
+                except subprocess.TimeoutExpired:
+                    if time.monotonic() >= deadline:
+                        proc.kill()
+                        proc.wait()
+                        reader.join(timeout=5)
+                        raise GuestTimeout(f"vcan guest timed out after {timeout:g} s running "
+                                           f"{shlex.join(command)}; console tail:\n{console.tail()}") from None
         finally:
             if proc.poll() is None:
                 proc.kill()

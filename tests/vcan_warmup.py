@@ -1,6 +1,8 @@
 """Prepare a vcan guest run on the host: build the FMUs into the shared folder and compile
 every numba kernel the guest's tests call, into ``NUMBA_CACHE_DIR`` (for the generic CPU that
-``NUMBA_CPU_NAME`` names), so that the emulated guest loads them instead of compiling.
+``NUMBA_CPU_NAME`` names), so that the emulated guest loads them instead of compiling; and
+the tests' reference paths, which need no bus, into ``COFLEX_REFERENCE_DIR``
+(tests/reference/hil_references.py).
 
 Run: python -m tests.vcan_warmup FMU_DIR (with the environment the guest will get).
 """
@@ -20,6 +22,7 @@ def main(fmu_dir: str) -> None:
     from coflex.closed_loop import scenario_config
     from fmus.build import build_fmus
     from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
+    from tests.reference.hil_references import write_all
 
     fmus = build_fmus(Path(fmu_dir))
     protocol = Protocol.load("classic")
@@ -39,6 +42,7 @@ def main(fmu_dir: str) -> None:
     out = emulator.plant.outputs()
     Controller(scenario_config("adaptive")).step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
                                                               out.payload_rate))
+    write_all(Path(os.environ["COFLEX_REFERENCE_DIR"]))
     sys.stdout.flush()
     os._exit(0)  # see tests/conftest.py: no interpreter finalization after pythonfmu
 

@@ -1,0 +1,80 @@
+"""Regenerate the documentation's figures and tables from the code as it is.
+
+    python docs/figures.py [--only NAME ...]
+
+Each figure is drawn by the project's own tools (``coflex stability``'s analysis,
+``coflex run``'s figures), so the documentation cannot drift from what they compute.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def stability_against_m_hat() -> Path:
+    """The sampled loop at rest against the estimated mass it holds: both estimators, on the
+    plant with the controller's two modes per beam and on one with three (modes at 200 Hz
+    and up that the controller does not model)."""
+    from coflex import stability
+    from controller import ControllerConfig
+    from plant import default_parameters
+
+    masses = [5.0, 15.7, 30.0, 45.0, 50.0, 55.0, 60.0, 80.0, 100.0, 150.0, 200.0]
+    reports = {}
+    for estimator in ("derivative", "observer"):
+        for modes in (2, 3):
+            reports[f"{estimator}, plant {modes} modes/beam"] = stability.held_masses(
+                ControllerConfig(estimator=estimator), masses, default_parameters(modes_per_beam=modes))
+    path = HERE / "stability_m_hat.png"
+    stability.plot(reports, path, x="m_hat", held_only=True)
+    return path
+
+
+def drift_at_rest() -> Path:
+    """How fast m_hat creeps while the payload holds still under the testbed's gauge noise,
+    against the observer's bandwidth: the adaptive scenario with an 18 s hold, m_hat's slope
+    fitted over its last 16 s, and the tracking during the motion beside it (a table in
+    controller.md, between its ``drift`` markers)."""
+    import numpy as np
+
+    from coflex.closed_loop import run_scenario
+
+    rows = ["| observer bandwidth (Hz) | RMS pos. err. during the motion (mm) | m_hat at the stop (kg) "
+            "| m_hat drift at rest (kg/s) | m_hat after the 18 s hold (kg) |", "|---|---|---|---|---|"]
+    for bandwidth in (14.0, 20.0, 30.0):
+        result = run_scenario("adaptive", "testbed", stop_time=38.0, observer_bandwidth_hz=bandwidth)
+        motion = result.config.trajectory.duration
+        rest = result.time >= motion + 2.0
+        slope = np.polyfit(result.time[rest], result.a_hat[rest, 0], 1)[0]
+        at_stop = result.a_hat[np.searchsorted(result.time, motion), 0]
+        rms = result.metrics()["rms_position_error_mm"]
+        rows.append(f"| {bandwidth:g} | {rms:.2f} | {at_stop:.1f} | {slope:.2f} | {result.a_hat[-1, 0]:.1f} |")
+    return _replace_between(HERE / "controller.md", "drift", "\n".join(rows))
+
+
+def _replace_between(path: Path, name: str, text: str) -> Path:
+    """Put ``text`` between the ``<!-- name: begin -->`` and ``<!-- name: end -->`` lines of ``path``."""
+    begin, end = f"<!-- {name}: begin (python docs/figures.py) -->", f"<!-- {name}: end -->"
+    page = path.read_text()
+    head, rest = page.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{begin}\n{text}\n{end}{tail}")
+    return path
+
+
+FIGURES = {"stability_m_hat": stability_against_m_hat, "drift_at_rest": drift_at_rest}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="*", choices=sorted(FIGURES))
+    args = parser.parse_args()
+    for name in args.only or FIGURES:
+        print(FIGURES[name]())
+
+
+if __name__ == "__main__":
+    main()

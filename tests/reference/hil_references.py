@@ -1,0 +1,60 @@
+"""The HIL tests' reference paths, which need no bus: the bus-rounded direct loops and the
+exact co-simulation. The qemu guest runs the CAN side 20-40x slower than the host, so
+``tests.vcan_warmup`` computes these on the host first (``write_all``) and the tests in the
+guest load them from ``$COFLEX_REFERENCE_DIR``; anywhere else :func:`reference` computes them."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+SCENARIO_CYCLES = round(22.0 / 0.002) + 1  # the whole adaptive scenario at 500 Hz
+FD_CYCLES = 1001  # 1 s at 1 kHz; the whole 22 s at 1 kHz without the bus: tests/test_bus_rounding.py
+
+
+def _classic_testbed_sensors() -> np.ndarray:
+    from coflex.closed_loop import scenario_config
+    from hil import Protocol
+    from plant import SensorModel
+    from tests.reference.bus_rounding import rounded_loop
+
+    config = scenario_config("adaptive", implementation="compiled")
+    return rounded_loop(Protocol.load("classic"), config, SCENARIO_CYCLES, sensors=SensorModel.testbed())
+
+
+def _fd_rounded() -> np.ndarray:
+    from coflex.closed_loop import scenario_config
+    from hil import Protocol
+    from tests.reference.bus_rounding import rounded_loop
+
+    return rounded_loop(Protocol.load("fd"), scenario_config("adaptive", sample_period=0.001), FD_CYCLES)
+
+
+def _fd_exact() -> np.ndarray:
+    from coflex.closed_loop import run_closed_loop, scenario_config
+
+    config = scenario_config("adaptive", sample_period=0.001)
+    return run_closed_loop(config, stop_time=(FD_CYCLES - 1) * 0.001).payload_pose
+
+
+REFERENCES = {
+    "classic_500hz_testbed_sensors": _classic_testbed_sensors,
+    "fd_1khz_rounded": _fd_rounded,
+    "fd_1khz_exact": _fd_exact,
+}
+
+
+def reference(name: str) -> np.ndarray:
+    """The payload poses of reference ``name``: loaded where the warmup wrote them, else computed."""
+    directory = os.environ.get("COFLEX_REFERENCE_DIR")
+    if directory and (Path(directory) / f"{name}.npy").exists():
+        return np.load(Path(directory) / f"{name}.npy")
+    return REFERENCES[name]()
+
+
+def write_all(directory: Path) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, compute in REFERENCES.items():
+        np.save(directory / f"{name}.npy", compute())
