@@ -365,9 +365,10 @@ def table(report: StabilityReport) -> str:
     return "\n".join(lines)
 
 
-def plot(reports: dict[str, StabilityReport], path, x: str = "time", held_only: bool = False) -> None:
+def plot(reports: dict[str, StabilityReport], path, x: str | dict = "time", held_only: bool = False,
+         x_label: str | None = None) -> None:
     """Eigenvalues on the unit circle (left) and the growth rate of each report's least stable
-    mode, ln(spectral radius) / period, against ``x`` ("time" or "m_hat") (right; symmetric log
+    mode, ln(spectral radius) / period, against ``x`` ("time", "m_hat", or each report's x values by label) (right; symmetric log
     axis, so that the few per second around zero stay legible beside hundreds), one colour
     per report; ``held_only``: only the loop with a_hat held (at rest the two agree)."""
     import matplotlib
@@ -384,7 +385,7 @@ def plot(reports: dict[str, StabilityReport], path, x: str = "time", held_only: 
         if len(values):
             values = np.concatenate((values, values * [1, -1]))
             ax_circle.plot(values[:, 0], values[:, 1], ".", color=colour, ms=3, label=label)
-        xs = [p.time if x == "time" else p.a_hat[0] for p in report.points]
+        xs = x[label] if isinstance(x, dict) else [p.time if x == "time" else p.a_hat[0] for p in report.points]
         growth = np.log([p.held_radius for p in report.points]) * report.sample_rate_hz
         ax_radius.plot(xs, growth, "o-", color=colour, ms=3, label=f"{label}, a_hat held")
         if not held_only:
@@ -396,7 +397,7 @@ def plot(reports: dict[str, StabilityReport], path, x: str = "time", held_only: 
     ax_circle.set_title("eigenvalues of the one-period map")
     ax_circle.legend(fontsize=8, loc="lower left")
     ax_radius.axhline(0.0, color="k", lw=0.8)
-    ax_radius.set_xlabel("t (s)" if x == "time" else "m_hat (kg), held")
+    ax_radius.set_xlabel(x_label or ("t (s)" if x == "time" else "m_hat (kg), held"))
     ax_radius.set_ylabel("ln(spectral radius) / period (1/s)")
     ax_radius.set_yscale("symlog", linthresh=1.0)
     ax_radius.set_title("growth rate of the least stable mode (above 0: unstable)")

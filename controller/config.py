@@ -27,6 +27,9 @@ MAX_OBSERVER_BANDWIDTH_FRACTION = 0.25
 # up to m_hat of about 150 kg on a plant with three modes per beam (`coflex stability
 # --m-hat 150,160 --plant-modes 3`): m stays within 100 kg, and c and J_zz within what a body
 # of that mass within one payload length of the grasp can have (|c| <= m l, J_zz <= m l^2).
+# The loop also needs m_hat below about 8 times the payload's true mass (the chain's 9 Hz
+# mode, `coflex stability --payload-mass 5 --m-hat 30,40`): the bound suits payloads from
+# about 12.5 kg; bound a lighter one's m lower.
 MAX_ADAPTED_MASS = 100.0  # kg
 _REACH = testbed.PAYLOAD_LENGTH
 DEFAULT_ADAPTATION_BOUNDS = ((0.0, MAX_ADAPTED_MASS), (-MAX_ADAPTED_MASS * _REACH, MAX_ADAPTED_MASS * _REACH),

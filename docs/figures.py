@@ -33,9 +33,36 @@ def stability_against_m_hat() -> Path:
     return path
 
 
+def stability_against_payload_mass() -> Path:
+    """The sampled loop at rest against the plant's payload mass (the payload study's axis),
+    with m_hat held at the payload's true mass and at the projection's upper bound, on plants
+    with two and three modes per beam: where the adaptive controller can run, and what the
+    default bounds on m_hat guarantee."""
+    from coflex import stability
+    from controller import ControllerConfig
+    from controller.config import MAX_ADAPTED_MASS
+    from plant import default_parameters
+
+    payloads = [5.0, 10.0, 15.7, 20.0, 30.0, 40.0, 50.0, 60.0]
+    reports = {}
+    for modes in (2, 3):
+        nominal = default_parameters(modes_per_beam=modes)
+        for label, held in (("m_hat = payload mass", None), (f"m_hat = {MAX_ADAPTED_MASS:g} kg (bound)", MAX_ADAPTED_MASS)):
+            report = stability.held_masses(ControllerConfig(), [], nominal)
+            for mass in payloads:
+                plant = nominal.scaled(payload_mass=mass / nominal.payload.mass)
+                report.points += stability.held_masses(ControllerConfig(), [mass if held is None else held],
+                                                       plant).points
+            reports[f"plant {modes} modes/beam, {label}"] = report
+    path = HERE / "stability_payload_mass.png"
+    stability.plot(reports, path, x={label: payloads for label in reports}, held_only=True,
+                   x_label="payload mass (kg)")
+    return path
+
+
 def drift_at_rest() -> Path:
-    """How fast m_hat creeps while the payload holds still under the testbed's gauge noise,
-    against the observer's bandwidth: the adaptive scenario with an 18 s hold, m_hat's slope
+    """How fast the paper's law (unbounded) lets m_hat creep while the payload holds still
+    under the testbed's gauge noise, against the observer's bandwidth: the adaptive scenario with an 18 s hold, m_hat's slope
     fitted over its last 16 s, and the tracking during the motion beside it (a table in
     controller.md, between its ``drift`` markers)."""
     import numpy as np
@@ -45,7 +72,8 @@ def drift_at_rest() -> Path:
     rows = ["| observer bandwidth (Hz) | RMS pos. err. during the motion (mm) | m_hat at the stop (kg) "
             "| m_hat drift at rest (kg/s) | m_hat after the 18 s hold (kg) |", "|---|---|---|---|---|"]
     for bandwidth in (14.0, 20.0, 30.0):
-        result = run_scenario("adaptive", "testbed", stop_time=38.0, observer_bandwidth_hz=bandwidth)
+        result = run_scenario("adaptive", "testbed", stop_time=38.0, observer_bandwidth_hz=bandwidth,
+                              adaptation_bounds=None)  # the paper's law: the creep itself
         motion = result.config.trajectory.duration
         rest = result.time >= motion + 2.0
         slope = np.polyfit(result.time[rest], result.a_hat[rest, 0], 1)[0]
@@ -65,7 +93,8 @@ def _replace_between(path: Path, name: str, text: str) -> Path:
     return path
 
 
-FIGURES = {"stability_m_hat": stability_against_m_hat, "drift_at_rest": drift_at_rest}
+FIGURES = {"stability_m_hat": stability_against_m_hat, "stability_payload_mass": stability_against_payload_mass,
+           "drift_at_rest": drift_at_rest}
 
 
 def main() -> None:

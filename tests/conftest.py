@@ -157,6 +157,14 @@ def pytest_runtestloop(session):
         config._coflex_guest_thread.start()
 
 
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """The guest's own report (its wall time, its slowest tests), once it has run."""
+    report = getattr(config, "_coflex_guest_report", None)
+    if report:
+        terminalreporter.write_sep("-", "vcan guest")
+        terminalreporter.write_line(report)
+
+
 def pytest_runtest_setup(item):
     boot = getattr(item.config, "_coflex_guest_boot", None)
     if boot is not None and not item.get_closest_marker("realtime"):
@@ -249,8 +257,8 @@ def _run_guest_tests(config) -> None:
                            cancel=config._coflex_guest_cancel)
         config._coflex_guest_tail = run.output[-6000:]
         durations = run.output[run.output.find("slowest"):] if "slowest" in run.output else ""
-        sys.__stderr__.write(f"\nvcan guest: exit status {run.returncode}, {run.wall_seconds:.0f} s "
-                         f"(boot {run.boot_seconds or float('nan'):.0f} s)\n{durations[:3000]}\n")
+        config._coflex_guest_report = (f"vcan guest: exit status {run.returncode}, {run.wall_seconds:.0f} s "
+                                       f"(boot {run.boot_seconds or float('nan'):.0f} s)\n{durations[:3000]}")
     except GuestError as error:
         config._coflex_guest_tail = str(error)[-6000:]
     if junit.exists():

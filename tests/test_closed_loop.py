@@ -219,3 +219,20 @@ def test_the_testbed_setting_completes_for_ten_noise_seeds(ideal_and_sensed):
         noiseless = ideal_and_sensed[name]["sensed"].metrics()["rms_position_error_mm"]
         assert error is None, (name, seed, error)
         assert rms == pytest.approx(noiseless, rel=0.25), (name, seed)
+
+
+@pytest.mark.slow
+def test_the_default_bounds_keep_a_long_hold_still_under_the_testbeds_noise():
+    """At rest the gauges' noise makes m_hat creep (about 2 kg/s at the observer's 20 Hz);
+    unbounded, the paper's law runs away within a minute or two (m_hat 100 kg at 60 s, 4e4 kg
+    at 150 s, the payload 0.3 m off). The default projection stops m_hat at its bound, where
+    the loop at rest is stable: after 128 s of holding the payload is still where it should be
+    (unbounded it is 0.3 m off by then)."""
+    from controller.config import MAX_ADAPTED_MASS
+
+    result = run_scenario("adaptive", "testbed", stop_time=150.0)
+    assert result.error is None, result.error
+    last = result.time >= 145.0
+    error = np.hypot(*(result.payload_pose[last, :2] - result.desired_pose[last, :2]).T)
+    assert error.max() < 1e-3, error.max()
+    assert result.a_hat[:, 0].max() <= MAX_ADAPTED_MASS
