@@ -42,7 +42,8 @@ def main(fmu_dir: str) -> None:
     out = emulator.plant.outputs()
     Controller(scenario_config("adaptive")).step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
                                                               out.payload_rate))
-    write_all(Path(os.environ["COFLEX_REFERENCE_DIR"]))
+    if os.environ.get("COFLEX_REFERENCE_DIR"):
+        write_all(Path(os.environ["COFLEX_REFERENCE_DIR"]))
     sys.stdout.flush()
     os._exit(0)  # see tests/conftest.py: no interpreter finalization after pythonfmu
 
