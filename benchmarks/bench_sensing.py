@@ -37,7 +37,9 @@ RUNAWAY_MASS = 10 * PAYLOAD_MASS
 def _run(job):
     scenario, estimator, perturbation = job
     start = time.perf_counter()
-    result = run_closed_loop(scenario_config(scenario, estimator=estimator), sensors=PERTURBATIONS[perturbation])
+    # the paper's law unbounded: what each estimator does to it (the default bounds would cap a runaway)
+    config = scenario_config(scenario, estimator=estimator, adaptation_bounds=None)
+    result = run_closed_loop(config, sensors=PERTURBATIONS[perturbation])
     m = result.metrics()
     return {"completed": result.error is None, "time": m["simulated_time"], "rms": m["rms_position_error_mm"],
             "m_hat": m["final_a_hat"][0], "wall": time.perf_counter() - start}
@@ -55,7 +57,8 @@ def main() -> None:
     start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = dict(zip(jobs, pool.map(_run, jobs)))
-    print(f"22 s per run, 2 ms, plant with 2 modes per beam; {len(jobs)} runs in {time.perf_counter() - start:.0f} s")
+    print(f"22 s per run, 2 ms, plant with 2 modes per beam, the paper's law without bounds; {len(jobs)} runs in "
+          f"{time.perf_counter() - start:.0f} s")
     for scenario in scenarios:
         print(f"\n{scenario} (ideal payload sensor: RMS {ideal[scenario]:.2f} mm)")
         print("| sensor imperfection | " + " | ".join(ESTIMATORS) + " |")
