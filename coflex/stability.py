@@ -270,6 +270,20 @@ def modes_of(loop: LinearizedLoop) -> tuple[list[Mode], int]:
     return found, neutral
 
 
+def _without(loop: LinearizedLoop, name: str) -> LinearizedLoop:
+    """The map without the states of group ``name``: with a_hat held those are constant by
+    construction, their eigenvalues exactly 1 (numerically 1 +- 1e-9), and the rest of the map
+    (block triangular) keeps the feedback loop's own eigenvalues."""
+    keep = np.ones(loop.matrix.shape[0], dtype=bool)
+    for group, sl in loop.groups:
+        if group == name:
+            keep[sl] = False
+    position = np.cumsum(keep) - 1
+    groups = tuple((g, slice(int(position[sl.start]), int(position[sl.stop - 1]) + 1))
+                   for g, sl in loop.groups if g != name)
+    return LinearizedLoop(loop.matrix[np.ix_(keep, keep)], groups, loop.period, loop.controller_indices)
+
+
 def point(plant: Plant, controller: Controller) -> StabilityPoint:
     """The stability of the loop at the current states, with and without the adaptation."""
     modes, neutral = modes_of(linearize(plant, controller))
@@ -277,7 +291,7 @@ def point(plant: Plant, controller: Controller) -> StabilityPoint:
     if controller.config.mode == "adaptive":
         held = Controller(controller.config.replace(adaptation_gain=(0.0, 0.0, 0.0, 0.0)))
         held.set_state(controller.get_state())
-    held_modes = modes_of(linearize(plant, held))[0] if held is not controller else modes
+    held_modes = modes_of(_without(linearize(plant, held), "a_hat"))[0] if held is not controller else modes
     held_radius = held_modes[0].magnitude if held_modes else 0.0
     return StabilityPoint(time=controller.time, a_hat=tuple(float(a) for a in controller.a_hat),
                           spectral_radius=modes[0].magnitude if modes else 0.0, modes=tuple(modes),
