@@ -148,6 +148,7 @@ class DriveEmulator:
         # wall clock only while no SYNC comes (before the run, after it)
         self._status_cycles = max(1, round(status_period / self.period))
         self._last_sync: float | None = None
+        self._stop: threading.Event | None = None  # serve()'s, while it runs
         owner = {}
         for message in protocol.sensor_messages:
             for signal in message.signals:
@@ -181,7 +182,10 @@ class DriveEmulator:
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,
               idle_timeout: float | None = None) -> None:
         """Answer the bus until ``stop`` is set, ``max_cycles`` SYNCs have been served (and
-        their commands applied), or nothing arrived for ``idle_timeout`` seconds."""
+        their commands applied), or nothing arrived for ``idle_timeout`` seconds. A plant that
+        is catching up on lost time checks ``stop`` between its steps, so a host too slow for
+        real time still stops promptly."""
+        self._stop = stop
         self._send_status_all()
         last_activity = self.timer()
         due = last_activity  # when the housekeeping must run next, at the latest
@@ -231,6 +235,9 @@ class DriveEmulator:
         if self.clock == "realtime":
             timeout = min(timeout, self.period)
         return timeout
+
+    def _stopping(self) -> bool:
+        return self._stop is not None and self._stop.is_set()
 
     def _serving_lockstep(self, now: float) -> bool:
         return self.clock == "lockstep" and self._last_sync is not None and now - self._last_sync < self.status_period
@@ -418,7 +425,7 @@ class DriveEmulator:
         for unit in self.units.values():
             if not unit.enabled:
                 unit.torque = np.zeros(3)
-        while t - self.plant.time > 1e-9 and not self._plant_failed:
+        while t - self.plant.time > 1e-9 and not self._plant_failed and not self._stopping():
             self._step(min(self.period, t - self.plant.time))
 
     def _step(self, dt: float) -> None:
@@ -452,6 +459,8 @@ class DriveEmulator:
         # takes each frame as it comes: a watchdog runs out only if no valid command arrived
         # (among the next few: an emulator further behind than that has lost real time anyway)
         for _ in range(DRAIN_FRAMES):
+            if self._stopping():
+                return
             try:
                 frame = self.bus.recv(0.0)
             except can.CanError:
