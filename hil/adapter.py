@@ -187,6 +187,7 @@ class HilAdapter:
         self._status_ids = frozenset(m.frame_id for m in protocol.status_messages)
         self._fault_ids = frozenset(m.frame_id for m in protocol.fault_messages)
         self._heartbeat_period = (protocol.heartbeat.cycle_time or 100) / 1000.0
+        self._heartbeat_cycles = max(1, round(self._heartbeat_period / self.settings.period))  # in lockstep
         self._interrupted: int | None = None
 
     # -- public ------------------------------------------------------------------------
@@ -525,7 +526,7 @@ class HilAdapter:
         """HEARTBEAT_CTRL at its DBC cycle time, so that the nodes can see the controller alive;
         in lockstep the running loop's time is its cycles', not the wall clock's."""
         if cycle is not None and self.settings.clock == "lockstep":
-            if cycle % max(1, round(self._heartbeat_period / self.settings.period)) == 0:
+            if cycle % self._heartbeat_cycles == 0:
                 self._send(self.protocol.frame(self.protocol.heartbeat, {"state": CONTROLLER_STATES[state]}))
             return
         now = time.perf_counter()
