@@ -13,7 +13,6 @@ Run: python benchmarks/bench_cosim.py [--repeats 5]
 from __future__ import annotations
 
 import argparse
-import gc
 import statistics
 import tempfile
 import time
@@ -40,7 +39,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    gc.disable()  # as coflex run: pythonfmu 0.7 and the cyclic collector (README); no GC pauses either
 
     from controller import Controller, ControllerConfig, Measurements
     from fmus.build import build_fmus

@@ -22,8 +22,6 @@ Run: python benchmarks/bench_hil.py [--cycles 10000] [--rate 500] [--protocol cl
 from __future__ import annotations
 
 import argparse
-import gc
-import os
 import random
 import subprocess
 import sys
@@ -210,7 +208,6 @@ def main() -> None:
                              "four; socketcan@vcan0:realtime:qos where the kernel has vcan)")
     args = parser.parse_args()
     runs = [Run.parse(item) for item in args.runs.split(",")]
-    gc.disable()  # pythonfmu 0.7 and the cyclic collector (README); also keeps GC pauses out
     from fmus.build import build_fmus
 
     fmu = build_fmus(Path(tempfile.mkdtemp()) / "fmus")["Controller"]
@@ -245,7 +242,6 @@ def main() -> None:
               f"{np.median(lat):>9.0f} / {np.percentile(lat, 99):>6.0f} / {lat.max():>7.0f}       | "
               f"{np.median(wait):>12.0f} / {np.percentile(wait, 99):>6.0f}   | "
               f"{np.median(own):>12.0f} / {np.percentile(own, 99):>6.0f}", flush=True)
-    os._exit(0)  # pythonfmu: no interpreter finalization (README)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ Run: python benchmarks/bench_plant_fmu.py [--repeats 3] [--baseline COMMIT]
 from __future__ import annotations
 
 import argparse
-import gc
 import io
 import os
 import statistics
@@ -68,8 +67,6 @@ def stepper(path: Path):
 
 def run(path: Path, profile: np.ndarray) -> float:
     """Wall time of 20 s of 2 ms steps (set torques, doStep, read every output)."""
-    from fmus.master import release
-
     slave, torques, outputs = stepper(path)
     start = time.perf_counter()
     for k, tau in enumerate(profile):
@@ -78,7 +75,7 @@ def run(path: Path, profile: np.ndarray) -> float:
         slave.getReal(outputs)
     wall = time.perf_counter() - start
     slave.terminate()
-    release(slave)
+    slave.freeInstance()
     return wall
 
 
@@ -87,7 +84,6 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline", default=BASELINE, help="git commit of the formulation to compare with")
     args = parser.parse_args()
-    gc.disable()  # pythonfmu 0.7 and the cyclic collector (README)
 
     from fmus.build import build_fmu
 
@@ -109,7 +105,6 @@ def main() -> None:
               f"runs {', '.join(f'{w:.3f}' for w in walls[name])} s)")
     print(f"  new / old: x{rates['new'] / rates['old']:.2f}")
     sys.stdout.flush()
-    os._exit(0)  # pythonfmu's binaries crash at interpreter finalization (README)
 
 
 if __name__ == "__main__":

@@ -141,14 +141,12 @@ def main() -> int:
         print("  the machine's own parallel capacity (2 CPU-bound pure-Python processes vs 1, no Dask) "
               f"before / after each repeat: {', '.join(f'{a:.2f} / {b:.2f}' for a, b in capacity)}")
 
-    # the floor: the same tasks in this process, one after the other (this loads the FMUs
-    # here, so the process pauses its garbage collector and ends without finalization)
+    # the floor: the same tasks in this process, one after the other
     floor = in_process(fmus, args.tasks, args.stop_time)
     print(f"  in this process without Dask: {floor['wall']:.2f} s/task ({60.0 / floor['wall']:.1f} runs/min), "
           f"of which co-simulation {floor['cosim']:.2f} s: {1e3 * (floor['wall'] - floor['cosim']):.0f} ms/task "
           "besides CoSimulation.run")
     sys.stdout.flush()
-    os._exit(0)
 
 
 if __name__ == "__main__":

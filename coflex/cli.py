@@ -29,14 +29,22 @@ def _modes(args: argparse.Namespace) -> int:
 
 def _build_fmus(args: argparse.Namespace) -> int:
     from fmus.build import build_fmus
+    from fmus.native import NativeBuildError, TargetPython
 
-    for name, path in build_fmus(args.out).items():
+    try:
+        target = TargetPython.of(args.python)
+        fmus = build_fmus(args.out, python=target)
+    except NativeBuildError as error:
+        print(f"coflex build-fmus: {error}", file=sys.stderr)
+        return 2
+    for name, path in fmus.items():
         print(f"{name}: {path}")
+    print(f"for Python {target.version} ({target.executable}); hosts without Python load "
+          f"{target.libpython or 'nothing: this interpreter has no shared libpython, so only Python hosts work'}")
     return 0
 
 
 def _run(args: argparse.Namespace) -> int:
-    import gc
     from pathlib import Path
 
     from fmus.build import build_fmus
@@ -55,9 +63,6 @@ def _run(args: argparse.Namespace) -> int:
         estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth, torque_limit=args.torque_limit)
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
-    # pythonfmu 0.7 leaves objects behind that crash the cyclic garbage collector; this
-    # process ends after the run, so it is paused (reference counting still frees memory)
-    gc.disable()
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
     print(summary_table(summary))
     print(f"results, metrics.json and figures in {out}/")
@@ -116,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     build = sub.add_parser("build-fmus", help="build Plant.fmu and Controller.fmu")
     build.add_argument("--out", default="build/fmus", help="output folder (default: build/fmus)")
+    build.add_argument("--python", metavar="PATH",
+                       help="the interpreter the FMUs run in (its environment needs numpy, scipy, numba and "
+                            "pythonfmu; default: this one)")
     build.set_defaults(run=_build_fmus)
 
     run = sub.add_parser("run", help="co-simulate the paper's scenarios through the two FMUs")

@@ -21,8 +21,6 @@ def _protocol(args: argparse.Namespace):
 
 
 def _hil(args: argparse.Namespace) -> int:
-    import gc
-
     from controller.trajectory import CircleTrajectory
     from hil import AdapterSettings, HilAdapter, open_bus
     from hil.realtime import LatencySettings
@@ -50,7 +48,6 @@ def _hil(args: argparse.Namespace) -> int:
     parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu,
                   "implementation": args.controller_implementation}
     stop_time = args.stop_time if args.stop_time is not None else CircleTrajectory().duration + HOLD_TIME
-    gc.disable()  # pythonfmu 0.7's leftovers crash the cyclic collector (see README)
     if not args.quiet:  # the adapter logs every 5 s of waiting for the drives
         logging.basicConfig(format="coflex hil: %(message)s", level=logging.WARNING)
         logging.getLogger("hil.adapter").setLevel(logging.INFO)

@@ -27,16 +27,13 @@ stopped: rerunning skips every task already recorded (failed ones too, unless as
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
-import gc
 import hashlib
 import itertools
 import json
 import math
 import os
 import socket
-import sys
 import threading
 import time
 import tomllib
@@ -44,8 +41,6 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-from distributed import WorkerPlugin
 
 from controller import ESTIMATORS, MODES
 
@@ -700,22 +695,6 @@ _RUN_LOCK = threading.Lock()
 _PREPARED: dict[str, dict[str, Path]] = {}
 
 
-def fmu_process() -> None:
-    """Pause the cyclic garbage collector in a process about to load the FMUs: pythonfmu 0.7
-    leaves objects behind that crash it (README, "Known issue")."""
-    if gc.isenabled():
-        gc.collect()
-        gc.disable()
-
-
-def _exit_without_finalization() -> None:
-    """End a worker process here, after distributed has closed it: pythonfmu 0.7's C++
-    statics crash interpreter finalization. Registered only in worker processes."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)
-
-
 def prepared_fmus(source: FmuSource) -> dict[str, Path]:
     """The FMUs for this process, prepared once: the client's files where this machine can
     read them with the same content, else a build of this machine's coflex into the cache,
@@ -778,7 +757,6 @@ def run_task(task: Task) -> dict:
     One co-simulation at a time per process (the FMUs share one interpreter): a worker with
     several threads runs its tasks one after the other.
     """
-    fmu_process()
     with _RUN_LOCK:
         started = time.perf_counter()
         row = task.row()
@@ -938,26 +916,6 @@ class StudyRun:
         return "\n".join(lines)
 
 
-class FmuWorkerPlugin(WorkerPlugin):
-    """Makes each worker process safe for the FMUs as it starts, before any task: pauses the
-    cyclic garbage collector (:func:`fmu_process`), keeps distributed's memory manager from
-    forcing collections (it calls gc.collect() under memory pressure), and ends the process
-    without interpreter finalization once distributed has closed it (no crash at exit)."""
-
-    name = "coflex-fmu-process"
-    idempotent = True
-
-    def setup(self, worker) -> None:
-        fmu_process()
-        manager = getattr(worker, "memory_manager", None)
-        throttled = getattr(manager, "_throttled_gc", None)
-        if throttled is not None and hasattr(throttled, "collect"):
-            throttled.collect = lambda: None
-        if not getattr(FmuWorkerPlugin, "_exit_registered", False):
-            atexit.register(_exit_without_finalization)
-            FmuWorkerPlugin._exit_registered = True
-
-
 def default_workers() -> int:
     """One worker process per core this process may use."""
     try:
@@ -987,7 +945,6 @@ class _Cluster:
             self.cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,
                                         dashboard_address=None)
             self.client = Client(self.cluster)
-        self.client.register_plugin(FmuWorkerPlugin(), name=FmuWorkerPlugin.name)
         return self.client
 
     def __exit__(self, *exc):
@@ -1199,7 +1156,6 @@ __all__ = [
     "Sweep",
     "Task",
     "default_workers",
-    "fmu_process",
     "load_spec",
     "prepared_fmus",
     "read_results",

@@ -10,6 +10,10 @@ FMU and a hash of the bundled sources (``coflex_plant_<hash>``), with the import
 the slave script gets a unique name too. Two builds of identical sources share modules
 safely; any difference in the sources gives other names.
 
+Native binaries: pythonfmu's own binary is replaced by coflex's (``fmus/native``, built by
+:mod:`fmus.native` for the interpreter given): it loads in hosts without Python and runs
+pythonfmu's slave class without the life-cycle faults of pythonfmu 0.7's binary.
+
 Complete model structure: pythonfmu writes neither units, InitialUnknowns nor output
 dependencies. The modelDescription.xml is completed here: units for every signal, outputs
 with ``dependencies=""`` (no direct feedthrough: the plant integrates, the controller holds
@@ -29,6 +33,8 @@ from pathlib import Path
 from xml.etree import ElementTree
 
 from pythonfmu.builder import FmuBuilder
+
+from fmus.native import PLATFORM, RUNTIME_NAME, TargetPython, build_binaries
 
 from plant.signals import PLANT_OUTPUTS, TORQUES
 from plant.signals import Signal as _Signal
@@ -132,14 +138,26 @@ def _complete_model_description(xml: bytes) -> bytes:
     return ElementTree.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def _rewrite_description(fmu_path: Path) -> None:
+def _finish(fmu_path: Path, binaries: tuple[Path, Path]) -> None:
+    """The model description completed, and pythonfmu's binaries (every platform's) replaced
+    by the loader and runtime built for the target interpreter."""
     temporary = fmu_path.with_suffix(".tmp")
+    loader, runtime = binaries
     with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as target:
+        identifier = ElementTree.fromstring(source.read("modelDescription.xml")).find("CoSimulation").get(
+            "modelIdentifier")
         for item in source.infolist():
+            if item.filename.startswith("binaries/"):
+                continue
             data = source.read(item.filename)
             if item.filename == "modelDescription.xml":
                 data = _complete_model_description(data)
             target.writestr(item, data)
+        for name, path in ((f"{identifier}.so", loader), (RUNTIME_NAME, runtime)):
+            entry = zipfile.ZipInfo(f"binaries/{PLATFORM}/{name}", date_time=(1980, 1, 1, 0, 0, 0))
+            entry.external_attr = 0o755 << 16
+            entry.compress_type = zipfile.ZIP_DEFLATED
+            target.writestr(entry, path.read_bytes())
     temporary.replace(fmu_path)
 
 
@@ -160,10 +178,12 @@ def _forget_staged_modules(stage: Path) -> None:
             del sys.modules[name]
 
 
-def build_fmu(fmu: str, out_dir: Path | str) -> Path:
-    """Build one FMU ("Plant" or "Controller") into ``out_dir``; returns its path."""
+def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetPython | None = None) -> Path:
+    """Build one FMU ("Plant" or "Controller") into ``out_dir`` for the interpreter ``python``
+    (a path, default: this one); returns its path."""
     if fmu not in FMUS:
         raise ValueError(f"unknown FMU {fmu!r}: expected one of {sorted(FMUS)}")
+    binaries = build_binaries(python if isinstance(python, TargetPython) else TargetPython.of(python))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="coflex_fmu_") as stage:
@@ -176,10 +196,11 @@ def build_fmu(fmu: str, out_dir: Path | str) -> Path:
     target = out_dir / f"{fmu}.fmu"
     if Path(built) != target:
         shutil.move(built, target)
-    _rewrite_description(target)
+    _finish(target, binaries)
     return target
 
 
-def build_fmus(out_dir: Path | str = "build/fmus") -> dict[str, Path]:
-    """Build Plant.fmu and Controller.fmu."""
-    return {name: build_fmu(name, out_dir) for name in FMUS}
+def build_fmus(out_dir: Path | str = "build/fmus", python: str | os.PathLike | None = None) -> dict[str, Path]:
+    """Build Plant.fmu and Controller.fmu for the interpreter ``python`` (default: this one)."""
+    target = python if isinstance(python, TargetPython) else TargetPython.of(python)
+    return {name: build_fmu(name, out_dir, target) for name in FMUS}

@@ -83,20 +83,6 @@ class SystemDescription:
         return path
 
 
-_CALLBACKS: list = []
-
-
-def release(slave: FMU2Slave) -> None:
-    """Free an FMU instance but keep its shared library loaded.
-
-    pythonfmu's binary creates Python objects that outlive the instance; unloading the
-    library (fmpy's freeInstance calls dlclose) lets the garbage collector later run into
-    unmapped code and crash the process.
-    """
-    slave.fmi2FreeInstance(slave.component)
-    slave.component = None
-
-
 def _cache_root() -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "coflex" / "fmus"
@@ -176,20 +162,15 @@ class Component:
         callbacks.logger = fmi2CallbackLoggerTYPE(log)
         callbacks.allocateMemory = defaultCallbacks.allocateMemory
         callbacks.freeMemory = defaultCallbacks.freeMemory
-        self.callbacks = callbacks
-        # pythonfmu's binary may call the logger after its instance is gone (it logs from
-        # Python objects that outlive it): keep every callback for the process' lifetime
-        _CALLBACKS.append(callbacks)
+        self.callbacks = callbacks  # the FMU logs through it until the instance is freed
         self.call("instantiate", False, callbacks, True)
 
     def free(self, terminate: bool = True) -> None:
         """fmi2Terminate where FMI 2.0 allows it (``terminate`` and no error), then free the
-        instance; the library stays loaded (see :func:`release`).
+        instance and unload its library.
 
         After fmi2Fatal no call is allowed at all (FMI 2.0, section 2.1.3), fmi2FreeInstance
-        included, and pythonfmu means it: its fatal path has already released the instance's
-        Python objects and its destructor releases them again, which crashes the process at a
-        later garbage collection. A fatal instance is therefore dropped, not freed."""
+        included (an FMU may have nothing left to free): a fatal instance is dropped."""
         if self.slave is None:
             return
         if self.slave.component is not None and not self.fatal:
@@ -198,7 +179,7 @@ class Component:
                     self.slave.terminate()
                 except Exception as error:  # noqa: BLE001 - the instance is freed anyway
                     self.messages.append(f"terminate: {error}")
-            release(self.slave)
+            self.slave.freeInstance()
         self.slave = None
 
     def call(self, function: str, *args):

@@ -29,41 +29,13 @@ def _drop_stale_numba_caches() -> None:
             f.unlink(missing_ok=True)
 
 
-def pytest_sessionfinish(session, exitstatus):
-    session.config.coflex_exitstatus = int(exitstatus)
-
-
-@pytest.fixture(scope="session")
-def fmu_process():
-    """For tests that load FMUs: pause the cyclic garbage collector for the rest of the
-    session. pythonfmu 0.7's binary leaves objects behind that crash the collector when it
-    later traverses them (seen as "Garbage-collecting" segfaults); reference counting still
-    frees everything else, and the session ends without finalization (below)."""
-    import gc
-
-    gc.collect()
-    gc.disable()
-    yield
-
-
 @pytest.hookimpl(tryfirst=True)
 def pytest_unconfigure(config):
-    """End the process without interpreter finalization once FMUs were loaded (first among
-    the unconfigure hooks: pytest's own collects garbage there, see ``fmu_process``).
-
-    pythonfmu's binaries hold Python objects in C++ statics; with several instances loaded
-    (and their libraries kept mapped, see fmus.master.release) their destructors run after
-    Python has finalized and crash the process at exit, after every test has reported.
-    A vcan guest still running (the session ended early: -x, ^C) is powered off first.
-    """
+    """A vcan guest still running (the session ended early: -x, ^C) is powered off."""
     thread = getattr(config, "_coflex_guest_thread", None)
     if thread is not None and thread.is_alive():
         config._coflex_guest_cancel.set()
         thread.join(timeout=30)
-    if "fmus.master" in sys.modules:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(getattr(config, "coflex_exitstatus", 0))
 
 from plant import Plant, default_parameters
 

@@ -14,7 +14,7 @@ from fmpy.validation import validate_fmu
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 from controller.config import IMPLEMENTATIONS
 from fmus.build import build_fmus, vendored_name
-from fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted, release
+from fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted
 from plant import Plant
 
 AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
@@ -22,7 +22,7 @@ FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
 
 
 @pytest.fixture(scope="session")
-def fmus(tmp_path_factory, fmu_process):
+def fmus(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus"))
 
 
@@ -71,7 +71,7 @@ def test_plant_fmu_alone_matches_the_plant_class(fmus, cache):
     result = simulate_fmu(str(unzipdir), stop_time=0.5, step_size=0.002, output_interval=0.002,
                           input=signals, output=["theta_1", "theta_5", "strain_3", "payload_x", "payload_phi"],
                           fmu_instance=instance)
-    release(instance)  # keeps the library loaded (see fmus.master.release)
+    instance.freeInstance()
     plant = Plant()
     expected = [plant.outputs()]
     for k in range(250):
@@ -248,7 +248,7 @@ def test_reset_returns_the_fmu_to_its_initial_state(fmus, cache):
     first_start, first_end = run()
     instance.reset()
     again_start, again_end = run()
-    release(instance)
+    instance.freeInstance()
     assert again_start == first_start and again_start[1] == 0.0
     assert again_end == first_end
     assert first_end[0] != first_start[0]
@@ -288,32 +288,38 @@ def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
     assert "did not start" in completed.stdout and "mu = 1.0" in completed.stdout
 
 
-_FATAL_AGAIN_AND_AGAIN = """
+_FAILING_AGAIN_AND_AGAIN = """
 import gc, sys
 from pathlib import Path
 from fmus.master import CoSimulation, CoSimulationError
+assert gc.isenabled()
 fmus = {"Plant": Path(sys.argv[1]), "Controller": Path(sys.argv[2])}
 for attempt in range(6):
     simulation = CoSimulation(fmus, parameters={"Controller": {"mu": 1.0}}, cache=Path(sys.argv[3]))
     try:
         simulation.run(0.004)
     except CoSimulationError as error:
-        assert simulation.components["Controller"].fatal, error
+        message = str(error)
     simulation.terminate()
     gc.collect()
-print("survived")
+print(message)
 """
 
 
-def test_a_process_survives_fmus_that_end_fatal(fmus, cache):
-    """pythonfmu releases an instance's Python objects on its fatal path and again when the
-    instance is freed; three such instances crashed the process (SIGSEGV in a garbage
-    collection) until the master stopped freeing fatal instances, as FMI 2.0 asks."""
+def test_an_exception_in_an_fmu_is_an_error_and_the_process_lives_on(fmus, cache):
+    """A Python exception in a slave method (the controller refusing mu = 1.0 as it leaves
+    initialization) is fmi2Error with the exception in the log, the instance is freed, and six
+    such runs with the collector on and forced between them end in a normal exit. (pythonfmu
+    0.7's binary released the instance's objects on this path and again when it was freed: a
+    crash at the next garbage collection.)"""
     import subprocess
 
-    completed = subprocess.run([sys.executable, "-c", _FATAL_AGAIN_AND_AGAIN, str(fmus["Plant"]),
+    completed = subprocess.run([sys.executable, "-c", _FAILING_AGAIN_AND_AGAIN, str(fmus["Plant"]),
                                 str(fmus["Controller"]), str(cache)], capture_output=True, text=True, timeout=600)
-    assert completed.returncode == 0 and "survived" in completed.stdout, completed.stderr[-2000:]
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    message = completed.stdout
+    assert "fmi2ExitInitializationMode failed with status 3 (error)" in message, message
+    assert "Python exception" in message and "mu = 1.0" in message, message
 
 
 @pytest.mark.parametrize("implementation", IMPLEMENTATIONS)

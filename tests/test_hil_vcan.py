@@ -42,7 +42,7 @@ WATCHDOG = 1.0  # s: the emulated drives' wall-clock watchdog in the fault cases
 
 
 @pytest.fixture(scope="session")
-def controller_fmu(tmp_path_factory, fmu_process):
+def controller_fmu(tmp_path_factory):
     prebuilt = os.environ.get("COFLEX_FMU_DIR")
     if prebuilt:
         return Path(prebuilt) / "Controller.fmu"

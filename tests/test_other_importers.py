@@ -19,7 +19,7 @@ STEPS = 150
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory, fmu_process):
+def fmus(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus_other"))
 
 
@@ -55,6 +55,15 @@ def test_ecos_matches_the_fmpy_master(fmus, jacobi, tmp_path):
 def test_libcosim_matches_the_fmpy_master(fmus, jacobi, tmp_path):
     poses = _run("libcosim", fmus, tmp_path)  # a row after every step
     np.testing.assert_allclose(poses, jacobi[1:], atol=1e-12)
+
+
+def test_fmpy_ecos_and_libcosim_in_one_process_agree_and_exit_normally(fmus, jacobi, tmp_path):
+    """The three importers load the same FMUs in one process, one after the other, each with
+    its own instances of the FMUs' binaries: the same poses, and a normal exit (the process'
+    end runs interpreter finalization and every engine's static destructors)."""
+    poses = _run("together", fmus, tmp_path)
+    for engine, found in zip(("fmpy", "ecos", "libcosim"), poses):
+        np.testing.assert_allclose(found, jacobi, atol=1e-12, err_msg=engine)
 
 
 def test_ecos_opens_the_exported_ssp_archive(fmus, jacobi, tmp_path):

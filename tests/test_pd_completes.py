@@ -58,7 +58,7 @@ def test_pd_carries_arm_2_through_full_stretch_and_back():
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory, fmu_process):
+def fmus(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus"))
 
 

@@ -287,8 +287,8 @@ def test_a_diverged_task_keeps_the_partial_runs_metrics(study):
     assert math.isfinite(diverged["rms_position_error_mm"])
 
 
-def test_workers_pause_the_garbage_collector_and_end_cleanly(study):
-    assert list(study["collectors"].values()) == [False, False]  # gc.isenabled() in each worker
+def test_workers_keep_the_garbage_collector_on_and_end_cleanly(study):
+    assert list(study["collectors"].values()) == [True, True]  # gc.isenabled() in each worker
     assert [m for m in study["nanny"] if "Worker process" in m] == []  # no death by signal or status
 
 
@@ -305,7 +305,7 @@ def test_result_tables_are_written_by_the_workers_to_the_shared_folder(study):
     (["--mu", "0.7"], "mu"),
     (["--step", "0.03", "--estimator", "derivative", "--torque-limit", "1e4"], "coarse"),  # the partial run's
 ])
-def test_a_tasks_metrics_equal_the_same_run_through_coflex_run(study, tmp_path, fmu_process, arguments, key):
+def test_a_tasks_metrics_equal_the_same_run_through_coflex_run(study, tmp_path, arguments, key):
     from coflex.cli import main
 
     main(["run", "--scenario", "adaptive", "--stop-time", "1.5", "--out", str(tmp_path), "--quiet", *arguments])

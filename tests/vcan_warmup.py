@@ -9,7 +9,6 @@ Run: python -m tests.vcan_warmup FMU_DIR (with the environment the guest will ge
 
 from __future__ import annotations
 
-import gc
 import os
 import sys
 import threading
@@ -17,9 +16,8 @@ from pathlib import Path
 
 
 def main(fmu_dir: str) -> None:
-    gc.disable()  # pythonfmu's leftovers and the cyclic collector (see tests/conftest.py)
-    from controller import Controller, Measurements
     from coflex.closed_loop import scenario_config
+    from controller import Controller, Measurements
     from fmus.build import build_fmus
     from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
     from tests.reference.hil_references import write_all
@@ -44,8 +42,6 @@ def main(fmu_dir: str) -> None:
                                                               out.payload_rate))
     if os.environ.get("COFLEX_REFERENCE_DIR"):
         write_all(Path(os.environ["COFLEX_REFERENCE_DIR"]))
-    sys.stdout.flush()
-    os._exit(0)  # see tests/conftest.py: no interpreter finalization after pythonfmu
 
 
 if __name__ == "__main__":

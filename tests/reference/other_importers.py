@@ -1,14 +1,13 @@
 """The coupled FMUs run by two other FMI importers, in-process: the Ecos co-simulation engine
 (``ecospy``) and the Open Simulation Platform's libcosim (``libcosimpy``).
 
-Each runner is called in a subprocess of its own (``python -m tests.reference.other_importers
-ENGINE PLANT_FMU CONTROLLER_FMU MODE STEPS OUT.npy``, or ``ecos-ssp SSP STEPS OUT.npy``): the engines load the same pythonfmu
-binaries as fmpy, and mixing two importers in one process corrupts the heap at exit.
+Run as ``python -m tests.reference.other_importers ENGINE PLANT_FMU CONTROLLER_FMU MODE STEPS
+OUT.npy`` (ENGINE ecos, libcosim, or together: fmpy's master, Ecos and libcosim one after the
+other in this one process, their payload poses stacked), or ``ecos-ssp SSP STEPS OUT.npy``.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 
 import numpy as np
@@ -86,19 +85,28 @@ def run_libcosim(plant: str, controller: str, mode: str, steps: int) -> np.ndarr
     return np.array(rows)
 
 
+def run_together(plant: str, controller: str, mode: str, steps: int) -> np.ndarray:
+    """fmpy's master (Jacobi), Ecos and libcosim in this process: rows 0..steps of each."""
+    from fmus.master import CoSimulation
+
+    simulation = CoSimulation({"Plant": plant, "Controller": controller}, parameters={"Controller": {"mode": mode}},
+                              ordering="jacobi")
+    table = simulation.run(steps * STEP).table
+    simulation.terminate()
+    fmpy_poses = np.column_stack([table[f"Plant.payload_{k}"] for k in ("x", "y", "phi")])
+    ecos_poses = run_ecos(plant, controller, mode, steps)
+    libcosim_poses = np.vstack([fmpy_poses[:1], run_libcosim(plant, controller, mode, steps)])
+    return np.stack([fmpy_poses, ecos_poses, libcosim_poses])
+
+
 def main(argv: list[str]) -> None:
     if argv[0] == "ecos-ssp":
         _, ssp, steps, out = argv
         np.save(out, run_ecos_ssp(ssp, int(steps)))
     else:
         engine, plant, controller, mode, steps, out = argv
-        runner = {"ecos": run_ecos, "libcosim": run_libcosim}[engine]
+        runner = {"ecos": run_ecos, "libcosim": run_libcosim, "together": run_together}[engine]
         np.save(out, runner(plant, controller, mode, int(steps)))
-    sys.stdout.flush()
-    sys.stderr.flush()
-    # the engines' C++ statics may touch freed Python objects during finalization: the
-    # result is saved, so leave without it
-    os._exit(0)
 
 
 if __name__ == "__main__":
