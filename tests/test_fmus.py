@@ -332,3 +332,35 @@ def test_controller_fmu_refuses_a_non_finite_measurement(fmus, cache, implementa
     simulation.terminate()
     assert info.value.fmu == "Controller" and "non-finite theta" in str(info.value)
     assert len(info.value.result.table) == 3  # t = 0, 2 ms, 4 ms kept
+
+
+_RELOAD_AGAIN_AND_AGAIN = """
+import gc, sys
+from pathlib import Path
+import numpy as np
+from fmus.master import CoSimulation
+assert gc.isenabled()
+fmus = {"Plant": Path(sys.argv[1]), "Controller": Path(sys.argv[2])}
+ends = []
+for attempt in range(50):
+    simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, cache=Path(sys.argv[3]))
+    table = simulation.run(0.02).table
+    simulation.terminate()  # frees both instances and unloads both libraries
+    ends.append([table[name][-1] for name in ("Plant.payload_x", "Controller.tau_1", "Controller.a_hat_1")])
+    gc.collect()
+ends = np.array(ends)
+print(len(ends), float(np.ptp(ends, axis=0).max()), float(np.abs(ends[0]).min()))
+"""
+
+
+def test_fifty_loads_runs_and_frees_in_one_process_with_the_collector_on(fmus, cache):
+    """One process loads, runs, frees and unloads both FMUs 50 times with the cyclic collector
+    on and forced after each run, gets the same result every time and exits normally
+    (interpreter finalization included)."""
+    import subprocess
+
+    completed = subprocess.run([sys.executable, "-c", _RELOAD_AGAIN_AND_AGAIN, str(fmus["Plant"]),
+                                str(fmus["Controller"]), str(cache)], capture_output=True, text=True, timeout=900)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    runs, spread, smallest = completed.stdout.split()
+    assert int(runs) == 50 and float(spread) == 0.0 and float(smallest) > 0.0, completed.stdout
