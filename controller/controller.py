@@ -145,12 +145,20 @@ class Controller:
             inputs[I_POSE:I_POSE + 3] = measurements.payload_pose
             inputs[I_RATE:I_RATE + 3] = measurements.payload_rate
         t = self.time
-        if self.law.step(t, inputs, ideal, self._out) == NOT_FINITE:
-            _raise_not_finite(inputs, ideal)
-        v = self._out.copy()
+        v = self.step_flat(inputs).copy()
         return ControllerOutput(t, v[O_TAU:O_TAU + 6], v[O_TAU_HAT:O_TAU_HAT + 3], v[O_DESIRED:O_DESIRED + 3],
                                 v[O_RHO:O_RHO + 3], v[O_RHO_RATE:O_RHO_RATE + 3], v[O_RHO_MU:O_RHO_MU + 3],
                                 v[O_S_MU:O_S_MU + 3], v[O_A_HAT:O_A_HAT + 4], bool(v[O_SATURATED]))
+
+    def step_flat(self, inputs: np.ndarray) -> np.ndarray:
+        """One sample on the flat inputs of :mod:`controller.law` (theta, omega, strain, then
+        the payload pose and rate, read only with ``ideal_payload_sensor``; float64), giving its
+        flat outputs (``O_TAU`` ...): :meth:`step` without its data types, for the FMU's hot
+        loop. The returned array is the controller's own, overwritten by the next sample."""
+        ideal = self.config.ideal_payload_sensor
+        if self.law.step(self.time, inputs, ideal, self._out) == NOT_FINITE:
+            _raise_not_finite(inputs, ideal)
+        return self._out
 
 
 def _raise_not_finite(inputs: np.ndarray, ideal: bool) -> None:

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
-from plant.kinematics import ArmGeometry, arm_geometry, forward
+from plant.kinematics import ArmGeometry, arm_geometry, forward, take, unpack_geometry
 from plant.model import Model
 
 from .config import ESTIMATORS
@@ -114,6 +114,20 @@ def estimator_parameters(model: Model, kind: str, sample_period: float, bandwidt
         filter_weight=time_constant / (time_constant + sample_period),
         period=float(sample_period),
     )
+
+
+@njit(cache=True)
+def unpack_estimator(data, o, n):
+    """The :class:`EstimatorParameters` (n modes per beam) that ``plant.kinematics.flatten``
+    wrote at offset ``o`` (views into ``data``), and the offset after them."""
+    arm1, o = unpack_geometry(data, o, n, False)
+    arm2, o = unpack_geometry(data, o, n, False)
+    gauge, o = take(data, o, 4 * n * 8, False)
+    kind = int(data[o])
+    transition, o = take(data, o + 1, 9, False)
+    gain, o = take(data, o, 3, False)
+    return EstimatorParameters((arm1, arm2), gauge.reshape(4 * n, 8), kind, transition.reshape(3, 3), gain,
+                               data[o], data[o + 1]), o + 2
 
 
 @njit(cache=True)

@@ -27,12 +27,12 @@ import numpy as np
 from numba import njit
 
 from plant import testbed
-from plant.kinematics import forward
+from plant.kinematics import flatten, forward, take
 from plant.model import build_model
 
 from . import estimation, payload_model
 from .config import ControllerConfig, adaptation_gain, feedback_gain, true_payload_parameters
-from .estimation import EstimatorParameters, arm_order, estimate
+from .estimation import EstimatorParameters, arm_order, estimate, unpack_estimator
 from .payload_model import body_rate_map_into, regressor_into
 from .trajectory import CircleTrajectory, circle
 
@@ -111,6 +111,33 @@ def law_parameters(config: ControllerConfig) -> LawParameters:
         trajectory_period=float(trajectory.period),
         a_initial=np.ascontiguousarray(a0, dtype=float),
     )
+
+
+def pack(parameters: LawParameters) -> np.ndarray:
+    """The parameters as one flat float64 array for :func:`law_step_packed` (numba unboxes it in
+    well under a microsecond): the modes per beam, then every field in declaration order."""
+    modes = parameters.estimator.arms[0].tip_phi.shape[1]
+    return np.array(flatten(parameters, [float(modes)]), dtype=np.float64)
+
+
+@njit(cache=True)
+def unpack(data):
+    """The :class:`LawParameters` that :func:`pack` flattened into ``data`` (views into it)."""
+    estimator, o = unpack_estimator(data, 1, int(data[0]))
+    mu = data[o]
+    shares, o = take(data, o + 1, 2, False)
+    lambda_gain = data[o]
+    feedback, o = take(data, o + 1, 9, False)
+    gamma, o = take(data, o, 4, False)
+    adaptive, freeze, bounded = data[o] != 0.0, data[o + 1] != 0.0, data[o + 2] != 0.0
+    lower, o = take(data, o + 3, 4, False)
+    upper, o = take(data, o, 4, False)
+    torque_limit, period = data[o], data[o + 1]
+    centre, o = take(data, o + 2, 3, False)
+    radius, trajectory_period = data[o], data[o + 1]
+    a_initial, o = take(data, o + 2, 4, False)
+    return LawParameters(estimator, mu, shares, lambda_gain, feedback.reshape(3, 3), gamma, adaptive, freeze,
+                         bounded, lower, upper, torque_limit, period, centre, radius, trajectory_period, a_initial)
 
 
 def state_size(parameters: LawParameters) -> int:
@@ -222,6 +249,12 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
     return OK
 
 
+@njit(cache=True)
+def law_step_packed(t, data, state, inputs, ideal_payload_sensor, out):
+    """:func:`law_step` on the parameters :func:`pack` flattened into ``data``."""
+    return law_step(t, unpack(data), state, inputs, ideal_payload_sensor, out)
+
+
 class Law:
     """The protocol of both implementations: state in one flat array, one sample per call."""
 
@@ -256,10 +289,14 @@ class Law:
 
 
 class CompiledLaw(Law):
-    """The law as one numba call per sample (:func:`law_step`); follows the CircleTrajectory."""
+    """The law as one numba call per sample (:func:`law_step_packed`); follows the CircleTrajectory."""
+
+    def __init__(self, parameters: LawParameters, trajectory=None):
+        super().__init__(parameters, trajectory)
+        self._packed = pack(parameters)
 
     def step(self, t, inputs, ideal_payload_sensor, out):
-        return law_step(float(t), self.parameters, self.state, inputs, bool(ideal_payload_sensor), out)
+        return law_step_packed(float(t), self._packed, self.state, inputs, bool(ideal_payload_sensor), out)
 
 
 class PythonLaw(Law):

@@ -35,7 +35,6 @@ from xml.etree import ElementTree
 from pythonfmu.builder import FmuBuilder
 
 from fmus.native import PLATFORM, RUNTIME_NAME, TargetPython, build_binaries
-
 from plant.signals import PLANT_OUTPUTS, TORQUES
 from plant.signals import Signal as _Signal
 

@@ -12,9 +12,10 @@ import numpy as np
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Status
 
-from controller import ConfigurationError, ControllerConfig, ControllerError, Measurements
+from controller import ConfigurationError, ControllerConfig, ControllerError
 from controller import Controller as ControllerModel
 from controller.config import DEFAULT_ADAPTATION_BOUNDS
+from controller.law import O_A_HAT, O_DESIRED, O_RHO, O_S_MU, O_TAU
 from controller.trajectory import CircleTrajectory
 from fmus.slave_rules import SlaveRules
 from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
@@ -32,8 +33,9 @@ PARAMETERS = {
     "torque_limit": (Real, 20.0, "joint torque saturation (N m)"),
     "ideal_payload_sensor": (Boolean, False, "use the payload pose inputs instead of the estimate"),
     "modes_per_beam": (Integer, 2, "modes per beam of the controller's own modal model"),
-    "implementation": (String, "python",
-                       "python (the reference) or compiled (numba, a tenth of the time per sample; for the HIL loop)"),
+    "implementation": (String, "compiled",
+                       ("compiled (numba, equal to the reference to rounding in a tenth of the time) or python "
+                        "(the reference)")),
     "estimator": (String, "observer", ("payload rate estimator: observer (the sensed pose's Kalman filter) or "
                                        "derivative (joint rates plus the gauges' filtered derivative)")),
     "observer_bandwidth_hz": (Real, 20.0, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
@@ -45,13 +47,17 @@ PARAMETERS = {
        for name, bounds in zip(("m", "c_x", "c_y", "j_zz"), PROJECTION_DEFAULTS)
        for end, value in zip(("min", "max"), bounds)},
 }
-INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE
+INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE  # the law's layout (controller.law.I_THETA ...)
 DIAGNOSTICS = (
     [(f"desired_{k}", f"desired payload pose {k}") for k in ("x", "y", "phi")]
     + [(f"estimated_{k}", f"estimated payload pose {k}") for k in ("x", "y", "phi")]
     + [(f"a_hat_{i}", f"estimate of a_{i}, a = (m, c_x, c_y, J_zz)") for i in range(1, 5)]
     + [(f"s_mu_{i}", f"s_mu component {i}") for i in range(1, 4)]
 )
+
+# where the outputs (TORQUES, then DIAGNOSTICS) sit in the law's flat outputs
+OUTPUT_LAYOUT = np.concatenate([np.arange(start, start + size) for start, size in
+                                ((O_TAU, 6), (O_DESIRED, 3), (O_RHO, 3), (O_A_HAT, 4), (O_S_MU, 3))])
 
 
 class Controller(SlaveRules, Fmi2Slave):
@@ -117,23 +123,18 @@ class Controller(SlaveRules, Fmi2Slave):
         elapsed = current_time - self._start_time
         # a sample instant in [t, t + h): the next one is samples * period
         if controller.samples * period < elapsed + step_size - 1e-9 * period:
-            values = self._input_values  # in the order of INPUTS
-            measurements = Measurements(values[0:6], values[6:12], values[12:20], values[20:23], values[23:26])
-            try:
-                command = controller.step(measurements)
+            try:  # INPUTS are in the law's input layout
+                flat = controller.step_flat(self._input_values)
             except ControllerError as error:
                 self.log(f"Controller: sample at t = {current_time} s refused: {error}", Fmi2Status.error)
                 return False
-            # in the order of the outputs: TORQUES, then DIAGNOSTICS
-            self._output_values = (command.tau.tolist() + command.desired_pose.tolist()
-                                   + command.estimated_pose.tolist() + command.a_hat.tolist()
-                                   + command.s_mu.tolist())
+            flat.take(OUTPUT_LAYOUT, out=self._output_values)
         return True
 
     def _get_fmu_state(self):
         state = {name: getattr(self, name) for name in PARAMETERS}
         state.update({s.name: value for s, value in zip(INPUTS, self._input_values)})
-        state["outputs"] = list(self._output_values)
+        state["outputs"] = self._output_values.tolist()
         state["start_time"] = self._start_time
         state["controller_state"] = [float(x) for x in self._build().get_state()]
         return state
@@ -142,8 +143,8 @@ class Controller(SlaveRules, Fmi2Slave):
         self._initialized = True
         for name in PARAMETERS:
             setattr(self, name, state[name])
-        self._input_values = [state[s.name] for s in INPUTS]
+        self._input_values[:] = [state[s.name] for s in INPUTS]
         self._model = None
-        self._output_values = list(state["outputs"])
+        self._output_values[:] = state["outputs"]
         self._start_time = state["start_time"]
         self._build().set_state(np.array(state["controller_state"]))

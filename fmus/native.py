@@ -130,7 +130,7 @@ def build_binaries(target: TargetPython | None = None) -> tuple[Path, Path]:
     staging = out.with_name(f"{out.name}.{os.getpid()}")
     staging.mkdir(parents=True, exist_ok=True)
     for source, command in _commands(target, cc, staging).items():
-        done = subprocess.run(command, capture_output=True, text=True)
+        done = subprocess.run(command, check=False, capture_output=True, text=True)
         if done.returncode != 0:
             raise NativeBuildError(f"compiling fmus/native/{source} failed ({' '.join(command)}):\n"
                                    f"{done.stderr.strip()}")

@@ -7,8 +7,6 @@ The FMU state captures the plant's whole state (not only the registered variable
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
@@ -107,21 +105,22 @@ class Plant(SlaveRules, Fmi2Slave):
             if not float(self.sensor_sample_period) > 0.0:
                 raise ParameterError(f"sensor_sample_period = {self.sensor_sample_period!r}: must be > 0 s")
             self._sensors = Sensors(self.selected_sensor_model())
+            self._exact_sensing = self._sensors.model.is_exact
             self._model = PlantModel(self.parameters())
             self._refresh()
         return self._model
 
     def _refresh(self) -> None:
-        """The outputs from the plant's state: the signal table's, then EXTRA_OUTPUTS."""
-        out = self._model.outputs()
-        sample = round(out.time / float(self.sensor_sample_period))
-        theta, omega, strain = self._sensors.measure(sample, out.theta, out.omega, out.strain)
-        values = np.concatenate((theta, omega, strain, out.payload_pose, out.payload_rate)).tolist()
-        values.append(math.hypot(out.closure_error[0], out.closure_error[1]))
-        values.append(out.energy)
-        self._output_values = values
+        """The outputs from the plant's state: the signal table's, then EXTRA_OUTPUTS (the
+        plant's signal vector has this layout), through the sensor model."""
+        values = self._model.signals(self._output_values)
+        if self._exact_sensing:
+            return
+        sample = round(self._model.time / float(self.sensor_sample_period))
+        sensed = self._sensors.measure(sample, values[0:6], values[6:12], values[12:20])
+        np.concatenate(sensed, out=values[0:20])
 
-    def _current_outputs(self) -> list[float]:
+    def _current_outputs(self) -> np.ndarray:
         if self._model is None:
             try:
                 self._build()
@@ -156,7 +155,7 @@ class Plant(SlaveRules, Fmi2Slave):
             setattr(self, name, state[name])
         self._model = None
         self._initialized = True
-        self._input_values = [state[s.name] for s in TORQUES]
+        self._input_values[:] = [state[s.name] for s in TORQUES]
         self._failed = bool(state["failed"])
         plant = self._build()
         plant.set_state(PlantState.from_array(np.array(state["plant_state"]), plant.dof))

@@ -1,5 +1,5 @@
 """What both FMU facades share: fixed parameters, model errors as FMI statuses, and Real
-inputs and outputs held in lists with a direct get_real / set_real.
+inputs and outputs held in float64 vectors with a direct get_real / set_real.
 
 A mixin next to ``Fmi2Slave`` rather than a subclass of it, so that pythonfmu's loader
 still sees each facade as a direct ``Fmi2Slave`` class. Bundled into both FMUs.
@@ -7,6 +7,7 @@ still sees each facade as a direct ``Fmi2Slave`` class. Bundled into both FMUs.
 
 from __future__ import annotations
 
+import numpy as np
 from pythonfmu import Fmi2Causality, Real
 from pythonfmu.enums import Fmi2Status
 
@@ -16,9 +17,10 @@ class SlaveRules:
     errors for bad parameters.
 
     Real inputs registered with :meth:`_add_inputs` live in ``self._input_values`` and Real
-    outputs registered with :meth:`_add_outputs` in ``self._output_values`` (lists, in the
-    order registered). :meth:`get_real` / :meth:`set_real` serve them with one list access
-    per value instead of pythonfmu's per-variable type check and getter / setter call; every
+    outputs registered with :meth:`_add_outputs` in ``self._output_values`` (float64 vectors,
+    in the order registered, written in place). :meth:`get_real` / :meth:`set_real` serve
+    them as whole vectors (the FMU's runtime copies a float64 vector straight into the host's
+    array) instead of pythonfmu's per-variable type check and getter / setter call; every
     other variable (parameters, wrong types) goes through pythonfmu's own, unchanged.
     """
 
@@ -28,10 +30,10 @@ class SlaveRules:
         self._model = None
         self._initialized = False
         self._refused: str | None = None
-        self._input_values: list[float] = []
+        self._input_values = np.zeros(0)
         self._input_index: dict[int, int] = {}  # value reference -> position
         self._input_refs: list[int] = []
-        self._output_values: list[float] = []
+        self._output_values = np.zeros(0)
         self._output_index: dict[int, int] = {}
         self._output_refs: list[int] = []
 
@@ -42,9 +44,10 @@ class SlaveRules:
     # -- Real inputs and outputs --------------------------------------------------------
     def _add_inputs(self, variables, variability) -> None:
         """Real inputs ``(name, description)``, each 0.0 until set."""
-        for name, description in variables:
-            position = len(self._input_values)
-            self._input_values.append(0.0)
+        variables = list(variables)
+        first = len(self._input_values)
+        self._input_values = np.concatenate((self._input_values, np.zeros(len(variables))))
+        for position, (name, description) in enumerate(variables, start=first):
             variable = Real(name, causality=Fmi2Causality.input, variability=variability, description=description,
                             getter=lambda i=position: self._input_values[i],
                             setter=lambda value, i=position: self._set_input(i, value))
@@ -57,29 +60,29 @@ class SlaveRules:
 
     def _add_outputs(self, variables, variability) -> None:
         """Real outputs ``(name, description)``, each 0.0 until the model sets them."""
-        for name, description in variables:
-            position = len(self._output_values)
-            self._output_values.append(0.0)
+        variables = list(variables)
+        first = len(self._output_values)
+        self._output_values = np.concatenate((self._output_values, np.zeros(len(variables))))
+        for position, (name, description) in enumerate(variables, start=first):
             variable = Real(name, causality=Fmi2Causality.output, variability=variability, description=description,
                             getter=lambda i=position: self._current_outputs()[i])
             self.register_variable(variable)
             self._output_index[variable.value_reference] = position
             self._output_refs.append(variable.value_reference)
 
-    def _current_outputs(self) -> list[float]:
+    def _current_outputs(self) -> np.ndarray:
         """The output values to report (a facade may bring its model up to date first)."""
         return self._output_values
 
     def get_real(self, vrs):
         if vrs == self._output_refs:  # every output in order: what a master reads each step
-            return list(self._current_outputs())
+            return self._current_outputs()  # read (copied) by the runtime before anything changes it
         index = self._output_index
         try:
             positions = [index[vr] for vr in vrs]
         except KeyError:  # not only outputs
             return super().get_real(vrs)
-        values = self._current_outputs()
-        return [values[i] for i in positions]
+        return self._current_outputs()[positions]
 
     def set_real(self, vrs, values) -> None:
         if vrs == self._input_refs:  # every input in order: what a master sets each step

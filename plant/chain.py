@@ -45,7 +45,19 @@ import numpy as np
 from numba import njit
 
 from .arm_terms import Arm, ArmInertia, JointStops, arm_model
-from .kinematics import ArmGeometry, compose, forward, inverse, invert, link, solve_dyad, wrap, wrist_target
+from .kinematics import (
+    compose,
+    flatten,
+    forward,
+    inverse,
+    invert,
+    link,
+    solve_dyad,
+    take,
+    unpack_geometry,
+    wrap,
+    wrist_target,
+)
 from .model import Model
 
 # leave a chart where its pivot's (an elbow's, for the payload chart) |sin| of turn falls below this
@@ -127,42 +139,18 @@ def pack(chain: ChainModel) -> np.ndarray:
     one array in well under a microsecond, the named tuples of some fifty arrays in about ten.
     Layout: n, then every field of both arms in declaration order (:func:`unpack` reads it
     back)."""
-    values = [float(chain.n)]
-
-    def flatten(item):
-        if isinstance(item, tuple):  # the named tuples, in field order
-            for field in item:
-                flatten(field)
-        else:
-            values.extend(np.asarray(item, dtype=np.float64).ravel().tolist())
-
-    for arm in chain.arms:
-        flatten(arm)
-    return np.array(values, dtype=np.float64)
-
-
-@njit(cache=True)
-def _vector(data, offset, size, copy):
-    view = data[offset:offset + size]
-    return (view.copy() if copy else view), offset + size
+    return np.array(flatten(chain.arms, [float(chain.n)]), dtype=np.float64)
 
 
 @njit(cache=True)
 def _unpack_arm(data, o, n, copy):
-    base, o = _vector(data, o, 2, copy)
-    reach, o = _vector(data, o, 2, copy)
-    far_length, o = _vector(data, o, 2, copy)
-    tip_phi, o = _vector(data, o, 2 * n, copy)
-    tip_slope, o = _vector(data, o, 2 * n, copy)
-    geometry = ArmGeometry(base, reach, far_length, tip_phi.reshape(2, n), tip_slope.reshape(2, n),
-                           data[o], data[o + 1])
-    o += 2
+    geometry, o = unpack_geometry(data, o, n, copy)
     body_mass = (data[o], data[o + 1])
     axial_moment = (data[o + 2], data[o + 3])
     axial_second_moment = (data[o + 4], data[o + 5])
-    modal_moment, o = _vector(data, o + 6, 2 * n, copy)
-    modal_axial_moment, o = _vector(data, o, 2 * n, copy)
-    modal_mass, o = _vector(data, o, 2 * n * n, copy)
+    modal_moment, o = take(data, o + 6, 2 * n, copy)
+    modal_axial_moment, o = take(data, o, 2 * n, copy)
+    modal_mass, o = take(data, o, 2 * n * n, copy)
     far_mass = (data[o], data[o + 1])
     far_moment = (data[o + 2], data[o + 3])
     far_second_moment = (data[o + 4], data[o + 5])
@@ -170,8 +158,8 @@ def _unpack_arm(data, o, n, copy):
     end_moment = (data[o + 7], data[o + 8])
     end_second_moment = data[o + 9]
     rotor = (data[o + 10], data[o + 11], data[o + 12])
-    stiffness, o = _vector(data, o + 13, 2 * n * n, copy)
-    damping, o = _vector(data, o, 2 * n * n, copy)
+    stiffness, o = take(data, o + 13, 2 * n * n, copy)
+    damping, o = take(data, o, 2 * n * n, copy)
     inertia = ArmInertia(body_mass, axial_moment, axial_second_moment, modal_moment.reshape(2, n),
                          modal_axial_moment.reshape(2, n), modal_mass.reshape(2, n, n), far_mass, far_moment,
                          far_second_moment, end_mass, end_moment, end_second_moment, rotor,

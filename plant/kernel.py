@@ -235,6 +235,29 @@ def elastic_matrices(chain):
 # The plant's outputs from an evaluation, in one array: theta 1..6, omega 1..6, payload pose,
 # payload rate, closure error (arm 1's pose minus arm 2's), mechanical energy.
 THETA, OMEGA, POSE, RATE, CLOSURE, ENERGY, OUTPUTS = 0, 6, 12, 15, 18, 21, 22
+# The signal vector (signal_vector): plant.signals.PLANT_OUTPUTS' 26 (theta, omega, strain 1..8,
+# payload pose and rate), then the closure error's norm in the plane and the energy.
+S_THETA, S_STRAIN, S_POSE, S_CLOSURE, S_ENERGY, SIGNALS = 0, 12, 20, 26, 27, 28
+
+
+@njit(cache=True)
+def signal_vector(values, q, strain_matrix, out):
+    """The outputs ``values`` (the layout above) and the gauges at modal coordinates ``q`` as
+    one signal vector ``out``: strain 2b + g of beam b = (h/2) kappa_g q_b, ``strain_matrix``
+    being (h/2) times the (4, 2, n) gauge curvatures."""
+    n = strain_matrix.shape[2]
+    for i in range(12):
+        out[S_THETA + i] = values[THETA + i]
+    for b in range(4):
+        for g in range(2):
+            acc = 0.0
+            for j in range(n):
+                acc += strain_matrix[b, g, j] * q[b * n + j]
+            out[S_STRAIN + 2 * b + g] = acc
+    for i in range(6):
+        out[S_POSE + i] = values[POSE + i]
+    out[S_CLOSURE] = np.hypot(values[CLOSURE], values[CLOSURE + 1])
+    out[S_ENERGY] = values[ENERGY]
 
 
 @njit(cache=True)

@@ -44,6 +44,41 @@ class ArmGeometry(NamedTuple):
     wrist_offset: float  # payload axis from the wrist = phi + offset, rad
 
 
+def flatten(item, values: list[float] | None = None) -> list[float]:
+    """Every number of ``item`` in order (named tuples and tuples field by field, arrays
+    flattened row-major, scalars as floats): the flat layout that compiled entry points take
+    instead of nested named tuples, which numba types anew on every call from Python (some
+    ten microseconds for fifty arrays; far more when two copies of the same classes are loaded,
+    as an FMU's bundled copy beside this one). ``unpack_*`` functions read it back."""
+    values = [] if values is None else values
+    if isinstance(item, tuple):
+        for field in item:
+            flatten(field, values)
+    else:
+        values.extend(np.asarray(item, dtype=np.float64).ravel().tolist())
+    return values
+
+
+@njit(cache=True)
+def take(data, offset, size, copy):
+    """The ``size`` numbers at ``offset`` of a flat layout (a view, or a copy) and the offset after them."""
+    view = data[offset:offset + size]
+    return (view.copy() if copy else view), offset + size
+
+
+@njit(cache=True)
+def unpack_geometry(data, o, n, copy):
+    """The :class:`ArmGeometry` (n modes per beam) that :func:`flatten` wrote at offset ``o``,
+    and the offset after it."""
+    base, o = take(data, o, 2, copy)
+    reach, o = take(data, o, 2, copy)
+    far_length, o = take(data, o, 2, copy)
+    tip_phi, o = take(data, o, 2 * n, copy)
+    tip_slope, o = take(data, o, 2 * n, copy)
+    return ArmGeometry(base, reach, far_length, tip_phi.reshape(2, n), tip_slope.reshape(2, n),
+                       data[o], data[o + 1]), o + 2
+
+
 def arm_geometry(model: Model, arm: int) -> ArmGeometry:
     """The geometry of arm ``arm`` (0 or 1) of ``model``."""
     bodies = [2 * arm, 2 * arm + 1]

@@ -107,6 +107,8 @@ class Plant:
                                         p.joint_stop_damping, self._initial_angles())
         self._packed = chain.pack(self._chain)
         self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
+        # (h/2) kappa at the two gauges of each beam, (4, 2, n): strain from the modal coordinates
+        self._strain_matrix = np.ascontiguousarray(0.5 * p.beam_thickness * self.model.gauge_curvature)
         self._zero_torque = np.zeros(6)
         self._zero_rate = np.zeros(self.dof)
         # the integrator's last evaluation, valid for the state it produced (see plant.integrator)
@@ -239,20 +241,31 @@ class Plant:
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
         s = self._state
-        if self._memo_state is s and self._memo[0] == 1.0:
-            values = self._memo[-kernel.OUTPUTS:].copy()  # the step's last evaluation
-        else:
-            values = self._snapshot(s.z, s.z_rate, s.chart)[2]
-        n = self.model.n
-        # (h/2) kappa at the two gauges of each beam: (4, 2, n) curvature rows times (4, n) q
-        strain = (0.5 * self.parameters.beam_thickness
-                  * np.matmul(self.model.gauge_curvature, s.z[3:].reshape(4, n, 1))).reshape(8)
-        return PlantOutputs(time=s.time, theta=values[kernel.THETA:kernel.THETA + 6],
-                            omega=values[kernel.OMEGA:kernel.OMEGA + 6], strain=strain,
-                            payload_pose=values[kernel.POSE:kernel.POSE + 3],
-                            payload_rate=values[kernel.RATE:kernel.RATE + 3],
-                            closure_error=values[kernel.CLOSURE:kernel.CLOSURE + 3],
+        values = self._output_values()
+        signals = self.signals()
+        return PlantOutputs(time=s.time, theta=signals[kernel.S_THETA:kernel.S_THETA + 6],
+                            omega=signals[kernel.S_THETA + 6:kernel.S_THETA + 12],
+                            strain=signals[kernel.S_STRAIN:kernel.S_STRAIN + 8],
+                            payload_pose=signals[kernel.S_POSE:kernel.S_POSE + 3],
+                            payload_rate=signals[kernel.S_POSE + 3:kernel.S_POSE + 6],
+                            closure_error=values[kernel.CLOSURE:kernel.CLOSURE + 3].copy(),
                             energy=float(values[kernel.ENERGY]))
+
+    def signals(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The outputs as one vector (plant.kernel's signal layout: theta, omega, strain,
+        payload pose and rate as in plant.signals.PLANT_OUTPUTS, then the closure error's
+        norm in the plane and the energy), written into ``out`` when given: :meth:`outputs`
+        in one compiled call, for loops that step the plant (its FMU)."""
+        out = np.empty(kernel.SIGNALS) if out is None else out
+        kernel.signal_vector(self._output_values(), self._state.z[3:], self._strain_matrix, out)
+        return out
+
+    def _output_values(self) -> np.ndarray:
+        """The kernel's outputs at the current state: the step's last evaluation when valid."""
+        s = self._state
+        if self._memo_state is s and self._memo[0] == 1.0:
+            return self._memo[-kernel.OUTPUTS:]
+        return self._snapshot(s.z, s.z_rate, s.chart)[2]
 
     def mass_matrix(self, z=None) -> np.ndarray:
         """M(z) in the current chart, symmetric positive definite (default: the current z)."""

@@ -90,7 +90,8 @@ def test_co_simulation_equals_the_direct_loop(fmus, cache):
     simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, cache=cache)
     result = simulation.run(1.0)
     simulation.terminate()
-    direct = run_closed_loop(scenario_config("adaptive"), stop_time=1.0)
+    # the same law as Controller.fmu's default (the compiled one): the same numbers, bit for bit
+    direct = run_closed_loop(scenario_config("adaptive", implementation="compiled"), stop_time=1.0)
     pose = np.column_stack([result.table[f"Plant.payload_{k}"] for k in ("x", "y", "phi")])
     np.testing.assert_array_equal(pose, direct.payload_pose)
     # the torque recorded at t_(k+1) is the one held over [t_k, t_(k+1)]

@@ -113,3 +113,24 @@ def test_a_native_host_gets_a_clear_error_for_an_fmu_built_without_its_python(ho
                                capture_output=True, text=True, timeout=300)
     assert completed.returncode == 1, completed.stderr
     assert "cannot load the FMU's Python (/nonexistent/" in completed.stderr, completed.stderr
+
+
+def test_building_for_an_interpreter_without_the_fmus_packages_says_what_is_missing(tmp_path):
+    import sys
+
+    from fmus.native import NativeBuildError, TargetPython
+
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(tmp_path / "bare")], check=True)
+    with pytest.raises(NativeBuildError, match=r"lacks pythonfmu, numpy, scipy, numba, which the FMUs import"):
+        TargetPython.of(tmp_path / "bare" / "bin" / "python")
+    with pytest.raises(NativeBuildError, match=r"--python '/nonexistent/python': no such interpreter"):
+        TargetPython.of("/nonexistent/python")
+
+
+def test_without_a_c_compiler_the_build_says_what_to_install(monkeypatch, tmp_path):
+    from fmus.native import NativeBuildError
+
+    monkeypatch.setenv("PATH", str(tmp_path))  # an empty folder: no cc, gcc or clang
+    monkeypatch.delenv("CC", raising=False)
+    with pytest.raises(NativeBuildError, match=r"no C compiler found .* install one \(Debian: apt-get install gcc\)"):
+        compiler()

@@ -563,6 +563,23 @@ static const char *const SETTERS[] = {"set_real", "set_integer", "set_boolean", 
 static const char *const GET_CALLS[] = {"fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2GetString"};
 static const char *const SET_CALLS[] = {"fmi2SetReal", "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString"};
 
+/* 1 if `object` is a contiguous buffer of exactly `n` doubles (a numpy float64 vector), copied
+   into `values`; else 0 with no exception set (the caller reads it as a sequence). */
+static int copy_doubles(PyObject *object, fmi2Real *values, size_t n)
+{
+    if (!PyObject_CheckBuffer(object)) return 0;
+    Py_buffer view;
+    if (PyObject_GetBuffer(object, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int fits = view.itemsize == sizeof(double) && view.format != NULL && strcmp(view.format, "d") == 0 &&
+               (size_t)view.len == n * sizeof(double);
+    if (fits) memcpy(values, view.buf, n * sizeof(double));
+    PyBuffer_Release(&view);
+    return fits;
+}
+
 /* values[i] from the slave's getter: one call for all `nvr` references. */
 static fmi2Status get_values(fmi2Component component, Kind kind, const fmi2ValueReference vr[], size_t nvr,
                              void *values)
@@ -573,6 +590,13 @@ static fmi2Status get_values(fmi2Component component, Kind kind, const fmi2Value
     fmi2Status status = fmi2OK;
     PyObject *refs = reference_list(vr, nvr);
     PyObject *result = refs ? PyObject_CallMethod(c->slave, GETTERS[kind], "O", refs) : NULL;
+    if (kind == REAL && result != NULL && copy_doubles(result, values, nvr)) { /* a float64 array */
+        Py_DECREF(result);
+        Py_DECREF(refs);
+        flush_log(c);
+        PyGILState_Release(gil);
+        return fmi2OK;
+    }
     PyObject *sequence = result ? PySequence_Fast(result, "the getter must return a sequence") : NULL;
     PyObject *strings = kind == STRING && sequence ? PyList_New((Py_ssize_t)nvr) : NULL;
     if (sequence == NULL || (kind == STRING && strings == NULL)) {
