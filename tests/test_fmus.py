@@ -316,7 +316,8 @@ def test_an_exception_in_an_fmu_is_an_error_and_the_process_lives_on(fmus, cache
     import subprocess
 
     completed = subprocess.run([sys.executable, "-c", _FAILING_AGAIN_AND_AGAIN, str(fmus["Plant"]),
-                                str(fmus["Controller"]), str(cache)], capture_output=True, text=True, timeout=600)
+                                str(fmus["Controller"]), str(cache)], check=False, capture_output=True, text=True,
+                               timeout=600)
     assert completed.returncode == 0, completed.stderr[-2000:]
     message = completed.stdout
     assert "fmi2ExitInitializationMode failed with status 3 (error)" in message, message
@@ -361,7 +362,8 @@ def test_fifty_loads_runs_and_frees_in_one_process_with_the_collector_on(fmus, c
     import subprocess
 
     completed = subprocess.run([sys.executable, "-c", _RELOAD_AGAIN_AND_AGAIN, str(fmus["Plant"]),
-                                str(fmus["Controller"]), str(cache)], capture_output=True, text=True, timeout=900)
+                                str(fmus["Controller"]), str(cache)], check=False, capture_output=True, text=True,
+                               timeout=900)
     assert completed.returncode == 0, completed.stderr[-2000:]
     runs, spread, smallest = completed.stdout.split()
     assert int(runs) == 50 and float(spread) == 0.0 and float(smallest) > 0.0, completed.stdout

@@ -79,7 +79,7 @@ def _plan(unpacked, names: list[str]) -> tuple[str, list[str]]:
 def test_the_coupled_fmus_run_in_a_native_host_twice_and_equal_the_fmpy_master(host, unpacked, jacobi, tmp_path):
     plan, columns = _plan(unpacked, ["Controller", "Plant"])
     (tmp_path / "plan.txt").write_text(plan)
-    completed = subprocess.run([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], env={},
+    completed = subprocess.run([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], check=False, env={},
                                capture_output=True, text=True, timeout=900)
     output = completed.stdout + completed.stderr
     assert completed.returncode == 0, output[-3000:]
@@ -109,7 +109,7 @@ def test_a_native_host_gets_a_clear_error_for_an_fmu_built_without_its_python(ho
     loader.write_bytes(data.replace(recorded, b"/nonexistent/" + b"x" * (len(recorded) - 13)))
     description = read_model_description(str(copy))
     (tmp_path / "plan.txt").write_text(f"fmu Plant {copy} Plant {description.guid}\nrun 0.0 0.002 1 1\n")
-    completed = subprocess.run([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], env={},
+    completed = subprocess.run([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], check=False, env={},
                                capture_output=True, text=True, timeout=300)
     assert completed.returncode == 1, completed.stderr
     assert "cannot load the FMU's Python (/nonexistent/" in completed.stderr, completed.stderr
