@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -103,9 +104,36 @@ def _emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cia402_budget(args: argparse.Namespace) -> int:
+    from hil.cia402.budget import cia402_budget
+    from hil.cia402.description import BusDescription, BusDescriptionError
+
+    try:
+        description = BusDescription.load(args.bus)
+    except BusDescriptionError as error:
+        print(f"coflex can-budget: {error}", file=sys.stderr)
+        return 2
+    budgets = cia402_budget(description, args.rate)
+    if args.json:
+        print(json.dumps({name: {"rate": b.rate, "bitrate": b.bitrate, "frames_per_cycle": b.frames_per_cycle,
+                                 "cycle_bus_time_s": b.cycle_bus_time, "load": b.load} for name, b in budgets.items()},
+                         indent=2))
+    else:
+        for name, budget in budgets.items():
+            print(f"{description.path.name}, bus {name} ({description.buses[name].channel}):")
+            print(budget.table())
+    return 0 if all(b.load <= 1.0 for b in budgets.values()) else 1
+
+
 def _can_budget(args: argparse.Namespace) -> int:
     from hil import can_budget
 
+    if args.protocol == "cia402":
+        return _cia402_budget(args)
+    if args.bus is not None:
+        print("coflex can-budget: --bus FILE describes a CANopen layout: use it with --protocol cia402",
+              file=sys.stderr)
+        return 2
     protocol = _protocol(args)
     budget = can_budget(protocol, args.rate, args.bitrate, fd=args.fd or protocol.fd, data_bitrate=args.data_bitrate)
     if args.json:
@@ -179,7 +207,10 @@ def add_commands(sub) -> None:
     budget.add_argument("--bitrate", type=float, default=1e6, help="(nominal) bit/s (default 1e6)")
     budget.add_argument("--fd", action="store_true", help="the CAN FD variant")
     budget.add_argument("--data-bitrate", type=float, default=None, help="CAN FD data bit/s (default 5e6)")
-    budget.add_argument("--protocol", default=None, help="classic, fd or a DBC path")
+    budget.add_argument("--protocol", default=None,
+                        help="classic, fd or a DBC path, or cia402 (CANopen drives, one table per bus)")
+    budget.add_argument("--bus", default=None, metavar="FILE",
+                        help="with --protocol cia402: the bus description (default: hil/cia402/testbed.toml)")
     budget.add_argument("--json", action="store_true")
     budget.set_defaults(run=_can_budget)
 

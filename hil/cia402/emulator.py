@@ -1,0 +1,234 @@
+"""The testbed's six drives and its strain amplifier as CANopen nodes, for tests and for
+``coflex emulate --protocol cia402``: canopen's LocalNode (object dictionary from the EDS,
+SDO server, NMT slave, heartbeat producer) with what the library leaves to the device, done
+here: the CiA 402 state machine, TPDOs sent on SYNC from the mapping the master configured,
+RPDOs decoded from it, torque applied only in operation enabled and cyclic synchronous torque
+mode.
+
+Clock: lockstep. The plant advances one control period when every bus has seen the next SYNC
+(on one bus, frames keep their order, so each bus's RPDOs of the cycle before have arrived by
+then), with the torques held since; the TPDOs of the new sample then go out on every bus.
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+from dataclasses import dataclass, field
+
+import can
+import canopen
+import numpy as np
+
+from plant import Plant, SensorModel, Sensors, default_parameters
+
+from . import profile as p
+from .description import Amplifier, BusDescription, Drive
+
+_FORMATS = {(8, True): "b", (16, True): "h", (32, True): "i", (8, False): "B", (16, False): "H", (32, False): "I"}
+_SIGNED = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16, canopen.objectdictionary.INTEGER32}
+
+
+@dataclass
+class _Pdo:
+    cob_id: int
+    entries: tuple[tuple[int, int, int], ...]  # (index, subindex, bits)
+    layout: struct.Struct
+
+
+@dataclass
+class DriveNode:
+    """One emulated CiA 402 drive: its LocalNode, state and the torque it applies."""
+
+    spec: Drive
+    node: canopen.LocalNode
+    state: p.State = p.State.SWITCH_ON_DISABLED
+    torque_units: int = 0  # target torque received, per mille of rated
+    fault_code: int = 0
+
+    @property
+    def applying(self) -> bool:
+        return self.state is p.State.OPERATION_ENABLED and self.mode == p.CYCLIC_SYNCHRONOUS_TORQUE
+
+    @property
+    def mode(self) -> int:
+        return struct.unpack("<b", self.node.get_data(p.MODES_OF_OPERATION, 0))[0]
+
+
+@dataclass
+class _BusSide:
+    name: str
+    network: canopen.Network
+    syncs: int = 0
+    nodes: list = field(default_factory=list)
+
+
+class Cia402Emulator:
+    """The drives and the amplifier of ``description`` on ``buses`` (bus name -> python-can
+    bus), around one plant (default: the testbed's) seen through ``sensor_model`` (default:
+    exact) and rounded by the description's scalings."""
+
+    def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
+                 plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002):
+        self.description = description or BusDescription.load()
+        missing = set(self.description.buses) - set(buses)
+        if missing:
+            raise ValueError(f"no CAN bus given for {sorted(missing)}: the description's buses are "
+                             f"{sorted(self.description.buses)}")
+        self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
+        self.sensors = Sensors(sensor_model or SensorModel.exact())
+        self.period = float(period)
+        # load the compiled kernels now, not in the first cycle: one step, then back exactly
+        state = self.plant.get_state()
+        self.plant.step(self.period, np.zeros(6))
+        self.plant.set_state(state)
+        self.cycle = 0
+        self._lock = threading.Lock()
+        self._signals = np.empty(28)
+        self.drives: list[DriveNode] = []
+        self.sides: dict[str, _BusSide] = {}
+        for name in self.description.buses:
+            network = canopen.Network(buses[name])
+            side = _BusSide(name, network)
+            for spec in self.description.nodes_on(name):
+                node = canopen.LocalNode(spec.node_id, str(spec.eds))
+                network.add_node(node)
+                side.nodes.append(spec)
+                if isinstance(spec, Drive):
+                    drive = DriveNode(spec, node)
+                    node.add_write_callback(lambda index, subindex, od, data, d=drive: self._on_write(d, index, data))
+                    self.drives.append(drive)
+                    self._publish_status(drive)
+            network.subscribe(p.SYNC_COB_ID, lambda can_id, data, timestamp, s=side: self._on_sync(s))
+            self.sides[name] = side
+        self.drives.sort(key=lambda d: d.spec.joint)
+        self._rpdo_subscriptions: dict[int, tuple] = {}
+        self._sample()
+
+    # -- lifetime -----------------------------------------------------------------------------
+    def start(self) -> None:
+        """Listen on every bus (canopen's notifier thread per bus)."""
+        for side in self.sides.values():
+            side.network.connect()
+
+    def stop(self) -> None:
+        for side in self.sides.values():
+            for spec in side.nodes:
+                side.network[spec.node_id].nmt.stop_heartbeat()
+        for side in self.sides.values():
+            if side.network.notifier is not None:
+                side.network.notifier.stop(1.0)
+                side.network.notifier = None
+
+    # -- the drive side of the profile -----------------------------------------------------------
+    def _on_write(self, drive: DriveNode, index: int, data: bytes) -> None:
+        """Writes to the object dictionary (SDO, or an RPDO decoded here): the state machine on
+        the controlword, the mode display following the mode."""
+        if index == p.CONTROLWORD:
+            drive.state = p.next_state(drive.state, struct.unpack("<H", data)[0])
+            if drive.state is p.State.QUICK_STOP_ACTIVE:  # the emulated quick stop is immediate
+                drive.torque_units = 0
+                drive.state = p.after_quick_stop(drive.state)
+            self._publish_status(drive)
+        elif index == p.MODES_OF_OPERATION:
+            drive.node.data_store.setdefault(p.MODES_OF_OPERATION_DISPLAY, {})[0] = bytes(data)
+        elif index == p.TARGET_TORQUE:
+            drive.torque_units = struct.unpack("<h", data)[0]
+
+    @staticmethod
+    def _publish_status(drive: DriveNode) -> None:
+        drive.node.data_store.setdefault(p.STATUSWORD, {})[0] = struct.pack("<H", p.statusword(drive.state))
+
+    # -- PDOs as configured in each node's object dictionary ------------------------------------
+    @staticmethod
+    def _pdos(node: canopen.LocalNode, communication: int, mapping: int) -> list[_Pdo]:
+        pdos = []
+        for n in range(4):
+            cob_id = struct.unpack("<I", node.get_data(communication + n, 1))[0]
+            if cob_id & 0x80000000:
+                continue
+            count = node.get_data(mapping + n, 0)[0]
+            entries = []
+            for k in range(1, count + 1):
+                word = struct.unpack("<I", node.get_data(mapping + n, k))[0]
+                entries.append((word >> 16, (word >> 8) & 0xFF, word & 0xFF))
+            fmt = "<" + "".join(_FORMATS[(bits, Cia402Emulator._signed(node, i, s))] for i, s, bits in entries)
+            pdos.append(_Pdo(cob_id & 0x7FF, tuple(entries), struct.Struct(fmt)))
+        return pdos
+
+    @staticmethod
+    def _signed(node: canopen.LocalNode, index: int, subindex: int) -> bool:
+        od = node.object_dictionary[index]
+        variable = od if isinstance(od, canopen.objectdictionary.ODVariable) else od[subindex]
+        return variable.data_type in _SIGNED
+
+    def _subscribe_rpdos(self, side: _BusSide) -> None:
+        """RPDOs as each drive on ``side`` maps them now (re-read when the mapping changed)."""
+        for drive in (d for d in self.drives if d.spec.bus == side.name):
+            for pdo in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING):
+                key = (side.name, pdo.cob_id)
+                if self._rpdo_subscriptions.get(key) != pdo.entries:
+                    if key in self._rpdo_subscriptions:
+                        side.network.unsubscribe(pdo.cob_id)
+                    side.network.subscribe(pdo.cob_id, lambda can_id, data, timestamp, d=drive, q=pdo:
+                                           self._on_rpdo(d, q, data))
+                    self._rpdo_subscriptions[key] = pdo.entries
+
+    def _on_rpdo(self, drive: DriveNode, pdo: _Pdo, data: bytes) -> None:
+        if drive.node.nmt.state != "OPERATIONAL" or len(data) != pdo.layout.size:
+            return
+        for (index, subindex, bits), value in zip(pdo.entries, pdo.layout.unpack(data)):
+            raw = _FORMATS[(bits, value < 0 or self._signed(drive.node, index, subindex))]
+            drive.node.set_data(index, subindex, struct.pack("<" + raw, value))
+
+    # -- the lockstep clock -----------------------------------------------------------------------
+    def _on_sync(self, side: _BusSide) -> None:
+        with self._lock:
+            side.syncs += 1
+            self._subscribe_rpdos(side)
+            if all(s.syncs > self.cycle for s in self.sides.values()):
+                if self.cycle > 0:  # the first SYNC samples the initial state
+                    self._advance()
+                self.cycle += 1
+                for s in self.sides.values():
+                    self._transmit(s)
+
+    def _advance(self) -> None:
+        tau = np.array([d.torque_units * d.spec.newton_metres_per_unit if d.applying else 0.0 for d in self.drives])
+        self.plant.step(self.period, tau)
+        self._sample()
+
+    def _sample(self) -> None:
+        values = self.plant.signals(self._signals)
+        sample = round(self.plant.time / self.period)
+        theta, omega, strain = self.sensors.measure(sample, values[0:6], values[6:12], values[12:20])
+        for drive in self.drives:
+            j = drive.spec.joint - 1
+            store = drive.node.data_store
+            store.setdefault(p.POSITION_ACTUAL, {})[0] = struct.pack("<i", round(theta[j] / drive.spec.radians_per_count))
+            store.setdefault(p.VELOCITY_ACTUAL, {})[0] = struct.pack("<i", round(omega[j] / drive.spec.velocity_unit_rad_s))
+            applied = drive.torque_units if drive.applying else 0
+            store.setdefault(p.TORQUE_ACTUAL, {})[0] = struct.pack("<h", applied)
+        amplifier = self.description.amplifier
+        counts = np.clip(np.round(strain / amplifier.strain_per_count), -32768, 32767).astype(int)
+        node = self._amplifier_node()
+        for k in range(8):
+            node.data_store.setdefault(p.ANALOG_INPUT_16, {})[k + 1] = struct.pack("<h", int(counts[k]))
+
+    def _amplifier_node(self) -> canopen.LocalNode:
+        amplifier = self.description.amplifier
+        return self.sides[amplifier.bus].network[amplifier.node_id]
+
+    def _transmit(self, side: _BusSide) -> None:
+        """Every synchronous TPDO of the operational nodes on ``side``, from their mapping."""
+        for spec in side.nodes:
+            node = side.network[spec.node_id]
+            if node.nmt.state != "OPERATIONAL":
+                continue
+            for pdo in self._pdos(node, p.TPDO_COMMUNICATION, p.TPDO_MAPPING):
+                values = [struct.unpack("<" + _FORMATS[(bits, self._signed(node, i, s))], node.get_data(i, s))[0]
+                          for i, s, bits in pdo.entries]
+                side.network.send_message(pdo.cob_id, pdo.layout.pack(*values))
+
+    def node_of(self, spec: Drive | Amplifier) -> canopen.LocalNode:
+        return self.sides[spec.bus].network[spec.node_id]

@@ -1,0 +1,269 @@
+"""The master's side of the CiA 402 link: brings the drives and the amplifier up from whatever
+PDO mapping they come with, then runs one exchange per control cycle.
+
+Configuration goes through the canopen library (NMT, SDO, its PDO maps' save): pre-operational,
+device types and rated torques checked, modes of operation 10 (cyclic synchronous torque)
+checked in 0x6061, every PDO the loop uses mapped and synchronous (RPDO 1: controlword and
+target torque; TPDO 1: position and velocity actual, TPDO 2: statusword and torque actual;
+the amplifier's TPDO 1 and 2: inputs 1-4 and 5-8), all other PDOs off, heartbeats set, then
+operational. The cycle itself uses raw frames and ``struct`` (decoding through the library
+costs about 10 us per PDO): one SYNC per bus, the cycle's TPDOs collected by COB-ID until the
+deadline (frames of an earlier cycle are drained first), the controller's step, the RPDOs.
+"""
+
+from __future__ import annotations
+
+import queue
+import struct
+import time
+from dataclasses import dataclass
+
+import can
+import canopen
+import numpy as np
+
+from . import profile as p
+from .description import BusDescription, Drive
+
+
+class LinkError(RuntimeError):
+    """A node does not answer or does not fit the description: ``node`` (its id) and why."""
+
+    def __init__(self, node: int | None, detail: str):
+        self.node = node
+        super().__init__(f"node {node}: {detail}" if node is not None else detail)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One cycle's measurements, in SI units, and each drive's state."""
+
+    theta: np.ndarray
+    omega: np.ndarray
+    strain: np.ndarray
+    torque: np.ndarray  # applied, N m
+    states: tuple[p.State | None, ...]
+
+
+_POSITION = struct.Struct("<ii")  # TPDO 1 of a drive
+_STATUS = struct.Struct("<Hh")  # TPDO 2 of a drive
+_INPUTS = struct.Struct("<hhhh")  # TPDO 1 and 2 of the amplifier
+_COMMAND = struct.Struct("<Hh")  # RPDO 1 of a drive
+
+
+class Cia402Master:
+    """The link over ``buses`` (bus name -> python-can bus) to the nodes of ``description``."""
+
+    def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
+                 master_id: int = 127, sdo_timeout: float = 2.0):
+        self.description = description or BusDescription.load()
+        missing = set(self.description.buses) - set(buses)
+        if missing:
+            raise ValueError(f"no CAN bus given for {sorted(missing)}: the description's buses are "
+                             f"{sorted(self.description.buses)}")
+        self.master_id = master_id
+        self.networks: dict[str, canopen.Network] = {}
+        self.nodes: dict[int, canopen.RemoteNode] = {}
+        self._frames: queue.SimpleQueue = queue.SimpleQueue()
+        for name in self.description.buses:
+            network = canopen.Network(buses[name])
+            for spec in self.description.nodes_on(name):
+                node = canopen.RemoteNode(spec.node_id, str(spec.eds))
+                node.sdo.RESPONSE_TIMEOUT = sdo_timeout
+                network.add_node(node)
+                self.nodes[spec.node_id] = node
+            self.networks[name] = network
+        amplifier = self.description.amplifier
+        # COB-ID -> (what, position): drives by joint, the amplifier's halves
+        self._expected: dict[tuple[str, int], tuple[str, int]] = {}
+        for j, drive in enumerate(self.description.drives):
+            self._expected[(drive.bus, p.TPDO_BASES[0] + drive.node_id)] = ("position", j)
+            self._expected[(drive.bus, p.TPDO_BASES[1] + drive.node_id)] = ("status", j)
+        for half in range(2):
+            self._expected[(amplifier.bus, p.TPDO_BASES[half] + amplifier.node_id)] = ("strain", half)
+
+    # -- configuration -----------------------------------------------------------------------------
+    def connect(self) -> None:
+        for name, network in self.networks.items():
+            network.connect()
+            for bus, cob_id in self._expected:
+                if bus == name:
+                    network.subscribe(cob_id, lambda can_id, data, timestamp, b=name: self._frames.put((b, can_id,
+                                                                                                          bytes(data))))
+
+    def disconnect(self) -> None:
+        for network in self.networks.values():
+            if network.notifier is not None:
+                network.notifier.stop(1.0)
+                network.notifier = None
+
+    def configure(self) -> None:
+        """Every node pre-operational and configured by SDO, then operational."""
+        for network in self.networks.values():
+            network.nmt.state = "PRE-OPERATIONAL"  # broadcast
+        beat = self.description.heartbeat
+        for drive in self.description.drives:
+            node = self.nodes[drive.node_id]
+            self._check_device(drive.node_id, p.DEVICE_TYPE_DRIVE)
+            rated = self._sdo(drive.node_id, lambda n: n.sdo[p.RATED_TORQUE].raw)
+            if rated != drive.rated_torque_mNm:
+                raise LinkError(drive.node_id, f"rated torque (0x6076) reads {rated} mN m, the bus description "
+                                               f"says {drive.rated_torque_mNm}")
+            self._sdo(drive.node_id, lambda n: setattr(n.sdo[p.MODES_OF_OPERATION], "raw", p.CYCLIC_SYNCHRONOUS_TORQUE))
+            mode = self._sdo(drive.node_id, lambda n: n.sdo[p.MODES_OF_OPERATION_DISPLAY].raw)
+            if mode != p.CYCLIC_SYNCHRONOUS_TORQUE:
+                raise LinkError(drive.node_id, f"modes of operation display (0x6061) reads {mode}, not 10 "
+                                               "(cyclic synchronous torque)")
+            self._map(node, node.rpdo, p.DRIVE_RPDOS, p.RPDO_BASES)
+            self._map(node, node.tpdo, p.DRIVE_TPDOS, p.TPDO_BASES)
+            self._heartbeats(drive.node_id, beat)
+        amplifier = self.description.amplifier
+        self._check_device(amplifier.node_id, p.DEVICE_TYPE_IO)
+        node = self.nodes[amplifier.node_id]
+        self._map(node, node.rpdo, (), p.RPDO_BASES)
+        self._map(node, node.tpdo, p.AMPLIFIER_TPDOS, p.TPDO_BASES)
+        self._heartbeats(amplifier.node_id, beat, consumer=False)
+        for network in self.networks.values():
+            network.nmt.state = "OPERATIONAL"
+        self._await_nmt("OPERATIONAL", timeout=max(1.0, 20 * beat.drive_ms / 1000))
+
+    def enable(self) -> None:
+        """Every drive to operation enabled by SDO (shutdown, switch on, enable operation, each
+        confirmed in the statusword), before the first SYNC: the loop's first cycle finds the
+        drives ready and the plant where it started."""
+        for drive in self.description.drives:
+            for command, expected in zip(p.ENABLE_SEQUENCE, (p.State.READY_TO_SWITCH_ON, p.State.SWITCHED_ON,
+                                                             p.State.OPERATION_ENABLED)):
+                self._sdo(drive.node_id, lambda n, c=command: setattr(n.sdo[p.CONTROLWORD], "raw", int(c)))
+                word = self._sdo(drive.node_id, lambda n: n.sdo[p.STATUSWORD].raw)
+                if p.state_of(word) is not expected:
+                    state = p.state_of(word)
+                    raise LinkError(drive.node_id, f"after {command.name.lower()} the statusword 0x{word:04X} reports "
+                                                   f"{state.value if state else 'no CiA 402 state'}, not {expected.value}")
+
+    def _await_nmt(self, state: str, timeout: float) -> None:
+        """Until every node's heartbeat reports NMT ``state``; LinkError naming the nodes that do not."""
+        deadline = time.monotonic() + timeout
+        while True:
+            behind = sorted(i for i, node in self.nodes.items() if node.nmt.state != state)
+            if not behind:
+                return
+            if time.monotonic() > deadline:
+                raise LinkError(behind[0], f"nodes {behind} do not report {state} in their heartbeat within "
+                                           f"{timeout:g} s")
+            time.sleep(0.005)
+
+    def _sdo(self, node_id: int, access):
+        try:
+            return access(self.nodes[node_id])
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as error:
+            raise LinkError(node_id, f"SDO: {error}") from error
+
+    def _check_device(self, node_id: int, expected: int) -> None:
+        device = self._sdo(node_id, lambda n: n.sdo[p.DEVICE_TYPE].raw)
+        if device & 0xFFFF != expected & 0xFFFF:
+            raise LinkError(node_id, f"device type (0x1000) 0x{device:08X}: not a CiA {expected & 0xFFFF} device")
+
+    def _map(self, node: canopen.RemoteNode, maps, layout, bases) -> None:
+        """The node's four PDOs of one direction as ``layout`` says, the others disabled."""
+        wanted = dict(layout)
+
+        def save():
+            maps.read()
+            for n in range(1, 5):
+                pdo = maps[n]
+                pdo.clear()
+                pdo.cob_id = bases[n - 1] + node.id
+                pdo.enabled = n in wanted
+                if n in wanted:
+                    for index, subindex, bits in wanted[n]:
+                        pdo.add_variable(index, subindex, bits)
+                    pdo.trans_type = p.SYNCHRONOUS
+                pdo.save()
+
+        self._sdo(node.id, lambda _: save())
+
+    def _heartbeats(self, node_id: int, beat, consumer: bool = True) -> None:
+        def write(n):
+            n.sdo[p.PRODUCER_HEARTBEAT_TIME].raw = beat.drive_ms
+            if consumer:
+                n.sdo[p.CONSUMER_HEARTBEAT_TIME][1].raw = self.master_id << 16 | beat.timeout_ms
+
+        self._sdo(node_id, write)
+
+    # -- the cycle -----------------------------------------------------------------------------------
+    def sample(self, timeout: float) -> Sample | None:
+        """A SYNC on every bus and the cycle's TPDOs (None if they are not all in by ``timeout``
+        seconds; frames of an earlier cycle are drained first)."""
+        while True:
+            try:
+                self._frames.get_nowait()
+            except queue.Empty:
+                break
+        for network in self.networks.values():
+            network.send_message(p.SYNC_COB_ID, b"")
+        return self._collect(time.monotonic() + timeout)
+
+    def command(self, tau_units: list[int], controlwords: list[int]) -> None:
+        """Each drive's controlword and target torque (per mille of its rated torque), acted on
+        at the next SYNC."""
+        for drive, word, units in zip(self.description.drives, controlwords, tau_units):
+            self.networks[drive.bus].send_message(p.RPDO_BASES[0] + drive.node_id, _COMMAND.pack(int(word), int(units)))
+
+    def _collect(self, deadline: float) -> Sample | None:
+        drives = self.description.drives
+        counts = np.zeros((2, 6), dtype=np.int64)
+        torque = np.zeros(6, dtype=np.int64)
+        words = [None] * 6
+        inputs = [None, None]
+        missing = self.missing = set(self._expected)
+        while missing:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            try:
+                bus, cob_id, data = self._frames.get(timeout=left)
+            except queue.Empty:
+                return None
+            what, position = self._expected[(bus, cob_id)]
+            missing.discard((bus, cob_id))
+            if what == "position":
+                counts[:, position] = _POSITION.unpack(data)
+            elif what == "status":
+                words[position], torque[position] = _STATUS.unpack(data)
+            else:
+                inputs[position] = _INPUTS.unpack(data)
+        theta = np.array([c * d.radians_per_count for c, d in zip(counts[0], drives)])
+        omega = np.array([c * d.velocity_unit_rad_s for c, d in zip(counts[1], drives)])
+        strain = np.array(inputs[0] + inputs[1], dtype=float) * self.description.amplifier.strain_per_count
+        applied = np.array([t * d.newton_metres_per_unit for t, d in zip(torque, drives)])
+        return Sample(theta, omega, strain, applied, tuple(p.state_of(w) for w in words))
+
+    def shutdown(self, timeout: float) -> list[str]:
+        """Every stop path's end: quick stop with zero torque (one cycle, so that the drives act
+        on it), then disable voltage (switch on disabled) by SDO, then NMT pre-operational.
+        Each step is tried on every node even when one fails; the problems are returned."""
+        problems = []
+        try:
+            self.command([0] * 6, [p.Command.QUICK_STOP] * 6)
+            if self.sample(timeout) is None:
+                problems.append("no TPDOs after the quick stop")
+        except can.CanError as error:
+            problems.append(f"quick stop: {error}")
+        for drive in self.description.drives:
+            try:
+                self._sdo(drive.node_id, lambda n: setattr(n.sdo[p.CONTROLWORD], "raw", int(p.Command.DISABLE_VOLTAGE)))
+                state = p.state_of(self._sdo(drive.node_id, lambda n: n.sdo[p.STATUSWORD].raw))
+                if state is not p.State.SWITCH_ON_DISABLED:
+                    problems.append(f"node {drive.node_id}: {state.value if state else 'no state'} after disable voltage")
+            except LinkError as error:
+                problems.append(str(error))
+        for network in self.networks.values():
+            try:
+                network.nmt.state = "PRE-OPERATIONAL"
+            except can.CanError as error:
+                problems.append(f"NMT pre-operational: {error}")
+        return problems
+
+    def drive_of(self, joint: int) -> Drive:
+        return self.description.drives[joint - 1]

@@ -1,0 +1,115 @@
+"""The CiA 402 link, master and emulated nodes, over python-can's in-process virtual buses
+(one per arm), in lockstep: the drives come up from their factory PDO mapping by SDO alone,
+the state machine walks to operation enabled, and the closed loop through Controller.fmu
+equals the direct loop with the bus description's rounding, written from its scalings."""
+
+from __future__ import annotations
+
+import struct
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from coflex.closed_loop import run_closed_loop, scenario_config
+from fmus.build import build_fmus
+from hil.cia402 import profile as p
+from hil.cia402.description import BusDescription
+from hil.cia402.emulator import Cia402Emulator
+from hil.cia402.master import Cia402Master
+from hil.controller_link import ControllerLink
+from plant import Plant, SensorModel, default_parameters
+
+PERIOD = 0.002
+TIMEOUT = 5.0  # s per lockstep cycle: generous, nothing here waits for it unless a frame is lost
+
+
+@pytest.fixture
+def link():
+    """An emulator and a master on two fresh virtual buses; both stopped afterwards."""
+    description = BusDescription.load()
+    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
+    opened = []
+
+    def buses():
+        made = {name: can.Bus(interface="virtual", channel=channel) for name, channel in channels.items()}
+        opened.extend(made.values())
+        return made
+
+    emulator = Cia402Emulator(buses(), description, plant=Plant(default_parameters(modes_per_beam=2)))
+    master = Cia402Master(buses(), description)
+    emulator.start()
+    master.connect()
+    yield master, emulator
+    master.disconnect()
+    emulator.stop()
+    for bus in opened:
+        bus.shutdown()
+
+
+def _await(condition, timeout: float = 10.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.005)
+
+
+def _mapping(node, mapping: int, n: int) -> list[int]:
+    count = node.get_data(mapping + n - 1, 0)[0]
+    return [struct.unpack("<I", node.get_data(mapping + n - 1, k))[0] >> 8 for k in range(1, count + 1)]
+
+
+def test_configuration_maps_every_pdo_from_the_factory_mapping_by_sdo(link):
+    master, emulator = link
+    drive = emulator.node_of(master.drive_of(4))
+    assert _mapping(drive, p.TPDO_MAPPING, 1) == [p.STATUSWORD << 8]  # the factory's
+    master.configure()
+    assert _mapping(drive, p.RPDO_MAPPING, 1) == [p.CONTROLWORD << 8, p.TARGET_TORQUE << 8]
+    assert _mapping(drive, p.TPDO_MAPPING, 1) == [p.POSITION_ACTUAL << 8, p.VELOCITY_ACTUAL << 8]
+    assert _mapping(drive, p.TPDO_MAPPING, 2) == [p.STATUSWORD << 8, p.TORQUE_ACTUAL << 8]
+    assert drive.get_data(p.TPDO_COMMUNICATION, 2)[0] == p.SYNCHRONOUS
+    assert struct.unpack("<I", drive.get_data(p.TPDO_COMMUNICATION + 2, 1))[0] & 0x80000000  # TPDO 3 off
+    assert struct.unpack("<b", drive.get_data(p.MODES_OF_OPERATION_DISPLAY, 0))[0] == p.CYCLIC_SYNCHRONOUS_TORQUE
+    assert struct.unpack("<H", drive.get_data(p.PRODUCER_HEARTBEAT_TIME, 0))[0] == 50
+    assert struct.unpack("<I", drive.get_data(p.CONSUMER_HEARTBEAT_TIME, 1))[0] == 127 << 16 | 150
+    assert all(emulator.node_of(d).nmt.state == "OPERATIONAL" for d in master.description.drives)
+
+
+@pytest.fixture(scope="module")
+def controller_fmu(tmp_path_factory):
+    return build_fmus(tmp_path_factory.mktemp("fmus_cia402"))["Controller"]
+
+
+@pytest.mark.parametrize("scenario, steps", [("fixed", 1000), ("adaptive", 1000)])
+def test_the_lockstep_loop_equals_the_direct_loop_with_the_buss_rounding(link, controller_fmu, scenario, steps):
+    master, emulator = link
+    master.configure()
+    master.enable()
+    controller = ControllerLink(controller_fmu, PERIOD, {"mode": scenario})
+    units = [d.newton_metres_per_unit for d in master.description.drives]
+    poses = []
+    try:
+        for _ in range(steps + 1):
+            sample = master.sample(TIMEOUT)
+            assert sample is not None and all(s is p.State.OPERATION_ENABLED for s in sample.states)
+            poses.append(emulator.plant.outputs().payload_pose)
+            tau = controller.step(np.concatenate((sample.theta, sample.omega, sample.strain)))[:6]
+            master.command([round(t / u) for t, u in zip(tau, units)], [p.Command.ENABLE_OPERATION] * 6)
+    finally:
+        controller.close()
+    assert master.shutdown(TIMEOUT) == []
+    for drive in emulator.drives:  # quick stop, zero torque, switch on disabled, pre-operational
+        assert drive.state is p.State.SWITCH_ON_DISABLED and drive.torque_units == 0 and not drive.applying
+    _await(lambda: all(emulator.node_of(d).nmt.state == "PRE-OPERATIONAL" for d in master.description.drives))
+    # the direct loop with the description's rounding alone (its scalings, no noise)
+    drive, amplifier = master.description.drives[0], master.description.amplifier
+    rounding = SensorModel(encoder_counts_per_rev=drive.encoder_counts_per_rev,
+                           rate_resolution=drive.velocity_unit_rad_s, rate_noise_rms=0.0, strain_noise_rms=0.0,
+                           strain_resolution=amplifier.strain_per_count, torque_resolution=drive.newton_metres_per_unit)
+    direct = run_closed_loop(scenario_config(scenario, implementation="compiled"), stop_time=steps * PERIOD,
+                             sensors=rounding)
+    np.testing.assert_allclose(np.array(poses), direct.payload_pose, rtol=0, atol=1e-9)
+    assert np.ptp(direct.payload_pose[:, 0]) > 1e-4  # the payload moved
