@@ -5,6 +5,7 @@ equals the direct loop with the bus description's rounding, written from its sca
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import uuid
 
@@ -14,8 +15,9 @@ import pytest
 
 from coflex.closed_loop import run_closed_loop, scenario_config
 from fmus.build import build_fmus
+from hil.cia402 import eds
 from hil.cia402 import profile as p
-from hil.cia402.description import BusDescription
+from hil.cia402.description import DEFAULT, BusDescription
 from hil.cia402.emulator import Cia402Emulator
 from hil.cia402.master import Cia402Master
 from hil.controller_link import ControllerLink
@@ -25,10 +27,9 @@ PERIOD = 0.002
 TIMEOUT = 5.0  # s per lockstep cycle: generous, nothing here waits for it unless a frame is lost
 
 
-@pytest.fixture
-def link():
-    """An emulator and a master on two fresh virtual buses; both stopped afterwards."""
-    description = BusDescription.load()
+@contextlib.contextmanager
+def _link(description: BusDescription):
+    """An emulator and a master of ``description`` on fresh virtual buses; both stopped afterwards."""
     channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
     opened = []
 
@@ -41,11 +42,19 @@ def link():
     master = Cia402Master(buses(), description)
     emulator.start()
     master.connect()
-    yield master, emulator
-    master.disconnect()
-    emulator.stop()
-    for bus in opened:
-        bus.shutdown()
+    try:
+        yield master, emulator
+    finally:
+        master.disconnect()
+        emulator.stop()
+        for bus in opened:
+            bus.shutdown()
+
+
+@pytest.fixture
+def link():
+    with _link(BusDescription.load()) as pair:
+        yield pair
 
 
 def _await(condition, timeout: float = 10.0) -> None:
@@ -85,7 +94,35 @@ def controller_fmu(tmp_path_factory):
 
 @pytest.mark.parametrize("scenario, steps", [("fixed", 1000), ("adaptive", 1000)])
 def test_the_lockstep_loop_equals_the_direct_loop_with_the_buss_rounding(link, controller_fmu, scenario, steps):
-    master, emulator = link
+    _lockstep_equals_the_direct_loop(*link, controller_fmu, scenario, steps)
+
+
+def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controller_fmu, tmp_path):
+    """Joint 3's drive has another EDS: another vendor id, manufacturer objects of its own and
+    another factory mapping (target torque alone in RPDO 2, position and statusword in TPDO 3
+    and 4). Only the bus description names it; configuration and the loop are unchanged."""
+    other = eds.drive_objects(
+        vendor="0x0000009A",
+        factory_rpdos={2: (eds.mapping_entry(p.TARGET_TORQUE, 0, 16),)},
+        factory_tpdos={3: (eds.mapping_entry(p.POSITION_ACTUAL, 0, 32),), 4: (eds.mapping_entry(p.STATUSWORD, 0, 16),)},
+        vendor_objects=(eds.var(0x2100, "Current loop gain", eds.UNSIGNED32, "rw", "1200"),
+                        eds.var(0x2101, "Motor pole pairs", eds.UNSIGNED8, "ro", "7")))
+    eds.write(tmp_path / "other.eds", other, "Another vendor's servo drive")
+    for name in ("drive.eds", "amplifier.eds"):
+        (tmp_path / name).write_text((DEFAULT.parent / name).read_text())
+    text = DEFAULT.read_text().replace('role = "joint 3"\n', 'role = "joint 3"\neds = "other.eds"\n')
+    (tmp_path / "bus.toml").write_text(text)
+    description = BusDescription.load(tmp_path / "bus.toml")
+    assert description.drives[2].eds == tmp_path / "other.eds"
+    with _link(description) as (master, emulator):
+        node = emulator.node_of(description.drives[2])
+        assert node.object_dictionary[0x2100].default == 1200
+        _lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "fixed", 200)
+        assert struct.unpack("<I", node.get_data(p.TPDO_COMMUNICATION + 2, 1))[0] & 0x80000000  # factory TPDO 3 off
+        assert struct.unpack("<I", node.get_data(p.RPDO_COMMUNICATION + 1, 1))[0] & 0x80000000  # factory RPDO 2 off
+
+
+def _lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: str, steps: int) -> None:
     master.configure()
     master.enable()
     controller = ControllerLink(controller_fmu, PERIOD, {"mode": scenario})
