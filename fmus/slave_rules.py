@@ -100,8 +100,8 @@ class SlaveRules:
     # -- parameters and errors ----------------------------------------------------------
     def _set_parameter(self, name: str, value) -> None:
         if self._initialized:  # variability "fixed": FMI 2.0 allows no change after initialization
-            # refused, and reported by the next doStep (an exception here would go through
-            # pythonfmu's C bridge, which does not survive it)
+            # refused: logged now, and the next doStep fails, so that a master that does not
+            # read the log stops too
             self._refused = f"{self.modelName}: parameter {name} cannot change after initialization"
             self.log(self._refused, Fmi2Status.error)
             return
