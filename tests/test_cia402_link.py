@@ -150,3 +150,49 @@ def _lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario:
                              sensors=rounding)
     np.testing.assert_allclose(np.array(poses), direct.payload_pose, rtol=0, atol=1e-9)
     assert np.ptp(direct.payload_pose[:, 0]) > 1e-4  # the payload moved
+
+
+STOPS = {
+    # fault: (stop reason, the last cycle the run may reach)
+    "drop:joint2@50": ("sensor_timeout", 50 + 3),
+    "drive_fault:joint5@40": ("drive_fault", 40 + 1),
+    "drop:amplifier@30+1": ("completed", 80),  # one lost cycle: zero torque held, the run goes on
+    "silent@60": ("sensor_timeout", 60 + 3),
+}
+
+
+@pytest.mark.parametrize("fault", STOPS)
+def test_each_stop_path_ends_in_quick_stop_zero_torque_and_disabled_drives(controller_fmu, fault, tmp_path):
+    import json
+
+    from hil.adapter import AdapterSettings
+    from hil.cia402.adapter import Cia402Adapter
+    from hil.emulator import Fault
+
+    reason, last = STOPS[fault]
+    description = BusDescription.load()
+    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
+    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    adapter_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(modes_per_beam=2)),
+                              faults=(Fault.parse(fault),))
+    emulator.start()
+    try:
+        adapter = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "adaptive"},
+                                AdapterSettings(clock="lockstep", deadline=1.0, max_missed=3))
+        run = adapter.run(cycles=81)
+    finally:
+        emulator.stop()
+        for bus in (*emulator_buses.values(), *adapter_buses.values()):
+            bus.shutdown()
+    summary = run.summary
+    assert summary.stop_reason == reason, summary.text()
+    assert summary.cycles - 1 <= last, summary.text()
+    if reason != "completed":
+        assert summary.cycles - 1 >= int(fault.split("@")[1].split("+")[0])  # not before the fault
+    assert summary.drives_disabled, summary.faults
+    for drive in emulator.drives:
+        assert drive.torque_units == 0 and not drive.applying
+        assert drive.state in (p.State.SWITCH_ON_DISABLED, p.State.FAULT), drive.state
+    _, path = run.write(tmp_path)
+    assert json.loads(path.read_text())["stop_reason"] == reason

@@ -23,7 +23,11 @@ import numpy as np
 from plant import Plant, SensorModel, Sensors, default_parameters
 
 from . import profile as p
+from ..emulator import Fault
 from .description import Amplifier, BusDescription, Drive
+
+FAULT_KINDS = ("drop", "drive_fault", "silent")  # of hil.emulator.Fault
+TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what drop and drive_fault name
 
 _FORMATS = {(8, True): "b", (16, True): "h", (32, True): "i", (8, False): "B", (16, False): "H", (32, False): "I"}
 _SIGNED = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16, canopen.objectdictionary.INTEGER32}
@@ -69,8 +73,17 @@ class Cia402Emulator:
     exact) and rounded by the description's scalings."""
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
-                 plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002):
+                 plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002,
+                 faults: tuple[Fault, ...] = ()):
         self.description = description or BusDescription.load()
+        self.faults = tuple(faults)
+        for fault in self.faults:
+            if fault.kind not in FAULT_KINDS:
+                raise ValueError(f"fault {fault.kind!r}: the CiA 402 emulator injects {FAULT_KINDS}")
+            if fault.kind != "silent" and fault.target not in TARGETS:
+                raise ValueError(f"fault target {fault.target!r}: one of {TARGETS}")
+            if fault.kind == "drive_fault" and fault.code not in p.EMCY_CODES:
+                raise ValueError(f"fault code {fault.code!r}: one of {sorted(p.EMCY_CODES)}")
         missing = set(self.description.buses) - set(buses)
         if missing:
             raise ValueError(f"no CAN bus given for {sorted(missing)}: the description's buses are "
@@ -189,9 +202,27 @@ class Cia402Emulator:
             if all(s.syncs > self.cycle for s in self.sides.values()):
                 if self.cycle > 0:  # the first SYNC samples the initial state
                     self._advance()
+                for fault in self.faults:
+                    if fault.kind == "drive_fault" and fault.start == self.cycle:
+                        self._fault(self.drives[int(fault.target[-1]) - 1], fault.code)
                 self.cycle += 1
+                if any(f.kind == "silent" and f.active(self.cycle - 1) for f in self.faults):
+                    for s in self.sides.values():
+                        for spec in s.nodes:
+                            s.network[spec.node_id].nmt.stop_heartbeat()
+                    return
                 for s in self.sides.values():
                     self._transmit(s)
+
+    def _fault(self, drive: DriveNode, code: str) -> None:
+        """A drive fault: torque off, state fault, an EMCY with the error code (and 0x603F)."""
+        error = p.EMCY_CODES[code]
+        drive.state = p.State.FAULT
+        drive.torque_units = 0
+        drive.fault_code = error
+        drive.node.data_store.setdefault(p.ERROR_CODE, {})[0] = struct.pack("<H", error)
+        self._publish_status(drive)
+        drive.node.emcy.send(error, 0x01)
 
     def _advance(self) -> None:
         tau = np.array([d.torque_units * d.spec.newton_metres_per_unit if d.applying else 0.0 for d in self.drives])
@@ -221,9 +252,12 @@ class Cia402Emulator:
 
     def _transmit(self, side: _BusSide) -> None:
         """Every synchronous TPDO of the operational nodes on ``side``, from their mapping."""
+        cycle = self.cycle - 1
+        dropped = {f.target for f in self.faults if f.kind == "drop" and f.active(cycle)}
         for spec in side.nodes:
             node = side.network[spec.node_id]
-            if node.nmt.state != "OPERATIONAL":
+            name = "amplifier" if isinstance(spec, Amplifier) else f"joint{spec.joint}"
+            if node.nmt.state != "OPERATIONAL" or name in dropped:
                 continue
             for pdo in self._pdos(node, p.TPDO_COMMUNICATION, p.TPDO_MAPPING):
                 values = [struct.unpack("<" + _FORMATS[(bits, self._signed(node, i, s))], node.get_data(i, s))[0]

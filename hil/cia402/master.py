@@ -65,6 +65,8 @@ class Cia402Master:
         self.networks: dict[str, canopen.Network] = {}
         self.nodes: dict[int, canopen.RemoteNode] = {}
         self._frames: queue.SimpleQueue = queue.SimpleQueue()
+        self.emergencies: list[tuple[int, bytes]] = []  # (node id, EMCY data) as they came
+        self._heartbeat_task = None
         for name in self.description.buses:
             network = canopen.Network(buses[name])
             for spec in self.description.nodes_on(name):
@@ -86,12 +88,34 @@ class Cia402Master:
     def connect(self) -> None:
         for name, network in self.networks.items():
             network.connect()
+            for spec in self.description.nodes_on(name):
+                network.subscribe(p.EMCY_BASE + spec.node_id,
+                                  lambda can_id, data, timestamp: self.emergencies.append((can_id & 0x7F, bytes(data))))
             for bus, cob_id in self._expected:
                 if bus == name:
                     network.subscribe(cob_id, lambda can_id, data, timestamp, b=name: self._frames.put((b, can_id,
                                                                                                           bytes(data))))
 
+    def start_heartbeat(self) -> None:
+        """The master's heartbeat (operational) on every bus, sent by python-can's periodic task
+        (SocketCAN's broadcast manager where there is one), which the drives consume."""
+        period = self.description.heartbeat.master_ms / 1000.0
+        self._heartbeat_task = [network.send_periodic(p.HEARTBEAT_BASE + self.master_id, [0x05], period)
+                                for network in self.networks.values()]
+
+    def stop_heartbeat(self) -> None:
+        for task in self._heartbeat_task or ():
+            task.stop()
+        self._heartbeat_task = None
+
+    def heartbeat_ages(self) -> dict[int, float | None]:
+        """Seconds since each node's last heartbeat (None: none yet), by node id."""
+        now = time.time()
+        return {i: (now - node.nmt.timestamp) if node.nmt.timestamp is not None else None
+                for i, node in self.nodes.items()}
+
     def disconnect(self) -> None:
+        self.stop_heartbeat()
         for network in self.networks.values():
             if network.notifier is not None:
                 network.notifier.stop(1.0)
@@ -241,20 +265,20 @@ class Cia402Master:
 
     def shutdown(self, timeout: float) -> list[str]:
         """Every stop path's end: quick stop with zero torque (one cycle, so that the drives act
-        on it), then disable voltage (switch on disabled) by SDO, then NMT pre-operational.
+        on it), then disable voltage (switch on disabled; a drive in fault stays there, without
+        torque, for the operator to reset) by SDO, then NMT pre-operational.
         Each step is tried on every node even when one fails; the problems are returned."""
         problems = []
         try:
             self.command([0] * 6, [p.Command.QUICK_STOP] * 6)
-            if self.sample(timeout) is None:
-                problems.append("no TPDOs after the quick stop")
+            self.sample(timeout)  # the SYNC the drives act on; the states are confirmed by SDO below
         except can.CanError as error:
             problems.append(f"quick stop: {error}")
         for drive in self.description.drives:
             try:
                 self._sdo(drive.node_id, lambda n: setattr(n.sdo[p.CONTROLWORD], "raw", int(p.Command.DISABLE_VOLTAGE)))
                 state = p.state_of(self._sdo(drive.node_id, lambda n: n.sdo[p.STATUSWORD].raw))
-                if state is not p.State.SWITCH_ON_DISABLED:
+                if state not in (p.State.SWITCH_ON_DISABLED, p.State.FAULT):  # a fault stays for the operator
                     problems.append(f"node {drive.node_id}: {state.value if state else 'no state'} after disable voltage")
             except LinkError as error:
                 problems.append(str(error))

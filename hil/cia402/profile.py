@@ -162,3 +162,14 @@ def after_quick_stop(state: State) -> State:
 
 # the controlwords that walk a drive from switch on disabled to operation enabled
 ENABLE_SEQUENCE = (Command.SHUTDOWN, Command.SWITCH_ON, Command.ENABLE_OPERATION)
+
+
+# EMCY error codes (CiA 301 / CiA 402) for the faults the emulator injects, by the DBC
+# protocol's fault names where they have one
+EMCY_CODES = {
+    "overcurrent": 0x2310,  # continuous over-current
+    "supply": 0x3220,  # DC link under-voltage
+    "encoder": 0x7305,  # incremental sensor 1
+    "watchdog": 0x8130,  # life guard / heartbeat error
+    "stale_command": 0x8250,  # RPDO timeout
+}

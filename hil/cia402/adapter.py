@@ -1,0 +1,206 @@
+"""The HIL adapter over CANopen: Controller.fmu against CiA 402 drives and a CiA 401 strain
+amplifier, with the DBC adapter's settings, record, summary and stop reasons
+(:mod:`hil.adapter`).
+
+Start: configure every node by SDO and enable the drives (:class:`~hil.cia402.master.Cia402Master`),
+load the controller, start the master's heartbeat. Each cycle: SYNC on every bus, the cycle's
+TPDOs, one controller step, the RPDOs (enable operation and the target torques, limited). A
+cycle without its complete TPDO set sends zero torque and steps the controller on the values
+held. Stops, each ending in quick stop with zero torque, switch on disabled and NMT
+pre-operational: TPDOs missing for ``max_missed`` cycles in a row (sensor_timeout), an EMCY or
+a drive leaving operation enabled (drive_fault), a node's heartbeat older than the
+description's timeout (sensor_timeout), a gauge at its converter's rail (out_of_range), a
+bus error, a non-finite torque or an exception (controller_error), a signal.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import struct
+import time
+import traceback
+from pathlib import Path
+
+import can
+import numpy as np
+
+from ..adapter import TABLE_COLUMNS, AdapterSettings, HilRun, HilSummary, StopReason, _Stop
+from ..controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
+from . import profile as p
+from .description import BusDescription
+from .master import Cia402Master, LinkError
+
+log = logging.getLogger(__name__)
+_SENSORS = slice(5, 5 + len(INPUT_NAMES))
+_OUTPUTS = slice(_SENSORS.stop, _SENSORS.stop + len(OUTPUT_NAMES))
+RAIL = 32767  # a 16-bit input at +-this (or -32768) is clipped: the gauge is out of the amplifier's range
+
+
+class Cia402Adapter:
+    """Runs ``controller_fmu`` against the nodes of ``description`` on ``buses`` (bus name ->
+    python-can bus, opened by the caller)."""
+
+    def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None, controller_fmu: Path | str,
+                 controller_parameters: dict | None = None, settings: AdapterSettings | None = None,
+                 cache: Path | None = None):
+        self.description = description or BusDescription.load()
+        self.master = Cia402Master(buses, self.description)
+        self.controller_fmu = Path(controller_fmu)
+        self.controller_parameters = dict(controller_parameters or {})
+        self.settings = settings or AdapterSettings()
+        self.cache = cache
+        self._interrupted: int | None = None
+
+    def run(self, stop_time: float | None = None, cycles: int | None = None) -> HilRun:
+        """Run ``cycles`` control cycles (or up to ``stop_time`` seconds); always ends with the
+        drives quick-stopped and disabled, and returns what was recorded even on a fault."""
+        if (stop_time is None) == (cycles is None):
+            raise ValueError("give exactly one of stop_time (s) or cycles")
+        s = self.settings
+        if cycles is None:
+            if not (math.isfinite(stop_time) and stop_time > 0):
+                raise ValueError(f"stop_time = {stop_time!r} s: must be a finite number > 0")
+            cycles = round(stop_time / s.period) + 1
+        if cycles < 1:
+            raise ValueError(f"cycles = {cycles}: must be >= 1")
+        summary = HilSummary(protocol=f"cia402 ({self.description.path.name})", period=s.period, clock=s.clock,
+                             controller_parameters=self.controller_parameters)
+        self._summary = summary
+        self._rows = np.full((cycles, len(TABLE_COLUMNS)), np.nan)
+        self._cycle = -1
+        controller = None
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        reason, detail = StopReason.completed, ""
+        try:
+            self.master.connect()
+            try:
+                self.master.configure()
+                self.master.enable()
+            except LinkError as error:
+                raise _Stop(StopReason.drives_not_ready, str(error)) from error
+            controller = ControllerLink(self.controller_fmu, s.period, self.controller_parameters, cache=self.cache)
+            summary.controller_guid = controller.guid
+            self.master.start_heartbeat()
+            self._loop(controller, cycles)
+        except _Stop as stop:
+            reason, detail = stop.reason, stop.detail
+        except (can.CanError, OSError) as error:
+            reason, detail = StopReason.bus_error, f"{type(error).__name__}: {error}"
+        except KeyboardInterrupt:
+            reason, detail = StopReason.signal, "KeyboardInterrupt"
+        except Exception as error:  # noqa: BLE001 - any doubt ends in zero torque
+            reason, detail = StopReason.controller_error, f"{type(error).__name__}: {error}"
+            log.error("HIL run stopped by an exception:\n%s", traceback.format_exc())
+        finally:
+            start = time.perf_counter()
+            problems = self.master.shutdown(s.sensor_deadline)
+            summary.shutdown_cycles = math.ceil((time.perf_counter() - start) / s.period)
+            summary.drives_disabled = not problems
+            for problem in problems:
+                summary.faults.append({"cycle": self._cycle, "reason": "shutdown", "detail": problem})
+            self.master.disconnect()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            if controller is not None:
+                controller.close()
+        summary.stop_reason, summary.detail = reason.name, detail
+        if reason is not StopReason.completed:
+            summary.faults.append({"cycle": self._cycle, "reason": reason.name, "detail": detail})
+            log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
+        rows = self._rows[:max(self._cycle + 1, 0)]
+        table = np.zeros(len(rows), dtype=[(n, np.float64) for n in TABLE_COLUMNS])
+        for i, name in enumerate(TABLE_COLUMNS):
+            table[name] = rows[:, i]
+        latency = rows[:, 3][np.isfinite(rows[:, 3])] if len(rows) else np.zeros(0)
+        if latency.size:
+            summary.latency_median_us = float(np.median(latency) * 1e6)
+            summary.latency_p99_us = float(np.percentile(latency, 99) * 1e6)
+            summary.latency_max_us = float(latency.max() * 1e6)
+        return HilRun(table, summary)
+
+    def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
+        self._interrupted = signum
+
+    def _loop(self, controller: ControllerLink, cycles: int) -> None:
+        s = self.settings
+        master = self.master
+        drives = self.description.drives
+        units = [d.newton_metres_per_unit for d in drives]
+        limit = s.torque_limit
+        enable = [p.Command.ENABLE_OPERATION] * 6
+        timeout = self.description.heartbeat.timeout_ms / 1000.0
+        held = None
+        missed_in_row = 0
+        start = time.perf_counter()
+        for k in range(cycles):
+            if self._interrupted is not None:
+                raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
+            if s.clock == "realtime":
+                pause = start + k * s.period - time.perf_counter()
+                if pause > 0:
+                    time.sleep(pause)
+            self._cycle = k
+            self._summary.cycles = k + 1
+            row = self._rows[k]
+            row[0], row[1] = k, k * s.period
+            t_sync = time.perf_counter()
+            sample = master.sample(s.sensor_deadline)
+            row[4] = time.perf_counter() - t_sync
+            self._check_node_health(sample, timeout)
+            if sample is not None:
+                held = np.concatenate((sample.theta, sample.omega, sample.strain))
+                missed_in_row = 0
+            else:
+                missed_in_row += 1
+                self._summary.deadline_misses += 1
+                missing = sorted(f"0x{cob:03X}@{bus}" for bus, cob in master.missing)
+                for name in missing:
+                    self._summary.missed_frames[name] = self._summary.missed_frames.get(name, 0) + 1
+                if missed_in_row >= s.max_missed:
+                    raise _Stop(StopReason.sensor_timeout, f"TPDOs {missing} missing for {missed_in_row} cycles in "
+                                f"a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
+            tau = [0.0] * 6
+            if held is not None:
+                row[_SENSORS] = held
+                outputs = controller.step(held)
+                row[_OUTPUTS] = outputs
+                commanded = outputs[:6].tolist()
+                if not all(map(math.isfinite, commanded)):
+                    raise _Stop(StopReason.controller_error, f"controller torques not finite: {commanded}")
+                limited = [limit if x > limit else -limit if x < -limit else x for x in commanded]
+                self._summary.clamped_torques += sum(a != b for a, b in zip(limited, commanded))
+                if sample is not None:
+                    tau = limited
+            master.command([round(t / u) for t, u in zip(tau, units)], enable)
+            t_torques = time.perf_counter()
+            row[2], row[3] = float(sample is not None), t_torques - t_sync
+            row[_OUTPUTS.start:_OUTPUTS.start + 6] = tau
+            if sample is not None:
+                self._summary.controlled_cycles += 1
+            if s.clock == "realtime" and t_torques - t_sync > s.period:
+                self._summary.overruns += 1
+
+    def _check_node_health(self, sample, heartbeat_timeout: float) -> None:
+        """EMCY, a drive out of operation enabled, a stale heartbeat, a gauge at its rail: stop."""
+        master = self.master
+        if master.emergencies:
+            node, data = master.emergencies[0]
+            code, register = struct.unpack_from("<HB", data)
+            names = {v: k for k, v in p.EMCY_CODES.items()}
+            raise _Stop(StopReason.drive_fault, f"EMCY from node {node}: error code 0x{code:04X} "
+                        f"({names.get(code, 'see the drive manual')}), error register 0x{register:02X}")
+        if sample is not None:
+            for drive, state in zip(self.description.drives, sample.states):
+                if state is not p.State.OPERATION_ENABLED:
+                    raise _Stop(StopReason.drive_fault, f"node {drive.node_id} (joint {drive.joint}) left operation "
+                                f"enabled: {state.value if state else 'no CiA 402 state'}")
+            rail = np.abs(sample.strain) >= RAIL * self.description.amplifier.strain_per_count
+            if rail.any():
+                raise _Stop(StopReason.out_of_range, f"gauges {list(np.flatnonzero(rail) + 1)} at the "
+                            "amplifier's rail")
+        for node, age in master.heartbeat_ages().items():
+            if age is None or age > heartbeat_timeout:
+                what = "no heartbeat yet" if age is None else f"last heartbeat {age:.3f} s ago"
+                raise _Stop(StopReason.sensor_timeout, f"node {node}: {what} (timeout {heartbeat_timeout:g} s)")
