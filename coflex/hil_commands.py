@@ -21,6 +21,36 @@ def _protocol(args: argparse.Namespace):
     return Protocol.load(args.protocol or ("fd" if args.fd else "classic"))
 
 
+def _channel(args: argparse.Namespace) -> str:
+    """The one CAN channel of the DBC protocols."""
+    if not args.channel or len(args.channel) != 1 or "=" in args.channel[0]:
+        raise ValueError(f"--channel {args.channel!r}: the DBC protocols run on one CAN interface, e.g. --channel can0")
+    return args.channel[0]
+
+
+def _cia402_buses(args: argparse.Namespace):
+    """The bus description and a python-can bus per bus in it (channels from --channel NAME=CHANNEL)."""
+    from hil import open_bus
+    from hil.cia402 import BusDescription
+
+    description = BusDescription.load(args.bus)
+    channels = {name: bus.channel for name, bus in description.buses.items()}
+    for text in args.channel or []:
+        name, _, channel = text.partition("=")
+        if name not in channels or not channel:
+            raise ValueError(f"--channel {text!r}: expected NAME=CHANNEL with NAME one of {sorted(channels)}")
+        channels[name] = channel
+    buses = {}
+    try:
+        for name, channel in channels.items():
+            buses[name] = open_bus(args.interface, channel, description.buses[name].bitrate, False, None)
+    except Exception:
+        for bus in buses.values():
+            bus.shutdown()
+        raise
+    return description, buses, channels
+
+
 def _hil(args: argparse.Namespace) -> int:
     from controller.trajectory import CircleTrajectory
     from hil import AdapterSettings, HilAdapter, open_bus
@@ -30,7 +60,7 @@ def _hil(args: argparse.Namespace) -> int:
         raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
     if not args.rate > 0:
         raise ValueError(f"rate = {args.rate} Hz: must be > 0")
-    protocol = _protocol(args)
+    protocol = None if args.protocol == "cia402" else _protocol(args)
     try:
         cpus = tuple(int(c) for c in args.cpus.split(",")) if args.cpus else None
     except ValueError:
@@ -52,38 +82,93 @@ def _hil(args: argparse.Namespace) -> int:
     if not args.quiet:  # the adapter logs every 5 s of waiting for the drives
         logging.basicConfig(format="coflex hil: %(message)s", level=logging.WARNING)
         logging.getLogger("hil.adapter").setLevel(logging.INFO)
-        print(f"waiting up to {args.ready_timeout:g} s for every node on {args.interface}:{args.channel} to report "
-              "ready", flush=True)
-    bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
-    try:
-        adapter = HilAdapter(bus, protocol, fmu, parameters, settings,
-                             traffic_log=args.log if args.log else out / "traffic.asc")
-        run = adapter.run(stop_time=stop_time)
-    finally:
-        bus.shutdown()
+        logging.getLogger("hil.cia402.master").setLevel(logging.INFO)
+    if protocol is None:
+        from hil.cia402.adapter import Cia402Adapter
+
+        description, buses, channels = _cia402_buses(args)
+        if not args.quiet:
+            print(f"waiting up to {args.ready_timeout:g} s for the nodes of {description.path.name} on "
+                  f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())}", flush=True)
+        try:
+            run = Cia402Adapter(buses, description, fmu, parameters, settings).run(stop_time=stop_time)
+        finally:
+            for bus in buses.values():
+                bus.shutdown()
+        log_note = ""
+    else:
+        channel = _channel(args)
+        if not args.quiet:
+            print(f"waiting up to {args.ready_timeout:g} s for every node on {args.interface}:{channel} to report "
+                  "ready", flush=True)
+        bus = open_bus(args.interface, channel, args.bitrate, protocol.fd, args.data_bitrate)
+        try:
+            adapter = HilAdapter(bus, protocol, fmu, parameters, settings,
+                                 traffic_log=args.log if args.log else out / "traffic.asc")
+            run = adapter.run(stop_time=stop_time)
+        finally:
+            bus.shutdown()
+        log_note = f", traffic {args.log or out / 'traffic.asc'}"
     csv, summary = run.write(out)
     if not args.quiet:
         print(run.summary.text())
-        print(f"per-cycle table {csv}, summary {summary}, traffic {args.log or out / 'traffic.asc'}")
+        print(f"per-cycle table {csv}, summary {summary}{log_note}")
     return 0 if run.summary.stop_reason == "completed" else 1
+
+
+def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.Event) -> int:
+    """The CANopen nodes until a signal, --max-cycles SYNCs, or --idle-timeout s without one."""
+    import time
+
+    from hil.cia402 import Cia402Emulator
+    from plant import Plant, default_parameters
+
+    if args.clock != "lockstep":
+        raise ValueError("--clock realtime: the CiA 402 emulator runs in lockstep only so far")
+    description, buses, channels = _cia402_buses(args)
+    try:
+        emulator = Cia402Emulator(buses, description, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
+                                  sensors, period=1.0 / args.rate, faults=tuple(faults))
+        emulator.start()
+        if not args.quiet:
+            print(f"emulating the nodes of {description.path.name} on "
+                  f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())} (lockstep, "
+                  f"{args.rate:g} Hz)", flush=True)
+        last, seen = time.monotonic(), 0
+        while not stop.is_set() and (args.max_cycles is None or emulator.cycle < args.max_cycles):
+            stop.wait(0.05)
+            if emulator.cycle != seen:
+                last, seen = time.monotonic(), emulator.cycle
+            elif args.idle_timeout is not None and seen and time.monotonic() - last > args.idle_timeout:
+                break
+        emulator.stop()
+    finally:
+        for bus in buses.values():
+            bus.shutdown()
+    if not args.quiet:
+        print(json.dumps({"cycles": emulator.cycle, "plant_time": emulator.plant.time,
+                          "states": {f"joint{d.spec.joint}": d.state.value for d in emulator.drives}}, indent=1))
+    return 0
 
 
 def _emulate(args: argparse.Namespace) -> int:
     from hil import DriveEmulator, Fault, open_bus
     from plant import Plant, SensorModel, default_parameters
 
-    protocol = _protocol(args)
     faults = [Fault.parse(text) for text in args.fault or []]
-    bus = open_bus(args.interface, args.channel, args.bitrate, protocol.fd, args.data_bitrate)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     sensors = SensorModel.exact() if args.sensors == "exact" else SensorModel.testbed(seed=args.sensor_seed)
+    if args.protocol == "cia402":
+        return _emulate_cia402(args, faults, sensors, stop)
+    protocol = _protocol(args)
+    bus = open_bus(args.interface, _channel(args), args.bitrate, protocol.fd, args.data_bitrate)
     emulator = DriveEmulator(bus, protocol, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
                              clock=args.clock, period=1.0 / args.rate, faults=faults,
                              watchdog_cycles=args.watchdog_cycles, sensors=sensors)
     if not args.quiet:
-        print(f"emulating {', '.join(protocol.nodes)} on {args.interface}:{args.channel} "
+        print(f"emulating {', '.join(protocol.nodes)} on {args.interface}:{_channel(args)} "
               f"({args.clock} clock, {args.rate:g} Hz)", flush=True)
     try:
         emulator.serve(stop=stop, max_cycles=args.max_cycles, idle_timeout=args.idle_timeout)
@@ -148,12 +233,17 @@ def _can_budget(args: argparse.Namespace) -> int:
 
 def _bus_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--interface", required=True, help="python-can interface, e.g. socketcan")
-    parser.add_argument("--channel", required=True, help="e.g. can0 or vcan0")
+    parser.add_argument("--channel", action="append", default=None,
+                        help="e.g. can0 or vcan0; with --protocol cia402 NAME=CHANNEL for a bus of the description "
+                             "(repeatable; default: the channels the description names)")
     parser.add_argument("--bitrate", type=int, default=1_000_000,
                         help="bit/s (default 1000000; on SocketCAN set it with ip link instead)")
     parser.add_argument("--data-bitrate", type=int, default=None, help="CAN FD data phase bit/s")
     parser.add_argument("--fd", action="store_true", help="CAN FD protocol variant (hil/coflex_fd.dbc)")
-    parser.add_argument("--protocol", default=None, help="classic, fd or a DBC path (default: classic, fd with --fd)")
+    parser.add_argument("--protocol", default=None,
+                        help="classic, fd or a DBC path (default: classic, fd with --fd), or cia402 (CANopen drives)")
+    parser.add_argument("--bus", default=None, metavar="FILE",
+                        help="with --protocol cia402: the bus description (default: hil/cia402/testbed.toml)")
     parser.add_argument("--rate", type=float, default=500.0, help="control rate, Hz (default 500)")
 
 

@@ -154,3 +154,27 @@ def test_can_budget_command_prints_the_load_and_fails_when_over_the_bus():
     bad = subprocess.run([*COFLEX, "can-budget", "--rate", "-5"], capture_output=True, text=True)
     assert bad.returncode == 2 and "rate = -5" in bad.stderr
 
+
+
+def test_cia402_lockstep_run_through_the_commands_on_two_buses(controller_fmu, tmp_path):
+    """`coflex emulate` and `coflex hil` with --protocol cia402: the testbed's bus description,
+    its two buses on two multicast groups (--channel NAME=CHANNEL)."""
+    channels = ["--channel", f"arm1={group()}", "--channel", f"arm2={group()}"]
+    emulator = subprocess.Popen([*COFLEX, "emulate", "--interface", "udp_multicast", "--protocol", "cia402", *channels,
+                                 "--sensors", "exact", "--idle-timeout", "600"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    hil = subprocess.run([*COFLEX, "hil", "--interface", "udp_multicast", "--protocol", "cia402", *channels,
+                          "--clock", "lockstep", "--stop-time", "0.2", "--controller-fmu", str(controller_fmu),
+                          "--out", str(tmp_path / "hil"), *READY], check=False, capture_output=True, text=True,
+                         timeout=600)
+    emulator.send_signal(signal.SIGTERM)
+    code, out, err = finish(emulator)
+    assert hil.returncode == 0, hil.stdout + hil.stderr
+    summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
+    assert summary["stop_reason"] == "completed" and summary["cycles"] == 101 and summary["drives_disabled"]
+    assert summary["protocol"] == "cia402 (testbed.toml)"
+    table = np.genfromtxt(tmp_path / "hil" / "hil.csv", delimiter=",", names=True)
+    assert len(table) == 101 and np.all(table["fresh"] == 1)
+    assert code == 0, err
+    snapshot = json.loads(out[out.index("{"):])
+    assert snapshot["cycles"] >= 101 and set(snapshot["states"].values()) == {"switch on disabled"}

@@ -76,6 +76,7 @@ class Cia402Adapter:
         try:
             self.master.connect()
             try:
+                self.master.wait_ready(s.ready_timeout)
                 self.master.configure()
                 self.master.enable()
             except LinkError as error:
@@ -120,7 +121,7 @@ class Cia402Adapter:
             summary.latency_max_us = float(latency.max() * 1e6)
         return HilRun(table, summary)
 
-    def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
+    def _on_signal(self, signum, frame) -> None:
         self._interrupted = signum
 
     def _loop(self, controller: ControllerLink, cycles: int) -> None:
@@ -169,7 +170,7 @@ class Cia402Adapter:
                 commanded = outputs[:6].tolist()
                 if not all(map(math.isfinite, commanded)):
                     raise _Stop(StopReason.controller_error, f"controller torques not finite: {commanded}")
-                limited = [limit if x > limit else -limit if x < -limit else x for x in commanded]
+                limited = [min(max(x, -limit), limit) for x in commanded]
                 self._summary.clamped_torques += sum(a != b for a, b in zip(limited, commanded))
                 if sample is not None:
                     tau = limited

@@ -22,8 +22,8 @@ import numpy as np
 
 from plant import Plant, SensorModel, Sensors, default_parameters
 
-from . import profile as p
 from ..emulator import Fault
+from . import profile as p
 from .description import Amplifier, BusDescription, Drive
 
 FAULT_KINDS = ("drop", "drive_fault", "silent")  # of hil.emulator.Fault

@@ -13,6 +13,7 @@ deadline (frames of an earlier cycle are drained first), the controller's step, 
 
 from __future__ import annotations
 
+import logging
 import queue
 import struct
 import time
@@ -24,6 +25,8 @@ import numpy as np
 
 from . import profile as p
 from .description import BusDescription, Drive
+
+log = logging.getLogger(__name__)
 
 
 class LinkError(RuntimeError):
@@ -120,6 +123,40 @@ class Cia402Master:
             if network.notifier is not None:
                 network.notifier.stop(1.0)
                 network.notifier = None
+
+    def wait_ready(self, timeout: float) -> None:
+        """Until every node answers an SDO read of its device type (a node just started may take
+        its time: the emulator compiles its plant first); LinkError naming the silent ones."""
+        deadline = time.monotonic() + timeout
+        report = time.monotonic() + 5.0
+        waiting = sorted(self.nodes)
+        sdo_log = logging.getLogger("canopen.sdo.client")  # each unanswered poll is logged as an error there
+        level = sdo_log.level
+        sdo_log.setLevel(logging.CRITICAL)
+        try:
+            self._poll_ready(waiting, deadline, report, timeout)
+        finally:
+            sdo_log.setLevel(level)
+
+    def _poll_ready(self, waiting: list[int], deadline: float, report: float, timeout: float) -> None:
+        while waiting:
+            for node_id in list(waiting):
+                node = self.nodes[node_id]
+                saved, node.sdo.RESPONSE_TIMEOUT = node.sdo.RESPONSE_TIMEOUT, 0.2
+                try:
+                    _ = node.sdo[p.DEVICE_TYPE].raw
+                    waiting.remove(node_id)
+                except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
+                    pass
+                finally:
+                    node.sdo.RESPONSE_TIMEOUT = saved
+            now = time.monotonic()
+            if waiting and now > deadline:
+                raise LinkError(waiting[0], f"nodes {waiting} do not answer SDO within {timeout:g} s")
+            if waiting and now > report:
+                log.info("waiting for nodes %s to answer SDO (%.0f s of %.0f s)", waiting,
+                         timeout - (deadline - now), timeout)
+                report += 5.0
 
     def configure(self) -> None:
         """Every node pre-operational and configured by SDO, then operational."""
