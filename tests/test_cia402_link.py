@@ -92,9 +92,9 @@ def controller_fmu(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus_cia402"))["Controller"]
 
 
-@pytest.mark.parametrize("scenario, steps", [("fixed", 1000), ("adaptive", 1000)])
+@pytest.mark.parametrize("scenario, steps", [("fixed", 1000), ("adaptive", 11000)])  # adaptive: the whole 22 s
 def test_the_lockstep_loop_equals_the_direct_loop_with_the_buss_rounding(link, controller_fmu, scenario, steps):
-    _lockstep_equals_the_direct_loop(*link, controller_fmu, scenario, steps)
+    lockstep_equals_the_direct_loop(*link, controller_fmu, scenario, steps)
 
 
 def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controller_fmu, tmp_path):
@@ -117,12 +117,14 @@ def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controll
     with _link(description) as (master, emulator):
         node = emulator.node_of(description.drives[2])
         assert node.object_dictionary[0x2100].default == 1200
-        _lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "fixed", 200)
+        lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "fixed", 200)
         assert struct.unpack("<I", node.get_data(p.TPDO_COMMUNICATION + 2, 1))[0] & 0x80000000  # factory TPDO 3 off
         assert struct.unpack("<I", node.get_data(p.RPDO_COMMUNICATION + 1, 1))[0] & 0x80000000  # factory RPDO 2 off
 
 
-def _lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: str, steps: int) -> None:
+def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: str, steps: int) -> None:
+    """Configure, enable, run ``steps`` cycles of ``scenario`` through Controller.fmu and shut
+    down; the payload's path equals the direct loop's with the description's rounding."""
     master.configure()
     master.enable()
     controller = ControllerLink(controller_fmu, PERIOD, {"mode": scenario})
@@ -196,3 +198,28 @@ def test_each_stop_path_ends_in_quick_stop_zero_torque_and_disabled_drives(contr
         assert drive.state in (p.State.SWITCH_ON_DISABLED, p.State.FAULT), drive.state
     _, path = run.write(tmp_path)
     assert json.loads(path.read_text())["stop_reason"] == reason
+
+
+def test_the_drives_fault_when_the_masters_heartbeat_stops(link):
+    """The drives consume the master's heartbeat (0x1016): when it stops for longer than the
+    description's timeout, every drive turns its torque off, goes to fault and sends EMCY
+    0x8130, in wall-clock time, which the master receives."""
+    import time
+
+    master, emulator = link
+    master.configure()
+    master.enable()
+    master.start_heartbeat()
+    for _ in range(20):
+        assert master.sample(TIMEOUT) is not None
+        master.command([100] * 6, [p.Command.ENABLE_OPERATION] * 6)
+    assert all(d.applying for d in emulator.drives) and not master.emergencies
+    master.stop_heartbeat()
+    stopped = time.monotonic()
+    _await(lambda: all(d.state is p.State.FAULT for d in emulator.drives))
+    assert time.monotonic() - stopped >= master.description.heartbeat.timeout_ms / 1000.0 - 0.06
+    assert all(d.torque_units == 0 and d.fault_code == p.EMCY_CODES["watchdog"] for d in emulator.drives)
+    _await(lambda: len(master.emergencies) == 6)
+    assert {struct.unpack_from("<H", data)[0] for _, data in master.emergencies} == {0x8130}
+    sample = master.sample(TIMEOUT)
+    assert sample is not None and set(sample.states) == {p.State.FAULT}

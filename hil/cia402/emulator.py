@@ -3,7 +3,8 @@
 SDO server, NMT slave, heartbeat producer) with what the library leaves to the device, done
 here: the CiA 402 state machine, TPDOs sent on SYNC from the mapping the master configured,
 RPDOs decoded from it, torque applied only in operation enabled and cyclic synchronous torque
-mode.
+mode, the heartbeat consumer (a producer silent for longer than 0x1016 allows: torque off,
+fault, EMCY 0x8130, in wall-clock time), and fault injection (drop, drive_fault, silent).
 
 Clock: lockstep. The plant advances one control period when every bus has seen the next SYNC
 (on one bus, frames keep their order, so each bus's RPDOs of the cycle before have arrived by
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import struct
 import threading
+import time
 from dataclasses import dataclass, field
 
 import can
@@ -96,7 +98,9 @@ class Cia402Emulator:
         self.plant.step(self.period, np.zeros(6))
         self.plant.set_state(state)
         self.cycle = 0
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
+        self._heartbeats: dict[int, float] = {}  # producer id -> when last heard (monotonic)
+        self._watching: threading.Event | None = None
         self._signals = np.empty(28)
         self.drives: list[DriveNode] = []
         self.sides: dict[str, _BusSide] = {}
@@ -113,6 +117,10 @@ class Cia402Emulator:
                     self.drives.append(drive)
                     self._publish_status(drive)
             network.subscribe(p.SYNC_COB_ID, lambda can_id, data, timestamp, s=side: self._on_sync(s))
+            for producer in range(1, 128):  # whichever node the drives are told to consume
+                if producer not in {n.node_id for n in side.nodes}:
+                    network.subscribe(p.HEARTBEAT_BASE + producer,
+                                      lambda can_id, data, timestamp: self._on_master_heartbeat(can_id))
             self.sides[name] = side
         self.drives.sort(key=lambda d: d.spec.joint)
         self._rpdo_subscriptions: dict[int, tuple] = {}
@@ -120,11 +128,34 @@ class Cia402Emulator:
 
     # -- lifetime -----------------------------------------------------------------------------
     def start(self) -> None:
-        """Listen on every bus (canopen's notifier thread per bus)."""
+        """Listen on every bus (canopen's notifier thread per bus), and watch the master's heartbeat."""
         for side in self.sides.values():
             side.network.connect()
+        self._watching = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch_heartbeat, daemon=True, name="cia402-heartbeat-consumer")
+        self._watchdog.start()
+
+    def _on_master_heartbeat(self, can_id: int) -> None:
+        self._heartbeats[can_id & 0x7F] = time.monotonic()
+
+    def _watch_heartbeat(self) -> None:
+        """Each drive's heartbeat consumer (0x1016 sub 1: producer id and time): once a
+        producer it consumes has been heard, silence for longer than the time is a fault
+        (torque off, fault state, EMCY 0x8130), in wall-clock time, whatever the SYNCs do."""
+        while not self._watching.wait(0.005):
+            now = time.monotonic()
+            with self._lock:
+                for drive in self.drives:
+                    word = struct.unpack("<I", drive.node.get_data(p.CONSUMER_HEARTBEAT_TIME, 1))[0]
+                    producer, limit = (word >> 16) & 0x7F, (word & 0xFFFF) / 1000.0
+                    heard = self._heartbeats.get(producer)
+                    if limit and heard is not None and now - heard > limit and drive.state is not p.State.FAULT:
+                        self._fault(drive, "watchdog")
 
     def stop(self) -> None:
+        if getattr(self, "_watching", None) is not None:
+            self._watching.set()
+            self._watchdog.join(timeout=2.0)
         for side in self.sides.values():
             for spec in side.nodes:
                 side.network[spec.node_id].nmt.stop_heartbeat()
