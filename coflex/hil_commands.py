@@ -61,6 +61,7 @@ def _hil(args: argparse.Namespace) -> int:
     if not args.rate > 0:
         raise ValueError(f"rate = {args.rate} Hz: must be > 0")
     protocol = None if args.protocol == "cia402" else _protocol(args)
+    channel = None if protocol is None else _channel(args)  # checked before anything is built
     try:
         cpus = tuple(int(c) for c in args.cpus.split(",")) if args.cpus else None
     except ValueError:
@@ -97,7 +98,6 @@ def _hil(args: argparse.Namespace) -> int:
                 bus.shutdown()
         log_note = ""
     else:
-        channel = _channel(args)
         if not args.quiet:
             print(f"waiting up to {args.ready_timeout:g} s for every node on {args.interface}:{channel} to report "
                   "ready", flush=True)
