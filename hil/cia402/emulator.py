@@ -27,6 +27,7 @@ from plant import Plant, SensorModel, Sensors, default_parameters
 from ..emulator import Fault
 from . import profile as p
 from .description import Amplifier, BusDescription, Drive
+from .network import Network
 
 FAULT_KINDS = ("drop", "drive_fault", "silent")  # of hil.emulator.Fault
 TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what drop and drive_fault name
@@ -105,7 +106,7 @@ class Cia402Emulator:
         self.drives: list[DriveNode] = []
         self.sides: dict[str, _BusSide] = {}
         for name in self.description.buses:
-            network = canopen.Network(buses[name])
+            network = Network(buses[name])
             side = _BusSide(name, network)
             for spec in self.description.nodes_on(name):
                 node = canopen.LocalNode(spec.node_id, str(spec.eds))

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import profile as p
 from .description import BusDescription, Drive
+from .network import Network
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +72,7 @@ class Cia402Master:
         self.emergencies: list[tuple[int, bytes]] = []  # (node id, EMCY data) as they came
         self._heartbeat_task = None
         for name in self.description.buses:
-            network = canopen.Network(buses[name])
+            network = Network(buses[name])
             for spec in self.description.nodes_on(name):
                 node = canopen.RemoteNode(spec.node_id, str(spec.eds))
                 node.sdo.RESPONSE_TIMEOUT = sdo_timeout
