@@ -217,7 +217,9 @@ def test_the_drives_fault_when_the_masters_heartbeat_stops(link):
     master.stop_heartbeat()
     stopped = time.monotonic()
     _await(lambda: all(d.state is p.State.FAULT for d in emulator.drives))
-    assert time.monotonic() - stopped >= master.description.heartbeat.timeout_ms / 1000.0 - 0.06
+    # the consumer time, at least the lockstep emulator's floor, after the last heartbeat (<= 50 ms before)
+    limit = max(master.description.heartbeat.timeout_ms / 1000.0, emulator.heartbeat_floor)
+    assert time.monotonic() - stopped >= limit - master.description.heartbeat.master_ms / 1000.0
     assert all(d.torque_units == 0 and d.fault_code == p.EMCY_CODES["watchdog"] for d in emulator.drives)
     _await(lambda: len(master.emergencies) == 6)
     assert {struct.unpack_from("<H", data)[0] for _, data in master.emergencies} == {0x8130}

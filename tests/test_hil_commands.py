@@ -156,25 +156,36 @@ def test_can_budget_command_prints_the_load_and_fails_when_over_the_bus():
 
 
 
-def test_cia402_lockstep_run_through_the_commands_on_two_buses(controller_fmu, tmp_path):
-    """`coflex emulate` and `coflex hil` with --protocol cia402: the testbed's bus description,
-    its two buses on two multicast groups (--channel NAME=CHANNEL)."""
-    channels = ["--channel", f"arm1={group()}", "--channel", f"arm2={group()}"]
-    emulator = subprocess.Popen([*COFLEX, "emulate", "--interface", "udp_multicast", "--protocol", "cia402", *channels,
-                                 "--sensors", "exact", "--idle-timeout", "600"], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
-    hil = subprocess.run([*COFLEX, "hil", "--interface", "udp_multicast", "--protocol", "cia402", *channels,
-                          "--clock", "lockstep", "--stop-time", "0.2", "--controller-fmu", str(controller_fmu),
-                          "--out", str(tmp_path / "hil"), *READY], check=False, capture_output=True, text=True,
-                         timeout=600)
+def test_cia402_lockstep_run_through_the_commands(controller_fmu, tmp_path):
+    """`coflex emulate` and `coflex hil` with --protocol cia402 and a bus description (--bus)
+    that puts every node on one bus, mapped to a multicast group by --channel NAME=CHANNEL.
+    (One bus: python-can's udp_multicast sockets hear every group joined on the host, so two
+    groups would not be two buses; the two-bus layout runs on vcan0 + vcan1 in
+    tests/test_cia402_vcan.py.)"""
+    from hil.cia402.description import DEFAULT
+
+    for name in ("drive.eds", "amplifier.eds"):
+        (tmp_path / name).write_text((DEFAULT.parent / name).read_text())
+    text = DEFAULT.read_text().replace('bus = "arm2"', 'bus = "arm1"')
+    text = text.replace('[buses.arm2]\nchannel = "can1"\nbitrate = 1000000\n', "")
+    (tmp_path / "one.toml").write_text(text)
+    arguments = ["--interface", "udp_multicast", "--protocol", "cia402", "--bus", str(tmp_path / "one.toml"),
+                 "--channel", f"arm1={group()}"]
+    emulator = subprocess.Popen([*COFLEX, "emulate", *arguments, "--sensors", "exact", "--idle-timeout", "600"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    hil = subprocess.run([*COFLEX, "hil", *arguments, "--clock", "lockstep", "--stop-time", "0.2",
+                          "--controller-fmu", str(controller_fmu), "--out", str(tmp_path / "hil"), *READY],
+                         check=False, capture_output=True, text=True, timeout=600)
     emulator.send_signal(signal.SIGTERM)
     code, out, err = finish(emulator)
     assert hil.returncode == 0, hil.stdout + hil.stderr
     summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
     assert summary["stop_reason"] == "completed" and summary["cycles"] == 101 and summary["drives_disabled"]
-    assert summary["protocol"] == "cia402 (testbed.toml)"
+    assert summary["protocol"] == "cia402 (one.toml)"
     table = np.genfromtxt(tmp_path / "hil" / "hil.csv", delimiter=",", names=True)
     assert len(table) == 101 and np.all(table["fresh"] == 1)
     assert code == 0, err
     snapshot = json.loads(out[out.index("{"):])
-    assert snapshot["cycles"] >= 101 and set(snapshot["states"].values()) == {"switch on disabled"}
+    # one SYNC per cycle and one for the shutdown; the plant advanced on each but the first
+    assert snapshot["cycles"] == 102 and snapshot["plant_time"] == pytest.approx(101 * 0.002)
+    assert set(snapshot["states"].values()) == {"switch on disabled"}

@@ -9,7 +9,7 @@ cycle without its complete TPDO set sends zero torque and steps the controller o
 held. Stops, each ending in quick stop with zero torque, switch on disabled and NMT
 pre-operational: TPDOs missing for ``max_missed`` cycles in a row (sensor_timeout), an EMCY or
 a drive leaving operation enabled (drive_fault), a node's heartbeat older than the
-description's timeout (sensor_timeout), a gauge at its converter's rail (out_of_range), a
+description's timeout (in lockstep at least the sensor deadline) (sensor_timeout), a gauge at its converter's rail (out_of_range), a
 bus error, a non-finite torque or an exception (controller_error), a signal.
 """
 
@@ -132,6 +132,8 @@ class Cia402Adapter:
         limit = s.torque_limit
         enable = [p.Command.ENABLE_OPERATION] * 6
         timeout = self.description.heartbeat.timeout_ms / 1000.0
+        if s.clock == "lockstep":  # the machine's scheduling, not the bus, paces the heartbeat threads
+            timeout = max(timeout, s.sensor_deadline)
         held = None
         missed_in_row = 0
         start = time.perf_counter()

@@ -77,9 +77,12 @@ class Cia402Emulator:
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
                  plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002,
-                 faults: tuple[Fault, ...] = ()):
+                 faults: tuple[Fault, ...] = (), heartbeat_floor: float = 1.0):
         self.description = description or BusDescription.load()
         self.faults = tuple(faults)
+        # lockstep: the machine's scheduling, not the bus, decides when a Python thread sends,
+        # so a heartbeat counts as lost after at least this long (a real drive's time is 0x1016's)
+        self.heartbeat_floor = float(heartbeat_floor)
         for fault in self.faults:
             if fault.kind not in FAULT_KINDS:
                 raise ValueError(f"fault {fault.kind!r}: the CiA 402 emulator injects {FAULT_KINDS}")
@@ -141,8 +144,11 @@ class Cia402Emulator:
 
     def _watch_heartbeat(self) -> None:
         """Each drive's heartbeat consumer (0x1016 sub 1: producer id and time): once a
-        producer it consumes has been heard, silence for longer than the time is a fault
-        (torque off, fault state, EMCY 0x8130), in wall-clock time, whatever the SYNCs do."""
+        producer it consumes has been heard, silence for longer than the time (at least
+        ``heartbeat_floor``) while the drive is powered is a fault (torque off, fault state,
+        EMCY 0x8130), in wall-clock time, whatever the SYNCs do. A drive the master has
+        already disabled stays as it is when the master's process ends."""
+        powered = (p.State.OPERATION_ENABLED, p.State.QUICK_STOP_ACTIVE)
         while not self._watching.wait(0.005):
             now = time.monotonic()
             with self._lock:
@@ -150,7 +156,8 @@ class Cia402Emulator:
                     word = struct.unpack("<I", drive.node.get_data(p.CONSUMER_HEARTBEAT_TIME, 1))[0]
                     producer, limit = (word >> 16) & 0x7F, (word & 0xFFFF) / 1000.0
                     heard = self._heartbeats.get(producer)
-                    if limit and heard is not None and now - heard > limit and drive.state is not p.State.FAULT:
+                    if limit and heard is not None and now - heard > max(limit, self.heartbeat_floor) \
+                            and drive.state in powered:
                         self._fault(drive, "watchdog")
 
     def stop(self) -> None:
