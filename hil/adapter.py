@@ -163,6 +163,40 @@ _SENSORS = slice(5, 5 + len(INPUT_NAMES))
 _OUTPUTS = slice(_SENSORS.stop, _SENSORS.stop + len(OUTPUT_NAMES))
 
 
+def cycle_count(stop_time: float | None, cycles: int | None, period: float) -> int:
+    """The cycles a run takes: ``cycles``, or those up to ``stop_time`` seconds (exactly one given)."""
+    if (stop_time is None) == (cycles is None):
+        raise ValueError("give exactly one of stop_time (s) or cycles")
+    if cycles is None:
+        if not (math.isfinite(stop_time) and stop_time > 0):
+            raise ValueError(f"stop_time = {stop_time!r} s: must be a finite number > 0")
+        cycles = round(stop_time / period) + 1
+    if cycles < 1:
+        raise ValueError(f"cycles = {cycles}: must be >= 1")
+    return cycles
+
+
+def stop_of(error: BaseException) -> tuple[StopReason, str]:
+    """Why an exception out of a run's start or loop ends it (an unexpected one is logged with
+    its traceback): any doubt ends in zero torque, whatever the protocol."""
+    if isinstance(error, _Stop):
+        return error.reason, error.detail
+    if isinstance(error, (can.CanError, OSError)):
+        return StopReason.bus_error, f"{type(error).__name__}: {error}"
+    if isinstance(error, KeyboardInterrupt):
+        return StopReason.signal, "KeyboardInterrupt"
+    log.error("HIL run stopped by an exception:\n%s", traceback.format_exc())
+    return StopReason.controller_error, f"{type(error).__name__}: {error}"
+
+
+def record_table(rows: np.ndarray) -> np.ndarray:
+    """The per-cycle record as a table with the columns TABLE_COLUMNS names."""
+    table = np.zeros(len(rows), dtype=[(n, np.float64) for n in TABLE_COLUMNS])
+    for i, name in enumerate(TABLE_COLUMNS):
+        table[name] = rows[:, i]
+    return table
+
+
 class HilAdapter:
     """Runs ``controller_fmu`` against the drives on ``bus`` (opened by the caller: see
     :func:`hil.bus.open_bus`)."""
@@ -194,14 +228,7 @@ class HilAdapter:
     def run(self, stop_time: float | None = None, cycles: int | None = None) -> HilRun:
         """Run ``cycles`` control cycles (or up to ``stop_time`` seconds); always ends with
         zero torque and disabled drives, and returns what was recorded even on a fault."""
-        if (stop_time is None) == (cycles is None):
-            raise ValueError("give exactly one of stop_time (s) or cycles")
-        if cycles is None:
-            if not (math.isfinite(stop_time) and stop_time > 0):
-                raise ValueError(f"stop_time = {stop_time!r} s: must be a finite number > 0")
-            cycles = round(stop_time / self.settings.period) + 1
-        if cycles < 1:
-            raise ValueError(f"cycles = {cycles}: must be >= 1")
+        cycles = cycle_count(stop_time, cycles, self.settings.period)
         s = self.settings
         summary = HilSummary(protocol=self.protocol.path.name, period=s.period, clock=s.clock,
                              controller_parameters=self.controller_parameters)
@@ -228,15 +255,8 @@ class HilAdapter:
             controller = self._start()
             self._running = True
             self._loop(controller, cycles)
-        except _Stop as stop:
-            reason, detail = stop.reason, stop.detail
-        except (can.CanError, OSError) as error:
-            reason, detail = StopReason.bus_error, f"{type(error).__name__}: {error}"
-        except KeyboardInterrupt:
-            reason, detail = StopReason.signal, "KeyboardInterrupt"
-        except Exception as error:  # noqa: BLE001 - any doubt ends in zero torque
-            reason, detail = StopReason.controller_error, f"{type(error).__name__}: {error}"
-            log.error("HIL run stopped by an exception:\n%s", traceback.format_exc())
+        except (Exception, KeyboardInterrupt) as error:  # noqa: BLE001 - any doubt ends in zero torque
+            reason, detail = stop_of(error)
         finally:
             self._running = False
             self._shutdown(reason)
@@ -253,10 +273,7 @@ class HilAdapter:
             log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
         self._finish_summary()
         rows = self._rows[:max(self._cycle + 1, 0)]
-        table = np.zeros(len(rows), dtype=[(n, np.float64) for n in TABLE_COLUMNS])
-        for i, name in enumerate(TABLE_COLUMNS):
-            table[name] = rows[:, i]
-        return HilRun(table, summary)
+        return HilRun(record_table(rows), summary)
 
     # -- start and stop ----------------------------------------------------------------
     def _start(self) -> ControllerLink:
@@ -382,7 +399,7 @@ class HilAdapter:
                 commanded = outputs[:6].tolist()
                 if not all(map(math.isfinite, commanded)):
                     raise _Stop(StopReason.controller_error, f"controller torques not finite: {commanded}")
-                limited = [limit if x > limit else -limit if x < -limit else x for x in commanded]
+                limited = [limit if x > limit else max(x, -limit) for x in commanded]
                 if complete:
                     tau = limited
             self._send_torques(tau, k)
@@ -539,7 +556,7 @@ class HilAdapter:
         self._interrupted = None
         if threading.current_thread() is not threading.main_thread():
             return None
-        def handler(signum, frame):  # noqa: ARG001
+        def handler(signum, frame):
             self._interrupted = signum
         return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 

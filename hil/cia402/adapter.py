@@ -20,13 +20,22 @@ import math
 import signal
 import struct
 import time
-import traceback
 from pathlib import Path
 
 import can
 import numpy as np
 
-from ..adapter import TABLE_COLUMNS, AdapterSettings, HilRun, HilSummary, StopReason, _Stop
+from ..adapter import (
+    TABLE_COLUMNS,
+    AdapterSettings,
+    HilRun,
+    HilSummary,
+    StopReason,
+    _Stop,
+    cycle_count,
+    record_table,
+    stop_of,
+)
 from ..controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
 from . import profile as p
 from .description import BusDescription
@@ -56,15 +65,8 @@ class Cia402Adapter:
     def run(self, stop_time: float | None = None, cycles: int | None = None) -> HilRun:
         """Run ``cycles`` control cycles (or up to ``stop_time`` seconds); always ends with the
         drives quick-stopped and disabled, and returns what was recorded even on a fault."""
-        if (stop_time is None) == (cycles is None):
-            raise ValueError("give exactly one of stop_time (s) or cycles")
         s = self.settings
-        if cycles is None:
-            if not (math.isfinite(stop_time) and stop_time > 0):
-                raise ValueError(f"stop_time = {stop_time!r} s: must be a finite number > 0")
-            cycles = round(stop_time / s.period) + 1
-        if cycles < 1:
-            raise ValueError(f"cycles = {cycles}: must be >= 1")
+        cycles = cycle_count(stop_time, cycles, s.period)
         summary = HilSummary(protocol=f"cia402 ({self.description.path.name})", period=s.period, clock=s.clock,
                              controller_parameters=self.controller_parameters)
         self._summary = summary
@@ -85,15 +87,8 @@ class Cia402Adapter:
             summary.controller_guid = controller.guid
             self.master.start_heartbeat()
             self._loop(controller, cycles)
-        except _Stop as stop:
-            reason, detail = stop.reason, stop.detail
-        except (can.CanError, OSError) as error:
-            reason, detail = StopReason.bus_error, f"{type(error).__name__}: {error}"
-        except KeyboardInterrupt:
-            reason, detail = StopReason.signal, "KeyboardInterrupt"
-        except Exception as error:  # noqa: BLE001 - any doubt ends in zero torque
-            reason, detail = StopReason.controller_error, f"{type(error).__name__}: {error}"
-            log.error("HIL run stopped by an exception:\n%s", traceback.format_exc())
+        except (Exception, KeyboardInterrupt) as error:  # noqa: BLE001 - any doubt ends in zero torque
+            reason, detail = stop_of(error)
         finally:
             start = time.perf_counter()
             problems = self.master.shutdown(s.sensor_deadline)
@@ -111,9 +106,7 @@ class Cia402Adapter:
             summary.faults.append({"cycle": self._cycle, "reason": reason.name, "detail": detail})
             log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
         rows = self._rows[:max(self._cycle + 1, 0)]
-        table = np.zeros(len(rows), dtype=[(n, np.float64) for n in TABLE_COLUMNS])
-        for i, name in enumerate(TABLE_COLUMNS):
-            table[name] = rows[:, i]
+        table = record_table(rows)
         latency = rows[:, 3][np.isfinite(rows[:, 3])] if len(rows) else np.zeros(0)
         if latency.size:
             summary.latency_median_us = float(np.median(latency) * 1e6)

@@ -106,6 +106,7 @@ class Cia402Emulator:
         self._heartbeats: dict[int, float] = {}  # producer id -> when last heard (monotonic)
         self._watching: threading.Event | None = None
         self._signals = np.empty(28)
+        self._pdo_cache: dict[tuple[int, int], list[_Pdo]] = {}
         self.drives: list[DriveNode] = []
         self.sides: dict[str, _BusSide] = {}
         for name in self.description.buses:
@@ -113,6 +114,7 @@ class Cia402Emulator:
             side = _BusSide(name, network)
             for spec in self.description.nodes_on(name):
                 node = canopen.LocalNode(spec.node_id, str(spec.eds))
+                node.add_write_callback(lambda index, subindex, od, data, n=node: self._on_pdo_write(n, index))
                 network.add_node(node)
                 side.nodes.append(spec)
                 if isinstance(spec, Drive):
@@ -192,8 +194,21 @@ class Cia402Emulator:
         drive.node.data_store.setdefault(p.STATUSWORD, {})[0] = struct.pack("<H", p.statusword(drive.state))
 
     # -- PDOs as configured in each node's object dictionary ------------------------------------
+    def _pdos(self, node: canopen.LocalNode, communication: int, mapping: int) -> list[_Pdo]:
+        """The node's enabled PDOs of one direction as its object dictionary maps them, read
+        again only after the master wrote a PDO parameter (not every cycle)."""
+        key = (id(node), communication)
+        if key not in self._pdo_cache:
+            self._pdo_cache[key] = self._read_pdos(node, communication, mapping)
+        return self._pdo_cache[key]
+
+    def _on_pdo_write(self, node: canopen.LocalNode, index: int) -> None:
+        if p.RPDO_COMMUNICATION <= index < p.TPDO_MAPPING + 0x200:
+            for communication in (p.RPDO_COMMUNICATION, p.TPDO_COMMUNICATION):
+                self._pdo_cache.pop((id(node), communication), None)
+
     @staticmethod
-    def _pdos(node: canopen.LocalNode, communication: int, mapping: int) -> list[_Pdo]:
+    def _read_pdos(node: canopen.LocalNode, communication: int, mapping: int) -> list[_Pdo]:
         pdos = []
         for n in range(4):
             cob_id = struct.unpack("<I", node.get_data(communication + n, 1))[0]
