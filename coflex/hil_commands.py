@@ -123,16 +123,14 @@ def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.E
     from hil.cia402 import Cia402Emulator
     from plant import Plant, default_parameters
 
-    if args.clock != "lockstep":
-        raise ValueError("--clock realtime: the CiA 402 emulator runs in lockstep only so far")
     description, buses, channels = _cia402_buses(args)
     try:
         emulator = Cia402Emulator(buses, description, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
-                                  sensors, period=1.0 / args.rate, faults=tuple(faults))
+                                  sensors, period=1.0 / args.rate, faults=tuple(faults), clock=args.clock)
         emulator.start()
         if not args.quiet:
             print(f"emulating the nodes of {description.path.name} on "
-                  f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())} (lockstep, "
+                  f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())} ({args.clock}, "
                   f"{args.rate:g} Hz)", flush=True)
         last, seen = time.monotonic(), 0
         while not stop.is_set() and (args.max_cycles is None or emulator.cycle < args.max_cycles):
@@ -279,7 +277,8 @@ def add_commands(sub) -> None:
     _bus_arguments(emulate)
     emulate.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     emulate.add_argument("--fault", action="append", metavar="SPEC",
-                         help="kind[:target][=seconds]@start[+cycles], e.g. drop:ENCODER_ARM1@100+5 (repeatable)")
+                         help="kind[:target][=seconds]@start[+cycles], e.g. drop:ENCODER_ARM1@100+5, with "
+                              "--protocol cia402 freeze:joint2@300 (targets joint1-6, amplifier) (repeatable)")
     emulate.add_argument("--modes-per-beam", type=int, default=2)
     emulate.add_argument("--sensors", choices=("testbed", "exact"), default="testbed",
                          help="the encoders, joint rates and gauges as the testbed's (counts, resolution, "

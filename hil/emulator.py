@@ -2,7 +2,7 @@
 amplifier, answering SYNC with encoder, rate and strain frames of the plant model, applying
 the torque commands, with the drives' own watchdog and fault injection for tests.
 
-Two clocks. ``lockstep``: the plant advances one control period per cycle, once every drive
+Two clocks (:mod:`hil.clock`). ``lockstep``: the plant advances one control period per cycle, once every drive
 unit's command for that cycle has arrived (or, with a command missing, with that unit's torque
 off when the next SYNC comes): deterministic and independent of wall time. ``realtime``: the
 plant follows the wall clock, each unit's torque held from its last valid command and applied
@@ -13,7 +13,7 @@ with either clock, the plant is advanced to the next cycle's sampling time as so
 cycle's commands are in, and the next cycle's frames are encoded then. In real time that
 sampling time is when the next SYNC is expected: the schedule follows the controller's SYNCs
 (the receive timestamps where the interface gives them), a period apart. A SYNC more than
-``SYNC_TOLERANCE`` of a period early or late, and any event before it (a fault, a disable, an
+``hil.clock.SYNC_TOLERANCE`` of a period early or late, and any event before it (a fault, a disable, an
 emergency stop), takes the plant back to the moment the commands came in and on to its own
 time, so that it acts then.
 """
@@ -21,7 +21,6 @@ time, so that it acts then.
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 from collections.abc import Callable
@@ -30,59 +29,16 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from plant import Plant, PlantError, SensorModel, Sensors, default_parameters
+from plant import Plant, SensorModel
 
+from .clock import Clock, clock_of, slip_note
+from .faults import FAULT_KINDS, Fault, FaultInjector, bus_off_frame
 from .protocol import CONTROLLER_NODE, DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
+from .twin import Measurement, PlantTwin
 
 log = logging.getLogger(__name__)
 
-CLOCKS = ("lockstep", "realtime")
-FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_fault", "not_ready", "silent",
-               "error_frame")
-CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
-SYNC_TOLERANCE = 0.1  # of a period: how far off its time a SYNC is answered from frames sampled ahead
-SYNC_TRACKING = 0.1  # of each SYNC's offset: how fast the emulator's schedule follows the controller's
-SLIP_AFTER = 0.1  # s: a real-time plant this far behind the wall clock has its clock slip (a host too slow)
 DRAIN_FRAMES = 32  # frames taken from the bus before the wall watchdog decides
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One injected fault, active from cycle ``start`` (the emulator's SYNC count, from 0) for
-    ``cycles`` cycles (None: to the end).
-
-    ``target`` is a frame name (drop, delay, corrupt, freeze, out_of_range) or a node name
-    (drive_fault, not_ready). ``corrupt`` of a torque frame flips a bit as it is received,
-    of a sensor frame as it is sent.
-    """
-
-    kind: str
-    target: str | None = None
-    start: int = 0
-    cycles: int | None = None
-    delay: float = 0.0
-    code: str = "overcurrent"
-
-    def __post_init__(self):
-        if self.kind not in FAULT_KINDS:
-            raise ValueError(f"fault kind {self.kind!r}: expected one of {FAULT_KINDS}")
-        if self.kind not in ("silent", "error_frame") and not self.target:
-            raise ValueError(f"fault {self.kind!r} needs a target frame or node")
-        if self.code not in FAULT_CODES:
-            raise ValueError(f"fault code {self.code!r}: expected one of {sorted(FAULT_CODES)}")
-
-    def active(self, cycle: int) -> bool:
-        return cycle >= self.start and (self.cycles is None or cycle < self.start + self.cycles)
-
-    @classmethod
-    def parse(cls, text: str) -> Fault:
-        """``kind[:target][=seconds]@start[+cycles]``, e.g. ``drop:ENCODER_ARM1@100+5``,
-        ``delay:STRAIN_ARM2=0.05@200``, ``drive_fault:DRIVE_ARM2@300``, ``silent@400``."""
-        match = re.fullmatch(r"(\w+)(?::(\w+))?(?:=([0-9.eE+-]+))?(?:@(\d+)(?:\+(\d+))?)?", text.strip())
-        if not match:
-            raise ValueError(f"fault {text!r}: expected kind[:target][=seconds]@start[+cycles]")
-        kind, target, delay, start, cycles = match.groups()
-        return cls(kind, target, int(start or 0), int(cycles) if cycles else None, float(delay or 0.0))
 
 
 @dataclass
@@ -109,39 +65,27 @@ class DriveUnit:
 class DriveEmulator:
     """Serves the drive side of ``protocol`` on ``bus`` with ``plant`` (2 modes per beam by default)."""
 
-    def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None, clock: str = "lockstep",
-                 period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (), watchdog_cycles: int = 3,
-                 watchdog_timeout: float | None = None, status_period: float = 0.1,
+    def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None,
+                 clock: str | Clock = "lockstep", period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (),
+                 watchdog_cycles: int = 3, watchdog_timeout: float | None = None, status_period: float = 0.1,
                  timer: Callable[[], float] = time.perf_counter, sensors: SensorModel | None = None):
-        if clock not in CLOCKS:
-            raise ValueError(f"clock = {clock!r}: expected one of {CLOCKS}")
-        if not period > 0:
-            raise ValueError(f"period = {period!r} s: must be > 0")
         if watchdog_cycles < 1:
             raise ValueError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
-        self.bus, self.protocol, self.clock, self.period = bus, protocol, clock, float(period)
+        self.clock = clock_of(clock)
+        self.twin = PlantTwin(plant, sensors, period)
+        self.bus, self.protocol, self.period = bus, protocol, float(period)
         self.timer = timer  # the wall clock, s (a test may replace it)
         self._wall_offset = time.time() - time.perf_counter()  # receive timestamps to perf_counter
-        self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
-        # the sensors between the plant and the frames (exact by default): sample k at plant time k period
-        self.sensors = Sensors(SensorModel.exact() if sensors is None else sensors)
-        # load the compiled kernels now, not in the first cycle: one step, then back exactly
-        state = self.plant.get_state()
-        self.plant.step(self.period, np.zeros(6))
-        self.plant.outputs()
-        self.plant.set_state(state)
-        self.faults = tuple(faults)
-        known = {m.name for m in protocol.database.messages} | set(protocol.nodes)
-        for fault in self.faults:
-            if fault.target is not None and fault.target not in known:
-                raise ValueError(f"fault target {fault.target!r}: expected a frame or node of {protocol.path.name}")
+        self.faults = FaultInjector(faults, kinds=FAULT_KINDS, codes=FAULT_CODES, protocol=protocol.path.name,
+                                    targets={m.name for m in protocol.database.messages} | set(protocol.nodes))
+        for fault in self.faults.faults:
             if fault.kind == "out_of_range":
                 _signal_with_headroom(protocol.message(fault.target))
         self.watchdog_cycles = watchdog_cycles
         # the wall-clock watchdog: by default watchdog_cycles periods in real time, off in
         # lockstep (where the plant waits anyway); set it to stop torque if the bus goes quiet
         self.watchdog_timeout = watchdog_timeout if watchdog_timeout is not None else \
-            (watchdog_cycles * self.period if clock == "realtime" else None)
+            self.clock.watchdog_timeout(watchdog_cycles, self.period)
         self.status_period = status_period
         # lockstep: the status frames follow the served cycles (plant time), as the torques and
         # the sensors do, so a slow host gets the same traffic per cycle as a fast one; the
@@ -157,10 +101,10 @@ class DriveEmulator:
         self.units = {node: DriveUnit(node, sorted(j for j, n in owner.items() if n == node))
                       for node in sorted(set(owner.values()))}
         self.amplifier_state = DRIVE_STATES["ready"]
-        for fault in self.faults:
-            if fault.kind == "not_ready" and fault.target in self.units:
-                self.units[fault.target].state = DRIVE_STATES["boot"]
-            elif fault.kind == "not_ready":
+        for target in self.faults.initially("not_ready"):
+            if target in self.units:
+                self.units[target].state = DRIVE_STATES["boot"]
+            else:
                 self.amplifier_state = DRIVE_STATES["boot"]
         self.cycle = -1  # SYNCs seen, minus one
         self.pending: int | None = None
@@ -168,15 +112,26 @@ class DriveEmulator:
         self.events: list[tuple[int, str]] = []
         self.rejected = {"checksum": 0, "stale": 0}
         self.off_schedule_syncs = 0  # real time: SYNCs too early or late for the frames sampled ahead
-        self.clock_slips = 0  # real time: times the plant fell SLIP_AFTER behind the wall clock
-        self._frozen: dict[str, bytes] = {}
-        self._delayed: list[tuple[float, can.Message]] = []
         self._next_status = 0.0
-        self._plant_failed = False
         self._prepared: tuple | None = None  # (cycle, unit states, plant time), frames, history row
-        self._clock_start: float | None = None  # realtime: the wall time of plant time 0
-        self._next_sample: float | None = None  # realtime: plant time the next SYNC is expected at
         self._ahead: object | None = None  # realtime: the plant's state before it was integrated ahead
+
+    @property
+    def plant(self) -> Plant:
+        return self.twin.plant
+
+    @plant.setter
+    def plant(self, plant: Plant) -> None:
+        self.twin.plant = plant
+
+    @property
+    def sensors(self):
+        return self.twin.sensors
+
+    @property
+    def clock_slips(self) -> int:
+        """Real time: times the plant fell SLIP_AFTER behind the wall clock (a host too slow)."""
+        return getattr(self.clock, "slips", 0)
 
     # -- the serving loop ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,
@@ -196,7 +151,7 @@ class DriveEmulator:
             # interpreter it shares with an adapter in this process; the housekeeping waits
             # for the next frame, and never beyond its due time
             now = self.timer()
-            if answered and not self._delayed and now < due:
+            if answered and self.faults.next_due() is None and now < due:
                 timeout = due - now
             else:
                 timeout = self._housekeeping()
@@ -224,44 +179,34 @@ class DriveEmulator:
         be waited on before the next of these is due (in real time a period at most, so that
         a quiet bus moves the plant on)."""
         now = self.timer()
-        self._flush_delayed(now)
+        self.faults.release(now, self._send)
         if now >= self._next_status and not self._serving_lockstep(now):
             self._send_status_all()
         if self.watchdog_timeout is not None:
             self._wall_watchdog(now)
-        timeout = min(self._next_status - now, 0.05)
-        if self._delayed:
-            timeout = min(timeout, self._delayed[0][0] - now)
-        if self.clock == "realtime":
-            timeout = min(timeout, self.period)
-        return timeout
+        timeout = min(self._next_status - now, 0.05, self.clock.wait_bound(self.period))
+        due = self.faults.next_due()
+        return timeout if due is None else min(timeout, due - now)
 
     def _stopping(self) -> bool:
         return self._stop is not None and self._stop.is_set()
 
     def _serving_lockstep(self, now: float) -> bool:
-        return self.clock == "lockstep" and self._last_sync is not None and now - self._last_sync < self.status_period
+        return not self.clock.paced and self._last_sync is not None and now - self._last_sync < self.status_period
 
     def _idle(self, now: float) -> None:
         """Real time, the bus quiet for a while (the controller stalled): the plant goes on, a
         period behind the wall clock. Only then: while frames wait, their own times drive it."""
-        if self.clock == "realtime" and self._clock_start is not None:
-            self._keep_up(now)
-            self._advance_to(now - self._clock_start - self.period)
+        self._keep_up(now)
+        self._advance_to(self._plant_time(now) - self.period)
 
     def _keep_up(self, wall: float) -> None:
         """Real time: a plant more than SLIP_AFTER behind ``wall`` (a period allowed) has its
         clock slip, since integrating the lost time would leave the bus unserved for longer
         still; the schedule restarts at the next SYNC."""
-        if self.clock != "realtime" or self._clock_start is None:
-            return
-        behind = wall - self._clock_start - self.period - self.plant.time
-        if behind > SLIP_AFTER:
-            self._clock_start += behind
-            self._next_sample = None
-            self.clock_slips += 1
-            self.events.append((self.cycle, (f"plant {1e3 * behind:.0f} ms behind the wall clock: its clock "
-                                             "slips (this host cannot run it in real time)")))
+        behind = self.clock.keep_up(wall, self.plant.time, self.period)
+        if behind:
+            self.events.append((self.cycle, slip_note(behind)))
 
     def handle(self, frame: can.Message) -> bool:
         """Act on one received frame; False for frames not addressed to the drive side
@@ -270,7 +215,7 @@ class DriveEmulator:
         if decoded is None:
             return False
         message, values = decoded
-        if self._silent():
+        if self.faults.silent(self.cycle):
             return message.senders == [CONTROLLER_NODE]
         if message is self.protocol.sync:
             self._on_sync(frame)
@@ -301,35 +246,33 @@ class DriveEmulator:
 
     def _on_sync(self, frame: can.Message) -> None:
         now = self._arrival(frame)
-        if self.clock == "lockstep" and self.pending is not None:
+        if not self.clock.paced and self.pending is not None:
             for unit in self.units.values():  # this cycle's command never came: torque off
                 if unit.command is None:
                     self._missed(unit)
             self._advance_lockstep()
         prepared, self._prepared = self._prepared, None
-        if self.clock == "realtime":
-            if self._clock_start is None:
-                self._clock_start = now - self.plant.time
+        if self.clock.paced:
+            self.clock.begin(now, self.plant.time)
             self._keep_up(now)
-            self._on_realtime_sync(now - self._clock_start, prepared is not None)
+            self._on_realtime_sync(self._plant_time(now), prepared is not None)
         for unit in self.units.values():
             if unit.enabled and not unit.armed:
                 unit.armed, unit.last_valid = True, now
         self.cycle += 1
-        for fault in self.faults:
-            if fault.kind == "drive_fault" and fault.start == self.cycle and fault.target in self.units:
+        for fault in self.faults.starting("drive_fault", self.cycle):
+            if fault.target in self.units:
                 self._fault(self.units[fault.target], fault.code)
-            if fault.kind == "error_frame" and fault.active(self.cycle):
-                self._send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
-                                       is_extended_id=False, data=bytes(8)))
+        if self.faults.bus_off(self.cycle):
+            self._send(bus_off_frame())
         if prepared is not None and prepared[0] == (self.cycle, self._unit_states(), self.plant.time):
             frames, row = prepared[1], prepared[2]
         else:
-            out = self.plant.outputs()
-            frames, row = self._sensor_frames(out, self.cycle), self._history_row(out, self.cycle)
+            sample = self.twin.measure()
+            frames, row = self._sensor_frames(sample, self.cycle), self._history_row(sample, self.cycle)
         self._send_sensors(frames)
         time.sleep(0)  # yield: an adapter in this interpreter takes the frames now, not after the bookkeeping
-        if self.clock == "lockstep":
+        if not self.clock.paced:
             self._last_sync = now
             if self.cycle % self._status_cycles == 0:
                 self._send_status_all()
@@ -339,29 +282,17 @@ class DriveEmulator:
             unit.command = None
 
     def _on_realtime_sync(self, sync_time: float, prepared: bool) -> None:
-        """Take the sample of a SYNC at ``sync_time`` and set when the next is expected.
-
-        The schedule is the controller's, followed as drives follow a SYNC master: each SYNC
-        is expected one period after the one before was, corrected by ``SYNC_TRACKING`` of its
-        offset (so a controller clock off by up to SYNC_TOLERANCE x SYNC_TRACKING, 1 %, is
-        followed). A SYNC within ``SYNC_TOLERANCE`` of its expected time takes the sample made
-        ahead for it; any other is sampled at its own time and leaves the schedule where it
-        was: a late SYNC is one the controller catches up on, not the start of a new schedule."""
-        expected = sync_time if self._next_sample is None else self._next_sample
-        offset = sync_time - expected
-        reached = abs(self.plant.time - expected) <= 1e-9  # the look-ahead got there (a + (b - a) may not be b)
-        if prepared and reached and abs(offset) <= SYNC_TOLERANCE * self.period:
-            self._next_sample = expected + self.period + SYNC_TRACKING * offset
-        else:
+        """Take the sample of a SYNC at ``sync_time``: the one made ahead where the clock's
+        schedule expected this SYNC (:meth:`hil.clock.RealTime.follow`), else one at its own time."""
+        if not self.clock.follow(sync_time, prepared, self.plant.time, self.period):
             self.off_schedule_syncs += prepared
             self._back_to(sync_time)
             self._advance_to(sync_time)
-            self._next_sample = expected + self.period
         self._ahead = None
 
     def _on_torque(self, message, frame: can.Message, values: dict) -> None:
         data = bytearray(frame.data)
-        if any(f.kind == "corrupt" and f.target == message.name and f.active(self.cycle) for f in self.faults):
+        if self.faults.on("corrupt", message.name, self.cycle):
             data[0] ^= 0x01
         units = [self.units[n] for n in message.receivers if n in self.units]
         if not self.protocol.checksum_ok(message.frame_id, data):
@@ -376,7 +307,7 @@ class DriveEmulator:
                 unit.last_reject = "stale_command"
             return
         now = self._arrival(frame)
-        if self.clock == "realtime":  # the old torques up to their arrival, then the new
+        if self.clock.paced:  # the old torques up to their arrival, then the new
             self._keep_up(now)
             self._advance_to(self._plant_time(now))
         for unit in units:
@@ -385,16 +316,16 @@ class DriveEmulator:
             unit.last_counter = counter
             unit.last_valid = now
             unit.missed = 0
-            if self.clock == "realtime":
+            if self.clock.paced:
                 unit.torque = tau if unit.enabled else np.zeros(3)
         if all(u.command is not None for u in self.units.values()):
-            if self.clock == "lockstep":
+            if not self.clock.paced:
                 self._advance_lockstep()
             else:  # this cycle's commands are in: on to the next sampling time
                 self.pending = None
-                if self._next_sample is not None:  # None after a clock slip: the next SYNC sets it
+                if self.clock.next_sample is not None:  # None after a clock slip: the next SYNC sets it
                     self._ahead = self.plant.get_state()
-                    self._advance_to(self._next_sample)
+                    self._advance_to(self.clock.next_sample)
                     self._prepare()
 
     def _advance_lockstep(self) -> None:
@@ -406,15 +337,13 @@ class DriveEmulator:
 
     def _plant_time(self, wall: float) -> float:
         """Real time: wall time ``wall`` in plant time (the plant's own time before the first SYNC)."""
-        if self.clock != "realtime" or self._clock_start is None:
-            return self.plant.time
-        return wall - self._clock_start
+        return self.clock.plant_time(wall, self.plant.time)
 
     def _back_to(self, t: float) -> None:
         """Real time: a plant integrated ahead of ``t`` goes back to the moment the commands
         came in and on to ``t`` (the torques were the same all along), so that what happens
         at ``t`` acts from then."""
-        if self._ahead is None or self._plant_failed or self.plant.time <= t:
+        if self._ahead is None or self.twin.failure is not None or self.plant.time <= t:
             return
         self.plant.set_state(self._ahead)
         self._ahead = None
@@ -425,22 +354,24 @@ class DriveEmulator:
         for unit in self.units.values():
             if not unit.enabled:
                 unit.torque = np.zeros(3)
-        while t - self.plant.time > 1e-9 and not self._plant_failed and not self._stopping():
-            self._step(min(self.period, t - self.plant.time))
+        self._plant_failed_with(self.twin.advance_to(t, self._applied, self._stopping))
 
     def _step(self, dt: float) -> None:
-        if self._plant_failed:
-            return
+        self._plant_failed_with(self.twin.step(dt, self._applied()))
+
+    def _applied(self) -> np.ndarray:
         tau = np.zeros(6)
         for unit in self.units.values():
             tau[unit.joints] = unit.torque
-        try:
-            self.plant.step(dt, self.sensors.actuate(tau))
-        except PlantError as error:
-            self._plant_failed = True
-            self.events.append((self.cycle, f"plant: {error}"))
-            for unit in self.units.values():
-                self._fault(unit, "encoder")
+        return tau
+
+    def _plant_failed_with(self, error: str | None) -> None:
+        """The plant failed (``error``): every drive faults, as an encoder fault."""
+        if error is None:
+            return
+        self.events.append((self.cycle, f"plant: {error}"))
+        for unit in self.units.values():
+            self._fault(unit, "encoder")
 
     def _missed(self, unit: DriveUnit) -> None:
         if not unit.enabled:
@@ -505,12 +436,11 @@ class DriveEmulator:
         self._send_status(unit)
 
     # -- frames out ----------------------------------------------------------------------
-    def _sensor_frames(self, out, cycle: int) -> list:
-        """(message, values, frame) of every sensor frame sampled from ``out`` for ``cycle``."""
-        theta, omega, strain = self.sensors.measure(round(out.time / self.period), out.theta, out.omega, out.strain)
-        values = {f"theta_{n + 1}": v for n, v in enumerate(theta.tolist())}
-        values.update({f"omega_{n + 1}": v for n, v in enumerate(omega.tolist())})
-        values.update({f"strain_{k + 1}": v for k, v in enumerate(strain.tolist())})
+    def _sensor_frames(self, sample: Measurement, cycle: int) -> list:
+        """(message, values, frame) of every sensor frame of ``sample`` for ``cycle``."""
+        values = {f"theta_{n + 1}": v for n, v in enumerate(sample.theta.tolist())}
+        values.update({f"omega_{n + 1}": v for n, v in enumerate(sample.omega.tolist())})
+        values.update({f"strain_{k + 1}": v for k, v in enumerate(sample.strain.tolist())})
         frames = []
         for message in self.protocol.sensor_messages:
             unit = self.units.get(message.senders[0])
@@ -526,10 +456,10 @@ class DriveEmulator:
     def _prepare(self) -> None:
         """The next cycle's frames, right after the plant reached its sampling time, so that
         SYNC is answered at once."""
-        out = self.plant.outputs()
+        sample = self.twin.measure()
         cycle = self.cycle + 1
-        self._prepared = ((cycle, self._unit_states(), self.plant.time), self._sensor_frames(out, cycle),
-                          self._history_row(out, cycle))
+        self._prepared = ((cycle, self._unit_states(), self.plant.time), self._sensor_frames(sample, cycle),
+                          self._history_row(sample, cycle))
 
     def _unit_states(self) -> tuple:
         return tuple(u.state for u in self.units.values()) + (self.amplifier_state,)
@@ -539,23 +469,22 @@ class DriveEmulator:
             for _, _, frame in frames:
                 self._send(frame)
             return
+        faults, cycle = self.faults, self.cycle
         for message, values, frame in frames:
             name = message.name
-            if self._fault_on("freeze", name):
-                frame.data = self._frozen.setdefault(name, bytes(frame.data))
-            if self._fault_on("out_of_range", name):
+            if faults.on("freeze", name, cycle):
+                frame.data = faults.frozen(name, frame.data)
+            if faults.on("out_of_range", name, cycle):
                 frame.data = self._out_of_range(message, values)
-            if self._fault_on("corrupt", name):
+            if faults.on("corrupt", name, cycle):
                 data = bytearray(frame.data)
                 data[1] ^= 0xFF
                 frame.data = data
-            if self._fault_on("drop", name):
+            if faults.on("drop", name, cycle):
                 continue
-            delay = next((f.delay for f in self.faults if f.kind == "delay" and f.target == name
-                          and f.active(self.cycle)), 0.0)
+            delay = faults.delay(name, cycle)
             if delay > 0:
-                self._delayed.append((self.timer() + delay, frame))
-                self._delayed.sort(key=lambda item: item[0])
+                faults.hold(self.timer() + delay, frame)
                 continue
             self._send(frame)
 
@@ -567,16 +496,6 @@ class DriveEmulator:
         data["cycle_counter"] = self.cycle % self.protocol.counter_modulus(message)
         data[signal.name] = signal.maximum + 10 * signal.scale
         return message.encode(data, strict=False)
-
-    def _fault_on(self, kind: str, target: str) -> bool:
-        return any(f.kind == kind and f.target == target and f.active(self.cycle) for f in self.faults)
-
-    def _silent(self) -> bool:
-        return any(f.kind == "silent" and f.active(self.cycle) for f in self.faults)
-
-    def _flush_delayed(self, now: float) -> None:
-        while self._delayed and self._delayed[0][0] <= now:
-            self._send(self._delayed.pop(0)[1])
 
     def _send_status_all(self) -> None:
         for unit in self.units.values():
@@ -593,7 +512,7 @@ class DriveEmulator:
                                                  "last_counter": unit.last_counter}))
 
     def _send(self, frame: can.Message) -> None:
-        if self._silent():
+        if self.faults.silent(self.cycle):
             return
         try:
             self.bus.send(frame)
@@ -601,13 +520,10 @@ class DriveEmulator:
             self.events.append((self.cycle, f"send failed: {error}"))
 
     # -- what happened ---------------------------------------------------------------------
-    def _history_row(self, out, cycle: int) -> tuple:
-        """The trace's row of the SYNC of ``cycle``, sampled in ``out``: made with its frames."""
-        tau = np.zeros(6)
-        for unit in self.units.values():
-            tau[unit.joints] = unit.torque
+    def _history_row(self, sample: Measurement, cycle: int) -> tuple:
+        """The trace's row of the SYNC of ``cycle``, of ``sample``: made with its frames."""
         enabled = [unit.enabled for unit in self.units.values()]
-        return (cycle, out.time, *out.payload_pose, *tau, *enabled)
+        return (cycle, sample.time, *sample.payload_pose, *self._applied(), *enabled)
 
     def trace(self) -> dict[str, np.ndarray]:
         """Per served cycle, at its SYNC: cycle, plant time, payload pose, the torque applied
@@ -618,10 +534,7 @@ class DriveEmulator:
 
     def snapshot(self) -> dict:
         """The final state: applied torques, unit states, events and rejected commands."""
-        tau = np.zeros(6)
-        for unit in self.units.values():
-            tau[unit.joints] = unit.torque
-        return {"cycle": self.cycle, "time": self.plant.time, "tau": tau,
+        return {"cycle": self.cycle, "time": self.plant.time, "tau": self._applied(),
                 "states": {u.node: u.state for u in self.units.values()},
                 "fault_codes": {u.node: u.fault_code for u in self.units.values()},
                 "events": list(self.events), "rejected": dict(self.rejected),

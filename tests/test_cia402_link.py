@@ -122,12 +122,14 @@ def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controll
         assert struct.unpack("<I", node.get_data(p.RPDO_COMMUNICATION + 1, 1))[0] & 0x80000000  # factory RPDO 2 off
 
 
-def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: str, steps: int) -> None:
+def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: str, steps: int,
+                                    period: float = PERIOD) -> None:
     """Configure, enable, run ``steps`` cycles of ``scenario`` through Controller.fmu and shut
     down; the payload's path equals the direct loop's with the description's rounding."""
-    master.configure()
+    assert emulator.period == period
+    master.configure(period)
     master.enable()
-    controller = ControllerLink(controller_fmu, PERIOD, {"mode": scenario})
+    controller = ControllerLink(controller_fmu, period, {"mode": scenario})
     units = [d.newton_metres_per_unit for d in master.description.drives]
     poses = []
     try:
@@ -148,8 +150,8 @@ def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: 
     rounding = SensorModel(encoder_counts_per_rev=drive.encoder_counts_per_rev,
                            rate_resolution=drive.velocity_unit_rad_s, rate_noise_rms=0.0, strain_noise_rms=0.0,
                            strain_resolution=amplifier.strain_per_count, torque_resolution=drive.newton_metres_per_unit)
-    direct = run_closed_loop(scenario_config(scenario, implementation="compiled"), stop_time=steps * PERIOD,
-                             sensors=rounding)
+    direct = run_closed_loop(scenario_config(scenario, implementation="compiled", sample_period=period),
+                             stop_time=steps * period, sensors=rounding)
     np.testing.assert_allclose(np.array(poses), direct.payload_pose, rtol=0, atol=1e-9)
     assert np.ptp(direct.payload_pose[:, 0]) > 1e-4  # the payload moved
 
@@ -160,6 +162,12 @@ STOPS = {
     "drive_fault:joint5@40": ("drive_fault", 40 + 1),
     "drop:amplifier@30+1": ("completed", 80),  # one lost cycle: zero torque held, the run goes on
     "silent@60": ("sensor_timeout", 60 + 3),
+    # lockstep: joint 3's TPDOs of cycles 40-42 come 50 cycles late: 3 cycles missing
+    "delay:joint3=0.1@40+3": ("sensor_timeout", 40 + 2),
+    "freeze:joint2@300": ("sensor_timeout", 300 + 4),  # caught once its velocity adds up to 10 counts
+    "out_of_range:amplifier@45": ("out_of_range", 45),
+    "out_of_range:joint6@45": ("out_of_range", 45),
+    "error_frame@55": ("bus_error", 55 + 1),
 }
 
 
@@ -181,8 +189,8 @@ def test_each_stop_path_ends_in_quick_stop_zero_torque_and_disabled_drives(contr
     emulator.start()
     try:
         adapter = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "adaptive"},
-                                AdapterSettings(clock="lockstep", deadline=1.0, max_missed=3))
-        run = adapter.run(cycles=81)
+                                AdapterSettings(clock="lockstep", deadline=1.0, max_missed=3, ready_timeout=2.0))
+        run = adapter.run(cycles=81 if reason == "completed" else max(81, last + 5))
     finally:
         emulator.stop()
         for bus in (*emulator_buses.values(), *adapter_buses.values()):
@@ -218,10 +226,131 @@ def test_the_drives_fault_when_the_masters_heartbeat_stops(link):
     stopped = time.monotonic()
     _await(lambda: all(d.state is p.State.FAULT for d in emulator.drives))
     # the consumer time, at least the lockstep emulator's floor, after the last heartbeat (<= 50 ms before)
-    limit = max(master.description.heartbeat.timeout_ms / 1000.0, emulator.heartbeat_floor)
+    limit = emulator.clock.heartbeat_limit(master.description.heartbeat.timeout_ms / 1000.0)
     assert time.monotonic() - stopped >= limit - master.description.heartbeat.master_ms / 1000.0
     assert all(d.torque_units == 0 and d.fault_code == p.EMCY_CODES["watchdog"] for d in emulator.drives)
     _await(lambda: len(master.emergencies) == 6)
     assert {struct.unpack_from("<H", data)[0] for _, data in master.emergencies} == {0x8130}
     sample = master.sample(TIMEOUT)
     assert sample is not None and set(sample.states) == {p.State.FAULT}
+
+
+def test_a_node_that_never_boots_ends_the_start_before_any_drive_is_enabled(controller_fmu):
+    from hil.adapter import AdapterSettings
+    from hil.cia402.adapter import Cia402Adapter
+    from hil.faults import Fault
+
+    description = BusDescription.load()
+    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
+    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    adapter_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    emulator = Cia402Emulator(emulator_buses, description, faults=(Fault("not_ready", "joint4"),))
+    emulator.start()
+    try:
+        run = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "fixed"},
+                            AdapterSettings(clock="lockstep", ready_timeout=1.0)).run(cycles=10)
+    finally:
+        emulator.stop()
+        for bus in (*emulator_buses.values(), *adapter_buses.values()):
+            bus.shutdown()
+    assert run.summary.stop_reason == "drives_not_ready" and "[4]" in run.summary.detail, run.summary.detail
+    assert run.summary.controlled_cycles == 0
+    assert all(d.state is p.State.SWITCH_ON_DISABLED and d.torque_units == 0 for d in emulator.drives)
+
+
+@pytest.mark.parametrize("quiet", [2, 3])
+def test_a_drive_without_commands_for_its_rpdo_deadline_faults_with_emcy_0x8250(link, quiet):
+    """The RPDO deadline (event timer of RPDO 1, configured as 3 periods): in lockstep the
+    emulated drive counts the served cycles without a command; 2 quiet cycles are within it,
+    the 3rd is a fault: torque off, fault, EMCY 0x8250."""
+    master, emulator = link
+    master.configure(PERIOD, rpdo_timeout_cycles=3)
+    assert all(struct.unpack("<H", emulator.node_of(d).get_data(p.RPDO_COMMUNICATION, 5))[0] == 6
+               for d in master.description.drives)  # ms
+    master.enable()
+    for k in range(10 + quiet + 1):
+        assert master.sample(TIMEOUT) is not None
+        if not 10 <= k < 10 + quiet:
+            master.command([50] * 6, [p.Command.ENABLE_OPERATION] * 6)
+    sample = master.sample(TIMEOUT)
+    if quiet < 3:
+        assert set(sample.states) == {p.State.OPERATION_ENABLED} and not master.emergencies
+        assert all(d.applying and d.torque_units == 50 for d in emulator.drives)
+    else:
+        assert set(sample.states) == {p.State.FAULT}
+        assert all(not d.applying and d.fault_code == 0x8250 for d in emulator.drives)
+        assert np.all(sample.torque == 0)  # torque actual
+        _await(lambda: len(master.emergencies) == 6)
+        assert {struct.unpack_from("<H", data)[0] for _, data in master.emergencies} == {0x8250}
+
+
+@pytest.mark.realtime
+def test_in_real_time_a_stalled_loop_whose_heartbeat_goes_on_faults_the_drives_by_their_rpdo_deadline():
+    """Real time: the plant follows the wall clock, and a loop that stops sending (SYNC and
+    RPDOs) while its heartbeat thread goes on is caught by each drive's RPDO deadline, not by
+    the heartbeat consumer. The deadline here is 50 periods (100 ms), so that only the stall,
+    not this machine's scheduling, can reach it."""
+    import time
+
+    description = BusDescription.load()
+    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
+    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    master_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    emulator = Cia402Emulator(emulator_buses, description, clock="realtime")
+    master = Cia402Master(master_buses, description)
+    emulator.start()
+    master.connect()
+    try:
+        master.configure(PERIOD, rpdo_timeout_cycles=50)
+        master.enable()
+        master.start_heartbeat()
+        start = time.monotonic()
+        for k in range(100):
+            time.sleep(max(0.0, start + k * PERIOD - time.monotonic()))
+            before = time.monotonic()
+            master.sample(TIMEOUT)
+            first = first if k else (before, time.monotonic())
+            master.command([0] * 6, [p.Command.ENABLE_OPERATION] * 6)
+        stalled = time.monotonic()
+        _await(lambda: all(d.last_command is not None and d.last_command >= before for d in emulator.drives))
+        plant_time = emulator.plant.time  # the wall time from the first SYNC to the last RPDO's arrival
+        assert before - first[1] <= plant_time <= time.monotonic() - first[0]
+        _await(lambda: all(d.state is p.State.FAULT for d in emulator.drives), timeout=5.0)
+        assert time.monotonic() - stalled >= 0.1 - PERIOD
+        assert all(d.fault_code == 0x8250 for d in emulator.drives)
+        _await(lambda: len(master.emergencies) >= 6)
+        assert {struct.unpack_from("<H", data)[0] for _, data in master.emergencies} == {0x8250}
+        assert max(master.heartbeat_ages().values()) < 0.5  # the nodes' heartbeats went on
+        # the faults acted at their time: the plant was integrated up to then
+        assert emulator.plant.time >= plant_time + 0.1 - PERIOD
+    finally:
+        master.disconnect()
+        emulator.stop()
+        for bus in (*emulator_buses.values(), *master_buses.values()):
+            bus.shutdown()
+
+
+def test_a_late_tpdo_is_never_taken_for_a_later_cycles_own(controller_fmu):
+    """PDOs carry no cycle counter. Joint 3's TPDOs of cycle 40 come two cycles late (a 4 ms
+    delay in lockstep time), just before cycle 42's own: cycle 40 misses them, and cycle 42,
+    which gets both, is discarded as mixed rather than read from either."""
+    from hil.adapter import AdapterSettings
+    from hil.cia402.adapter import Cia402Adapter
+    from hil.faults import Fault
+
+    description = BusDescription.load()
+    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
+    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    adapter_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    emulator = Cia402Emulator(emulator_buses, description, faults=(Fault.parse("delay:joint3=0.004@40+1"),))
+    emulator.start()
+    try:
+        run = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "fixed"},
+                            AdapterSettings(clock="lockstep", deadline=0.5)).run(cycles=60)
+    finally:
+        emulator.stop()
+        for bus in (*emulator_buses.values(), *adapter_buses.values()):
+            bus.shutdown()
+    assert run.summary.stop_reason == "completed", run.summary.text()
+    assert np.flatnonzero(run.table["fresh"] == 0).tolist() == [40, 42]
+    assert run.summary.missed_frames == {"0x183@arm1": 2, "0x283@arm1": 2}

@@ -5,12 +5,17 @@ amplifier, with the DBC adapter's settings, record, summary and stop reasons
 Start: configure every node by SDO and enable the drives (:class:`~hil.cia402.master.Cia402Master`),
 load the controller, start the master's heartbeat. Each cycle: SYNC on every bus, the cycle's
 TPDOs, one controller step, the RPDOs (enable operation and the target torques, limited). A
-cycle without its complete TPDO set sends zero torque and steps the controller on the values
-held. Stops, each ending in quick stop with zero torque, switch on disabled and NMT
-pre-operational: TPDOs missing for ``max_missed`` cycles in a row (sensor_timeout), an EMCY or
-a drive leaving operation enabled (drive_fault), a node's heartbeat older than the
-description's timeout (in lockstep at least the sensor deadline) (sensor_timeout), a gauge at its converter's rail (out_of_range), a
-bus error, a non-finite torque or an exception (controller_error), a signal.
+cycle without its complete TPDO set (or with a late frame of an earlier cycle mixed in) sends
+zero torque and steps the controller on the values held. The drives watch the master in turn:
+its heartbeat, and each RPDO's deadline (``rpdo_timeout_cycles`` periods).
+
+Stops, each ending in quick stop with zero torque, switch on disabled and NMT pre-operational:
+TPDOs missing or late for ``max_missed`` cycles in a row, a drive's position frozen while its
+velocity says it moves (sensor_timeout), an EMCY or a drive leaving operation enabled
+(drive_fault), a node's heartbeat older than the description's timeout (in lockstep at least
+the sensor deadline) (sensor_timeout), an input at its converter's rail (out_of_range), a
+bus-off error frame (bus_error), a non-finite torque or an exception (controller_error), a
+signal.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import can
 import numpy as np
 
 from ..adapter import (
+    CAN_ERR_BUSOFF,
     TABLE_COLUMNS,
     AdapterSettings,
     HilRun,
@@ -44,7 +50,9 @@ from .master import Cia402Master, LinkError
 log = logging.getLogger(__name__)
 _SENSORS = slice(5, 5 + len(INPUT_NAMES))
 _OUTPUTS = slice(_SENSORS.stop, _SENSORS.stop + len(OUTPUT_NAMES))
-RAIL = 32767  # a 16-bit input at +-this (or -32768) is clipped: the gauge is out of the amplifier's range
+# a drive whose TPDO 1 repeats bit for bit while its velocity adds up to this many encoder
+# counts is frozen: real motion of that much moves the position (velocity rounding included)
+FROZEN_COUNTS = 10
 
 
 class Cia402Adapter:
@@ -53,8 +61,9 @@ class Cia402Adapter:
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None, controller_fmu: Path | str,
                  controller_parameters: dict | None = None, settings: AdapterSettings | None = None,
-                 cache: Path | None = None):
+                 cache: Path | None = None, rpdo_timeout_cycles: int = 3):
         self.description = description or BusDescription.load()
+        self.rpdo_timeout_cycles = rpdo_timeout_cycles
         self.master = Cia402Master(buses, self.description)
         self.controller_fmu = Path(controller_fmu)
         self.controller_parameters = dict(controller_parameters or {})
@@ -79,7 +88,7 @@ class Cia402Adapter:
             self.master.connect()
             try:
                 self.master.wait_ready(s.ready_timeout)
-                self.master.configure()
+                self.master.configure(s.period, self.rpdo_timeout_cycles)
                 self.master.enable()
             except LinkError as error:
                 raise _Stop(StopReason.drives_not_ready, str(error)) from error
@@ -129,6 +138,7 @@ class Cia402Adapter:
             timeout = max(timeout, s.sensor_deadline)
         held = None
         missed_in_row = 0
+        self._frozen = _FrozenPositions(self.description, s.period, s.max_missed)
         start = time.perf_counter()
         for k in range(cycles):
             if self._interrupted is not None:
@@ -155,8 +165,8 @@ class Cia402Adapter:
                 for name in missing:
                     self._summary.missed_frames[name] = self._summary.missed_frames.get(name, 0) + 1
                 if missed_in_row >= s.max_missed:
-                    raise _Stop(StopReason.sensor_timeout, f"TPDOs {missing} missing for {missed_in_row} cycles in "
-                                f"a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
+                    raise _Stop(StopReason.sensor_timeout, f"TPDOs {missing} missing or late for {missed_in_row} "
+                                f"cycles in a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
             tau = [0.0] * 6
             if held is not None:
                 row[_SENSORS] = held
@@ -179,8 +189,14 @@ class Cia402Adapter:
                 self._summary.overruns += 1
 
     def _check_node_health(self, sample, heartbeat_timeout: float) -> None:
-        """EMCY, a drive out of operation enabled, a stale heartbeat, a gauge at its rail: stop."""
+        """EMCY, a bus-off error frame, a drive out of operation enabled, an input at its rail,
+        a frozen position, a stale heartbeat: stop."""
         master = self.master
+        if len(master.error_frames) > self._summary.error_frames:
+            self._summary.error_frames = len(master.error_frames)
+            off = [bus for bus, bits in master.error_frames if bits & CAN_ERR_BUSOFF]
+            if off:
+                raise _Stop(StopReason.bus_error, f"the controller on bus {off[0]} reported bus-off")
         if master.emergencies:
             node, data = master.emergencies[0]
             code, register = struct.unpack_from("<HB", data)
@@ -192,11 +208,41 @@ class Cia402Adapter:
                 if state is not p.State.OPERATION_ENABLED:
                     raise _Stop(StopReason.drive_fault, f"node {drive.node_id} (joint {drive.joint}) left operation "
                                 f"enabled: {state.value if state else 'no CiA 402 state'}")
-            rail = np.abs(sample.strain) >= RAIL * self.description.amplifier.strain_per_count
-            if rail.any():
-                raise _Stop(StopReason.out_of_range, f"gauges {list(np.flatnonzero(rail) + 1)} at the "
-                            "amplifier's rail")
+            if sample.rails:
+                raise _Stop(StopReason.out_of_range, f"{', '.join(sample.rails)} at the limit of their "
+                            "converter's range")
+            frozen = self._frozen.check(sample)
+            if frozen:
+                raise _Stop(StopReason.sensor_timeout, frozen)
         for node, age in master.heartbeat_ages().items():
             if age is None or age > heartbeat_timeout:
                 what = "no heartbeat yet" if age is None else f"last heartbeat {age:.3f} s ago"
                 raise _Stop(StopReason.sensor_timeout, f"node {node}: {what} (timeout {heartbeat_timeout:g} s)")
+
+
+class _FrozenPositions:
+    """A drive's TPDO 1 (position and velocity) repeated bit for bit for ``cycles`` cycles or
+    more while its velocity adds up to FROZEN_COUNTS encoder counts: a sender that stopped
+    sampling. (PDOs carry no counter; noise makes real frames differ; a drive frozen at rest
+    is not told from one at rest.)"""
+
+    def __init__(self, description: BusDescription, period: float, cycles: int):
+        self.drives = description.drives
+        self.period, self.cycles = period, cycles
+        self.last: np.ndarray | None = None
+        self.runs = np.zeros(len(self.drives), dtype=int)
+        self.moved = np.zeros(len(self.drives))
+
+    def check(self, sample) -> str | None:
+        now = np.stack((sample.position_counts, sample.omega))
+        if self.last is not None:
+            same = np.all(now == self.last, axis=0) & (sample.omega != 0)
+            counts = np.array([abs(w) * self.period / d.radians_per_count for w, d in zip(sample.omega, self.drives)])
+            self.runs = np.where(same, self.runs + 1, 0)
+            self.moved = np.where(same, self.moved + counts, 0.0)
+            for j in np.flatnonzero((self.runs >= self.cycles) & (self.moved >= FROZEN_COUNTS)):
+                return (f"joint {j + 1}: position {int(sample.position_counts[j])} counts and velocity "
+                        f"{sample.omega[j]:.4g} rad/s repeated for {self.runs[j] + 1} cycles, {self.moved[j]:.0f} "
+                        "counts of motion that did not move it (a frozen TPDO)")
+        self.last = now
+        return None

@@ -3,16 +3,29 @@
 SDO server, NMT slave, heartbeat producer) with what the library leaves to the device, done
 here: the CiA 402 state machine, TPDOs sent on SYNC from the mapping the master configured,
 RPDOs decoded from it, torque applied only in operation enabled and cyclic synchronous torque
-mode, the heartbeat consumer (a producer silent for longer than 0x1016 allows: torque off,
-fault, EMCY 0x8130, in wall-clock time), and fault injection (drop, drive_fault, silent).
+mode, and each drive's two watchdogs: the heartbeat consumer (0x1016: a producer silent for
+longer than its time while the drive is powered: torque off, fault, EMCY 0x8130) and the RPDO
+deadline (CiA 301's event timer of a receive PDO, 0x1400 sub 5: no command for that long while
+the drive is in operation enabled: torque off, fault, EMCY 0x8250), which catches a loop that
+stalls while its heartbeat thread goes on beating.
 
-Clock: lockstep. The plant advances one control period when every bus has seen the next SYNC
-(on one bus, frames keep their order, so each bus's RPDOs of the cycle before have arrived by
-then), with the torques held since; the TPDOs of the new sample then go out on every bus.
+The parts it shares with the DBC emulator (:mod:`hil.emulator`): the drive model
+(:class:`hil.twin.PlantTwin`), the clock (:mod:`hil.clock`) and the fault injector
+(:mod:`hil.faults`: drop, delay, freeze, out_of_range, drive_fault, not_ready, silent,
+error_frame, each on ``joint1`` .. ``joint6`` or ``amplifier``).
+
+Lockstep: the plant advances one control period when every bus has seen the next SYNC (on one
+bus, frames keep their order, so each bus's RPDOs of the cycle before have arrived by then),
+with the torques held since; the TPDOs of the new sample then go out on every bus. Time is the
+cycles' (a period each): the RPDO deadline counts them, and a TPDO delayed by a time goes out
+in the cycle that time reaches, before that cycle's own. Real time: at a cycle's first SYNC the plant is
+integrated up to the SYNC's wall time with the torques held, sampled, and each bus's TPDOs go
+out at its own SYNC; an RPDO's torque acts from its arrival; both watchdogs run in wall time.
 """
 
 from __future__ import annotations
 
+import math
 import struct
 import threading
 import time
@@ -22,17 +35,21 @@ import can
 import canopen
 import numpy as np
 
-from plant import Plant, SensorModel, Sensors, default_parameters
+from plant import Plant, SensorModel
 
-from ..emulator import Fault
+from ..clock import Clock, clock_of, slip_note
+from ..faults import Fault, FaultInjector, bus_off_frame
+from ..twin import PlantTwin
 from . import profile as p
 from .description import Amplifier, BusDescription, Drive
 from .network import Network
 
-FAULT_KINDS = ("drop", "drive_fault", "silent")  # of hil.emulator.Fault
-TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what drop and drive_fault name
+FAULT_KINDS = ("drop", "delay", "freeze", "out_of_range", "drive_fault", "not_ready", "silent", "error_frame")
+TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what a fault names
+POWERED = (p.State.OPERATION_ENABLED, p.State.QUICK_STOP_ACTIVE)
 
 _FORMATS = {(8, True): "b", (16, True): "h", (32, True): "i", (8, False): "B", (16, False): "H", (32, False): "I"}
+_MEASURED = (p.POSITION_ACTUAL, p.VELOCITY_ACTUAL, p.ANALOG_INPUT_16)  # what out_of_range puts at its rail
 _SIGNED = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16, canopen.objectdictionary.INTEGER32}
 
 
@@ -40,18 +57,23 @@ _SIGNED = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16
 class _Pdo:
     cob_id: int
     entries: tuple[tuple[int, int, int], ...]  # (index, subindex, bits)
-    layout: struct.Struct
+    size: int  # bytes
+    event_timer_ms: int = 0  # an RPDO's deadline (0: none)
+    rails: tuple[bytes | None, ...] = ()  # a measured entry at the top of its type (out-of-range injection)
 
 
 @dataclass
 class DriveNode:
-    """One emulated CiA 402 drive: its LocalNode, state and the torque it applies."""
+    """One emulated CiA 402 drive: its LocalNode, state, the torque it applies and its RPDO watchdog."""
 
     spec: Drive
     node: canopen.LocalNode
     state: p.State = p.State.SWITCH_ON_DISABLED
     torque_units: int = 0  # target torque received, per mille of rated
     fault_code: int = 0
+    commanded: bool = False  # an RPDO came in the current cycle
+    quiet_cycles: int = 0  # lockstep: cycles in operation enabled without an RPDO
+    last_command: float | None = None  # realtime: when the last RPDO came (monotonic)
 
     @property
     def applying(self) -> bool:
@@ -60,6 +82,10 @@ class DriveNode:
     @property
     def mode(self) -> int:
         return struct.unpack("<b", self.node.get_data(p.MODES_OF_OPERATION, 0))[0]
+
+    @property
+    def name(self) -> str:
+        return f"joint{self.spec.joint}"
 
 
 @dataclass
@@ -73,49 +99,39 @@ class _BusSide:
 class Cia402Emulator:
     """The drives and the amplifier of ``description`` on ``buses`` (bus name -> python-can
     bus), around one plant (default: the testbed's) seen through ``sensor_model`` (default:
-    exact) and rounded by the description's scalings."""
+    exact) and rounded by the description's scalings, on ``clock`` (lockstep or realtime)."""
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
                  plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002,
-                 faults: tuple[Fault, ...] = (), heartbeat_floor: float = 1.0):
+                 faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep"):
         self.description = description or BusDescription.load()
-        self.faults = tuple(faults)
-        # lockstep: the machine's scheduling, not the bus, decides when a Python thread sends,
-        # so a heartbeat counts as lost after at least this long (a real drive's time is 0x1016's)
-        self.heartbeat_floor = float(heartbeat_floor)
-        for fault in self.faults:
-            if fault.kind not in FAULT_KINDS:
-                raise ValueError(f"fault {fault.kind!r}: the CiA 402 emulator injects {FAULT_KINDS}")
-            if fault.kind != "silent" and fault.target not in TARGETS:
-                raise ValueError(f"fault target {fault.target!r}: one of {TARGETS}")
-            if fault.kind == "drive_fault" and fault.code not in p.EMCY_CODES:
-                raise ValueError(f"fault code {fault.code!r}: one of {sorted(p.EMCY_CODES)}")
+        self.faults = FaultInjector(faults, kinds=FAULT_KINDS, targets=TARGETS, codes=p.EMCY_CODES, protocol="CiA 402")
         missing = set(self.description.buses) - set(buses)
         if missing:
             raise ValueError(f"no CAN bus given for {sorted(missing)}: the description's buses are "
                              f"{sorted(self.description.buses)}")
-        self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
-        self.sensors = Sensors(sensor_model or SensorModel.exact())
-        self.period = float(period)
-        # load the compiled kernels now, not in the first cycle: one step, then back exactly
-        state = self.plant.get_state()
-        self.plant.step(self.period, np.zeros(6))
-        self.plant.set_state(state)
-        self.cycle = 0
+        self.clock = clock_of(clock)
+        self.twin = PlantTwin(plant, sensor_model, period)
+        self.period = self.twin.period
+        self.cycle = 0  # the cycles served (the SYNCs every bus has seen)
+        self.events: list[tuple[int, str]] = []
         self._lock = threading.RLock()
         self._heartbeats: dict[int, float] = {}  # producer id -> when last heard (monotonic)
         self._watching: threading.Event | None = None
-        self._signals = np.empty(28)
         self._pdo_cache: dict[tuple[int, int], list[_Pdo]] = {}
+        self._nodes: dict[tuple[str, int], canopen.LocalNode] = {}
         self.drives: list[DriveNode] = []
         self.sides: dict[str, _BusSide] = {}
+        self._absent = absent = self.faults.initially("not_ready")
         for name in self.description.buses:
             network = Network(buses[name])
             side = _BusSide(name, network)
             for spec in self.description.nodes_on(name):
                 node = canopen.LocalNode(spec.node_id, str(spec.eds))
                 node.add_write_callback(lambda index, subindex, od, data, n=node: self._on_pdo_write(n, index))
-                network.add_node(node)
+                if self._name_of(spec) not in absent:  # a node that never boots answers nothing
+                    network.add_node(node)
+                self._nodes[(name, spec.node_id)] = node
                 side.nodes.append(spec)
                 if isinstance(spec, Drive):
                     drive = DriveNode(spec, node)
@@ -129,60 +145,107 @@ class Cia402Emulator:
                                       lambda can_id, data, timestamp: self._on_master_heartbeat(can_id))
             self.sides[name] = side
         self.drives.sort(key=lambda d: d.spec.joint)
-        self._rpdo_subscriptions: dict[int, tuple] = {}
+        self._rpdo_subscriptions: dict[tuple[str, int], tuple] = {}
+        self._late: list[tuple[int, str, int, bytes]] = []  # lockstep: (cycle due, bus, COB-ID, data)
         self._sample()
+
+    @property
+    def plant(self) -> Plant:
+        return self.twin.plant
 
     # -- lifetime -----------------------------------------------------------------------------
     def start(self) -> None:
-        """Listen on every bus (canopen's notifier thread per bus), and watch the master's heartbeat."""
+        """Listen on every bus (canopen's notifier thread per bus), and run the drives' watchdogs."""
         for side in self.sides.values():
             side.network.connect()
         self._watching = threading.Event()
-        self._watchdog = threading.Thread(target=self._watch_heartbeat, daemon=True, name="cia402-heartbeat-consumer")
+        self._watchdog = threading.Thread(target=self._watch, daemon=True, name="cia402-drive-watchdogs")
         self._watchdog.start()
 
-    def _on_master_heartbeat(self, can_id: int) -> None:
-        self._heartbeats[can_id & 0x7F] = time.monotonic()
-
-    def _watch_heartbeat(self) -> None:
-        """Each drive's heartbeat consumer (0x1016 sub 1: producer id and time): once a
-        producer it consumes has been heard, silence for longer than the time (at least
-        ``heartbeat_floor``) while the drive is powered is a fault (torque off, fault state,
-        EMCY 0x8130), in wall-clock time, whatever the SYNCs do. A drive the master has
-        already disabled stays as it is when the master's process ends."""
-        powered = (p.State.OPERATION_ENABLED, p.State.QUICK_STOP_ACTIVE)
-        while not self._watching.wait(0.005):
-            now = time.monotonic()
-            with self._lock:
-                for drive in self.drives:
-                    word = struct.unpack("<I", drive.node.get_data(p.CONSUMER_HEARTBEAT_TIME, 1))[0]
-                    producer, limit = (word >> 16) & 0x7F, (word & 0xFFFF) / 1000.0
-                    heard = self._heartbeats.get(producer)
-                    if limit and heard is not None and now - heard > max(limit, self.heartbeat_floor) \
-                            and drive.state in powered:
-                        self._fault(drive, "watchdog")
-
     def stop(self) -> None:
-        if getattr(self, "_watching", None) is not None:
+        if self._watching is not None:
             self._watching.set()
             self._watchdog.join(timeout=2.0)
         for side in self.sides.values():
             for spec in side.nodes:
-                side.network[spec.node_id].nmt.stop_heartbeat()
+                self.node_of(spec).nmt.stop_heartbeat()
         for side in self.sides.values():
             if side.network.notifier is not None:
                 side.network.notifier.stop(1.0)
                 side.network.notifier = None
+
+    def node_of(self, spec: Drive | Amplifier) -> canopen.LocalNode:
+        return self._nodes[(spec.bus, spec.node_id)]
+
+    # -- the drives' watchdogs ----------------------------------------------------------------------
+    def _on_master_heartbeat(self, can_id: int) -> None:
+        self._heartbeats[can_id & 0x7F] = time.monotonic()
+
+    def _watch(self) -> None:
+        """Both watchdogs in wall time: the heartbeat consumer (0x1016 sub 1: producer id and
+        time; once a producer has been heard, silence beyond the time (in lockstep at least
+        the clock's floor) while the drive is powered is a fault; a drive the master already
+        disabled stays as it is when the master's process ends), and in real time the RPDO
+        deadline. Checked four times per shortest limit, whatever the SYNCs do."""
+        interval = 0.05
+        while not self._watching.wait(interval):
+            now = time.monotonic()
+            shortest = 1.0
+            with self._lock:
+                for drive in self.drives:
+                    word = struct.unpack("<I", drive.node.get_data(p.CONSUMER_HEARTBEAT_TIME, 1))[0]
+                    producer, limit = (word >> 16) & 0x7F, (word & 0xFFFF) / 1000.0
+                    if limit:
+                        limit = self.clock.heartbeat_limit(limit)
+                        shortest = min(shortest, limit)
+                        heard = self._heartbeats.get(producer)
+                        if heard is not None and now - heard > limit and drive.state in POWERED:
+                            self._at_wall(now)
+                            self.events.append((self.cycle, f"{drive.name}: heartbeat of node {producer} lost"))
+                            self._fault(drive, "watchdog")
+                    deadline = self._rpdo_deadline(drive)
+                    if deadline and self.clock.paced:
+                        shortest = min(shortest, deadline)
+                        if drive.state is p.State.OPERATION_ENABLED and drive.last_command is not None \
+                                and now - drive.last_command > deadline:
+                            self._at_wall(now)
+                            quiet = f"{drive.name}: no RPDO for {1e3 * (now - drive.last_command):.1f} ms"
+                            self.events.append((self.cycle, quiet))
+                            self._fault(drive, "stale_command")
+            interval = max(shortest / 4.0, 0.001)
+
+    def _rpdo_deadline(self, drive: DriveNode) -> float:
+        """The drive's RPDO deadline, s: the shortest event timer of its enabled RPDOs (0: none)."""
+        timers = [q.event_timer_ms for q in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING)
+                  if q.event_timer_ms]
+        return min(timers) / 1000.0 if timers else 0.0
+
+    def _count_commands(self) -> None:
+        """Lockstep: a drive in operation enabled that got no RPDO in a served cycle counts it;
+        as many quiet cycles as its deadline holds periods are a fault (torque off, EMCY 0x8250)."""
+        for drive in self.drives:
+            deadline = self._rpdo_deadline(drive)
+            if drive.commanded or drive.state is not p.State.OPERATION_ENABLED:
+                drive.quiet_cycles = 0
+            else:
+                drive.quiet_cycles += 1
+                if deadline and drive.quiet_cycles * self.period >= deadline - 1e-9:
+                    self.events.append((self.cycle, f"{drive.name}: no RPDO for {drive.quiet_cycles} cycles"))
+                    self._fault(drive, "stale_command")
+            drive.commanded = False
 
     # -- the drive side of the profile -----------------------------------------------------------
     def _on_write(self, drive: DriveNode, index: int, data: bytes) -> None:
         """Writes to the object dictionary (SDO, or an RPDO decoded here): the state machine on
         the controlword, the mode display following the mode."""
         if index == p.CONTROLWORD:
+            before = drive.state
             drive.state = p.next_state(drive.state, struct.unpack("<H", data)[0])
             if drive.state is p.State.QUICK_STOP_ACTIVE:  # the emulated quick stop is immediate
                 drive.torque_units = 0
                 drive.state = p.after_quick_stop(drive.state)
+            if drive.state is p.State.OPERATION_ENABLED and before is not p.State.OPERATION_ENABLED:
+                drive.quiet_cycles, drive.last_command = 0, None
             self._publish_status(drive)
         elif index == p.MODES_OF_OPERATION:
             drive.node.data_store.setdefault(p.MODES_OF_OPERATION_DISPLAY, {})[0] = bytes(data)
@@ -192,6 +255,20 @@ class Cia402Emulator:
     @staticmethod
     def _publish_status(drive: DriveNode) -> None:
         drive.node.data_store.setdefault(p.STATUSWORD, {})[0] = struct.pack("<H", p.statusword(drive.state))
+
+    def _fault(self, drive: DriveNode, code: str) -> None:
+        """A drive fault: torque off, state fault, an EMCY with the error code (and 0x603F)."""
+        if drive.state is p.State.FAULT:
+            return
+        error = p.EMCY_CODES[code]
+        drive.state = p.State.FAULT
+        drive.torque_units = 0
+        drive.fault_code = error
+        drive.node.data_store.setdefault(p.ERROR_CODE, {})[0] = struct.pack("<H", error)
+        self._publish_status(drive)
+        self.events.append((self.cycle, f"{drive.name}: fault 0x{error:04X} ({code})"))
+        if not self.faults.silent(self.cycle) and drive.name not in self._absent:
+            drive.node.emcy.send(error, 0x01)
 
     # -- PDOs as configured in each node's object dictionary ------------------------------------
     def _pdos(self, node: canopen.LocalNode, communication: int, mapping: int) -> list[_Pdo]:
@@ -219,8 +296,10 @@ class Cia402Emulator:
             for k in range(1, count + 1):
                 word = struct.unpack("<I", node.get_data(mapping + n, k))[0]
                 entries.append((word >> 16, (word >> 8) & 0xFF, word & 0xFF))
-            fmt = "<" + "".join(_FORMATS[(bits, Cia402Emulator._signed(node, i, s))] for i, s, bits in entries)
-            pdos.append(_Pdo(cob_id & 0x7FF, tuple(entries), struct.Struct(fmt)))
+            timer = struct.unpack("<H", node.get_data(communication + n, 5))[0]
+            rails = tuple(struct.pack("<i" if bits == 32 else "<h", (1 << (bits - 1)) - 1) if i in _MEASURED else None
+                          for i, s, bits in entries)
+            pdos.append(_Pdo(cob_id & 0x7FF, tuple(entries), sum(bits for _, _, bits in entries) // 8, timer, rails))
         return pdos
 
     @staticmethod
@@ -242,81 +321,152 @@ class Cia402Emulator:
                     self._rpdo_subscriptions[key] = pdo.entries
 
     def _on_rpdo(self, drive: DriveNode, pdo: _Pdo, data: bytes) -> None:
-        if drive.node.nmt.state != "OPERATIONAL" or len(data) != pdo.layout.size:
+        if drive.node.nmt.state != "OPERATIONAL" or len(data) != pdo.size:
             return
-        for (index, subindex, bits), value in zip(pdo.entries, pdo.layout.unpack(data)):
-            raw = _FORMATS[(bits, value < 0 or self._signed(drive.node, index, subindex))]
-            drive.node.set_data(index, subindex, struct.pack("<" + raw, value))
+        with self._lock:
+            self._at_wall(time.monotonic())  # real time: the torque held so far acts up to now
+            drive.commanded, drive.last_command = True, time.monotonic()
+            offset = 0
+            for index, subindex, bits in pdo.entries:
+                drive.node.set_data(index, subindex, data[offset:offset + bits // 8])
+                offset += bits // 8
 
-    # -- the lockstep clock -----------------------------------------------------------------------
+    # -- the clock -----------------------------------------------------------------------------------
     def _on_sync(self, side: _BusSide) -> None:
         with self._lock:
+            now = time.monotonic()
             side.syncs += 1
             self._subscribe_rpdos(side)
-            if all(s.syncs > self.cycle for s in self.sides.values()):
+            if self.clock.paced:
+                self.clock.begin(now, self.twin.time)
+                behind = self.clock.keep_up(now, self.twin.time, self.period)
+                if behind:
+                    self.events.append((self.cycle, slip_note(behind)))
+                if side.syncs > self.cycle:  # the cycle's first SYNC: sample now, send on this bus
+                    self._at_wall(now)
+                    self._sample()
+                    self._begin_cycle()
+                if side.syncs == self.cycle:
+                    self._transmit(side)
+            elif all(s.syncs > self.cycle for s in self.sides.values()):
                 if self.cycle > 0:  # the first SYNC samples the initial state
-                    self._advance()
-                for fault in self.faults:
-                    if fault.kind == "drive_fault" and fault.start == self.cycle:
-                        self._fault(self.drives[int(fault.target[-1]) - 1], fault.code)
-                self.cycle += 1
-                if any(f.kind == "silent" and f.active(self.cycle - 1) for f in self.faults):
-                    for s in self.sides.values():
-                        for spec in s.nodes:
-                            s.network[spec.node_id].nmt.stop_heartbeat()
-                    return
+                    self._count_commands()
+                    self._plant_failed_with(self.twin.step(self.period, self._torques()))
+                    self._sample()
+                self._begin_cycle()
                 for s in self.sides.values():
                     self._transmit(s)
 
-    def _fault(self, drive: DriveNode, code: str) -> None:
-        """A drive fault: torque off, state fault, an EMCY with the error code (and 0x603F)."""
-        error = p.EMCY_CODES[code]
-        drive.state = p.State.FAULT
-        drive.torque_units = 0
-        drive.fault_code = error
-        drive.node.data_store.setdefault(p.ERROR_CODE, {})[0] = struct.pack("<H", error)
-        self._publish_status(drive)
-        drive.node.emcy.send(error, 0x01)
+    def _begin_cycle(self) -> None:
+        """The cycle's faults that start now; then the cycle is served."""
+        for fault in self.faults.starting("drive_fault", self.cycle):
+            self._fault(self.drives[int(fault.target[-1]) - 1], fault.code)
+        self.cycle += 1
+        if self.faults.silent(self.cycle - 1):
+            for s in self.sides.values():
+                for spec in s.nodes:
+                    self.node_of(spec).nmt.stop_heartbeat()
 
-    def _advance(self) -> None:
-        tau = np.array([d.torque_units * d.spec.newton_metres_per_unit if d.applying else 0.0 for d in self.drives])
-        self.plant.step(self.period, tau)
-        self._sample()
+    def _at_wall(self, now: float) -> None:
+        """Real time: the plant integrated up to wall time ``now`` with the torques held."""
+        if self.clock.paced:
+            t = self.clock.plant_time(now, self.twin.time)
+            self._plant_failed_with(self.twin.advance_to(t, self._torques))
+
+    def _torques(self) -> np.ndarray:
+        return np.array([d.torque_units * d.spec.newton_metres_per_unit if d.applying else 0.0 for d in self.drives])
+
+    def _plant_failed_with(self, error: str | None) -> None:
+        if error is not None:
+            self.events.append((self.cycle, f"plant: {error}"))
+            for drive in self.drives:
+                self._fault(drive, "encoder")
 
     def _sample(self) -> None:
-        values = self.plant.signals(self._signals)
-        sample = round(self.plant.time / self.period)
-        theta, omega, strain = self.sensors.measure(sample, values[0:6], values[6:12], values[12:20])
+        sample = self.twin.measure()
         for drive in self.drives:
             j = drive.spec.joint - 1
             store = drive.node.data_store
-            store.setdefault(p.POSITION_ACTUAL, {})[0] = struct.pack("<i", round(theta[j] / drive.spec.radians_per_count))
-            store.setdefault(p.VELOCITY_ACTUAL, {})[0] = struct.pack("<i", round(omega[j] / drive.spec.velocity_unit_rad_s))
-            applied = drive.torque_units if drive.applying else 0
-            store.setdefault(p.TORQUE_ACTUAL, {})[0] = struct.pack("<h", applied)
+            store.setdefault(p.POSITION_ACTUAL, {})[0] = struct.pack(
+                "<i", _saturate(sample.theta[j] / drive.spec.radians_per_count, 32))
+            store.setdefault(p.VELOCITY_ACTUAL, {})[0] = struct.pack(
+                "<i", _saturate(sample.omega[j] / drive.spec.velocity_unit_rad_s, 32))
+            store.setdefault(p.TORQUE_ACTUAL, {})[0] = struct.pack("<h", drive.torque_units if drive.applying else 0)
         amplifier = self.description.amplifier
-        counts = np.clip(np.round(strain / amplifier.strain_per_count), -32768, 32767).astype(int)
-        node = self._amplifier_node()
+        store = self.node_of(amplifier).data_store.setdefault(p.ANALOG_INPUT_16, {})
         for k in range(8):
-            node.data_store.setdefault(p.ANALOG_INPUT_16, {})[k + 1] = struct.pack("<h", int(counts[k]))
-
-    def _amplifier_node(self) -> canopen.LocalNode:
-        amplifier = self.description.amplifier
-        return self.sides[amplifier.bus].network[amplifier.node_id]
+            store[k + 1] = struct.pack("<h", _saturate(sample.strain[k] / amplifier.strain_per_count, 16))
 
     def _transmit(self, side: _BusSide) -> None:
-        """Every synchronous TPDO of the operational nodes on ``side``, from their mapping."""
+        """Every synchronous TPDO of the operational nodes on ``side``, from their mapping, as
+        the cycle's faults let them go."""
         cycle = self.cycle - 1
-        dropped = {f.target for f in self.faults if f.kind == "drop" and f.active(cycle)}
+        faults = self.faults
+        if faults.silent(cycle):
+            return
+        if faults.bus_off(cycle):
+            side.network.bus.send(bus_off_frame())
+        for late in [late for late in self._late if late[0] <= cycle and late[1] == side.name]:
+            self._late.remove(late)
+            self._send_late(side, late[2], late[3])
         for spec in side.nodes:
-            node = side.network[spec.node_id]
-            name = "amplifier" if isinstance(spec, Amplifier) else f"joint{spec.joint}"
-            if node.nmt.state != "OPERATIONAL" or name in dropped:
+            node = self.node_of(spec)
+            name = self._name_of(spec)
+            if node.nmt.state != "OPERATIONAL" or (faults and faults.on("drop", name, cycle)):
                 continue
             for pdo in self._pdos(node, p.TPDO_COMMUNICATION, p.TPDO_MAPPING):
-                values = [struct.unpack("<" + _FORMATS[(bits, self._signed(node, i, s))], node.get_data(i, s))[0]
-                          for i, s, bits in pdo.entries]
-                side.network.send_message(pdo.cob_id, pdo.layout.pack(*values))
+                data = b"".join(_stored(node, i, s)[:bits // 8] for i, s, bits in pdo.entries)
+                if faults:
+                    data = self._faulted(name, pdo, data, cycle, side)
+                    if data is None:
+                        continue
+                side.network.send_message(pdo.cob_id, data)
 
-    def node_of(self, spec: Drive | Amplifier) -> canopen.LocalNode:
-        return self.sides[spec.bus].network[spec.node_id]
+    def _faulted(self, name: str, pdo: _Pdo, data: bytes, cycle: int, side: _BusSide) -> bytes | None:
+        """A TPDO's data as the active faults make it (None: held back for later)."""
+        faults = self.faults
+        if faults.on("freeze", name, cycle):
+            data = faults.frozen(f"{name}:0x{pdo.cob_id:03X}", data)
+        if faults.on("out_of_range", name, cycle):
+            chunks, offset = [], 0
+            for (_, _, bits), rail in zip(pdo.entries, pdo.rails):
+                chunks.append(rail if rail is not None else data[offset:offset + bits // 8])
+                offset += bits // 8
+            data = b"".join(chunks)
+        delay = faults.delay(name, cycle)
+        if delay > 0 and self.clock.paced:
+            timer = threading.Timer(delay, self._send_late, (side, pdo.cob_id, data))
+            timer.daemon = True
+            timer.start()
+            return None
+        if delay > 0:  # lockstep: the cycles the delay spans, sent then before that cycle's own
+            self._late.append((cycle + max(1, math.ceil(delay / self.period - 1e-9)), side.name, pdo.cob_id, data))
+            return None
+        return data
+
+    def _send_late(self, side: _BusSide, cob_id: int, data: bytes) -> None:
+        try:
+            side.network.send_message(cob_id, data)
+        except can.CanError as error:
+            self.events.append((self.cycle, f"late TPDO 0x{cob_id:03X}: {error}"))
+
+    @staticmethod
+    def _name_of(spec: Drive | Amplifier) -> str:
+        return "amplifier" if isinstance(spec, Amplifier) else f"joint{spec.joint}"
+
+
+def _stored(node: canopen.LocalNode, index: int, subindex: int) -> bytes:
+    """The object's value as the node holds it, without the library's per-read callbacks."""
+    entry = node.data_store.get(index)
+    if entry is not None and subindex in entry:
+        return entry[subindex]
+    return node.get_data(index, subindex)
+
+
+def _saturate(value: float, bits: int) -> int:
+    """``value`` rounded to a signed integer of ``bits``, held at the type's limits as a
+    converter at its rail is (a NaN reads as the top)."""
+    top = (1 << (bits - 1)) - 1
+    if not math.isfinite(value):
+        return top if not value < 0 else -top - 1
+    return min(max(round(value), -top - 1), top)

@@ -15,8 +15,9 @@ deadline (frames of an earlier cycle are drained first), the controller's step, 
 from __future__ import annotations
 
 import logging
-import queue
+import math
 import struct
+import threading
 import time
 from dataclasses import dataclass
 
@@ -48,12 +49,26 @@ class Sample:
     strain: np.ndarray
     torque: np.ndarray  # applied, N m
     states: tuple[p.State | None, ...]
+    position_counts: np.ndarray  # 0x6064 of each drive, as sent
+    rails: tuple[str, ...] = ()  # the inputs at their type's limit ("joint 2 position", "gauge 3")
 
 
 _POSITION = struct.Struct("<ii")  # TPDO 1 of a drive
 _STATUS = struct.Struct("<Hh")  # TPDO 2 of a drive
 _INPUTS = struct.Struct("<hhhh")  # TPDO 1 and 2 of the amplifier
 _COMMAND = struct.Struct("<Hh")  # RPDO 1 of a drive
+_RAIL32, _RAIL16 = (2**31 - 1, -(2**31)), (2**15 - 1, -(2**15))
+
+
+class _ErrorFrames(can.Listener):
+    """Error frames on one bus (canopen's listener drops them), for the adapter's bus checks."""
+
+    def __init__(self, bus: str, frames: list):
+        self.bus, self.frames = bus, frames
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.frames.append((self.bus, msg.arbitration_id))
 
 
 class Cia402Master:
@@ -69,8 +84,13 @@ class Cia402Master:
         self.master_id = master_id
         self.networks: dict[str, canopen.Network] = {}
         self.nodes: dict[int, canopen.RemoteNode] = {}
-        self._frames: queue.SimpleQueue = queue.SimpleQueue()
         self.emergencies: list[tuple[int, bytes]] = []  # (node id, EMCY data) as they came
+        self.error_frames: list[tuple[str, int]] = []  # (bus, error class bits) as they came
+        self.missing: set[tuple[str, int]] = set()  # the last cycle's (bus, COB-ID) not in, or in twice
+        self._cycle_lock = threading.Lock()
+        self._cycle_frames: dict[tuple[str, int], bytes] = {}
+        self._mixed: set[tuple[str, int]] = set()
+        self._complete = threading.Event()
         self._heartbeat_task = None
         for name in self.description.buses:
             network = Network(buses[name])
@@ -98,8 +118,18 @@ class Cia402Master:
                                   lambda can_id, data, timestamp: self.emergencies.append((can_id & 0x7F, bytes(data))))
             for bus, cob_id in self._expected:
                 if bus == name:
-                    network.subscribe(cob_id, lambda can_id, data, timestamp, b=name: self._frames.put((b, can_id,
-                                                                                                          bytes(data))))
+                    network.subscribe(cob_id, lambda can_id, data, timestamp, b=name: self._on_tpdo(b, can_id, data))
+            network.notifier.add_listener(_ErrorFrames(name, self.error_frames))
+
+    def _on_tpdo(self, bus: str, cob_id: int, data: bytes) -> None:
+        """A TPDO of the cycle (canopen's notifier thread): the loop wakes once, when the set is complete."""
+        key = (bus, cob_id)
+        with self._cycle_lock:
+            if key in self._cycle_frames:
+                self._mixed.add(key)  # a second one in a cycle: a late frame of an earlier cycle came in too
+            self._cycle_frames[key] = bytes(data)
+            if len(self._cycle_frames) == len(self._expected):
+                self._complete.set()
 
     def start_heartbeat(self) -> None:
         """The master's heartbeat (operational) on every bus, sent by python-can's periodic task
@@ -160,8 +190,16 @@ class Cia402Master:
                          timeout - (deadline - now), timeout)
                 report += 5.0
 
-    def configure(self) -> None:
-        """Every node pre-operational and configured by SDO, then operational."""
+    def configure(self, period: float = 0.002, rpdo_timeout_cycles: int = 3) -> None:
+        """Every node pre-operational and configured by SDO, then operational. Each drive's
+        RPDO deadline (event timer, 0x1400 sub 5) is ``rpdo_timeout_cycles`` control periods
+        of ``period`` s, in whole milliseconds."""
+        if not (isinstance(rpdo_timeout_cycles, int) and rpdo_timeout_cycles >= 1):
+            raise ValueError(f"rpdo_timeout_cycles = {rpdo_timeout_cycles!r}: a whole number of cycles >= 1")
+        deadline_ms = math.ceil(rpdo_timeout_cycles * period * 1000 - 1e-9)
+        if not 1 <= deadline_ms <= 65535:
+            raise ValueError(f"RPDO deadline {rpdo_timeout_cycles} x {period!r} s = {deadline_ms} ms: the event "
+                             "timer holds 1 to 65535 ms")
         for network in self.networks.values():
             network.nmt.state = "PRE-OPERATIONAL"  # broadcast
         beat = self.description.heartbeat
@@ -177,7 +215,7 @@ class Cia402Master:
             if mode != p.CYCLIC_SYNCHRONOUS_TORQUE:
                 raise LinkError(drive.node_id, f"modes of operation display (0x6061) reads {mode}, not 10 "
                                                "(cyclic synchronous torque)")
-            self._map(node, node.rpdo, p.DRIVE_RPDOS, p.RPDO_BASES)
+            self._map(node, node.rpdo, p.DRIVE_RPDOS, p.RPDO_BASES, event_timer=deadline_ms)
             self._map(node, node.tpdo, p.DRIVE_TPDOS, p.TPDO_BASES)
             self._heartbeats(drive.node_id, beat)
         amplifier = self.description.amplifier
@@ -227,8 +265,9 @@ class Cia402Master:
         if device & 0xFFFF != expected & 0xFFFF:
             raise LinkError(node_id, f"device type (0x1000) 0x{device:08X}: not a CiA {expected & 0xFFFF} device")
 
-    def _map(self, node: canopen.RemoteNode, maps, layout, bases) -> None:
-        """The node's four PDOs of one direction as ``layout`` says, the others disabled."""
+    def _map(self, node: canopen.RemoteNode, maps, layout, bases, event_timer: int = 0) -> None:
+        """The node's four PDOs of one direction as ``layout`` says, the others disabled; the
+        used ones with ``event_timer`` ms (a TPDO's period, an RPDO's deadline; 0: none)."""
         wanted = dict(layout)
 
         def save():
@@ -242,6 +281,7 @@ class Cia402Master:
                     for index, subindex, bits in wanted[n]:
                         pdo.add_variable(index, subindex, bits)
                     pdo.trans_type = p.SYNCHRONOUS
+                    pdo.event_timer = event_timer
                 pdo.save()
 
         self._sdo(node.id, lambda _: save())
@@ -257,15 +297,22 @@ class Cia402Master:
     # -- the cycle -----------------------------------------------------------------------------------
     def sample(self, timeout: float) -> Sample | None:
         """A SYNC on every bus and the cycle's TPDOs (None if they are not all in by ``timeout``
-        seconds; frames of an earlier cycle are drained first)."""
-        while True:
-            try:
-                self._frames.get_nowait()
-            except queue.Empty:
-                break
+        seconds, or one came twice: a late frame of an earlier cycle mixed in; ``missing`` names
+        them). Frames of an earlier cycle that came before this SYNC are dropped."""
+        with self._cycle_lock:
+            self._cycle_frames = {}
+            self._mixed = set()
+            self._complete.clear()
         for network in self.networks.values():
             network.send_message(p.SYNC_COB_ID, b"")
-        return self._collect(time.monotonic() + timeout)
+        complete = self._complete.wait(timeout)
+        with self._cycle_lock:
+            frames, mixed = self._cycle_frames, self._mixed
+            self._cycle_frames = {}
+        self.missing = (set(self._expected) - set(frames)) | mixed
+        if not complete or mixed:
+            return None
+        return self._decode(frames)
 
     def command(self, tau_units: list[int], controlwords: list[int]) -> None:
         """Each drive's controlword and target torque (per mille of its rated torque), acted on
@@ -273,34 +320,29 @@ class Cia402Master:
         for drive, word, units in zip(self.description.drives, controlwords, tau_units):
             self.networks[drive.bus].send_message(p.RPDO_BASES[0] + drive.node_id, _COMMAND.pack(int(word), int(units)))
 
-    def _collect(self, deadline: float) -> Sample | None:
+    def _decode(self, frames: dict[tuple[str, int], bytes]) -> Sample:
         drives = self.description.drives
         counts = np.zeros((2, 6), dtype=np.int64)
         torque = np.zeros(6, dtype=np.int64)
         words = [None] * 6
-        inputs = [None, None]
-        missing = self.missing = set(self._expected)
-        while missing:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return None
-            try:
-                bus, cob_id, data = self._frames.get(timeout=left)
-            except queue.Empty:
-                return None
-            what, position = self._expected[(bus, cob_id)]
-            missing.discard((bus, cob_id))
+        inputs = [(), ()]
+        for key, data in frames.items():
+            what, position = self._expected[key]
             if what == "position":
                 counts[:, position] = _POSITION.unpack(data)
             elif what == "status":
                 words[position], torque[position] = _STATUS.unpack(data)
             else:
                 inputs[position] = _INPUTS.unpack(data)
+        gauges = inputs[0] + inputs[1]
+        rails = tuple(f"joint {j + 1} {what}" for what, row in (("position", counts[0]), ("velocity", counts[1]))
+                      for j in np.flatnonzero(np.isin(row, _RAIL32))) + \
+            tuple(f"gauge {k + 1}" for k, g in enumerate(gauges) if g in _RAIL16)
         theta = np.array([c * d.radians_per_count for c, d in zip(counts[0], drives)])
         omega = np.array([c * d.velocity_unit_rad_s for c, d in zip(counts[1], drives)])
-        strain = np.array(inputs[0] + inputs[1], dtype=float) * self.description.amplifier.strain_per_count
+        strain = np.array(gauges, dtype=float) * self.description.amplifier.strain_per_count
         applied = np.array([t * d.newton_metres_per_unit for t, d in zip(torque, drives)])
-        return Sample(theta, omega, strain, applied, tuple(p.state_of(w) for w in words))
+        return Sample(theta, omega, strain, applied, tuple(p.state_of(w) for w in words), counts[0].copy(), rails)
 
     def shutdown(self, timeout: float) -> list[str]:
         """Every stop path's end: quick stop with zero torque (one cycle, so that the drives act
