@@ -93,11 +93,11 @@ def cia402_costs(repeats: int, cycles: int) -> dict[str, float]:
             struct.pack("<Hh", 0x0237, 15) if what == "status" else struct.pack("<hhhh", 10, -20, 30, -40)
         frames.append((bus, cob_id, data))
 
-    def decode():
+    def decode():  # each frame as canopen's notifier thread hands it over, then the cycle's set decoded
         for _ in range(cycles):
             for frame in frames:
-                master._frames.put(frame)
-            master._collect(time.monotonic() + 1.0)
+                master._on_tpdo(*frame)
+            master._close_cycle(1.0)
 
     units = [100, -200, 300, -400, 500, -600]
     words = [p.Command.ENABLE_OPERATION] * 6
@@ -108,11 +108,10 @@ def cia402_costs(repeats: int, cycles: int) -> dict[str, float]:
 
     def cycle():
         for _ in range(cycles):
-            for network in master.networks.values():
-                network.send_message(p.SYNC_COB_ID, b"")
+            master._open_cycle()
             for frame in frames:
-                master._frames.put(frame)
-            master._collect(time.monotonic() + 1.0)
+                master._on_tpdo(*frame)
+            master._close_cycle(1.0)
             master.command(units, words)
 
     # the library's own decoding of one TPDO (position and velocity actual)

@@ -66,6 +66,13 @@ def _run(args: argparse.Namespace) -> int:
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
     print(summary_table(summary))
     print(f"results, metrics.json and figures in {out}/")
+    if args.animate:
+        from .animate import animate_file
+
+        for setting, scenarios in summary.items():
+            for name, entry in scenarios.items():
+                if entry.get("simulated_time", 0.0) > 0.0:  # a run that did not start has no rows
+                    print(f"animation: {animate_file(out / setting / f'{name}.csv')}")
     # a scenario that stops mid-run (the plant leaving its workspace) is a result; one that
     # could not start (bad parameters) is an error
     return 2 if any(m.get("simulated_time", 0.0) == 0.0 for s in summary.values() for m in s.values()) else 0
@@ -105,6 +112,12 @@ def _stability(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"figure: {args.figure}")
     return 0 if report.stable else 3
+
+
+def _animate(args: argparse.Namespace) -> int:
+    from .animate import main as animate
+
+    return animate(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,7 +162,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--observer-bandwidth", type=float, default=20.0,
                      help="the payload observer's bandwidth, Hz (default: 20; at most a quarter of the sample rate)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--animate", action="store_true", help="also write a GIF of each run beside its table "
+                     "(see coflex animate; default: off)")
     run.set_defaults(run=_run)
+
+    from .animate import add_arguments as add_animate_arguments
+
+    animate = sub.add_parser("animate", help="animate a run: the arms, their beams' deflection (exaggerated), "
+                             "the payload and its desired pose, from a coflex run table or a hil.csv")
+    add_animate_arguments(animate)
+    animate.set_defaults(run=_animate)
 
     stable = sub.add_parser("stability", help="linear stability of the sampled closed loop (plant, hold, "
                             "controller, estimator): spectral radius, least stable modes, margin")

@@ -83,6 +83,42 @@ def drift_at_rest() -> Path:
     return _replace_between(HERE / "controller.md", "drift", "\n".join(rows))
 
 
+def scenarios() -> Path:
+    """The paper's four scenarios in the direct loop, both settings (controller.md's table)."""
+    import sys
+
+    sys.path.insert(0, str(HERE.parent / "benchmarks"))
+    from paper_scenarios import table
+
+    return _replace_between(HERE / "controller.md", "scenarios", table(walls=False))
+
+
+def main_job() -> Path:
+    """``coflex run`` with its defaults, through the FMUs: the README's summary table, the
+    figures after the paper's Figures 3-6, and the animation of the adaptive scenario."""
+    import shutil
+    import tempfile
+
+    from coflex.animate import animate_file
+    from coflex.run import RunSettings, run_scenarios
+    from fmus.build import build_fmus
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        summary = run_scenarios(build_fmus(out / "fmus"), out / "results", RunSettings(), quiet=True)
+        for name in ("fig3_4_payload_paths.png", "fig5_tracking_errors.png", "fig6_parameter_estimates.png"):
+            shutil.copy(out / "results" / name, HERE / name)
+        animate_file(out / "results" / "paper" / "adaptive.csv", HERE / "adaptive.gif", fps=10)
+    rows = ["| setting | scenario | RMS position error (mm) | max (mm) | RMS orientation error (mrad) "
+            "| peak torque (N m) | final m_hat (kg) | completed |", "|---|---|---|---|---|---|---|---|"]
+    for setting, runs in summary.items():
+        for name, m in runs.items():
+            rows.append(f"| {setting} | {name} | {m['rms_position_error_mm']:.2f} | {m['max_position_error_mm']:.2f} "
+                        f"| {m['rms_orientation_error_mrad']:.2f} | {m['peak_torque_nm']:.2f} "
+                        f"| {m['final_a_hat'][0]:.1f} | {'yes' if m['completed'] else 'no'} |")
+    return _replace_between(HERE.parent / "README.md", "main-job", "\n".join(rows))
+
+
 def _replace_between(path: Path, name: str, text: str) -> Path:
     """Put ``text`` between the ``<!-- name: begin -->`` and ``<!-- name: end -->`` lines of ``path``."""
     begin, end = f"<!-- {name}: begin (python docs/figures.py) -->", f"<!-- {name}: end -->"
@@ -94,7 +130,7 @@ def _replace_between(path: Path, name: str, text: str) -> Path:
 
 
 FIGURES = {"stability_m_hat": stability_against_m_hat, "stability_payload_mass": stability_against_payload_mass,
-           "drift_at_rest": drift_at_rest}
+           "drift_at_rest": drift_at_rest, "scenarios": scenarios, "main_job": main_job}
 
 
 def main() -> None:

@@ -63,6 +63,12 @@ class Model:
     def dof(self) -> int:
         return 3 + 4 * self.n
 
+    @property
+    def strain_matrix(self) -> np.ndarray:
+        """(4, 2, n): the gauges' surface strains (h/2) kappa of each beam = row . q_beam
+        (the plant's strain outputs; readers of recorded strains invert it)."""
+        return 0.5 * self.parameters.beam_thickness * self.gauge_curvature
+
     def elastic_slice(self, body: int) -> slice:
         """Positions of body ``body`` (0..3 = B1, B2, B5, B4) in the plant's z (in every chart)."""
         return slice(3 + body * self.n, 3 + (body + 1) * self.n)

@@ -108,7 +108,7 @@ class Plant:
         self._packed = chain.pack(self._chain)
         self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
         # (h/2) kappa at the two gauges of each beam, (4, 2, n): strain from the modal coordinates
-        self._strain_matrix = np.ascontiguousarray(0.5 * p.beam_thickness * self.model.gauge_curvature)
+        self._strain_matrix = np.ascontiguousarray(self.model.strain_matrix)
         self._zero_torque = np.zeros(6)
         self._zero_rate = np.zeros(self.dof)
         # the integrator's last evaluation, valid for the state it produced (see plant.integrator)

@@ -305,6 +305,7 @@ def test_in_real_time_a_stalled_loop_whose_heartbeat_goes_on_faults_the_drives_b
         master.enable()
         master.start_heartbeat()
         start = time.monotonic()
+        first = (start, start)
         for k in range(100):
             time.sleep(max(0.0, start + k * PERIOD - time.monotonic()))
             before = time.monotonic()

@@ -11,7 +11,7 @@ from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 from controller import Controller, ControllerConfig, Measurements
 from controller.trajectory import DesiredState
 from plant import Plant, default_parameters
-from tests.conftest import spatial_cross, spatial_mass_matrix
+from tests.helpers import spatial_cross, spatial_mass_matrix
 
 
 def _payload_acceleration(a, rho, rho_rate, tau_hat):

@@ -15,7 +15,7 @@ from controller import (
 )
 from controller.config import IMPLEMENTATIONS, adaptation_gain, feedback_gain, true_payload_parameters
 from plant import Plant, default_parameters
-from tests.conftest import circle_pose, spatial_cross, spatial_mass_matrix
+from tests.helpers import circle_pose, spatial_cross, spatial_mass_matrix
 
 
 def _spatial(a, nu_dot, nu_r, nu):

@@ -14,7 +14,7 @@ from scipy.optimize import brentq
 from plant import Plant, default_parameters
 from plant.modal import modal_analysis
 from plant.model import build_model
-from tests.conftest import circle_pose, rotation
+from tests.helpers import circle_pose, rotation
 from tests.reference.fe_chain import converged_frequencies
 
 

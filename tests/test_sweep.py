@@ -382,7 +382,7 @@ def test_metric_names_cover_coflex_runs_metrics():
 
 def test_a_worker_that_cannot_read_the_clients_fmus_builds_its_own_of_the_same_content(fmus, tmp_path,
                                                                                         monkeypatch):
-    from coflex import sweep
+    from coflex.sweep import tasks as sweep  # the module whose _warm_up and _PREPARED prepared_fmus uses
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(sweep, "_warm_up", lambda paths: None)  # no FMU loaded in this process

@@ -43,6 +43,7 @@ from ..adapter import (
     stop_of,
 )
 from ..controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
+from ..realtime import LatencyTuning
 from . import profile as p
 from .description import BusDescription
 from .master import Cia402Master, LinkError
@@ -84,7 +85,10 @@ class Cia402Adapter:
         controller = None
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         reason, detail = StopReason.completed, ""
+        tuning = LatencyTuning(s.latency)  # PM QoS, and the scheduler settings asked for, while it runs
         try:
+            tuning.__enter__()
+            summary.latency_tuning = dict(tuning.applied)
             self.master.connect()
             try:
                 self.master.wait_ready(s.ready_timeout)
@@ -106,6 +110,7 @@ class Cia402Adapter:
             for problem in problems:
                 summary.faults.append({"cycle": self._cycle, "reason": "shutdown", "detail": problem})
             self.master.disconnect()
+            tuning.__exit__(None, None, None)
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
             if controller is not None:

@@ -106,6 +106,9 @@ class Cia402Emulator:
                  faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep"):
         self.description = description or BusDescription.load()
         self.faults = FaultInjector(faults, kinds=FAULT_KINDS, targets=TARGETS, codes=p.EMCY_CODES, protocol="CiA 402")
+        for fault in self.faults.faults:
+            if fault.kind == "drive_fault" and fault.target == "amplifier":
+                raise ValueError("fault drive_fault:amplifier: a drive fault names a drive, joint1 .. joint6")
         missing = set(self.description.buses) - set(buses)
         if missing:
             raise ValueError(f"no CAN bus given for {sorted(missing)}: the description's buses are "

@@ -299,12 +299,20 @@ class Cia402Master:
         """A SYNC on every bus and the cycle's TPDOs (None if they are not all in by ``timeout``
         seconds, or one came twice: a late frame of an earlier cycle mixed in; ``missing`` names
         them). Frames of an earlier cycle that came before this SYNC are dropped."""
+        self._open_cycle()
+        return self._close_cycle(timeout)
+
+    def _open_cycle(self) -> None:
+        """Frames that came so far are dropped; the SYNCs go out."""
         with self._cycle_lock:
             self._cycle_frames = {}
             self._mixed = set()
             self._complete.clear()
         for network in self.networks.values():
             network.send_message(p.SYNC_COB_ID, b"")
+
+    def _close_cycle(self, timeout: float) -> Sample | None:
+        """The cycle's frames once complete (None after ``timeout`` s, or if mixed)."""
         complete = self._complete.wait(timeout)
         with self._cycle_lock:
             frames, mixed = self._cycle_frames, self._mixed
@@ -322,27 +330,28 @@ class Cia402Master:
 
     def _decode(self, frames: dict[tuple[str, int], bytes]) -> Sample:
         drives = self.description.drives
-        counts = np.zeros((2, 6), dtype=np.int64)
-        torque = np.zeros(6, dtype=np.int64)
-        words = [None] * 6
+        positions, velocities, torques, words = [0] * 6, [0] * 6, [0] * 6, [0] * 6
         inputs = [(), ()]
         for key, data in frames.items():
-            what, position = self._expected[key]
+            what, j = self._expected[key]
             if what == "position":
-                counts[:, position] = _POSITION.unpack(data)
+                positions[j], velocities[j] = _POSITION.unpack(data)
             elif what == "status":
-                words[position], torque[position] = _STATUS.unpack(data)
+                words[j], torques[j] = _STATUS.unpack(data)
             else:
-                inputs[position] = _INPUTS.unpack(data)
+                inputs[j] = _INPUTS.unpack(data)
         gauges = inputs[0] + inputs[1]
-        rails = tuple(f"joint {j + 1} {what}" for what, row in (("position", counts[0]), ("velocity", counts[1]))
-                      for j in np.flatnonzero(np.isin(row, _RAIL32))) + \
-            tuple(f"gauge {k + 1}" for k, g in enumerate(gauges) if g in _RAIL16)
-        theta = np.array([c * d.radians_per_count for c, d in zip(counts[0], drives)])
-        omega = np.array([c * d.velocity_unit_rad_s for c, d in zip(counts[1], drives)])
+        rails = ()
+        if any(c in _RAIL32 for c in positions + velocities) or any(g in _RAIL16 for g in gauges):
+            rails = tuple(f"joint {j + 1} {what}" for what, row in (("position", positions), ("velocity", velocities))
+                          for j, c in enumerate(row) if c in _RAIL32) + \
+                tuple(f"gauge {k + 1}" for k, g in enumerate(gauges) if g in _RAIL16)
+        theta = np.array([c * d.radians_per_count for c, d in zip(positions, drives)])
+        omega = np.array([c * d.velocity_unit_rad_s for c, d in zip(velocities, drives)])
         strain = np.array(gauges, dtype=float) * self.description.amplifier.strain_per_count
-        applied = np.array([t * d.newton_metres_per_unit for t, d in zip(torque, drives)])
-        return Sample(theta, omega, strain, applied, tuple(p.state_of(w) for w in words), counts[0].copy(), rails)
+        applied = np.array([t * d.newton_metres_per_unit for t, d in zip(torques, drives)])
+        return Sample(theta, omega, strain, applied, tuple(p.state_of(w) for w in words),
+                      np.array(positions, dtype=np.int64), rails)
 
     def shutdown(self, timeout: float) -> list[str]:
         """Every stop path's end: quick stop with zero torque (one cycle, so that the drives act

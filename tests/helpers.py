@@ -1,0 +1,41 @@
+"""Helpers the test modules share: the paper's operators and testbed.md's trajectory, written
+here independently of the code under test."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotation(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def circle_pose(t: float) -> np.ndarray:
+    """The desired payload pose of testbed.md's trajectory, written here independently."""
+    period = 4.0
+    if t <= period:
+        psi = np.pi / 2 + np.pi * t / period - np.sin(np.pi * t / period)
+    elif t <= 4 * period:
+        psi = np.pi / 2 + np.pi + 2 * np.pi * (t - period) / period
+    else:
+        u = 5 * period - t
+        psi = 9 * np.pi - (np.pi / 2 + np.pi * u / period - np.sin(np.pi * u / period))
+    return np.array([-0.3 + 0.15 * np.cos(psi), 0.75 + 0.15 * np.sin(psi), 0.0])
+
+
+def skew(v) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def spatial_mass_matrix(a) -> np.ndarray:
+    """The paper's 6 x 6 M = [[m 1, -c^x], [c^x, J]] for planar a = (m, c_x, c_y, J_zz)."""
+    m, c_x, c_y, j = a
+    c = np.array([c_x, c_y, 0.0])
+    return np.block([[m * np.eye(3), -skew(c)], [skew(c), np.diag([1.0, 1.0, j])]])
+
+
+def spatial_cross(nu6) -> np.ndarray:
+    """The paper's 6-D cross operator nu^(x) = [[w^x, 0], [v^x, w^x]]."""
+    v, w = nu6[:3], nu6[3:]
+    return np.block([[skew(w), np.zeros((3, 3))], [skew(v), skew(w)]])
