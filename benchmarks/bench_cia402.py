@@ -20,11 +20,10 @@ import time
 
 import can
 import canopen
-
-from hil import Protocol
-from hil.cia402 import profile as p
-from hil.cia402.description import BusDescription
-from hil.cia402.master import Cia402Master
+from coflex.hil import Protocol
+from coflex.hil.cia402 import profile as p
+from coflex.hil.cia402.description import BusDescription
+from coflex.hil.cia402.master import Cia402Master
 
 
 def _median_us(run, repeats: int, count: int) -> float:

@@ -34,7 +34,7 @@ STEP = 0.002
 
 def plant_alone(torques: np.ndarray) -> float:
     """Wall time of stepping the plant on ``torques`` (one row per 2 ms step), outputs each step."""
-    from plant import Plant
+    from coflex.plant import Plant
 
     plant = Plant()
     signals = np.empty(28)
@@ -73,7 +73,7 @@ def plant_fmu(unzipdir: Path, torques: np.ndarray) -> float:
 
 def cosimulation(fmus, cache: Path, testbed: bool) -> tuple[float, np.ndarray]:
     """Wall time of the adaptive scenario through both FMUs (initialization included), and its table."""
-    from fmus.master import CoSimulation
+    from coflex.fmus.master import CoSimulation
 
     parameters = {"Controller": {"mode": "adaptive"}, **({"Plant": {"sensor_model": True}} if testbed else {})}
     simulation = CoSimulation(fmus, parameters=parameters, cache=cache)
@@ -86,7 +86,7 @@ def cosimulation(fmus, cache: Path, testbed: bool) -> tuple[float, np.ndarray]:
 
 def controller_alone(inputs: np.ndarray) -> float:
     """Wall time of the Controller.fmu's law (its defaults) on the recorded inputs, one sample each."""
-    from controller import Controller, ControllerConfig
+    from coflex.controller import Controller, ControllerConfig
 
     controller = Controller(ControllerConfig(mode="adaptive", implementation="compiled"))
     start = time.perf_counter()
@@ -106,8 +106,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
 
-    from fmus.build import build_fmus
-    from fmus.master import extracted
+    from coflex.fmus.build import build_fmus
+    from coflex.fmus.master import extracted
 
     start = time.perf_counter()
     fmus = build_fmus(Path(tempfile.mkdtemp()) / "fmus")

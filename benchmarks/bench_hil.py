@@ -32,8 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from controller.config import IMPLEMENTATIONS
+from coflex.controller.config import IMPLEMENTATIONS
 
 
 @dataclass(frozen=True)
@@ -70,8 +69,8 @@ class Run:
 def measure(fmu: Path, protocol_name: str, spec: Run, cycles: int, rate: float, parameters: dict) -> dict:
     """One run of ``cycles`` against the emulator, in a thread of this interpreter or as
     ``coflex emulate`` in its own process."""
-    from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
-    from hil.realtime import LatencySettings
+    from coflex.hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
+    from coflex.hil.realtime import LatencySettings
 
     protocol = Protocol.load(protocol_name)
     # a drive watchdog of 0.1 s and no stop on misses: the benchmark counts the misses
@@ -117,7 +116,7 @@ def measure(fmu: Path, protocol_name: str, spec: Run, cycles: int, rate: float, 
 def paced(rate: float, cycles: int, work) -> np.ndarray:
     """``work()`` once per period, paced as the adapter paces its cycles (sleep, then spin the
     last 0.2 ms), with PM QoS; us per call."""
-    from hil.realtime import LatencyTuning
+    from coflex.hil.realtime import LatencyTuning
 
     times = np.empty(cycles)
     with LatencyTuning():
@@ -137,8 +136,8 @@ def paced(rate: float, cycles: int, work) -> np.ndarray:
 def reference(fmu: Path, rate: float, cycles: int, parameters: dict) -> np.ndarray:
     """Controller.fmu's doStep alone, paced like the loop: the machine's own jitter on a fixed
     piece of the cycle's work (us per step)."""
-    from hil.controller_link import ControllerLink
-    from plant.testbed import INITIAL_JOINT_ANGLES_DEG
+    from coflex.hil.controller_link import ControllerLink
+    from coflex.plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
     link = ControllerLink(fmu, 1.0 / rate, {**parameters, "sample_period": 1.0 / rate})
     sensors = np.zeros(20)
@@ -154,8 +153,7 @@ def bus_floor(protocol_name: str, rate: float, cycles: int) -> np.ndarray:
     frames made beforehand, the torque frames out; no decoding, no controller, no plant. What
     this machine's thread wake-ups and the bus cost before either end does any work (us)."""
     import can
-
-    from hil import Protocol, open_bus
+    from coflex.hil import Protocol, open_bus
 
     protocol = Protocol.load(protocol_name)
     channel = f"bench-floor-{random.randint(0, 1 << 30)}"
@@ -208,10 +206,10 @@ def main() -> None:
                              "four; socketcan@vcan0:realtime:qos where the kernel has vcan)")
     args = parser.parse_args()
     runs = [Run.parse(item) for item in args.runs.split(",")]
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     fmu = build_fmus(Path(tempfile.mkdtemp()) / "fmus")["Controller"]
-    from hil import Protocol, can_budget
+    from coflex.hil import Protocol, can_budget
 
     protocol = Protocol.load(args.protocol)
     wire = can_budget(protocol, args.rate, 1e6, fd=protocol.fd).cycle_bus_time * 1e6

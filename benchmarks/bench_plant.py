@@ -114,7 +114,7 @@ def main() -> None:
     modes = args.modes_per_beam
 
     start = time.perf_counter()
-    import plant
+    from coflex import plant
     packages = {"old": baseline_plant(args.baseline), "new": plant}
     for package in packages.values():  # compile or load the cached kernels
         p = package.Plant(package.default_parameters(modes_per_beam=modes))

@@ -15,9 +15,10 @@ import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+from coflex.plant import SensorModel
+from coflex.plant.testbed import PAYLOAD_MASS
+
 from coflex.closed_loop import run_closed_loop, scenario_config
-from plant import SensorModel
-from plant.testbed import PAYLOAD_MASS
 
 EXACT = SensorModel.exact()
 PERTURBATIONS = {

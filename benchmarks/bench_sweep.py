@@ -108,7 +108,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args()
 
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     root = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     fmus = build_fmus(root / "fmus")

@@ -34,10 +34,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from plant import default_parameters
-from plant.kinematics import arm_forward, arm_geometry, arm_joint_angles, compose, link
-from plant.model import L_BASE, L_BEAM, L_FAR, Model, build_model
-from plant.testbed import ARM_BODIES, TRAJECTORY_PERIOD
+from coflex.plant import default_parameters
+from coflex.plant.kinematics import arm_forward, arm_geometry, arm_joint_angles, compose, link
+from coflex.plant.model import L_BASE, L_BEAM, L_FAR, Model, build_model
+from coflex.plant.testbed import ARM_BODIES, TRAJECTORY_PERIOD
 
 if TYPE_CHECKING:
     from matplotlib.lines import Line2D
@@ -275,7 +275,7 @@ def read_recording(path: Path | str) -> Recording:
         pose = np.array([computed_payload_pose(model, a, e, d[2]) for a, e, d in zip(theta, strain, desired)])
         note = COMPUTED_POSE_NOTE
     else:
-        from controller import CircleTrajectory
+        from coflex.controller import CircleTrajectory
 
         period, modes = _run_metadata(path)
         pose = take("payload_pose")

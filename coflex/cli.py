@@ -6,8 +6,13 @@ import argparse
 import json
 import sys
 
-from plant import ParameterError, PlantError, default_parameters
-from plant.modal import JOINT_CONDITIONS, modal_analysis
+from coflex.fmus.controller_fmu import default as controller_default
+from coflex.plant import ParameterError, PlantError, default_parameters
+from coflex.plant.modal import JOINT_CONDITIONS, modal_analysis
+
+from .run import RunSettings
+
+RUN = RunSettings()  # coflex run's defaults, from the FMUs' parameter tables
 
 
 def _modes(args: argparse.Namespace) -> int:
@@ -28,8 +33,8 @@ def _modes(args: argparse.Namespace) -> int:
 
 
 def _build_fmus(args: argparse.Namespace) -> int:
-    from fmus.build import build_fmus
-    from fmus.native import NativeBuildError, TargetPython
+    from coflex.fmus.build import build_fmus
+    from coflex.fmus.native import NativeBuildError, TargetPython
 
     try:
         target = TargetPython.of(args.python)
@@ -47,10 +52,10 @@ def _build_fmus(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     from .closed_loop import SCENARIOS, SETTINGS
-    from .run import RunSettings, run_scenarios, summary_table
+    from .run import run_scenarios, summary_table
 
     unknown = [s for s in args.scenario or [] if s not in SCENARIOS]
     if unknown:
@@ -144,11 +149,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scenario", action="append", metavar="NAME",
                      help="pd, fixed, adaptive or adaptive_c1_0.25 (repeatable; default: all four)")
     run.add_argument("--stop-time", type=float, default=22.0, help="s (default: 22 = 5 T + 2 s hold)")
-    run.add_argument("--step", type=float, default=0.002,
-                     help="communication step and controller sample period, s (default: 0.002)")
-    run.add_argument("--modes-per-beam", type=int, default=2, help="plant modes per beam (default: 2)")
-    run.add_argument("--mu", type=float, default=0.8, help="mu-tip weight (default: 0.8)")
-    run.add_argument("--omega-c", type=float, default=4.0, help="Omega_c, rad/s (default: 4)")
+    run.add_argument("--step", type=float, default=RUN.step,
+                     help=f"communication step and controller sample period, s (default: {RUN.step:g})")
+    run.add_argument("--modes-per-beam", type=int, default=RUN.modes_per_beam,
+                     help=f"plant modes per beam (default: {RUN.modes_per_beam})")
+    run.add_argument("--mu", type=float, default=RUN.mu, help=f"mu-tip weight (default: {RUN.mu:g})")
+    run.add_argument("--omega-c", type=float, default=RUN.omega_c, help=f"Omega_c, rad/s (default: {RUN.omega_c:g})")
     run.add_argument("--load-share", type=float, default=None, help="C1 for every scenario (default: each "
                      "scenario's own)")
     run.add_argument("--ordering", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
@@ -156,11 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
                      help="paper (true payload pose, exact signals) or testbed (estimated from encoders and "
                      "gauges with the testbed's sensor imperfections); repeatable (default: both)")
     run.add_argument("--seed", type=int, default=0, help="the testbed setting's sensor noise seed (default: 0)")
-    run.add_argument("--torque-limit", type=float, default=20.0, help="joint torque saturation, N m (default: 20)")
-    run.add_argument("--estimator", choices=("observer", "derivative"), default="observer",
-                     help="the payload rate estimator (default: observer; see coflex stability)")
-    run.add_argument("--observer-bandwidth", type=float, default=20.0,
-                     help="the payload observer's bandwidth, Hz (default: 20; at most a quarter of the sample rate)")
+    run.add_argument("--torque-limit", type=float, default=RUN.torque_limit,
+                     help=f"joint torque saturation, N m (default: {RUN.torque_limit:g})")
+    run.add_argument("--estimator", choices=("observer", "derivative"), default=RUN.estimator,
+                     help=f"the payload rate estimator (default: {RUN.estimator}; see coflex stability)")
+    run.add_argument("--observer-bandwidth", type=float, default=RUN.observer_bandwidth_hz,
+                     help=f"the payload observer's bandwidth, Hz (default: {RUN.observer_bandwidth_hz:g}; at most a "
+                     "quarter of the sample rate)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--animate", action="store_true", help="also write a GIF of each run beside its table "
                      "(see coflex animate; default: off)")
@@ -177,18 +185,22 @@ def build_parser() -> argparse.ArgumentParser:
                             "controller, estimator): spectral radius, least stable modes, margin")
     stable.add_argument("--scenario", default="adaptive", help="pd, fixed, adaptive or adaptive_c1_0.25 "
                         "(default: adaptive)")
-    stable.add_argument("--rate", type=float, default=500.0, help="controller sample rate, Hz (default: 500)")
+    stable.add_argument("--rate", type=float, default=1.0 / RUN.step,
+                        help=f"controller sample rate, Hz (default: {1.0 / RUN.step:g})")
     stable.add_argument("--mode", choices=("pd", "fixed", "adaptive"), help="override the scenario's mode")
     stable.add_argument("--load-share", type=float, help="C1 (default: the scenario's)")
-    stable.add_argument("--mu", type=float, help="mu-tip weight (default: 0.8)")
+    stable.add_argument("--mu", type=float, help=f"mu-tip weight (default: {controller_default('mu'):g})")
     stable.add_argument("--omega-c", type=float, help="Omega_c, rad/s (default: 4)")
     stable.add_argument("--estimator", choices=("observer", "derivative"), help="payload rate estimator "
-                        "(default: observer)")
-    stable.add_argument("--bandwidth", type=float, help="the observer's bandwidth, Hz (default: 20)")
+                        f"(default: {controller_default('estimator')})")
+    stable.add_argument("--bandwidth", type=float, help="the observer's bandwidth, Hz (default: "
+                        f"{controller_default('observer_bandwidth_hz'):g})")
     stable.add_argument("--ideal-payload-sensor", action="store_true", help="feed back the true payload pose")
-    stable.add_argument("--controller-modes", type=int, default=2, help="modes per beam of the controller's "
+    stable.add_argument("--controller-modes", type=int, default=controller_default("modes_per_beam"),
+                        help="modes per beam of the controller's "
                         "model (default: 2)")
-    stable.add_argument("--plant-modes", type=int, default=2, help="modes per beam of the plant (default: 2)")
+    stable.add_argument("--plant-modes", type=int, default=RUN.modes_per_beam,
+                        help=f"modes per beam of the plant (default: {RUN.modes_per_beam})")
     stable.add_argument("--payload-mass", type=float, help="the plant's payload mass, kg (default: 15.7)")
     stable.add_argument("--times", help="instants of the run to linearize at, s, comma-separated (default: every "
                         "second of the run and its end)")

@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller import Controller, ControllerConfig, Measurements
-from plant import Plant, PlantError, SensorModel, Sensors, default_parameters
-from plant.parameters import PlantParameters
+from coflex.controller import Controller, ControllerConfig, Measurements
+from coflex.plant import Plant, PlantError, SensorModel, Sensors, default_parameters
+from coflex.plant.parameters import PlantParameters
 
 HOLD_TIME = 2.0  # s held at the final pose after the 5 T motion
 

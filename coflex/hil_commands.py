@@ -10,13 +10,15 @@ import sys
 import threading
 from pathlib import Path
 
-from controller.config import IMPLEMENTATIONS
+from coflex.controller.config import IMPLEMENTATIONS
+from coflex.fmus.controller_fmu import default as controller_default
+from coflex.fmus.plant_fmu import default as plant_default
 
 from .closed_loop import HOLD_TIME, SCENARIOS
 
 
 def _protocol(args: argparse.Namespace):
-    from hil import Protocol
+    from coflex.hil import Protocol
 
     return Protocol.load(args.protocol or ("fd" if args.fd else "classic"))
 
@@ -30,8 +32,8 @@ def _channel(args: argparse.Namespace) -> str:
 
 def _cia402_buses(args: argparse.Namespace):
     """The bus description and a python-can bus per bus in it (channels from --channel NAME=CHANNEL)."""
-    from hil import open_bus
-    from hil.cia402 import BusDescription
+    from coflex.hil import open_bus
+    from coflex.hil.cia402 import BusDescription
 
     description = BusDescription.load(args.bus)
     channels = {name: bus.channel for name, bus in description.buses.items()}
@@ -52,9 +54,9 @@ def _cia402_buses(args: argparse.Namespace):
 
 
 def _hil(args: argparse.Namespace) -> int:
-    from controller.trajectory import CircleTrajectory
-    from hil import AdapterSettings, HilAdapter, open_bus
-    from hil.realtime import LatencySettings
+    from coflex.controller.trajectory import CircleTrajectory
+    from coflex.hil import AdapterSettings, HilAdapter, open_bus
+    from coflex.hil.realtime import LatencySettings
 
     if args.scenario not in SCENARIOS:
         raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
@@ -74,7 +76,7 @@ def _hil(args: argparse.Namespace) -> int:
     if args.controller_fmu:
         fmu = Path(args.controller_fmu)
     else:
-        from fmus.build import build_fmus
+        from coflex.fmus.build import build_fmus
 
         fmu = build_fmus(out / "fmus")["Controller"]
     parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu,
@@ -82,10 +84,10 @@ def _hil(args: argparse.Namespace) -> int:
     stop_time = args.stop_time if args.stop_time is not None else CircleTrajectory().duration + HOLD_TIME
     if not args.quiet:  # the adapter logs every 5 s of waiting for the drives
         logging.basicConfig(format="coflex hil: %(message)s", level=logging.WARNING)
-        logging.getLogger("hil.adapter").setLevel(logging.INFO)
-        logging.getLogger("hil.cia402.master").setLevel(logging.INFO)
+        logging.getLogger("coflex.hil.adapter").setLevel(logging.INFO)
+        logging.getLogger("coflex.hil.cia402.master").setLevel(logging.INFO)
     if protocol is None:
-        from hil.cia402.adapter import Cia402Adapter
+        from coflex.hil.cia402.adapter import Cia402Adapter
 
         description, buses, channels = _cia402_buses(args)
         if not args.quiet:
@@ -120,8 +122,8 @@ def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.E
     """The CANopen nodes until a signal, --max-cycles SYNCs, or --idle-timeout s without one."""
     import time
 
-    from hil.cia402 import Cia402Emulator
-    from plant import Plant, default_parameters
+    from coflex.hil.cia402 import Cia402Emulator
+    from coflex.plant import Plant, default_parameters
 
     description, buses, channels = _cia402_buses(args)
     try:
@@ -150,8 +152,8 @@ def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.E
 
 
 def _emulate(args: argparse.Namespace) -> int:
-    from hil import DriveEmulator, Fault, open_bus
-    from plant import Plant, SensorModel, default_parameters
+    from coflex.hil import DriveEmulator, Fault, open_bus
+    from coflex.plant import Plant, SensorModel, default_parameters
 
     faults = [Fault.parse(text) for text in args.fault or []]
     stop = threading.Event()
@@ -188,8 +190,8 @@ def _emulate(args: argparse.Namespace) -> int:
 
 
 def _cia402_budget(args: argparse.Namespace) -> int:
-    from hil.cia402.budget import cia402_budget
-    from hil.cia402.description import BusDescription, BusDescriptionError
+    from coflex.hil.cia402.budget import cia402_budget
+    from coflex.hil.cia402.description import BusDescription, BusDescriptionError
 
     try:
         description = BusDescription.load(args.bus)
@@ -209,7 +211,7 @@ def _cia402_budget(args: argparse.Namespace) -> int:
 
 
 def _can_budget(args: argparse.Namespace) -> int:
-    from hil import can_budget
+    from coflex.hil import can_budget
 
     if args.protocol == "cia402":
         return _cia402_budget(args)
@@ -242,7 +244,8 @@ def _bus_arguments(parser: argparse.ArgumentParser) -> None:
                         help="classic, fd or a DBC path (default: classic, fd with --fd), or cia402 (CANopen drives)")
     parser.add_argument("--bus", default=None, metavar="FILE",
                         help="with --protocol cia402: the bus description (default: hil/cia402/testbed.toml)")
-    parser.add_argument("--rate", type=float, default=500.0, help="control rate, Hz (default 500)")
+    rate = 1.0 / controller_default("sample_period")
+    parser.add_argument("--rate", type=float, default=rate, help=f"control rate, Hz (default {rate:g})")
 
 
 def add_commands(sub) -> None:
@@ -257,8 +260,10 @@ def add_commands(sub) -> None:
     hil.add_argument("--max-missed", type=int, default=3, help="cycles in a row without fresh sensors (default 3)")
     hil.add_argument("--ready-timeout", type=float, default=30.0,
                      help="s to wait for every drive to report ready, and then enabled (default 30)")
-    hil.add_argument("--mu", type=float, default=0.8)
-    hil.add_argument("--omega-c", type=float, default=4.0)
+    hil.add_argument("--mu", type=float, default=controller_default("mu"),
+                     help=f"mu-tip weight (default: {controller_default('mu'):g})")
+    hil.add_argument("--omega-c", type=float, default=controller_default("omega_c"),
+                     help=f"Omega_c, rad/s (default: {controller_default('omega_c'):g})")
     hil.add_argument("--controller-fmu", default=None, help="an existing Controller.fmu (default: build one)")
     hil.add_argument("--controller-implementation", choices=IMPLEMENTATIONS, default="compiled",
                      help="the control law as one numba call (compiled, the default: a doStep takes about 11 us) "
@@ -279,7 +284,7 @@ def add_commands(sub) -> None:
     emulate.add_argument("--fault", action="append", metavar="SPEC",
                          help="kind[:target][=seconds]@start[+cycles], e.g. drop:ENCODER_ARM1@100+5, with "
                               "--protocol cia402 freeze:joint2@300 (targets joint1-6, amplifier) (repeatable)")
-    emulate.add_argument("--modes-per-beam", type=int, default=2)
+    emulate.add_argument("--modes-per-beam", type=int, default=plant_default("modes_per_beam"))
     emulate.add_argument("--sensors", choices=("testbed", "exact"), default="testbed",
                          help="the encoders, joint rates and gauges as the testbed's (counts, resolution, "
                               "1 microstrain of noise; the default) or exact")

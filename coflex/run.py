@@ -17,8 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from controller import CircleTrajectory
-from controller.config import true_payload_parameters
+from coflex.controller import CircleTrajectory
+from coflex.controller.config import true_payload_parameters
+from coflex.fmus.controller_fmu import default as controller_default
+from coflex.fmus.plant_fmu import default as plant_default
 
 from .closed_loop import HOLD_TIME, SCENARIOS, SETTINGS, metrics
 
@@ -35,19 +37,19 @@ class RunSettings:
     """What ``coflex run`` co-simulates; defaults are the paper's."""
 
     scenarios: tuple[str, ...] = tuple(SCENARIOS)
-    stop_time: float = 5 * 4.0 + HOLD_TIME
-    step: float = 0.002
-    modes_per_beam: int = 2
-    mu: float = 0.8
-    omega_c: float = 4.0
-    trajectory_period: float = 4.0
+    stop_time: float = 5 * controller_default("trajectory_period") + HOLD_TIME
+    step: float = controller_default("sample_period")
+    modes_per_beam: int = plant_default("modes_per_beam")
+    mu: float = controller_default("mu")
+    omega_c: float = controller_default("omega_c")
+    trajectory_period: float = controller_default("trajectory_period")
     load_share: float | None = None  # None: each scenario's own C1
     ordering: str = "gauss-seidel"
     settings: tuple[str, ...] = tuple(SETTINGS)  # "paper", "testbed"
     seed: int = 0  # the testbed setting's sensor noise
-    estimator: str = "observer"
-    observer_bandwidth_hz: float = 20.0
-    torque_limit: float = 20.0  # N m
+    estimator: str = controller_default("estimator")
+    observer_bandwidth_hz: float = controller_default("observer_bandwidth_hz")
+    torque_limit: float = controller_default("torque_limit")  # N m
 
 
 def component_parameters(name: str, settings: RunSettings, setting: str = "testbed") -> dict[str, dict]:
@@ -81,7 +83,7 @@ def table_metrics(table: np.ndarray, settings: RunSettings, completed: bool) -> 
 def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet: bool = False) -> dict:
     """Co-simulate every scenario in every setting; a failed run keeps its partial table and is
     reported. Returns {setting: {scenario: metrics}}."""
-    from fmus.master import CoSimulation, CoSimulationError
+    from coflex.fmus.master import CoSimulation, CoSimulationError
 
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, dict[str, dict]] = {}

@@ -25,11 +25,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import scipy.linalg
 
-from controller import Controller, ControllerConfig, Measurements, true_payload_parameters
-from controller import estimation as estimation_module
-from controller.law import S_A_HAT, S_ESTIMATOR
-from plant import Plant, PlantState, default_parameters
-from plant.parameters import PlantParameters
+from coflex.controller import Controller, ControllerConfig, Measurements, true_payload_parameters
+from coflex.controller import estimation as estimation_module
+from coflex.controller.law import S_A_HAT, S_ESTIMATOR
+from coflex.plant import Plant, PlantState, default_parameters
+from coflex.plant.parameters import PlantParameters
 
 from .closed_loop import HOLD_TIME
 

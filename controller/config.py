@@ -9,8 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant import testbed
-
+from ..plant import testbed
 from . import payload_model
 from .errors import ConfigurationError
 from .trajectory import CircleTrajectory

@@ -38,9 +38,8 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
-from plant.kinematics import ArmGeometry, arm_geometry, forward, take, unpack_geometry
-from plant.model import Model
-
+from ..plant.kinematics import ArmGeometry, arm_geometry, forward, take, unpack_geometry
+from ..plant.model import Model
 from .config import ESTIMATORS
 
 OBSERVER, DERIVATIVE = range(2)  # positions in ESTIMATORS

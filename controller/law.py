@@ -26,10 +26,9 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from plant import testbed
-from plant.kinematics import flatten, forward, take
-from plant.model import build_model
-
+from ..plant import testbed
+from ..plant.kinematics import flatten, forward, take
+from ..plant.model import build_model
 from . import estimation, payload_model
 from .config import ControllerConfig, adaptation_gain, feedback_gain, true_payload_parameters
 from .estimation import EstimatorParameters, arm_order, estimate, unpack_estimator

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from plant import testbed
+from ..plant import testbed
 
 Vector3 = tuple[float, float, float]
 

@@ -18,9 +18,10 @@ def stability_against_m_hat() -> Path:
     """The sampled loop at rest against the estimated mass it holds: both estimators, on the
     plant with the controller's two modes per beam and on one with three (modes at 200 Hz
     and up that the controller does not model)."""
+    from coflex.controller import ControllerConfig
+    from coflex.plant import default_parameters
+
     from coflex import stability
-    from controller import ControllerConfig
-    from plant import default_parameters
 
     masses = [5.0, 15.7, 30.0, 45.0, 50.0, 55.0, 60.0, 80.0, 100.0, 150.0, 200.0]
     reports = {}
@@ -38,10 +39,11 @@ def stability_against_payload_mass() -> Path:
     with m_hat held at the payload's true mass and at the projection's upper bound, on plants
     with two and three modes per beam: where the adaptive controller can run, and what the
     default bounds on m_hat guarantee."""
+    from coflex.controller import ControllerConfig
+    from coflex.controller.config import MAX_ADAPTED_MASS
+    from coflex.plant import default_parameters
+
     from coflex import stability
-    from controller import ControllerConfig
-    from controller.config import MAX_ADAPTED_MASS
-    from plant import default_parameters
 
     payloads = [5.0, 10.0, 15.7, 20.0, 30.0, 40.0, 50.0, 60.0]
     reports = {}
@@ -99,9 +101,10 @@ def main_job() -> Path:
     import shutil
     import tempfile
 
+    from coflex.fmus.build import build_fmus
+
     from coflex.animate import animate_file
     from coflex.run import RunSettings, run_scenarios
-    from fmus.build import build_fmus
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -109,8 +112,9 @@ def main_job() -> Path:
         for name in ("fig3_4_payload_paths.png", "fig5_tracking_errors.png", "fig6_parameter_estimates.png"):
             shutil.copy(out / "results" / name, HERE / name)
         animate_file(out / "results" / "paper" / "adaptive.csv", HERE / "adaptive.gif", fps=10)
-    rows = ["| setting | scenario | RMS position error (mm) | max (mm) | RMS orientation error (mrad) "
-            "| peak torque (N m) | final m_hat (kg) | completed |", "|---|---|---|---|---|---|---|---|"]
+    header = ("| setting | scenario | RMS position error (mm) | max (mm) | RMS orientation error (mrad) "
+              "| peak torque (N m) | final m_hat (kg) | completed |")
+    rows = [header, "|---|---|---|---|---|---|---|---|"]
     for setting, runs in summary.items():
         for name, m in runs.items():
             rows.append(f"| {setting} | {name} | {m['rms_position_error_mm']:.2f} | {m['max_position_error_mm']:.2f} "

@@ -6,8 +6,9 @@ wherever numpy, scipy and numba are installed, without coflex.
 Isolated: all pythonfmu FMUs in a process share one interpreter and one ``sys.modules``; two
 FMUs bundling modules of the same name would silently run whichever was imported first. So
 each FMU vendors ``plant`` (and ``controller``) inside a package of its own, named after the
-FMU and a hash of the bundled sources (``coflex_plant_<hash>``), with the imports rewritten;
-the slave script gets a unique name too. Two builds of identical sources share modules
+FMU and a hash of the bundled sources (``coflex_plant_<hash>``): the packages import each
+other relatively, so they are copied as they are, and only the slave script's imports of
+``coflex.plant`` ... name the FMU's package; the slave script gets a unique name too. Two builds of identical sources share modules
 safely; any difference in the sources gives other names.
 
 Native binaries: pythonfmu's own binary is replaced by coflex's (``fmus/native``, built by
@@ -34,9 +35,9 @@ from xml.etree import ElementTree
 
 from pythonfmu.builder import FmuBuilder
 
-from fmus.native import PLATFORM, RUNTIME_NAME, TargetPython, build_binaries
-from plant.signals import PLANT_OUTPUTS, TORQUES
-from plant.signals import Signal as _Signal
+from ..plant.signals import PLANT_OUTPUTS, TORQUES
+from ..plant.signals import Signal as _Signal
+from .native import PLATFORM, RUNTIME_NAME, TargetPython, build_binaries
 
 ROOT = Path(__file__).resolve().parent.parent
 FMUS = {
@@ -82,9 +83,10 @@ def vendored_name(fmu: str) -> str:
 
 
 def _rewrite_imports(text: str, package: str, bundled) -> str:
+    """The facade's imports of ``coflex.<bundled>`` as imports of the FMU's own package (the
+    packages themselves import each other relatively, so they are copied as they are)."""
     names = "|".join(bundled)
-    text = re.sub(rf"^(\s*)from ({names})(\.|\s)", rf"\1from {package}.\2\3", text, flags=re.MULTILINE)
-    return re.sub(rf"^(\s*)import ({names})\b", rf"\1import {package}.\2 as \2", text, flags=re.MULTILINE)
+    return re.sub(rf"^(\s*)(from|import) coflex\.({names})\b", rf"\1\2 {package}.\3", text, flags=re.MULTILINE)
 
 
 def _stage(fmu: str, stage: Path) -> tuple[Path, Path]:

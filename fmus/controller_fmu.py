@@ -9,37 +9,40 @@ sample period and should divide it (2 ms by default for both).
 from __future__ import annotations
 
 import numpy as np
+from coflex.controller import ConfigurationError, ControllerConfig, ControllerError
+from coflex.controller import Controller as ControllerModel
+from coflex.controller.config import DEFAULT_ADAPTATION_BOUNDS
+from coflex.controller.law import O_A_HAT, O_DESIRED, O_RHO, O_S_MU, O_TAU
+from coflex.controller.trajectory import CircleTrajectory
+from coflex.fmus.slave_rules import SlaveRules
+from coflex.plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Status
 
-from controller import ConfigurationError, ControllerConfig, ControllerError
-from controller import Controller as ControllerModel
-from controller.config import DEFAULT_ADAPTATION_BOUNDS
-from controller.law import O_A_HAT, O_DESIRED, O_RHO, O_S_MU, O_TAU
-from controller.trajectory import CircleTrajectory
-from fmus.slave_rules import SlaveRules
-from plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
-
 # the projection's bounds: the controller's (see controller.config.DEFAULT_ADAPTATION_BOUNDS)
 PROJECTION_DEFAULTS = DEFAULT_ADAPTATION_BOUNDS
+_DEFAULTS = ControllerConfig()
+# Every run parameter's one default: the command line, coflex run's settings, the sweeps and
+# coflex hil read them here (default()); they come from the controller's configuration.
 PARAMETERS = {
     # name: (FMI type, default, description)
-    "mode": (String, "adaptive", "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
-    "mu": (Real, 0.8, "mu-tip rate weight, in [0, 1)"),
-    "load_share": (Real, 0.5, "load sharing C1 of arm 1, in (0, 1); C2 = 1 - C1"),
-    "omega_c": (Real, 4.0, "Omega_c (rad/s): Lambda = Omega_c 1, K_d = Omega_c M"),
-    "trajectory_period": (Real, 4.0, "T of the circle (s); the motion lasts 5 T"),
-    "sample_period": (Real, 0.002, "controller sample period (s)"),
-    "torque_limit": (Real, 20.0, "joint torque saturation (N m)"),
-    "ideal_payload_sensor": (Boolean, False, "use the payload pose inputs instead of the estimate"),
-    "modes_per_beam": (Integer, 2, "modes per beam of the controller's own modal model"),
+    "mode": (String, _DEFAULTS.mode, "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
+    "mu": (Real, _DEFAULTS.mu, "mu-tip rate weight, in [0, 1)"),
+    "load_share": (Real, _DEFAULTS.load_share, "load sharing C1 of arm 1, in (0, 1); C2 = 1 - C1"),
+    "omega_c": (Real, _DEFAULTS.omega_c, "Omega_c (rad/s): Lambda = Omega_c 1, K_d = Omega_c M"),
+    "trajectory_period": (Real, _DEFAULTS.trajectory.period, "T of the circle (s); the motion lasts 5 T"),
+    "sample_period": (Real, _DEFAULTS.sample_period, "controller sample period (s)"),
+    "torque_limit": (Real, _DEFAULTS.torque_limit, "joint torque saturation (N m)"),
+    "ideal_payload_sensor": (Boolean, _DEFAULTS.ideal_payload_sensor, "use the payload pose inputs instead of the estimate"),
+    "modes_per_beam": (Integer, _DEFAULTS.modes_per_beam, "modes per beam of the controller's own modal model"),
+    # the FMU's own choice: the compiled law (the configuration's default is the reference)
     "implementation": (String, "compiled",
                        ("compiled (numba, equal to the reference to rounding in a tenth of the time) or python "
                         "(the reference)")),
-    "estimator": (String, "observer", ("payload rate estimator: observer (the sensed pose's Kalman filter) or "
+    "estimator": (String, _DEFAULTS.estimator, ("payload rate estimator: observer (the sensed pose's Kalman filter) or "
                                        "derivative (joint rates plus the gauges' filtered derivative)")),
-    "observer_bandwidth_hz": (Real, 20.0, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
-    "freeze_adaptation_when_saturated": (Boolean, False, "no adaptation step in a sample whose torques saturate"),
+    "observer_bandwidth_hz": (Real, _DEFAULTS.observer_bandwidth_hz, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
+    "freeze_adaptation_when_saturated": (Boolean, _DEFAULTS.freeze_adaptation_when_saturated, "no adaptation step in a sample whose torques saturate"),
     "adaptation_projection": (Boolean, True, ("project a_hat onto the bounds below each sample (off: the "
                                               "paper's law unbounded, which drifts at rest under sensor noise)")),
     **{f"{name}_{end}": (Real, value, (f"{'lower' if end == 'min' else 'upper'} bound of a_hat's {name} "
@@ -47,6 +50,13 @@ PARAMETERS = {
        for name, bounds in zip(("m", "c_x", "c_y", "j_zz"), PROJECTION_DEFAULTS)
        for end, value in zip(("min", "max"), bounds)},
 }
+
+
+def default(name: str):
+    """Controller.fmu's default of parameter ``name``: the one every run takes unless told."""
+    return PARAMETERS[name][1]
+
+
 INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE  # the law's layout (controller.law.I_THETA ...)
 DIAGNOSTICS = (
     [(f"desired_{k}", f"desired payload pose {k}") for k in ("x", "y", "phi")]

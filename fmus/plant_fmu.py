@@ -8,13 +8,12 @@ The FMU state captures the plant's whole state (not only the registered variable
 from __future__ import annotations
 
 import numpy as np
+from coflex.fmus.slave_rules import SlaveRules
+from coflex.plant import ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
+from coflex.plant import Plant as PlantModel
+from coflex.plant.signals import PLANT_OUTPUTS, TORQUES
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
-
-from fmus.slave_rules import SlaveRules
-from plant import ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
-from plant import Plant as PlantModel
-from plant.signals import PLANT_OUTPUTS, TORQUES
 
 SENSOR_DEFAULTS = SensorModel.testbed()
 
@@ -43,6 +42,13 @@ PARAMETERS = {
     "sensor_seed": (Integer, SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
     "sensor_sample_period": (Real, 0.002, "the noise's sample: output at time t is sample round(t / this), s"),
 }
+
+
+def default(name: str):
+    """Plant.fmu's default of parameter ``name``: the one every run takes unless told."""
+    return PARAMETERS[name][1]
+
+
 SENSOR_PARAMETERS = ("encoder_counts_per_rev", "rate_resolution", "rate_noise_rms", "strain_noise_rms",
                      "strain_offset", "strain_resolution", "torque_resolution")
 # outputs after the signal table's: (name, description)

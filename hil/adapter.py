@@ -24,9 +24,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from fmus.master import write_table_csv
-from plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
-
+from ..fmus.master import write_table_csv
+from ..plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
 from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, TORQUE_SIGNALS, Protocol, ProtocolError
 from .realtime import LatencySettings, LatencyTuning

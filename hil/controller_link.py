@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 from fmpy import read_model_description
-from fmus.master import CoSimulationError, Component, ValueReferences, extracted
-from plant.signals import ANGLES, RATES, STRAINS, TORQUES
-from plant.testbed import INITIAL_JOINT_ANGLES_DEG
+
+from ..fmus.master import Component, CoSimulationError, ValueReferences, extracted
+from ..plant.signals import ANGLES, RATES, STRAINS, TORQUES
+from ..plant.testbed import INITIAL_JOINT_ANGLES_DEG
 
 INPUT_NAMES = tuple(s.name for s in ANGLES + RATES + STRAINS)
 OUTPUT_NAMES = tuple(s.name for s in TORQUES) + tuple(
@@ -98,4 +99,4 @@ class ControllerLink:
         self.component.free()
 
 
-__all__ = ["ControllerLink", "CoSimulationError", "INPUT_NAMES", "OUTPUT_NAMES"]
+__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "CoSimulationError", "ControllerLink"]

@@ -29,8 +29,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from plant import Plant, SensorModel
-
+from ..plant import Plant, SensorModel
 from .clock import Clock, clock_of, slip_note
 from .faults import FAULT_KINDS, Fault, FaultInjector, bus_off_frame
 from .protocol import CONTROLLER_NODE, DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
@@ -402,8 +401,8 @@ class DriveEmulator:
         for unit in self.units.values():
             if expired(unit):
                 self._back_to(self._plant_time(now))
-                self.events.append((self.cycle, f"{unit.node}: no valid command for "
-                                                f"{1e3 * (now - unit.last_valid):.1f} ms"))
+                quiet = f"{unit.node}: no valid command for {1e3 * (now - unit.last_valid):.1f} ms"
+                self.events.append((self.cycle, quiet))
                 self._fault(unit, "watchdog")
 
     # -- state machine -------------------------------------------------------------------

@@ -18,7 +18,7 @@ import can
 import cantools
 from cantools.database.can import Message
 
-from plant.signals import ANGLES, RATES, STRAINS, TORQUES
+from ..plant.signals import ANGLES, RATES, STRAINS, TORQUES
 
 PROTOCOLS = {
     "classic": Path(__file__).with_name("coflex.dbc"),

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant import Plant, PlantError, SensorModel, Sensors, default_parameters
-from plant.kernel import S_POSE, S_STRAIN, SIGNALS
+from ..plant import Plant, PlantError, SensorModel, Sensors, default_parameters
+from ..plant.kernel import S_POSE, S_STRAIN, SIGNALS
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,7 @@ qemu-guest plugin (tests/guest_plugin.py) registered. Helpers for test modules: 
 from __future__ import annotations
 
 import pytest
-
-from plant import Plant, default_parameters
+from coflex.plant import Plant, default_parameters
 
 
 def pytest_configure(config):

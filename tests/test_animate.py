@@ -6,16 +6,16 @@ import math
 
 import numpy as np
 import pytest
+from coflex.controller import Controller, ControllerConfig, Measurements
+from coflex.fmus.master import write_table_csv
+from coflex.hil.adapter import TABLE_COLUMNS
+from coflex.plant import Plant, default_parameters
+from coflex.plant.kinematics import arm_geometry, compose, link
 from PIL import Image
 
 from coflex import animate
 from coflex.cli import build_parser
 from coflex.cli import main as cli_main
-from controller import Controller, ControllerConfig, Measurements
-from fmus.master import write_table_csv
-from hil.adapter import TABLE_COLUMNS
-from plant import Plant, default_parameters
-from plant.kinematics import arm_geometry, compose, link
 
 PAYLOAD_LENGTH = 0.598  # m, testbed.md: joint 3 to joint 4
 PERIOD = 0.002  # s

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from coflex.hil import Protocol
 
 from coflex.closed_loop import run_closed_loop, scenario_config
-from hil import Protocol
 from tests.reference.bus_rounding import rounded_loop
 
 

@@ -8,11 +8,10 @@ import math
 
 import numpy as np
 import pytest
-
-from hil import AdapterSettings, Fault, Protocol, ProtocolError, can_budget
-from hil.budget import classic_frame_bits, fd_frame_bits
-from plant.signals import ANGLES, RATES, STRAINS
-from plant.testbed import ENCODER_COUNTS_PER_REV, TORQUE_LIMIT
+from coflex.hil import AdapterSettings, Fault, Protocol, ProtocolError, can_budget
+from coflex.hil.budget import classic_frame_bits, fd_frame_bits
+from coflex.plant.signals import ANGLES, RATES, STRAINS
+from coflex.plant.testbed import ENCODER_COUNTS_PER_REV, TORQUE_LIMIT
 
 
 @pytest.fixture(scope="module", params=["classic", "fd"])
@@ -32,7 +31,7 @@ def test_classic_frame_lengths_are_the_textbook_worst_cases():
 
 def test_fd_frame_at_one_bit_rate_is_longer_than_the_classic_frame():
     # same payload, no rate switch: FD adds FDF/res/BRS/ESI, the stuff count and a longer CRC
-    for n in range(0, 9):
+    for n in range(9):
         nominal, data = fd_frame_bits(n)
         assert nominal + data > classic_frame_bits(n)
     with pytest.raises(ValueError, match="13"):
@@ -132,12 +131,12 @@ def test_torque_checksum_detects_every_burst_of_up_to_eight_bits(protocol):
 def test_table_driven_crc_is_crccheck_sae_j1850():
     # crccheck's bitwise CRC-8 SAE J1850 as the second implementation, and the catalogue's
     # check value (reveng: CRC-8/SAE-J1850 of "123456789" is 0x4B)
+    from coflex.hil.protocol import crc8_sae_j1850
     from crccheck.crc import Crc8SaeJ1850
-    from hil.protocol import crc8_sae_j1850
 
     assert crc8_sae_j1850(b"123456789") == 0x4B == Crc8SaeJ1850.calc(b"123456789")
     rng = np.random.default_rng(7)
-    for length in range(0, 66):
+    for length in range(66):
         for _ in range(20):
             data = rng.integers(0, 256, length, dtype=np.uint8).tobytes()
             assert crc8_sae_j1850(data) == Crc8SaeJ1850.calc(data), data.hex()

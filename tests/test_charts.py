@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from plant import Chart, ConfigurationError, ParameterError, Plant, PlantState, chain, default_parameters
+from coflex.plant import (
+    Chart,
+    ConfigurationError,
+    ParameterError,
+    Plant,
+    PlantState,
+    chain,
+    default_parameters,
+)
 
 
 def _same(a, b, path="chain"):

@@ -8,12 +8,11 @@ import math
 
 import canopen
 import pytest
-
-from hil.budget import classic_frame_bits
-from hil.cia402 import eds, profile
-from hil.cia402.budget import cia402_budget
-from hil.cia402.description import DEFAULT, BusDescription, BusDescriptionError
-from hil.cia402.profile import Command, State, command_of, next_state, state_of, statusword
+from coflex.hil.budget import classic_frame_bits
+from coflex.hil.cia402 import eds, profile
+from coflex.hil.cia402.budget import cia402_budget
+from coflex.hil.cia402.description import DEFAULT, BusDescription, BusDescriptionError
+from coflex.hil.cia402.profile import Command, State, command_of, next_state, state_of, statusword
 
 # CiA 402, statusword patterns of the device states (x = any): bits 6 5 3 2 1 0
 STATUS_PATTERNS = {

@@ -12,16 +12,16 @@ import uuid
 import can
 import numpy as np
 import pytest
+from coflex.fmus.build import build_fmus
+from coflex.hil.cia402 import eds
+from coflex.hil.cia402 import profile as p
+from coflex.hil.cia402.description import DEFAULT, BusDescription
+from coflex.hil.cia402.emulator import Cia402Emulator
+from coflex.hil.cia402.master import Cia402Master
+from coflex.hil.controller_link import ControllerLink
+from coflex.plant import Plant, SensorModel, default_parameters
 
 from coflex.closed_loop import run_closed_loop, scenario_config
-from fmus.build import build_fmus
-from hil.cia402 import eds
-from hil.cia402 import profile as p
-from hil.cia402.description import DEFAULT, BusDescription
-from hil.cia402.emulator import Cia402Emulator
-from hil.cia402.master import Cia402Master
-from hil.controller_link import ControllerLink
-from plant import Plant, SensorModel, default_parameters
 
 PERIOD = 0.002
 TIMEOUT = 5.0  # s per lockstep cycle: generous, nothing here waits for it unless a frame is lost
@@ -175,9 +175,9 @@ STOPS = {
 def test_each_stop_path_ends_in_quick_stop_zero_torque_and_disabled_drives(controller_fmu, fault, tmp_path):
     import json
 
-    from hil.adapter import AdapterSettings
-    from hil.cia402.adapter import Cia402Adapter
-    from hil.emulator import Fault
+    from coflex.hil.adapter import AdapterSettings
+    from coflex.hil.cia402.adapter import Cia402Adapter
+    from coflex.hil.emulator import Fault
 
     reason, last = STOPS[fault]
     description = BusDescription.load()
@@ -236,9 +236,9 @@ def test_the_drives_fault_when_the_masters_heartbeat_stops(link):
 
 
 def test_a_node_that_never_boots_ends_the_start_before_any_drive_is_enabled(controller_fmu):
-    from hil.adapter import AdapterSettings
-    from hil.cia402.adapter import Cia402Adapter
-    from hil.faults import Fault
+    from coflex.hil.adapter import AdapterSettings
+    from coflex.hil.cia402.adapter import Cia402Adapter
+    from coflex.hil.faults import Fault
 
     description = BusDescription.load()
     channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
@@ -335,9 +335,9 @@ def test_a_late_tpdo_is_never_taken_for_a_later_cycles_own(controller_fmu):
     """PDOs carry no cycle counter. Joint 3's TPDOs of cycle 40 come two cycles late (a 4 ms
     delay in lockstep time), just before cycle 42's own: cycle 40 misses them, and cycle 42,
     which gets both, is discarded as mixed rather than read from either."""
-    from hil.adapter import AdapterSettings
-    from hil.cia402.adapter import Cia402Adapter
-    from hil.faults import Fault
+    from coflex.hil.adapter import AdapterSettings
+    from coflex.hil.cia402.adapter import Cia402Adapter
+    from coflex.hil.faults import Fault
 
     description = BusDescription.load()
     channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}

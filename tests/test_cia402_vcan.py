@@ -16,12 +16,12 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from coflex.hil import open_bus
+from coflex.hil.cia402.description import DEFAULT, BusDescription
+from coflex.hil.cia402.emulator import Cia402Emulator
+from coflex.hil.cia402.master import Cia402Master
+from coflex.plant import Plant, default_parameters
 
-from hil import open_bus
-from hil.cia402.description import DEFAULT, BusDescription
-from hil.cia402.emulator import Cia402Emulator
-from hil.cia402.master import Cia402Master
-from plant import Plant, default_parameters
 from tests.test_cia402_link import lockstep_equals_the_direct_loop
 
 pytestmark = pytest.mark.vcan
@@ -46,7 +46,7 @@ def controller_fmu(tmp_path_factory):
     prebuilt = os.environ.get("COFLEX_FMU_DIR")
     if prebuilt:
         return Path(prebuilt) / "Controller.fmu"
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     return build_fmus(tmp_path_factory.mktemp("fmus"))["Controller"]
 

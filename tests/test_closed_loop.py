@@ -6,11 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from coflex.controller import Controller, ControllerConfig, Measurements
+from coflex.controller.trajectory import DesiredState
+from coflex.plant import Plant, default_parameters
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
-from controller import Controller, ControllerConfig, Measurements
-from controller.trajectory import DesiredState
-from plant import Plant, default_parameters
 from tests.helpers import spatial_cross, spatial_mass_matrix
 
 
@@ -228,7 +228,7 @@ def test_the_default_bounds_keep_a_long_hold_still_under_the_testbeds_noise():
     at 150 s, the payload 0.3 m off). The default projection stops m_hat at its bound, where
     the loop at rest is stable: after 128 s of holding the payload is still where it should be
     (unbounded it is 0.3 m off by then)."""
-    from controller.config import MAX_ADAPTED_MASS
+    from coflex.controller.config import MAX_ADAPTED_MASS
 
     result = run_scenario("adaptive", "testbed", stop_time=150.0)
     assert result.error is None, result.error

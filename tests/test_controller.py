@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from controller import (
+from coflex.controller import (
     CircleTrajectory,
     ConfigurationError,
     Controller,
@@ -13,8 +12,9 @@ from controller import (
     Measurements,
     payload_model,
 )
-from controller.config import IMPLEMENTATIONS, adaptation_gain, feedback_gain, true_payload_parameters
-from plant import Plant, default_parameters
+from coflex.controller.config import IMPLEMENTATIONS, adaptation_gain, feedback_gain, true_payload_parameters
+from coflex.plant import Plant, default_parameters
+
 from tests.helpers import circle_pose, spatial_cross, spatial_mass_matrix
 
 
@@ -154,7 +154,7 @@ def test_state_round_trip_repeats_the_output(implementation):
 
 @pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 def test_non_finite_measurements_are_refused_without_touching_the_state(implementation):
-    from controller import ControllerError
+    from coflex.controller import ControllerError
 
     plant = Plant(default_parameters(modes_per_beam=2))
     out = plant.outputs()
@@ -256,7 +256,7 @@ def test_compiled_law_follows_every_phase_of_the_trajectory(trajectory_period):
 
 @pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 def test_ideal_payload_sensor_refuses_missing_or_non_finite_values_without_touching_the_state(implementation):
-    from controller import ControllerError
+    from coflex.controller import ControllerError
 
     plant = Plant(default_parameters(modes_per_beam=2))
     out = plant.outputs()

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from plant import Plant, default_parameters
-from plant.modal import modal_analysis
+from coflex.plant import Plant, default_parameters
+from coflex.plant.modal import modal_analysis
 
 # The Rosenbrock-W integrator is L-stable and so slightly dissipative; its energy error
 # scales with the tolerance (about 1e-5 per 1e-8 of rtol when all modes ring).

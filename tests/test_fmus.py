@@ -8,14 +8,14 @@ from xml.etree import ElementTree
 
 import numpy as np
 import pytest
+from coflex.controller.config import IMPLEMENTATIONS
+from coflex.fmus.build import build_fmus, vendored_name
+from coflex.fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted
+from coflex.plant import Plant
 from fmpy import instantiate_fmu, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
-from controller.config import IMPLEMENTATIONS
-from fmus.build import build_fmus, vendored_name
-from fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted
-from plant import Plant
 
 AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
 FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
@@ -83,7 +83,7 @@ def test_plant_fmu_alone_matches_the_plant_class(fmus, cache):
     np.testing.assert_allclose(result["payload_x"], [o.payload_pose[0] for o in expected], atol=1e-9)
     # the bundled copy, not this process' plant package, ran inside the FMU
     vendored = [m for m in sys.modules if m.startswith(vendored_name("Plant")) and m.endswith(".kernel")]
-    assert vendored and sys.modules[vendored[0]] is not sys.modules["plant.kernel"]
+    assert vendored and sys.modules[vendored[0]] is not sys.modules["coflex.plant.kernel"]
 
 
 def test_co_simulation_equals_the_direct_loop(fmus, cache):
@@ -258,7 +258,7 @@ def test_reset_returns_the_fmu_to_its_initial_state(fmus, cache):
 def test_rebuilding_identical_sources_reuses_the_unpacked_fmu(fmus, tmp_path):
     import subprocess
 
-    from fmus.master import content_key
+    from coflex.fmus.master import content_key
 
     # built in another process: pythonfmu's builder imports the slave scripts, which must not
     # happen in a process that has these FMUs loaded
@@ -292,7 +292,7 @@ def test_coflex_run_reports_a_scenario_that_cannot_start(tmp_path):
 _FAILING_AGAIN_AND_AGAIN = """
 import gc, sys
 from pathlib import Path
-from fmus.master import CoSimulation, CoSimulationError
+from coflex.fmus.master import CoSimulation, CoSimulationError
 assert gc.isenabled()
 fmus = {"Plant": Path(sys.argv[1]), "Controller": Path(sys.argv[2])}
 for attempt in range(6):
@@ -340,7 +340,7 @@ _RELOAD_AGAIN_AND_AGAIN = """
 import gc, sys
 from pathlib import Path
 import numpy as np
-from fmus.master import CoSimulation
+from coflex.fmus.master import CoSimulation
 assert gc.isenabled()
 fmus = {"Plant": Path(sys.argv[1]), "Controller": Path(sys.argv[2])}
 ends = []

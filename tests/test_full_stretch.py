@@ -16,8 +16,15 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+from coflex.plant import (
+    Chart,
+    ConfigurationError,
+    MechanismSingularityError,
+    Plant,
+    StepError,
+    default_parameters,
+)
 
-from plant import Chart, ConfigurationError, MechanismSingularityError, Plant, StepError, default_parameters
 from tests.reference.flexible_chain import FlexibleClosedChain, stretch_torque_profile
 from tests.reference.rigid_chain import RigidClosedChain
 

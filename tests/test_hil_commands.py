@@ -162,7 +162,7 @@ def test_cia402_lockstep_run_through_the_commands(controller_fmu, tmp_path):
     (One bus: python-can's udp_multicast sockets hear every group joined on the host, so two
     groups would not be two buses; the two-bus layout runs on vcan0 + vcan1 in
     tests/test_cia402_vcan.py.)"""
-    from hil.cia402.description import DEFAULT
+    from coflex.hil.cia402.description import DEFAULT
 
     for name in ("drive.eds", "amplifier.eds"):
         (tmp_path / name).write_text((DEFAULT.parent / name).read_text())

@@ -11,11 +11,10 @@ import time
 
 import numpy as np
 import pytest
-
-from hil import DriveEmulator, Protocol, open_bus
-from hil.protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES
-from hil.realtime import CPU_DMA_LATENCY, LatencySettings, LatencyTuning
-from plant import Plant, default_parameters
+from coflex.hil import DriveEmulator, Protocol, open_bus
+from coflex.hil.protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES
+from coflex.hil.realtime import CPU_DMA_LATENCY, LatencySettings, LatencyTuning
+from coflex.plant import Plant, default_parameters
 
 PERIOD = 0.002
 

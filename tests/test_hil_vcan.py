@@ -21,11 +21,11 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from coflex.hil import AdapterSettings, DriveEmulator, Fault, HilAdapter, Protocol, open_bus
+from coflex.hil.protocol import DRIVE_STATES
+from coflex.plant import Plant, default_parameters
 
 from coflex.closed_loop import scenario_config
-from hil import AdapterSettings, DriveEmulator, Fault, HilAdapter, Protocol, open_bus
-from hil.protocol import DRIVE_STATES
-from plant import Plant, default_parameters
 from tests.reference.hil_references import FD_CYCLES, SCENARIO_CYCLES, reference
 
 pytestmark = pytest.mark.vcan
@@ -46,7 +46,7 @@ def controller_fmu(tmp_path_factory):
     prebuilt = os.environ.get("COFLEX_FMU_DIR")
     if prebuilt:
         return Path(prebuilt) / "Controller.fmu"
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     return build_fmus(tmp_path_factory.mktemp("fmus"))["Controller"]
 
@@ -208,7 +208,7 @@ SENSOR_FAULTS = [
 @pytest.mark.parametrize("fault, reason, within", SENSOR_FAULTS, ids=[f.kind for f, _, _ in SENSOR_FAULTS])
 def test_injected_fault_ends_in_zero_torque(testbed, controller_fmu, caplog, fault, reason, within):
     bed = testbed([fault], watchdog_timeout=WATCHDOG)
-    with caplog.at_level(logging.WARNING, logger="hil.adapter"):
+    with caplog.at_level(logging.WARNING, logger="coflex.hil.adapter"):
         run = bed.run(controller_fmu, cycles=200)
     if fault.kind == "silent":  # a node that hears nothing more: its own watchdog turns torque off
         wait_until(lambda: drives_off(bed.emulator.snapshot()), 30.0, "the drives' watchdog")
@@ -232,7 +232,7 @@ def test_bus_off_error_frame_stops_the_run(testbed, controller_fmu):
 
 
 def test_controller_exception_ends_in_zero_torque(testbed, controller_fmu, monkeypatch):
-    from hil import controller_link
+    from coflex.hil import controller_link
 
     original = controller_link.ControllerLink.step
 

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from plant import ConfigurationError, Plant, default_parameters, testbed
+from coflex.plant import ConfigurationError, Plant, default_parameters, testbed
 
 
 def _flexible_forward_kinematics(plant: Plant, theta: np.ndarray, z: np.ndarray):

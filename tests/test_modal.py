@@ -8,12 +8,12 @@ import sys
 
 import numpy as np
 import pytest
+from coflex.plant import Plant, default_parameters
+from coflex.plant.modal import modal_analysis
+from coflex.plant.model import build_model
 from scipy.linalg import eigh
 from scipy.optimize import brentq
 
-from plant import Plant, default_parameters
-from plant.modal import modal_analysis
-from plant.model import build_model
 from tests.helpers import circle_pose, rotation
 from tests.reference.fe_chain import converged_frequencies
 

@@ -11,11 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from coflex.fmus.build import build_fmus
+from coflex.fmus.master import CoSimulation, SystemDescription, extracted
+from coflex.fmus.native import compiler, fmi_headers
 from fmpy import read_model_description
-
-from fmus.build import build_fmus
-from fmus.master import CoSimulation, SystemDescription, extracted
-from fmus.native import compiler, fmi_headers
 
 HOST = Path(__file__).with_name("native_host") / "fmi_host.c"
 STEPS = 150
@@ -118,7 +117,7 @@ def test_a_native_host_gets_a_clear_error_for_an_fmu_built_without_its_python(ho
 def test_building_for_an_interpreter_without_the_fmus_packages_says_what_is_missing(tmp_path):
     import sys
 
-    from fmus.native import NativeBuildError, TargetPython
+    from coflex.fmus.native import NativeBuildError, TargetPython
 
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(tmp_path / "bare")], check=True)
     with pytest.raises(NativeBuildError, match=r"lacks pythonfmu, numpy, scipy, numba, which the FMUs import"):
@@ -128,7 +127,7 @@ def test_building_for_an_interpreter_without_the_fmus_packages_says_what_is_miss
 
 
 def test_without_a_c_compiler_the_build_says_what_to_install(monkeypatch, tmp_path):
-    from fmus.native import NativeBuildError
+    from coflex.fmus.native import NativeBuildError
 
     monkeypatch.setenv("PATH", str(tmp_path))  # an empty folder: no cc, gcc or clang
     monkeypatch.delenv("CC", raising=False)

@@ -11,9 +11,8 @@ import sys
 
 import numpy as np
 import pytest
-
-from fmus.build import build_fmus
-from fmus.master import CoSimulation, SystemDescription
+from coflex.fmus.build import build_fmus
+from coflex.fmus.master import CoSimulation, SystemDescription
 
 STEPS = 150
 

@@ -6,8 +6,14 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from plant import MassDataError, ParameterError, PlantParameters, RigidPart, default_parameters, testbed
+from coflex.plant import (
+    MassDataError,
+    ParameterError,
+    PlantParameters,
+    RigidPart,
+    default_parameters,
+    testbed,
+)
 
 
 def test_table1_as_printed_is_rejected_naming_the_bad_rows():

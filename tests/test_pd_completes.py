@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from coflex.fmus.build import build_fmus
+from coflex.fmus.master import CoSimulation
+from coflex.plant import Plant, default_parameters
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 from coflex.run import RunSettings, component_parameters
-from fmus.build import build_fmus
-from fmus.master import CoSimulation
-from plant import Plant, default_parameters
 
 RUNS = {
     "ideal payload sensor": lambda: run_closed_loop(scenario_config("pd", ideal_payload_sensor=True)),
@@ -38,7 +38,7 @@ def test_pd_completes_in_the_direct_loop(name):
 
 def test_pd_carries_arm_2_through_full_stretch_and_back():
     """The same loop as the direct run, recording the plant's joint angles and charts."""
-    from controller import Controller, Measurements
+    from coflex.controller import Controller, Measurements
 
     plant = Plant(default_parameters(modes_per_beam=2))
     controller = Controller(scenario_config("pd", ideal_payload_sensor=True))

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from coflex.plant import Plant, default_parameters
 
-from plant import Plant, default_parameters
 from tests.reference.rigid_chain import RigidClosedChain
 
 

@@ -6,8 +6,7 @@ import math
 
 import numpy as np
 import pytest
-
-from plant import ParameterError, SensorModel, Sensors, testbed
+from coflex.plant import ParameterError, SensorModel, Sensors, testbed
 
 THETA = np.array([1.0911, 0.9575, 1.0930, -1.0997, -0.9421, 2.0418])
 OMEGA = np.array([0.123456789, -0.5, 0.00004, 0.99999, -0.00006, 0.3])

@@ -12,10 +12,10 @@ import math
 import numpy as np
 import pytest
 import scipy.linalg
+from coflex.controller import Controller, ControllerConfig, Measurements, true_payload_parameters
+from coflex.plant import Plant, default_parameters
 
 from coflex import stability
-from controller import Controller, ControllerConfig, Measurements, true_payload_parameters
-from plant import Plant, default_parameters
 
 
 def _at_rest(config: ControllerConfig):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from coflex.plant import ParameterError, Plant, PlantState, StepError, default_parameters, integrator
 
-from plant import ParameterError, Plant, PlantState, StepError, default_parameters, integrator
 from tests.test_full_stretch import drive_into_the_mechanism_singularity
 
 AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])

@@ -91,7 +91,7 @@ def test_example_study_expands_to_payload_grid_and_load_shares():
 
 
 def test_payload_mass_in_kg_sets_the_plants_scale_from_the_testbed_mass():
-    from plant import testbed
+    from coflex.plant import testbed
 
     assert NOMINAL_PAYLOAD_MASS == testbed.PAYLOAD_MASS
     spec = spec_of('name = "m"\n[parameters]\npayload_mass = [31.4]\n')
@@ -103,8 +103,9 @@ def test_payload_mass_in_kg_sets_the_plants_scale_from_the_testbed_mass():
 
 
 def test_defaults_follow_coflex_run_and_the_fmus():
+    from coflex.fmus import controller_fmu, plant_fmu
+
     from coflex.run import RunSettings, component_parameters
-    from fmus import controller_fmu, plant_fmu
 
     task = spec_of('name = "d"\nscenario = "fixed"\n[parameters]\nomega_c = [5.0]\n').tasks()[0]
     expected = component_parameters("fixed", RunSettings(omega_c=5.0))
@@ -213,7 +214,7 @@ class _Records(logging.Handler):
 
 @pytest.fixture(scope="module")
 def fmus(tmp_path_factory):
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     return build_fmus(tmp_path_factory.mktemp("sweep_fmus"))
 
@@ -396,3 +397,31 @@ def test_a_worker_that_cannot_read_the_clients_fmus_builds_its_own_of_the_same_c
     other = sweep.FmuSource(elsewhere.paths, {n: "0" * 16 for n in fmus})
     with pytest.raises(RuntimeError, match="install the same coflex version"):
         sweep.prepared_fmus(other)
+
+
+def test_the_command_lines_take_every_default_from_the_fmus_parameter_tables():
+    """One registry: Controller.fmu's table gives coflex run's, coflex hil's and a study's
+    defaults; changed there (in a fresh process, before the rest is imported), it changes them all."""
+    import subprocess
+    import sys
+
+    from coflex.cli import build_parser
+    from coflex.fmus import controller_fmu
+    from coflex.sweep import parameters
+
+    run = build_parser().parse_args(["run"])
+    hil = build_parser().parse_args(["hil", "--interface", "virtual"])
+    for name, value in (("mu", run.mu), ("omega_c", run.omega_c), ("sample_period", run.step),
+                        ("mu", hil.mu), ("omega_c", hil.omega_c), ("sample_period", 1.0 / hil.rate),
+                        ("mu", parameters.PARAMETERS["mu"].default)):
+        assert value == controller_fmu.default(name), name
+    changed = subprocess.run([sys.executable, "-c", """
+from coflex.fmus import controller_fmu as c
+c.PARAMETERS["mu"] = (c.Real, 0.7, "changed")
+from coflex.cli import build_parser
+from coflex.run import RunSettings
+from coflex.sweep.parameters import PARAMETERS
+print(build_parser().parse_args(["run"]).mu, build_parser().parse_args(["hil", "--interface", "virtual"]).mu,
+      RunSettings().mu, PARAMETERS["mu"].default)
+"""], capture_output=True, text=True, check=True)
+    assert changed.stdout.split() == ["0.7"] * 4

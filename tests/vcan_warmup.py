@@ -16,10 +16,11 @@ from pathlib import Path
 
 
 def main(fmu_dir: str) -> None:
+    from coflex.controller import Controller, Measurements
+    from coflex.fmus.build import build_fmus
+    from coflex.hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
+
     from coflex.closed_loop import scenario_config
-    from controller import Controller, Measurements
-    from fmus.build import build_fmus
-    from hil import AdapterSettings, DriveEmulator, HilAdapter, Protocol, open_bus
     from tests.reference.hil_references import write_all
 
     fmus = build_fmus(Path(fmu_dir))

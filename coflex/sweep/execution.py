@@ -122,7 +122,7 @@ def run_study(spec: StudySpec, out: Path | str, scheduler: str | None = None, wo
     ``workers`` processes (default: one per core). ``fmus``: existing FMU files (default:
     built into ``out/fmus``). ``retry_failed`` reruns tasks recorded as failed.
     """
-    from fmus.build import build_fmus
+    from coflex.fmus.build import build_fmus
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

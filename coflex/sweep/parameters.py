@@ -20,9 +20,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from controller import ESTIMATORS, MODES
+from coflex.controller import ESTIMATORS, MODES
 
-from ..closed_loop import HOLD_TIME, SCENARIOS
+from ..closed_loop import HOLD_TIME, SCENARIOS, SETTINGS
+from ..run import RunSettings
 
 ORDERINGS = ("gauss-seidel", "jacobi")  # fmus.master.ORDERINGS, without importing fmpy to read a spec
 NOMINAL_PAYLOAD_MASS = 15.7  # kg, plant.testbed.PAYLOAD_MASS (checked by the tests)
@@ -61,13 +62,19 @@ def _modes(value) -> str | None:
     return None if 0 <= value <= 8 else "must be an integer in [0, 8]"
 
 
+_RUN = RunSettings()  # coflex run's settings: a study's task is one of its runs
+_TESTBED_SENSORS = not SETTINGS["testbed"]["sensors"].is_exact  # coflex run's testbed setting
+FMU_DEFAULT = "the FMU's default"  # a Parameter's default: its FMU parameter's (the one registry)
+
+
 @dataclass(frozen=True)
 class Parameter:
     """One setting a study can fix or vary: its type, where it goes, its default and domain.
 
     ``target`` is the FMU ("Plant", "Controller") whose parameter ``fmu_name`` it sets, or
     "master" for the co-simulation's own settings; ``payload_mass`` is converted to the
-    plant's ``payload_mass_scale``. ``default`` None means "derived" (see :func:`effective`).
+    plant's ``payload_mass_scale``. ``default`` None means "derived" (see :func:`effective`),
+    FMU_DEFAULT the FMU parameter's own default (the facades' tables).
     """
 
     name: str
@@ -79,49 +86,56 @@ class Parameter:
     check: Callable[[Any], str | None]
     doc: str
 
+    def __post_init__(self):
+        if self.default is FMU_DEFAULT:
+            from coflex.fmus import controller_fmu, plant_fmu
+
+            facade = {"Plant": plant_fmu, "Controller": controller_fmu}[self.target]
+            object.__setattr__(self, "default", facade.default(self.fmu_name))
+
 
 PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
     Parameter("stop_time", float, "master", None, None, "s", _positive,
               "simulated time (default 5 T + 2 s hold, T = trajectory_period)"),
     Parameter("step", float, "master", None, None, "s", _positive,
               "communication step (default: the sample period); at most the sample period"),
-    Parameter("ordering", str, "master", None, "gauss-seidel", "", _choice(ORDERINGS), "master's ordering"),
+    Parameter("ordering", str, "master", None, _RUN.ordering, "", _choice(ORDERINGS), "master's ordering"),
     Parameter("mode", str, "Controller", "mode", None, "", _choice(MODES),
               "pd, fixed (a_hat = the nominal payload's a) or adaptive (default: the scenario's)"),
     Parameter("load_share", float, "Controller", "load_share", None, "", _within(0.0, 1.0, False),
               "C1, arm 1's share (default: the scenario's)"),
-    Parameter("mu", float, "Controller", "mu", 0.8, "", _within(0.0, 1.0, True), "mu-tip rate weight"),
-    Parameter("omega_c", float, "Controller", "omega_c", 4.0, "rad/s", _positive, "Omega_c"),
-    Parameter("trajectory_period", float, "Controller", "trajectory_period", 4.0, "s", _positive,
+    Parameter("mu", float, "Controller", "mu", FMU_DEFAULT, "", _within(0.0, 1.0, True), "mu-tip rate weight"),
+    Parameter("omega_c", float, "Controller", "omega_c", FMU_DEFAULT, "rad/s", _positive, "Omega_c"),
+    Parameter("trajectory_period", float, "Controller", "trajectory_period", FMU_DEFAULT, "s", _positive,
               "T of the circle; the motion lasts 5 T"),
-    Parameter("sample_period", float, "Controller", "sample_period", 0.002, "s", _positive,
+    Parameter("sample_period", float, "Controller", "sample_period", FMU_DEFAULT, "s", _positive,
               "controller sample period"),
-    Parameter("torque_limit", float, "Controller", "torque_limit", 20.0, "N m", _positive, "torque saturation"),
-    Parameter("ideal_payload_sensor", bool, "Controller", "ideal_payload_sensor", False, "", lambda v: None,
+    Parameter("torque_limit", float, "Controller", "torque_limit", FMU_DEFAULT, "N m", _positive, "torque saturation"),
+    Parameter("ideal_payload_sensor", bool, "Controller", "ideal_payload_sensor", FMU_DEFAULT, "", lambda v: None,
               "the controller uses the plant's true payload pose and rate"),
-    Parameter("estimator", str, "Controller", "estimator", "observer", "", _choice(ESTIMATORS),
+    Parameter("estimator", str, "Controller", "estimator", FMU_DEFAULT, "", _choice(ESTIMATORS),
               "the payload rate estimator: observer or derivative"),
-    Parameter("observer_bandwidth_hz", float, "Controller", "observer_bandwidth_hz", 20.0, "Hz", _positive,
+    Parameter("observer_bandwidth_hz", float, "Controller", "observer_bandwidth_hz", FMU_DEFAULT, "Hz", _positive,
               "the observer's bandwidth"),
-    Parameter("sensor_model", bool, "Plant", "sensor_model", True, "", lambda v: None,
+    Parameter("sensor_model", bool, "Plant", "sensor_model", _TESTBED_SENSORS, "", lambda v: None,
               "the testbed's sensor imperfections on (false: exact signals)"),
-    Parameter("sensor_seed", int, "Plant", "sensor_seed", 0, "", lambda v: None if v >= 0 else "must be >= 0",
+    Parameter("sensor_seed", int, "Plant", "sensor_seed", _RUN.seed, "", lambda v: None if v >= 0 else "must be >= 0",
               "seed of the sensor noise"),
-    Parameter("controller_modes_per_beam", int, "Controller", "modes_per_beam", 2, "", _modes,
+    Parameter("controller_modes_per_beam", int, "Controller", "modes_per_beam", FMU_DEFAULT, "", _modes,
               "modes per beam of the controller's own modal model"),
-    Parameter("modes_per_beam", int, "Plant", "modes_per_beam", 2, "", _modes, "the plant's modes per beam"),
-    Parameter("damping_ratio", float, "Plant", "damping_ratio", 0.01, "", _within(0.0, 1.0, True),
+    Parameter("modes_per_beam", int, "Plant", "modes_per_beam", FMU_DEFAULT, "", _modes, "the plant's modes per beam"),
+    Parameter("damping_ratio", float, "Plant", "damping_ratio", FMU_DEFAULT, "", _within(0.0, 1.0, True),
               "modal damping ratio"),
-    Parameter("bending_stiffness_scale", float, "Plant", "bending_stiffness_scale", 1.0, "", _positive,
+    Parameter("bending_stiffness_scale", float, "Plant", "bending_stiffness_scale", FMU_DEFAULT, "", _positive,
               "factor on every beam's EI (39.3 N m^2)"),
     Parameter("payload_mass", float, "derived", None, None, "kg", _positive,
               f"the payload's mass; sets payload_mass_scale = payload_mass / {NOMINAL_PAYLOAD_MASS} kg"),
     Parameter("payload_mass_scale", float, "Plant", "payload_mass_scale", None, "", _positive,
               "factor on the payload's m, c and J (its density)"),
-    Parameter("rtol", float, "Plant", "rtol", 1e-6, "", _positive, "the plant integrator's relative tolerance"),
-    Parameter("initial_payload_x", float, "Plant", "initial_payload_x", -0.3, "m", _finite, "initial pose x"),
-    Parameter("initial_payload_y", float, "Plant", "initial_payload_y", 0.9, "m", _finite, "initial pose y"),
-    Parameter("initial_payload_phi", float, "Plant", "initial_payload_phi", 0.0, "rad", _finite,
+    Parameter("rtol", float, "Plant", "rtol", FMU_DEFAULT, "", _positive, "the plant integrator's relative tolerance"),
+    Parameter("initial_payload_x", float, "Plant", "initial_payload_x", FMU_DEFAULT, "m", _finite, "initial pose x"),
+    Parameter("initial_payload_y", float, "Plant", "initial_payload_y", FMU_DEFAULT, "m", _finite, "initial pose y"),
+    Parameter("initial_payload_phi", float, "Plant", "initial_payload_phi", FMU_DEFAULT, "rad", _finite,
               "initial pose phi"),
 )}
 

@@ -36,7 +36,7 @@ class FmuSource:
 
     @classmethod
     def of(cls, fmus: dict) -> FmuSource:
-        from fmus.master import content_key
+        from coflex.fmus.master import content_key
 
         return cls({n: str(Path(p).resolve()) for n, p in fmus.items()},
                    {n: content_key(p) for n, p in fmus.items()})
@@ -92,7 +92,7 @@ def prepared_fmus(source: FmuSource) -> dict[str, Path]:
     """The FMUs for this process, prepared once: the client's files where this machine can
     read them with the same content, else a build of this machine's coflex into the cache,
     refused unless its content equals the client's; each unpacked into the shared cache."""
-    from fmus.master import content_key, extracted
+    from coflex.fmus.master import content_key, extracted
 
     label = source.label
     if label in _PREPARED:
@@ -115,7 +115,7 @@ def prepared_fmus(source: FmuSource) -> dict[str, Path]:
 def _warm_up(fmus: dict[str, Path]) -> None:
     """One communication step of the default system, so that this process' first task does
     not carry the FMUs' imports and numba's compilation (or loading from its cache)."""
-    from fmus.master import CoSimulation
+    from coflex.fmus.master import CoSimulation
 
     simulation = CoSimulation(fmus)
     try:
@@ -130,8 +130,8 @@ def _built_here(root: Path) -> dict[str, Path]:
     import shutil
     import tempfile
 
-    from fmus.build import build_fmus
-    from fmus.master import content_key
+    from coflex.fmus.build import build_fmus
+    from coflex.fmus.master import content_key
 
     root.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root))
@@ -164,7 +164,7 @@ def run_task(task: Task) -> dict:
 
 
 def _run(task: Task, row: dict) -> None:
-    from fmus.master import CoSimulation, CoSimulationError
+    from coflex.fmus.master import CoSimulation, CoSimulationError
 
     if task.fmus is None:
         raise ValueError("task without FMUs: expand the study with StudySpec.tasks(fmus=FmuSource.of(...))")

@@ -2,7 +2,7 @@
 objects: a CiA 402 servo drive and a CiA 401 analog input module.
 
 The shipped files (``hil/cia402/drive.eds``, ``amplifier.eds``) are this module's output
-(``python -m hil.cia402.eds``); a test writes a drive of another vendor (other
+(``python -m coflex.hil.cia402.eds``); a test writes a drive of another vendor (other
 manufacturer-specific objects, another factory PDO mapping) to show that the link works from
 the bus description alone.
 """

@@ -35,8 +35,7 @@ import can
 import canopen
 import numpy as np
 
-from plant import Plant, SensorModel
-
+from ...plant import Plant, SensorModel
 from ..clock import Clock, clock_of, slip_note
 from ..faults import Fault, FaultInjector, bus_off_frame
 from ..twin import PlantTwin

@@ -6,9 +6,8 @@ HIL runs over vcan."""
 from __future__ import annotations
 
 import numpy as np
-
-from controller import Controller, Measurements
-from plant import Plant, SensorModel, Sensors, default_parameters
+from coflex.controller import Controller, Measurements
+from coflex.plant import Plant, SensorModel, Sensors, default_parameters
 
 
 def rounding(protocol):

@@ -104,10 +104,22 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-__all__ = ["EI", "FLEX_BODIES", "FlexibleClosedChain", "GAUGE_POSITIONS", "GAUGE_THICKNESS",
-           "PAYLOAD", "ROTOR_INERTIA", "STRETCH_COEFFICIENTS", "STRETCH_DURATION",
-           "STRETCH_HARMONICS", "SubBody", "TABLE1", "base_outward_parts",
-           "stretch_torque_profile"]
+__all__ = [
+    "EI",
+    "FLEX_BODIES",
+    "GAUGE_POSITIONS",
+    "GAUGE_THICKNESS",
+    "PAYLOAD",
+    "ROTOR_INERTIA",
+    "STRETCH_COEFFICIENTS",
+    "STRETCH_DURATION",
+    "STRETCH_HARMONICS",
+    "TABLE1",
+    "FlexibleClosedChain",
+    "SubBody",
+    "base_outward_parts",
+    "stretch_torque_profile",
+]
 
 ArrayLike = Sequence[float]
 

@@ -15,9 +15,10 @@ FD_CYCLES = 1001  # 1 s at 1 kHz; the whole 22 s at 1 kHz without the bus: tests
 
 
 def _classic_testbed_sensors() -> np.ndarray:
+    from coflex.hil import Protocol
+    from coflex.plant import SensorModel
+
     from coflex.closed_loop import scenario_config
-    from hil import Protocol
-    from plant import SensorModel
     from tests.reference.bus_rounding import rounded_loop
 
     config = scenario_config("adaptive", implementation="compiled")
@@ -25,8 +26,9 @@ def _classic_testbed_sensors() -> np.ndarray:
 
 
 def _fd_rounded() -> np.ndarray:
+    from coflex.hil import Protocol
+
     from coflex.closed_loop import scenario_config
-    from hil import Protocol
     from tests.reference.bus_rounding import rounded_loop
 
     return rounded_loop(Protocol.load("fd"), scenario_config("adaptive", sample_period=0.001), FD_CYCLES)

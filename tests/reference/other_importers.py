@@ -87,7 +87,7 @@ def run_libcosim(plant: str, controller: str, mode: str, steps: int) -> np.ndarr
 
 def run_together(plant: str, controller: str, mode: str, steps: int) -> np.ndarray:
     """fmpy's master (Jacobi), Ecos and libcosim in this process: rows 0..steps of each."""
-    from fmus.master import CoSimulation
+    from coflex.fmus.master import CoSimulation
 
     simulation = CoSimulation({"Plant": plant, "Controller": controller}, parameters={"Controller": {"mode": mode}},
                               ordering="jacobi")
