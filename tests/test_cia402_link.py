@@ -51,6 +51,29 @@ def _link(description: BusDescription):
             bus.shutdown()
 
 
+def _virtual_buses(description: BusDescription) -> tuple[dict, dict]:
+    """Two sides' python-can virtual buses, one per bus of ``description``, on fresh channels."""
+    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
+    return tuple({n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()} for _ in range(2))
+
+
+def _adapter_run(controller_fmu, faults, parameters, settings, cycles: int, description=None):
+    """Cia402Adapter against an emulator injecting ``faults`` over fresh virtual buses: (run, emulator)."""
+    from coflex.hil.cia402.adapter import Cia402Adapter
+
+    description = description or BusDescription.load()
+    emulator_buses, adapter_buses = _virtual_buses(description)
+    emulator = Cia402Emulator(emulator_buses, description, faults=tuple(faults))
+    emulator.start()
+    try:
+        run = Cia402Adapter(adapter_buses, description, controller_fmu, parameters, settings).run(cycles=cycles)
+    finally:
+        emulator.stop()
+        for bus in (*emulator_buses.values(), *adapter_buses.values()):
+            bus.shutdown()
+    return run, emulator
+
+
 @pytest.fixture
 def link():
     with _link(BusDescription.load()) as pair:
@@ -176,25 +199,12 @@ def test_each_stop_path_ends_in_quick_stop_zero_torque_and_disabled_drives(contr
     import json
 
     from coflex.hil.adapter import AdapterSettings
-    from coflex.hil.cia402.adapter import Cia402Adapter
     from coflex.hil.emulator import Fault
 
     reason, last = STOPS[fault]
-    description = BusDescription.load()
-    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
-    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    adapter_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(modes_per_beam=2)),
-                              faults=(Fault.parse(fault),))
-    emulator.start()
-    try:
-        adapter = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "adaptive"},
-                                AdapterSettings(clock="lockstep", deadline=1.0, max_missed=3, ready_timeout=2.0))
-        run = adapter.run(cycles=81 if reason == "completed" else max(81, last + 5))
-    finally:
-        emulator.stop()
-        for bus in (*emulator_buses.values(), *adapter_buses.values()):
-            bus.shutdown()
+    run, emulator = _adapter_run(controller_fmu, [Fault.parse(fault)], {"mode": "adaptive"},
+                                 AdapterSettings(clock="lockstep", deadline=1.0, max_missed=3, ready_timeout=2.0),
+                                 cycles=81 if reason == "completed" else max(81, last + 5))
     summary = run.summary
     assert summary.stop_reason == reason, summary.text()
     assert summary.cycles - 1 <= last, summary.text()
@@ -237,22 +247,10 @@ def test_the_drives_fault_when_the_masters_heartbeat_stops(link):
 
 def test_a_node_that_never_boots_ends_the_start_before_any_drive_is_enabled(controller_fmu):
     from coflex.hil.adapter import AdapterSettings
-    from coflex.hil.cia402.adapter import Cia402Adapter
     from coflex.hil.faults import Fault
 
-    description = BusDescription.load()
-    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
-    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    adapter_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    emulator = Cia402Emulator(emulator_buses, description, faults=(Fault("not_ready", "joint4"),))
-    emulator.start()
-    try:
-        run = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "fixed"},
-                            AdapterSettings(clock="lockstep", ready_timeout=1.0)).run(cycles=10)
-    finally:
-        emulator.stop()
-        for bus in (*emulator_buses.values(), *adapter_buses.values()):
-            bus.shutdown()
+    run, emulator = _adapter_run(controller_fmu, [Fault("not_ready", "joint4")], {"mode": "fixed"},
+                                 AdapterSettings(clock="lockstep", ready_timeout=1.0), cycles=10)
     assert run.summary.stop_reason == "drives_not_ready" and "[4]" in run.summary.detail, run.summary.detail
     assert run.summary.controlled_cycles == 0
     assert all(d.state is p.State.SWITCH_ON_DISABLED and d.torque_units == 0 for d in emulator.drives)
@@ -293,9 +291,7 @@ def test_in_real_time_a_stalled_loop_whose_heartbeat_goes_on_faults_the_drives_b
     import time
 
     description = BusDescription.load()
-    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
-    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    master_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+    emulator_buses, master_buses = _virtual_buses(description)
     emulator = Cia402Emulator(emulator_buses, description, clock="realtime")
     master = Cia402Master(master_buses, description)
     emulator.start()
@@ -336,22 +332,10 @@ def test_a_late_tpdo_is_never_taken_for_a_later_cycles_own(controller_fmu):
     delay in lockstep time), just before cycle 42's own: cycle 40 misses them, and cycle 42,
     which gets both, is discarded as mixed rather than read from either."""
     from coflex.hil.adapter import AdapterSettings
-    from coflex.hil.cia402.adapter import Cia402Adapter
     from coflex.hil.faults import Fault
 
-    description = BusDescription.load()
-    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
-    emulator_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    adapter_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    emulator = Cia402Emulator(emulator_buses, description, faults=(Fault.parse("delay:joint3=0.004@40+1"),))
-    emulator.start()
-    try:
-        run = Cia402Adapter(adapter_buses, description, controller_fmu, {"mode": "fixed"},
-                            AdapterSettings(clock="lockstep", deadline=0.5)).run(cycles=60)
-    finally:
-        emulator.stop()
-        for bus in (*emulator_buses.values(), *adapter_buses.values()):
-            bus.shutdown()
+    run, _ = _adapter_run(controller_fmu, [Fault.parse("delay:joint3=0.004@40+1")], {"mode": "fixed"},
+                          AdapterSettings(clock="lockstep", deadline=0.5), cycles=60)
     assert run.summary.stop_reason == "completed", run.summary.text()
     assert np.flatnonzero(run.table["fresh"] == 0).tolist() == [40, 42]
     assert run.summary.missed_frames == {"0x183@arm1": 2, "0x283@arm1": 2}
