@@ -26,13 +26,14 @@ import numpy as np
 
 from ..fmus.master import write_table_csv
 from ..plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
+from . import clock
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
 from .protocol import DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, TORQUE_SIGNALS, Protocol, ProtocolError
 from .realtime import LatencySettings, LatencyTuning
 
 log = logging.getLogger(__name__)
 
-CLOCKS = ("realtime", "lockstep")
+CLOCKS = tuple(clock.CLOCKS)  # the emulators' clocks: realtime paces the cycles, lockstep does not
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h
 _FAULT_NAMES = {v: k for k, v in FAULT_CODES.items()}
 CONTROLLER_STATES = {"init": 0, "ready": 1, "running": 2, "stopping": 3}  # HEARTBEAT_CTRL.state

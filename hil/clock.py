@@ -27,6 +27,7 @@ class Clock:
 
     name: str
     paced: bool
+    slips: int = 0  # times the plant's clock slipped (only a real-time one does)
 
     def watchdog_timeout(self, cycles: int, period: float) -> float | None:
         """The drives' wall-clock command watchdog by default (None: off)."""

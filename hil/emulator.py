@@ -130,7 +130,7 @@ class DriveEmulator:
     @property
     def clock_slips(self) -> int:
         """Real time: times the plant fell SLIP_AFTER behind the wall clock (a host too slow)."""
-        return getattr(self.clock, "slips", 0)
+        return self.clock.slips
 
     # -- the serving loop ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,
