@@ -120,6 +120,20 @@ def test_the_lockstep_loop_equals_the_direct_loop_with_the_buss_rounding(link, c
     lockstep_equals_the_direct_loop(*link, controller_fmu, scenario, steps)
 
 
+def test_both_arms_on_one_bus_equal_the_direct_loop_for_the_whole_adaptive_scenario(controller_fmu, tmp_path):
+    """The layout with every node on one bus (a reduced rate's, or CAN FD's): the same nodes,
+    one SYNC, one notifier thread; the whole 22 s adaptive scenario as over two buses."""
+    text = DEFAULT.read_text().replace('bus = "arm2"', 'bus = "arm1"')
+    text = text.replace('[buses.arm2]\nchannel = "can1"\nbitrate = 1000000\n', "")
+    (tmp_path / "one_bus.toml").write_text(text)
+    for name in ("drive.eds", "amplifier.eds"):
+        (tmp_path / name).write_text((DEFAULT.parent / name).read_text())
+    description = BusDescription.load(tmp_path / "one_bus.toml")
+    assert list(description.buses) == ["arm1"] and len(description.nodes_on("arm1")) == 7
+    with _link(description) as (master, emulator):
+        lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "adaptive", 11000)
+
+
 def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controller_fmu, tmp_path):
     """Joint 3's drive has another EDS: another vendor id, manufacturer objects of its own and
     another factory mapping (target torque alone in RPDO 2, position and statusword in TPDO 3
