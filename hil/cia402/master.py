@@ -7,7 +7,7 @@ checked in 0x6061, every PDO the loop uses mapped and synchronous (RPDO 1: contr
 target torque; TPDO 1: position and velocity actual, TPDO 2: statusword and torque actual;
 the amplifier's TPDO 1 and 2: inputs 1-4 and 5-8), all other PDOs off, heartbeats set, then
 operational. The cycle itself uses raw frames and ``struct`` (decoding a PDO through the
-library's map costs 4.4 us, against 2.7 us for the master's whole handling of one here:
+library's map costs 4.4 us, against 1.7 us for the master's whole handling of one here:
 benchmarks/bench_cia402.py): one SYNC per bus, the cycle's TPDOs collected by COB-ID until the
 deadline (frames of an earlier cycle are drained first), the controller's step, the RPDOs.
 """
