@@ -57,7 +57,8 @@ _POSITION = struct.Struct("<ii")  # TPDO 1 of a drive
 _STATUS = struct.Struct("<Hh")  # TPDO 2 of a drive
 _INPUTS = struct.Struct("<hhhh")  # TPDO 1 and 2 of the amplifier
 _COMMAND = struct.Struct("<Hh")  # RPDO 1 of a drive
-_RAIL32, _RAIL16 = (2**31 - 1, -(2**31)), (2**15 - 1, -(2**15))
+# an input at its type's limits is clipped (a converter's rail, symmetric or not)
+_RAIL32, _RAIL16 = (2**31 - 1, 1 - 2**31, -(2**31)), (2**15 - 1, 1 - 2**15, -(2**15))
 
 
 class _ErrorFrames(can.Listener):
