@@ -14,6 +14,7 @@ while the bus goes unserved.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 SYNC_TOLERANCE = 0.1  # of a period: how far off its time a SYNC is answered from frames sampled ahead
@@ -22,24 +23,24 @@ SLIP_AFTER = 0.1  # s: a real-time plant this far behind the wall clock has its 
 LOCKSTEP_HEARTBEAT_FLOOR = 1.0  # s: the least silence a lockstep emulator takes for a lost heartbeat
 
 
-class Clock:
+class Clock(ABC):
     """What both clocks answer; ``paced`` tells whether plant time is wall time."""
 
     name: str
     paced: bool
     slips: int = 0  # times the plant's clock slipped (only a real-time one does)
 
+    @abstractmethod
     def watchdog_timeout(self, cycles: int, period: float) -> float | None:
         """The drives' wall-clock command watchdog by default (None: off)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def heartbeat_limit(self, consumer_time: float) -> float:
         """The silence after which a consumed heartbeat counts as lost."""
-        raise NotImplementedError
 
+    @abstractmethod
     def wait_bound(self, period: float) -> float:
         """How long an emulator may block on the bus before its plant must move on."""
-        raise NotImplementedError
 
     def plant_time(self, wall: float, plant_time: float) -> float:
         """Wall time ``wall`` as plant time (the plant's own where the clock does not follow the wall)."""

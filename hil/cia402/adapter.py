@@ -232,17 +232,17 @@ class _FrozenPositions:
     is not told from one at rest.)"""
 
     def __init__(self, description: BusDescription, period: float, cycles: int):
-        self.drives = description.drives
-        self.period, self.cycles = period, cycles
+        self.counts_per_cycle = period / np.array([d.radians_per_count for d in description.drives])  # per rad/s
+        self.cycles = cycles
         self.last: np.ndarray | None = None
-        self.runs = np.zeros(len(self.drives), dtype=int)
-        self.moved = np.zeros(len(self.drives))
+        self.runs = np.zeros(len(self.counts_per_cycle), dtype=int)
+        self.moved = np.zeros(len(self.counts_per_cycle))
 
     def check(self, sample) -> str | None:
         now = np.stack((sample.position_counts, sample.omega))
         if self.last is not None:
             same = np.all(now == self.last, axis=0) & (sample.omega != 0)
-            counts = np.array([abs(w) * self.period / d.radians_per_count for w, d in zip(sample.omega, self.drives)])
+            counts = np.abs(sample.omega) * self.counts_per_cycle
             self.runs = np.where(same, self.runs + 1, 0)
             self.moved = np.where(same, self.moved + counts, 0.0)
             for j in np.flatnonzero((self.runs >= self.cycles) & (self.moved >= FROZEN_COUNTS)):

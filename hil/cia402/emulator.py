@@ -326,8 +326,9 @@ class Cia402Emulator:
         if drive.node.nmt.state != "OPERATIONAL" or len(data) != pdo.size:
             return
         with self._lock:
-            self._at_wall(time.monotonic())  # real time: the torque held so far acts up to now
-            drive.commanded, drive.last_command = True, time.monotonic()
+            now = time.monotonic()
+            self._at_wall(now)  # real time: the torque held so far acts up to now
+            drive.commanded, drive.last_command = True, now
             offset = 0
             for index, subindex, bits in pdo.entries:
                 drive.node.set_data(index, subindex, data[offset:offset + bits // 8])
