@@ -20,6 +20,7 @@ import time
 
 import can
 import canopen
+import numpy as np
 from coflex.hil import Protocol
 from coflex.hil.cia402 import profile as p
 from coflex.hil.cia402.description import BusDescription
@@ -139,6 +140,52 @@ def cia402_costs(repeats: int, cycles: int) -> dict[str, float]:
     return costs
 
 
+def emulator_costs(repeats: int, cycles: int) -> dict[str, float]:
+    """The emulator's side of a lockstep cycle, brought up by the master over virtual buses and
+    then fed directly: a SYNC per bus (the plant's step, the sample, 14 TPDOs out), 6 RPDOs in."""
+    from coflex.hil.cia402.emulator import Cia402Emulator
+    from coflex.plant import Plant, default_parameters
+
+    description = BusDescription.load()
+    channels = {name: f"bench-emulator-{name}" for name in description.buses}
+    pairs = [{n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()} for _ in range(2)]
+    emulator = Cia402Emulator(pairs[0], description, plant=Plant(default_parameters(modes_per_beam=2)))
+    master = Cia402Master(pairs[1], description)
+    emulator.start()
+    master.connect()
+    master.configure(0.002)
+    master.enable()
+    master.disconnect()
+    emulator.stop()
+    for side in emulator.sides.values():
+        side.network.bus = _NoBus()
+    commands = [(drive, emulator._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING)[0],
+                 struct.pack("<Hh", p.Command.ENABLE_OPERATION, 10 * drive.spec.joint)) for drive in emulator.drives]
+    sides = list(emulator.sides.values())
+
+    def cycle():
+        for _ in range(cycles):
+            for side in sides:
+                emulator._on_sync(side)
+            for drive, pdo, data in commands:
+                emulator._on_rpdo(drive, pdo, data)
+
+    torques = np.zeros(6)
+    start = emulator.plant.get_state()
+
+    def plant():
+        emulator.plant.set_state(start)
+        for _ in range(cycles):
+            emulator.twin.step(emulator.period, torques)
+
+    plant_step = _median_us(plant, repeats, cycles)
+    emulator.twin.step = lambda dt, tau: None  # the emulator's own code alone
+    costs = {"cycle": _median_us(cycle, repeats, cycles), "plant step": plant_step}
+    for bus in (*pairs[0].values(), *pairs[1].values(), *(side.network.bus for side in sides)):
+        bus.shutdown()
+    return costs
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -153,6 +200,9 @@ def main() -> None:
     for key in ("decode per frame", "encode per frame", "cycle"):
         print(f"  {key + ' (us)':<34} {dbc[key]:>10.1f} {cia402[key]:>10.1f}")
     print(f"  {'canopen library decode per TPDO (us)':<34} {'':>10} {cia402['canopen library decode per TPDO']:>10.1f}")
+    emulator = emulator_costs(args.repeats, max(args.cycles // 4, 1))
+    print(f"emulator side of a CiA 402 lockstep cycle, Python only (2 SYNCs in, 14 TPDOs out, 6 RPDOs in): "
+          f"{emulator['cycle']:.0f} us, and the plant's step {emulator['plant step']:.0f} us")
     print(f"  CiA 402 / DBC per cycle: x{cia402['cycle'] / dbc['cycle']:.2f}; at 500 Hz the CiA 402 cycle's own "
           f"code takes {cia402['cycle'] / 2000:.1%} of the 2 ms period (before the controller's step)")
 

@@ -1,7 +1,10 @@
 """Helpers the test modules share: the paper's operators and testbed.md's trajectory, written
-here independently of the code under test."""
+here independently of the code under test; and a CPU for the qemu guest's lockstep runs."""
 
 from __future__ import annotations
+
+import contextlib
+import os
 
 import numpy as np
 
@@ -39,3 +42,18 @@ def spatial_cross(nu6) -> np.ndarray:
     """The paper's 6-D cross operator nu^(x) = [[w^x, 0], [v^x, w^x]]."""
     v, w = nu6[:3], nu6[3:]
     return np.block([[skew(w), np.zeros((3, 3))], [skew(v), skew(w)]])
+
+
+@contextlib.contextmanager
+def one_cpu():
+    """The calling thread, and the threads it starts meanwhile, on one CPU (the last it may
+    use: the guest's other tests take the first), as before afterwards. In the qemu guest (TCG)
+    a wake-up across its two vCPUs costs ~0.5 ms: two threads answering each other over
+    SocketCAN take 530 us a round on two vCPUs, 84 us on one; a CiA 402 lockstep cycle hands
+    22 frames between threads, and takes 33 ms there on one vCPU against 89 ms on two."""
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(before)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)

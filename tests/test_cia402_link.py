@@ -6,6 +6,7 @@ equals the direct loop with the bus description's rounding, written from its sca
 from __future__ import annotations
 
 import contextlib
+import math
 import struct
 import uuid
 
@@ -19,9 +20,10 @@ from coflex.hil.cia402.description import DEFAULT, BusDescription
 from coflex.hil.cia402.emulator import Cia402Emulator
 from coflex.hil.cia402.master import Cia402Master
 from coflex.hil.controller_link import ControllerLink
-from coflex.plant import Plant, SensorModel, default_parameters
+from coflex.plant import Plant, default_parameters
 
-from coflex.closed_loop import run_closed_loop, scenario_config
+from tests.reference.bus_rounding import cia402_loop
+from tests.reference.hil_references import CIA402_GUEST_RUNS
 
 PERIOD = 0.002
 TIMEOUT = 5.0  # s per lockstep cycle: generous, nothing here waits for it unless a frame is lost
@@ -120,18 +122,40 @@ def test_the_lockstep_loop_equals_the_direct_loop_with_the_buss_rounding(link, c
     lockstep_equals_the_direct_loop(*link, controller_fmu, scenario, steps)
 
 
+def one_bus_description(directory) -> BusDescription:
+    """The testbed's description with every node on bus ``arm1`` (written into ``directory``)."""
+    text = DEFAULT.read_text().replace('bus = "arm2"', 'bus = "arm1"')
+    text = text.replace('[buses.arm2]\nchannel = "can1"\nbitrate = 1000000\n', "")
+    (directory / "one_bus.toml").write_text(text)
+    for name in ("drive.eds", "amplifier.eds"):
+        (directory / name).write_text((DEFAULT.parent / name).read_text())
+    description = BusDescription.load(directory / "one_bus.toml")
+    assert list(description.buses) == ["arm1"] and len(description.nodes_on("arm1")) == 7
+    return description
+
+
 def test_both_arms_on_one_bus_equal_the_direct_loop_for_the_whole_adaptive_scenario(controller_fmu, tmp_path):
     """The layout with every node on one bus (a reduced rate's, or CAN FD's): the same nodes,
     one SYNC, one notifier thread; the whole 22 s adaptive scenario as over two buses."""
-    text = DEFAULT.read_text().replace('bus = "arm2"', 'bus = "arm1"')
-    text = text.replace('[buses.arm2]\nchannel = "can1"\nbitrate = 1000000\n', "")
-    (tmp_path / "one_bus.toml").write_text(text)
-    for name in ("drive.eds", "amplifier.eds"):
-        (tmp_path / name).write_text((DEFAULT.parent / name).read_text())
-    description = BusDescription.load(tmp_path / "one_bus.toml")
-    assert list(description.buses) == ["arm1"] and len(description.nodes_on("arm1")) == 7
+    description = one_bus_description(tmp_path)
     with _link(description) as (master, emulator):
         lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "adaptive", 11000)
+
+
+@pytest.mark.parametrize("scenario", CIA402_GUEST_RUNS)
+def test_the_guests_reduced_rate_keeps_the_500_hz_path(scenario):
+    """The rate each scenario runs at over SocketCAN in the qemu guest (tests/test_cia402_vcan.py)
+    moves the payload's path, with the bus's rounding, by under 1 mm and 5 mrad from the 500 Hz
+    one (measured: 0.25 mm fixed, 0.42 mm adaptive), against tracking errors of 26 and 6.7 mm
+    at their peaks: the same loop, sampled less often."""
+    period, samples = CIA402_GUEST_RUNS[scenario]
+    reduced = cia402_loop(scenario, samples, period)
+    full = cia402_loop(scenario, round(22.0 / PERIOD) + 1, PERIOD)
+    ticks = math.lcm(round(period / 1e-4), round(PERIOD / 1e-4))  # the common sampling instants, in 0.1 ms
+    reduced, full = reduced[::ticks // round(period / 1e-4)], full[::ticks // round(PERIOD / 1e-4)]
+    assert len(reduced) == len(full) > 100
+    assert np.abs(reduced[:, :2] - full[:, :2]).max() < 1e-3
+    assert np.abs(reduced[:, 2] - full[:, 2]).max() < 5e-3
 
 
 def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controller_fmu, tmp_path):
@@ -160,9 +184,10 @@ def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controll
 
 
 def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: str, steps: int,
-                                    period: float = PERIOD) -> None:
+                                    period: float = PERIOD, direct: np.ndarray | None = None) -> None:
     """Configure, enable, run ``steps`` cycles of ``scenario`` through Controller.fmu and shut
-    down; the payload's path equals the direct loop's with the description's rounding."""
+    down; the payload's path equals ``direct``, the direct loop's with the description's
+    rounding (computed here by default)."""
     assert emulator.period == period
     master.configure(period)
     master.enable()
@@ -182,15 +207,10 @@ def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: 
     for drive in emulator.drives:  # quick stop, zero torque, switch on disabled, pre-operational
         assert drive.state is p.State.SWITCH_ON_DISABLED and drive.torque_units == 0 and not drive.applying
     _await(lambda: all(emulator.node_of(d).nmt.state == "PRE-OPERATIONAL" for d in master.description.drives))
-    # the direct loop with the description's rounding alone (its scalings, no noise)
-    drive, amplifier = master.description.drives[0], master.description.amplifier
-    rounding = SensorModel(encoder_counts_per_rev=drive.encoder_counts_per_rev,
-                           rate_resolution=drive.velocity_unit_rad_s, rate_noise_rms=0.0, strain_noise_rms=0.0,
-                           strain_resolution=amplifier.strain_per_count, torque_resolution=drive.newton_metres_per_unit)
-    direct = run_closed_loop(scenario_config(scenario, implementation="compiled", sample_period=period),
-                             stop_time=steps * period, sensors=rounding)
-    np.testing.assert_allclose(np.array(poses), direct.payload_pose, rtol=0, atol=1e-9)
-    assert np.ptp(direct.payload_pose[:, 0]) > 1e-4  # the payload moved
+    if direct is None:  # the direct loop with the description's rounding alone (its scalings, no noise)
+        direct = cia402_loop(scenario, steps + 1, period, master.description)
+    np.testing.assert_allclose(np.array(poses), direct, rtol=0, atol=1e-9)
+    assert np.ptp(direct[:, 0]) > 1e-4  # the payload moved
 
 
 STOPS = {

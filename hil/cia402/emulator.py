@@ -25,6 +25,7 @@ out at its own SYNC; an RPDO's torque acts from its arrival; both watchdogs run 
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 import threading
@@ -47,6 +48,7 @@ FAULT_KINDS = ("drop", "delay", "freeze", "out_of_range", "drive_fault", "not_re
 TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what a fault names
 POWERED = (p.State.OPERATION_ENABLED, p.State.QUICK_STOP_ACTIVE)
 
+_INT16, _INT32 = struct.Struct("<h"), struct.Struct("<i")
 _FORMATS = {(8, True): "b", (16, True): "h", (32, True): "i", (8, False): "B", (16, False): "H", (32, False): "I"}
 _MEASURED = (p.POSITION_ACTUAL, p.VELOCITY_ACTUAL, p.ANALOG_INPUT_16)  # what out_of_range puts at its rail
 _SIGNED = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16, canopen.objectdictionary.INTEGER32}
@@ -59,6 +61,7 @@ class _Pdo:
     size: int  # bytes
     event_timer_ms: int = 0  # an RPDO's deadline (0: none)
     rails: tuple[bytes | None, ...] = ()  # a measured entry at the top of its type (out-of-range injection)
+    slices: tuple[tuple[int, int, int, int], ...] = ()  # (index, subindex, first byte, end byte) in the data
 
 
 @dataclass
@@ -73,14 +76,16 @@ class DriveNode:
     commanded: bool = False  # an RPDO came in the current cycle
     quiet_cycles: int = 0  # lockstep: cycles in operation enabled without an RPDO
     last_command: float | None = None  # realtime: when the last RPDO came (monotonic)
+    mode: int = 0  # modes of operation (0x6060), kept as it is written
+    controlword: int | None = None  # the last one received, and the state it left the drive in:
+    settled: p.State | None = None  # the same word again in that state changes nothing
+
+    def __post_init__(self):
+        self.mode = struct.unpack("<b", self.node.get_data(p.MODES_OF_OPERATION, 0))[0]
 
     @property
     def applying(self) -> bool:
         return self.state is p.State.OPERATION_ENABLED and self.mode == p.CYCLIC_SYNCHRONOUS_TORQUE
-
-    @property
-    def mode(self) -> int:
-        return struct.unpack("<b", self.node.get_data(p.MODES_OF_OPERATION, 0))[0]
 
     @property
     def name(self) -> str:
@@ -93,6 +98,7 @@ class _BusSide:
     network: canopen.Network
     syncs: int = 0
     nodes: list = field(default_factory=list)
+    subscribed: int = -1  # the PDO configuration its RPDO subscriptions follow (see _pdo_generation)
 
 
 class Cia402Emulator:
@@ -121,6 +127,8 @@ class Cia402Emulator:
         self._heartbeats: dict[int, float] = {}  # producer id -> when last heard (monotonic)
         self._watching: threading.Event | None = None
         self._pdo_cache: dict[tuple[int, int], list[_Pdo]] = {}
+        self._deadlines: dict[int, float] = {}  # id(node) -> its RPDO deadline, s
+        self._pdo_generation = 0  # counts the master's writes to PDO parameters
         self._nodes: dict[tuple[str, int], canopen.LocalNode] = {}
         self.drives: list[DriveNode] = []
         self.sides: dict[str, _BusSide] = {}
@@ -147,6 +155,9 @@ class Cia402Emulator:
                                       lambda can_id, data, timestamp: self._on_master_heartbeat(can_id))
             self.sides[name] = side
         self.drives.sort(key=lambda d: d.spec.joint)
+        self._joints = np.array([d.spec.joint - 1 for d in self.drives])
+        self._radians_per_count = np.array([d.spec.radians_per_count for d in self.drives])
+        self._velocity_units = np.array([d.spec.velocity_unit_rad_s for d in self.drives])
         self._rpdo_subscriptions: dict[tuple[str, int], tuple] = {}
         self._late: list[tuple[int, str, int, bytes]] = []  # lockstep: (cycle due, bus, COB-ID, data)
         self._sample()
@@ -218,9 +229,12 @@ class Cia402Emulator:
 
     def _rpdo_deadline(self, drive: DriveNode) -> float:
         """The drive's RPDO deadline, s: the shortest event timer of its enabled RPDOs (0: none)."""
-        timers = [q.event_timer_ms for q in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING)
-                  if q.event_timer_ms]
-        return min(timers) / 1000.0 if timers else 0.0
+        key = id(drive.node)
+        if key not in self._deadlines:
+            timers = [q.event_timer_ms for q in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING)
+                      if q.event_timer_ms]
+            self._deadlines[key] = min(timers) / 1000.0 if timers else 0.0
+        return self._deadlines[key]
 
     def _count_commands(self) -> None:
         """Lockstep: a drive in operation enabled that got no RPDO in a served cycle counts it;
@@ -239,17 +253,23 @@ class Cia402Emulator:
     # -- the drive side of the profile -----------------------------------------------------------
     def _on_write(self, drive: DriveNode, index: int, data: bytes) -> None:
         """Writes to the object dictionary (SDO, or an RPDO decoded here): the state machine on
-        the controlword, the mode display following the mode."""
+        the controlword (a word repeated in the state it left changes nothing: CiA 402's
+        transitions are idempotent), the mode display following the mode."""
         if index == p.CONTROLWORD:
+            word = struct.unpack("<H", data)[0]
+            if word == drive.controlword and drive.state is drive.settled:
+                return
             before = drive.state
-            drive.state = p.next_state(drive.state, struct.unpack("<H", data)[0])
+            drive.state = p.next_state(drive.state, word)
             if drive.state is p.State.QUICK_STOP_ACTIVE:  # the emulated quick stop is immediate
                 drive.torque_units = 0
                 drive.state = p.after_quick_stop(drive.state)
             if drive.state is p.State.OPERATION_ENABLED and before is not p.State.OPERATION_ENABLED:
                 drive.quiet_cycles, drive.last_command = 0, None
+            drive.controlword, drive.settled = word, drive.state
             self._publish_status(drive)
         elif index == p.MODES_OF_OPERATION:
+            drive.mode = struct.unpack("<b", data)[0]
             drive.node.data_store.setdefault(p.MODES_OF_OPERATION_DISPLAY, {})[0] = bytes(data)
         elif index == p.TARGET_TORQUE:
             drive.torque_units = struct.unpack("<h", data)[0]
@@ -285,6 +305,8 @@ class Cia402Emulator:
         if p.RPDO_COMMUNICATION <= index < p.TPDO_MAPPING + 0x200:
             for communication in (p.RPDO_COMMUNICATION, p.TPDO_COMMUNICATION):
                 self._pdo_cache.pop((id(node), communication), None)
+            self._deadlines.pop(id(node), None)
+            self._pdo_generation += 1
 
     @staticmethod
     def _read_pdos(node: canopen.LocalNode, communication: int, mapping: int) -> list[_Pdo]:
@@ -301,7 +323,9 @@ class Cia402Emulator:
             timer = struct.unpack("<H", node.get_data(communication + n, 5))[0]
             rails = tuple(struct.pack("<i" if bits == 32 else "<h", (1 << (bits - 1)) - 1) if i in _MEASURED else None
                           for i, s, bits in entries)
-            pdos.append(_Pdo(cob_id & 0x7FF, tuple(entries), sum(bits for _, _, bits in entries) // 8, timer, rails))
+            ends = list(itertools.accumulate(bits // 8 for _, _, bits in entries))
+            slices = tuple((i, s, end - bits // 8, end) for (i, s, bits), end in zip(entries, ends))
+            pdos.append(_Pdo(cob_id & 0x7FF, tuple(entries), ends[-1] if ends else 0, timer, rails, slices))
         return pdos
 
     @staticmethod
@@ -312,6 +336,9 @@ class Cia402Emulator:
 
     def _subscribe_rpdos(self, side: _BusSide) -> None:
         """RPDOs as each drive on ``side`` maps them now (re-read when the mapping changed)."""
+        if side.subscribed == self._pdo_generation:
+            return
+        side.subscribed = self._pdo_generation
         for drive in (d for d in self.drives if d.spec.bus == side.name):
             for pdo in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING):
                 key = (side.name, pdo.cob_id)
@@ -323,16 +350,19 @@ class Cia402Emulator:
                     self._rpdo_subscriptions[key] = pdo.entries
 
     def _on_rpdo(self, drive: DriveNode, pdo: _Pdo, data: bytes) -> None:
+        """An RPDO's objects written as its mapping places them (into the node's store, through
+        the drive's own write handling; not through the library's per-write lookups)."""
         if drive.node.nmt.state != "OPERATIONAL" or len(data) != pdo.size:
             return
+        store = drive.node.data_store
         with self._lock:
             now = time.monotonic()
             self._at_wall(now)  # real time: the torque held so far acts up to now
             drive.commanded, drive.last_command = True, now
-            offset = 0
-            for index, subindex, bits in pdo.entries:
-                drive.node.set_data(index, subindex, data[offset:offset + bits // 8])
-                offset += bits // 8
+            for index, subindex, first, end in pdo.slices:
+                chunk = bytes(data[first:end])
+                self._on_write(drive, index, chunk)
+                store.setdefault(index, {})[subindex] = chunk
 
     # -- the clock -----------------------------------------------------------------------------------
     def _on_sync(self, side: _BusSide) -> None:
@@ -386,19 +416,20 @@ class Cia402Emulator:
                 self._fault(drive, "encoder")
 
     def _sample(self) -> None:
+        """The plant's sensors as the nodes hold them: each drive's position, velocity and torque
+        actual, the amplifier's eight inputs, each rounded to its scaling's counts."""
         sample = self.twin.measure()
-        for drive in self.drives:
-            j = drive.spec.joint - 1
+        positions = _saturated(sample.theta[self._joints] / self._radians_per_count, 32)
+        velocities = _saturated(sample.omega[self._joints] / self._velocity_units, 32)
+        for drive, position, velocity in zip(self.drives, positions, velocities):
             store = drive.node.data_store
-            store.setdefault(p.POSITION_ACTUAL, {})[0] = struct.pack(
-                "<i", _saturate(sample.theta[j] / drive.spec.radians_per_count, 32))
-            store.setdefault(p.VELOCITY_ACTUAL, {})[0] = struct.pack(
-                "<i", _saturate(sample.omega[j] / drive.spec.velocity_unit_rad_s, 32))
-            store.setdefault(p.TORQUE_ACTUAL, {})[0] = struct.pack("<h", drive.torque_units if drive.applying else 0)
+            store.setdefault(p.POSITION_ACTUAL, {})[0] = _INT32.pack(position)
+            store.setdefault(p.VELOCITY_ACTUAL, {})[0] = _INT32.pack(velocity)
+            store.setdefault(p.TORQUE_ACTUAL, {})[0] = _INT16.pack(drive.torque_units if drive.applying else 0)
         amplifier = self.description.amplifier
         store = self.node_of(amplifier).data_store.setdefault(p.ANALOG_INPUT_16, {})
-        for k in range(8):
-            store[k + 1] = struct.pack("<h", _saturate(sample.strain[k] / amplifier.strain_per_count, 16))
+        for k, count in enumerate(_saturated(sample.strain[:8] / amplifier.strain_per_count, 16)):
+            store[k + 1] = _INT16.pack(count)
 
     def _transmit(self, side: _BusSide) -> None:
         """Every synchronous TPDO of the operational nodes on ``side``, from their mapping, as
@@ -418,7 +449,7 @@ class Cia402Emulator:
             if node.nmt.state != "OPERATIONAL" or (faults and faults.on("drop", name, cycle)):
                 continue
             for pdo in self._pdos(node, p.TPDO_COMMUNICATION, p.TPDO_MAPPING):
-                data = b"".join(_stored(node, i, s)[:bits // 8] for i, s, bits in pdo.entries)
+                data = b"".join([_stored(node, i, s)[:end - first] for i, s, first, end in pdo.slices])
                 if faults:
                     data = self._faulted(name, pdo, data, cycle, side)
                     if data is None:
@@ -466,10 +497,9 @@ def _stored(node: canopen.LocalNode, index: int, subindex: int) -> bytes:
     return node.get_data(index, subindex)
 
 
-def _saturate(value: float, bits: int) -> int:
-    """``value`` rounded to a signed integer of ``bits``, held at the type's limits as a
-    converter at its rail is (a NaN reads as the top)."""
+def _saturated(values: np.ndarray, bits: int) -> list[int]:
+    """``values`` rounded (half to even) to signed integers of ``bits``, held at the type's
+    limits as a converter at its rail is (a NaN reads as the top)."""
     top = (1 << (bits - 1)) - 1
-    if not math.isfinite(value):
-        return top if not value < 0 else -top - 1
-    return min(max(round(value), -top - 1), top)
+    rounded = np.rint(np.where(np.isnan(values), top, values))
+    return np.clip(rounded, -top - 1, top).astype(np.int64).tolist()

@@ -143,16 +143,18 @@ def next_state(state: State, controlword: int) -> State:
         return State.OPERATION_ENABLED if command is Command.ENABLE_OPERATION else state
     if command is Command.QUICK_STOP:
         return State.QUICK_STOP_ACTIVE if state is State.OPERATION_ENABLED else State.SWITCH_ON_DISABLED
-    transitions = {
-        (State.SWITCH_ON_DISABLED, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
-        (State.READY_TO_SWITCH_ON, Command.SWITCH_ON): State.SWITCHED_ON,
-        (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION): State.OPERATION_ENABLED,  # 3 and 4 at once
-        (State.SWITCHED_ON, Command.ENABLE_OPERATION): State.OPERATION_ENABLED,
-        (State.SWITCHED_ON, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
-        (State.OPERATION_ENABLED, Command.SWITCH_ON): State.SWITCHED_ON,
-        (State.OPERATION_ENABLED, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
-    }
-    return transitions.get((state, command), state)
+    return _TRANSITIONS.get((state, command), state)
+
+
+_TRANSITIONS = {  # the other commands' transitions (CiA 402's numbers 2-7)
+    (State.SWITCH_ON_DISABLED, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
+    (State.READY_TO_SWITCH_ON, Command.SWITCH_ON): State.SWITCHED_ON,
+    (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION): State.OPERATION_ENABLED,  # 3 and 4 at once
+    (State.SWITCHED_ON, Command.ENABLE_OPERATION): State.OPERATION_ENABLED,
+    (State.SWITCHED_ON, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
+    (State.OPERATION_ENABLED, Command.SWITCH_ON): State.SWITCHED_ON,
+    (State.OPERATION_ENABLED, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
+}
 
 
 def after_quick_stop(state: State) -> State:

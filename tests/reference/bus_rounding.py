@@ -1,7 +1,8 @@
 """The direct plant-controller loop with every signal rounded as a CAN bus carrying it would
-round it: clamped to the signal's range in the DBC and rounded to its resolution, written
-here from the DBC's numbers alone (not with the project's encoder), as the reference for the
-HIL runs over vcan."""
+round it, as the reference for the HIL runs: for the DBC protocol clamped to the signal's
+range in the DBC and rounded to its resolution, written here from the DBC's numbers alone
+(not with the project's encoder); for CiA 402 rounded to the counts of the bus description's
+scalings."""
 
 from __future__ import annotations
 
@@ -40,3 +41,24 @@ def rounded_loop(protocol, config, cycles: int, torque_limit: float = 20.0,
         tau = np.clip(command.tau, -torque_limit, torque_limit)
         plant.step(config.sample_period, [r[f"tau_{n + 1}"](v) for n, v in enumerate(tau)])
     return np.array(poses)
+
+
+def cia402_rounding(description) -> SensorModel:
+    """The sensor model of a CiA 402 bus description's scalings alone (no noise): encoder
+    counts, the velocity unit, the amplifier's strain per count, the drives' torque unit."""
+    drive, amplifier = description.drives[0], description.amplifier
+    return SensorModel(encoder_counts_per_rev=drive.encoder_counts_per_rev, rate_resolution=drive.velocity_unit_rad_s,
+                       rate_noise_rms=0.0, strain_noise_rms=0.0, strain_resolution=amplifier.strain_per_count,
+                       torque_resolution=drive.newton_metres_per_unit)
+
+
+def cia402_loop(scenario: str, cycles: int, period: float, description=None) -> np.ndarray:
+    """The payload pose at each of ``cycles`` samples of ``scenario`` at ``period`` s, the
+    direct loop with the rounding of ``description`` (default: the testbed's)."""
+    from coflex.hil.cia402.description import BusDescription
+
+    from coflex.closed_loop import run_closed_loop, scenario_config
+
+    rounding = cia402_rounding(description or BusDescription.load())
+    config = scenario_config(scenario, implementation="compiled", sample_period=period)
+    return run_closed_loop(config, stop_time=(cycles - 1) * period, sensors=rounding).payload_pose

@@ -41,10 +41,25 @@ def _fd_exact() -> np.ndarray:
     return run_closed_loop(config, stop_time=(FD_CYCLES - 1) * 0.001).payload_pose
 
 
+#: The whole 22 s over CiA 402 in the guest, each scenario at a reduced rate: (period, cycles).
+#: The fixed-gain loop tracks at 100 Hz as at 500 Hz (15.56 against 15.52 mm RMS with the
+#: bus's rounding); the adaptive one diverges at 100 Hz and tracks from 125 Hz on (3.73 mm
+#: RMS, 3.67 at 500 Hz), so it runs at 200 Hz. Both paths stay within 0.5 mm of the 500 Hz ones:
+#: tests/test_cia402_link.py::test_the_guests_reduced_rate_keeps_the_500_hz_path.
+CIA402_GUEST_RUNS = {"fixed": (0.01, round(22.0 / 0.01) + 1), "adaptive": (0.005, round(22.0 / 0.005) + 1)}
+
+
+def _cia402(scenario: str):
+    from tests.reference.bus_rounding import cia402_loop
+
+    return lambda: cia402_loop(scenario, CIA402_GUEST_RUNS[scenario][1], CIA402_GUEST_RUNS[scenario][0])
+
+
 REFERENCES = {
     "classic_500hz_testbed_sensors": _classic_testbed_sensors,
     "fd_1khz_rounded": _fd_rounded,
     "fd_1khz_exact": _fd_exact,
+    **{f"cia402_{scenario}_guest": _cia402(scenario) for scenario in CIA402_GUEST_RUNS},
 }
 
 
