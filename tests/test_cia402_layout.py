@@ -48,6 +48,17 @@ def test_the_enable_sequence_walks_a_drive_to_operation_enabled_and_every_stop_p
     assert next_state(State.SWITCH_ON_DISABLED, Command.ENABLE_OPERATION) is State.SWITCH_ON_DISABLED
 
 
+def test_a_controlword_received_again_moves_a_drive_no_further():
+    """The emulator acts on a drive's controlword only when the word or the drive's state has
+    changed since (hil/cia402/emulator.py); that is the state machine itself only if each
+    transition, quick stop's completion included, lands where the same word leaves it. (Its
+    quick stop completes at once, so a drive there is never in quick stop active.)"""
+    for state in set(State) - {State.QUICK_STOP_ACTIVE}:
+        for word in range(0x100):
+            once = profile.after_quick_stop(next_state(state, word))
+            assert profile.after_quick_stop(next_state(once, word)) is once, (state, hex(word))
+
+
 @pytest.mark.parametrize("word, command", [(0x06, Command.SHUTDOWN), (0x0E, Command.SHUTDOWN),
                                            (0x07, Command.SWITCH_ON), (0x0F, Command.ENABLE_OPERATION),
                                            (0x00, Command.DISABLE_VOLTAGE), (0x0D, Command.DISABLE_VOLTAGE),

@@ -59,13 +59,15 @@ def _virtual_buses(description: BusDescription) -> tuple[dict, dict]:
     return tuple({n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()} for _ in range(2))
 
 
-def _adapter_run(controller_fmu, faults, parameters, settings, cycles: int, description=None):
-    """Cia402Adapter against an emulator injecting ``faults`` over fresh virtual buses: (run, emulator)."""
+def _adapter_run(controller_fmu, faults, parameters, settings, cycles: int, description=None,
+                 buses=_virtual_buses, clock="lockstep"):
+    """Cia402Adapter against an emulator injecting ``faults`` over the two sides' buses that
+    ``buses(description)`` opens (default: fresh virtual ones): (run, emulator)."""
     from coflex.hil.cia402.adapter import Cia402Adapter
 
     description = description or BusDescription.load()
-    emulator_buses, adapter_buses = _virtual_buses(description)
-    emulator = Cia402Emulator(emulator_buses, description, faults=tuple(faults))
+    emulator_buses, adapter_buses = buses(description)
+    emulator = Cia402Emulator(emulator_buses, description, faults=tuple(faults), clock=clock)
     emulator.start()
     try:
         run = Cia402Adapter(adapter_buses, description, controller_fmu, parameters, settings).run(cycles=cycles)
@@ -117,7 +119,7 @@ def controller_fmu(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus_cia402"))["Controller"]
 
 
-@pytest.mark.parametrize("scenario, steps", [("fixed", 1000), ("adaptive", 11000)])  # adaptive: the whole 22 s
+@pytest.mark.parametrize("scenario, steps", [("fixed", 11000), ("adaptive", 11000)])  # the whole 22 s
 def test_the_lockstep_loop_equals_the_direct_loop_with_the_buss_rounding(link, controller_fmu, scenario, steps):
     lockstep_equals_the_direct_loop(*link, controller_fmu, scenario, steps)
 
@@ -230,15 +232,23 @@ STOPS = {
 
 @pytest.mark.parametrize("fault", STOPS)
 def test_each_stop_path_ends_in_quick_stop_zero_torque_and_disabled_drives(controller_fmu, fault, tmp_path):
+    stop_path_ends_as_the_table_says(controller_fmu, fault, tmp_path)
+
+
+def stop_path_ends_as_the_table_says(controller_fmu, fault: str, tmp_path, deadline: float = 1.0,
+                                     ready_timeout: float = 2.0, **link) -> None:
+    """The adapter's run against ``fault`` stops for the reason of STOPS within its cycles, in
+    quick stop with zero torque and disabled drives, the reason in hil.json (``link``: the
+    buses and the emulator's clock, as :func:`_adapter_run` takes them)."""
     import json
 
     from coflex.hil.adapter import AdapterSettings
     from coflex.hil.emulator import Fault
 
     reason, last = STOPS[fault]
-    run, emulator = _adapter_run(controller_fmu, [Fault.parse(fault)], {"mode": "adaptive"},
-                                 AdapterSettings(clock="lockstep", deadline=1.0, max_missed=3, ready_timeout=2.0),
-                                 cycles=81 if reason == "completed" else max(81, last + 5))
+    settings = AdapterSettings(clock="lockstep", deadline=deadline, max_missed=3, ready_timeout=ready_timeout)
+    run, emulator = _adapter_run(controller_fmu, [Fault.parse(fault)], {"mode": "adaptive"}, settings,
+                                 cycles=81 if reason == "completed" else max(81, last + 5), **link)
     summary = run.summary
     assert summary.stop_reason == reason, summary.text()
     assert summary.cycles - 1 <= last, summary.text()

@@ -253,8 +253,9 @@ class Cia402Emulator:
     # -- the drive side of the profile -----------------------------------------------------------
     def _on_write(self, drive: DriveNode, index: int, data: bytes) -> None:
         """Writes to the object dictionary (SDO, or an RPDO decoded here): the state machine on
-        the controlword (a word repeated in the state it left changes nothing: CiA 402's
-        transitions are idempotent), the mode display following the mode."""
+        the controlword (a word repeated in the state it left changes nothing: each transition,
+        with the quick stop completing at once, lands where the same word leaves it), the mode
+        display following the mode."""
         if index == p.CONTROLWORD:
             word = struct.unpack("<H", data)[0]
             if word == drive.controlword and drive.state is drive.settled:
