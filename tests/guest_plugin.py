@@ -15,10 +15,6 @@ import sys
 import pytest
 
 _GUEST_ENV = "COFLEX_IN_GUEST"
-#: vcan test modules the guest runs in a pytest process of their own, beside the others, on
-#: vcan interfaces of their own (their lockstep loops pin themselves to one vCPU, leaving the
-#: other to the rest): the whole-scenario CiA 402 runs would otherwise add their minutes to it.
-BESIDE = ("tests/test_cia402_vcan.py",)
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -153,11 +149,9 @@ def _run_guest_tests(config) -> None:
         raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
     while not (config._coflex_guest_boot.wait(0.5) or config._coflex_guest_cancel.is_set()):
         pass
-    groups = _groups(config._coflex_guest_ids)
-    junits = [share / f"junit-{n}.xml" for n in range(len(groups))]
-    command = ["/bin/sh", "-c", _side_by_side([
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=-ra", "--durations=8",
-         f"--junitxml={junit}", *group] for group, junit in zip(groups, junits)])]
+    junit = share / "junit.xml"
+    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=-ra",
+               "--durations=8", f"--junitxml={junit}", *config._coflex_guest_ids]
     outcomes: dict = {}
     config._coflex_guest_tail = ""
     try:
@@ -171,29 +165,13 @@ def _run_guest_tests(config) -> None:
                                        f"(boot {run.boot_seconds or float('nan'):.0f} s)\n{durations[:3000]}")
     except GuestError as error:
         config._coflex_guest_tail = str(error)[-6000:]
-    cases = [case for junit in junits if junit.exists() for case in ElementTree.parse(junit).getroot().iter("testcase")]
-    for case in cases:
-        nodeid = case.get("classname").replace(".", "/") + ".py::" + case.get("name")
-        problem = next((c for c in case if c.tag in ("failure", "error", "skipped")), None)
-        if problem is None:
-            outcomes[nodeid] = ("passed", "")
-        else:
-            outcomes[nodeid] = ({"failure": "failed", "error": "error", "skipped": "skipped"}[problem.tag],
-                                (problem.get("message") or "") + "\n" + (problem.text or ""))
+    if junit.exists():
+        for case in ElementTree.parse(junit).getroot().iter("testcase"):
+            nodeid = case.get("classname").replace(".", "/") + ".py::" + case.get("name")
+            problem = next((c for c in case if c.tag in ("failure", "error", "skipped")), None)
+            if problem is None:
+                outcomes[nodeid] = ("passed", "")
+            else:
+                outcomes[nodeid] = ({"failure": "failed", "error": "error", "skipped": "skipped"}[problem.tag],
+                                    (problem.get("message") or "") + "\n" + (problem.text or ""))
     config._coflex_guest_outcomes = outcomes
-
-
-def _groups(ids: list[str]) -> list[list[str]]:
-    """The test ids as the guest's pytest processes take them: the modules in BESIDE apart."""
-    beside = [i for i in ids if i.split("::")[0] in BESIDE]
-    rest = [i for i in ids if i not in beside]
-    return [group for group in (rest, beside) if group]
-
-
-def _side_by_side(commands: list[list[str]]) -> str:
-    """A shell script that runs ``commands`` at once and fails if any of them fails."""
-    import shlex
-
-    lines = [f"{shlex.join(c)} & pids=\"$pids $!\"" for c in commands]
-    lines += ["status=0", "for pid in $pids; do wait $pid || status=1; done", "exit $status"]
-    return "\n".join(lines)

@@ -47,7 +47,7 @@ def spatial_cross(nu6) -> np.ndarray:
 @contextlib.contextmanager
 def one_cpu():
     """The calling thread, and the threads it starts meanwhile, on one CPU (the last it may
-    use: the guest's other tests take the first), as before afterwards. In the qemu guest (TCG)
+    use), as before afterwards. In the qemu guest (TCG)
     a wake-up across its two vCPUs costs ~0.5 ms: two threads answering each other over
     SocketCAN take 530 us a round on two vCPUs, 84 us on one; a CiA 402 lockstep cycle hands
     22 frames between threads, and takes 33 ms there on one vCPU against 89 ms on two."""

@@ -1,17 +1,17 @@
 """The CiA 402 link over SocketCAN (python-can's ``socketcan`` interface): both scenarios in
 lockstep through Controller.fmu (the whole 22 s with ``COFLEX_CIA402_WHOLE=1``), each equal to
-the direct loop with the bus description's rounding: the fixed-gain one over ``vcan1`` + ``vcan2`` (the shipped layout, one
-bus per arm), the adaptive one with both arms on ``vcan1``. The drives are configured from
-their factory mapping by SDO and shut down by quick stop each time; and three of the stop
-paths through the adapter, each ending in quick stop and zero torque with its reason in
-hil.json.
+the direct loop with the bus description's rounding: the fixed-gain one over ``vcan1`` and
+``vcan2`` (the shipped layout, one bus per arm), the adaptive one with both arms on ``vcan1``.
+The drives are configured from their factory mapping by SDO and shut down by quick stop each
+time; and three of the stop paths through the adapter, each ending in quick stop and zero
+torque with its reason in hil.json.
 
 Where the kernel has no vcan, ``tests/conftest.py`` runs this module in the qemu guest, where
 a cycle costs 30-160 ms (against 1.3 ms on the host), so each scenario runs at a reduced rate
 (tests/reference/hil_references.py: ``CIA402_GUEST_RUNS``), which one bus carries too, and
 the direct loops come from the host (``COFLEX_REFERENCE_DIR``). There the whole 22 s take
-360 s (fixed) and 257 s (adaptive) beside the other vcan tests, which would make CI's run
-18-20 minutes long: by default the runs stop after their first ``SHORT_TIME`` seconds, and
+360 s (fixed) and 257 s (adaptive) beside the other vcan tests, which took CI's run from 15
+to 20 minutes: by default the runs stop after their first ``SHORT_TIME`` seconds, and
 ``COFLEX_CIA402_WHOLE=1`` runs the whole 22 s (what docs/cia402.md reports). The same
 scenarios at 500 Hz run whole over the in-process virtual buses in tests/test_cia402_link.py."""
 
@@ -42,7 +42,7 @@ pytestmark = pytest.mark.vcan
 SHORT_TIME = 2.0  # s of each scenario run by default (the payload has moved by then)
 WHOLE = os.environ.get("COFLEX_CIA402_WHOLE", "") not in ("", "0")
 
-#: interfaces of their own (not the DBC tests' vcan0), so that the guest can run both side by side
+#: interfaces of their own, apart from the DBC tests' vcan0
 CHANNELS = {"arm1": "vcan1", "arm2": "vcan2"}
 
 
@@ -66,8 +66,7 @@ def controller_fmu(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus"))["Controller"]
 
 
-def _scenario_over_socketcan(description: BusDescription, channels: dict, controller_fmu,
-                                   scenario: str) -> None:
+def _scenario_over_socketcan(description: BusDescription, channels: dict, controller_fmu, scenario: str) -> None:
     period, samples = CIA402_GUEST_RUNS[scenario]
     steps = samples - 1 if WHOLE else round(SHORT_TIME / period)
     with one_cpu():

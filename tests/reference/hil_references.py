@@ -41,7 +41,7 @@ def _fd_exact() -> np.ndarray:
     return run_closed_loop(config, stop_time=(FD_CYCLES - 1) * 0.001).payload_pose
 
 
-#: The whole 22 s over CiA 402 in the guest, each scenario at a reduced rate: (period, cycles).
+#: The whole 22 s over CiA 402 in the guest, each scenario at a reduced rate: (period, samples).
 #: The fixed-gain loop tracks at 100 Hz as at 500 Hz (15.56 against 15.52 mm RMS with the
 #: bus's rounding); the adaptive one diverges at 100 Hz and tracks from 125 Hz on (3.73 mm
 #: RMS, 3.67 at 500 Hz), so it runs at 200 Hz. Both paths stay within 0.5 mm of the 500 Hz ones:
