@@ -29,19 +29,21 @@ PERIOD = 0.002
 TIMEOUT = 5.0  # s per lockstep cycle: generous, nothing here waits for it unless a frame is lost
 
 
-@contextlib.contextmanager
-def _link(description: BusDescription):
-    """An emulator and a master of ``description`` on fresh virtual buses; both stopped afterwards."""
+def _virtual_buses(description: BusDescription) -> tuple[dict, dict]:
+    """Two sides' python-can virtual buses, one per bus of ``description``, on fresh channels."""
     channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
-    opened = []
+    return tuple({n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()} for _ in range(2))
 
-    def buses():
-        made = {name: can.Bus(interface="virtual", channel=channel) for name, channel in channels.items()}
-        opened.extend(made.values())
-        return made
 
-    emulator = Cia402Emulator(buses(), description, plant=Plant(default_parameters(modes_per_beam=2)))
-    master = Cia402Master(buses(), description)
+@contextlib.contextmanager
+def link_of(description: BusDescription, buses=_virtual_buses, period: float = PERIOD):
+    """An emulator (of the testbed's plant, sampled every ``period`` s) and a master of
+    ``description`` on the two sides' buses that ``buses(description)`` opens (default: fresh
+    virtual ones); both stopped and the buses shut down afterwards."""
+    emulator_buses, master_buses = buses(description)
+    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(modes_per_beam=2)),
+                              period=period)
+    master = Cia402Master(master_buses, description)
     emulator.start()
     master.connect()
     try:
@@ -49,14 +51,8 @@ def _link(description: BusDescription):
     finally:
         master.disconnect()
         emulator.stop()
-        for bus in opened:
+        for bus in (*emulator_buses.values(), *master_buses.values()):
             bus.shutdown()
-
-
-def _virtual_buses(description: BusDescription) -> tuple[dict, dict]:
-    """Two sides' python-can virtual buses, one per bus of ``description``, on fresh channels."""
-    channels = {name: f"cia402-{name}-{uuid.uuid4().hex[:8]}" for name in description.buses}
-    return tuple({n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()} for _ in range(2))
 
 
 def _adapter_run(controller_fmu, faults, parameters, settings, cycles: int, description=None,
@@ -80,7 +76,7 @@ def _adapter_run(controller_fmu, faults, parameters, settings, cycles: int, desc
 
 @pytest.fixture
 def link():
-    with _link(BusDescription.load()) as pair:
+    with link_of(BusDescription.load()) as pair:
         yield pair
 
 
@@ -140,7 +136,7 @@ def test_both_arms_on_one_bus_equal_the_direct_loop_for_the_whole_adaptive_scena
     """The layout with every node on one bus (a reduced rate's, or CAN FD's): the same nodes,
     one SYNC, one notifier thread; the whole 22 s adaptive scenario as over two buses."""
     description = one_bus_description(tmp_path)
-    with _link(description) as (master, emulator):
+    with link_of(description) as (master, emulator):
         lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "adaptive", 11000)
 
 
@@ -177,7 +173,7 @@ def test_a_drive_of_another_vendor_works_from_the_bus_description_alone(controll
     (tmp_path / "bus.toml").write_text(text)
     description = BusDescription.load(tmp_path / "bus.toml")
     assert description.drives[2].eds == tmp_path / "other.eds"
-    with _link(description) as (master, emulator):
+    with link_of(description) as (master, emulator):
         node = emulator.node_of(description.drives[2])
         assert node.object_dictionary[0x2100].default == 1200
         lockstep_equals_the_direct_loop(master, emulator, controller_fmu, "fixed", 200)

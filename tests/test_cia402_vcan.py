@@ -24,14 +24,12 @@ from pathlib import Path
 import pytest
 from coflex.hil import open_bus
 from coflex.hil.cia402.description import BusDescription
-from coflex.hil.cia402.emulator import Cia402Emulator
-from coflex.hil.cia402.master import Cia402Master
 from coflex.hil.clock import Lockstep
-from coflex.plant import Plant, default_parameters
 
 from tests.helpers import one_cpu
 from tests.reference.hil_references import CIA402_GUEST_RUNS, reference
 from tests.test_cia402_link import (
+    link_of,
     lockstep_equals_the_direct_loop,
     one_bus_description,
     stop_path_ends_as_the_table_says,
@@ -66,25 +64,18 @@ def controller_fmu(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus"))["Controller"]
 
 
+def _socketcan_buses(channels: dict):
+    """What opens two sides' SocketCAN buses for a description, on ``channels`` (bus name -> interface)."""
+    return lambda description: tuple({name: open_bus("socketcan", channels[name]) for name in description.buses}
+                                     for _ in range(2))
+
+
 def _scenario_over_socketcan(description: BusDescription, channels: dict, controller_fmu, scenario: str) -> None:
     period, samples = CIA402_GUEST_RUNS[scenario]
     steps = samples - 1 if WHOLE else round(SHORT_TIME / period)
-    with one_cpu():
-        emulator_buses = {name: open_bus("socketcan", channels[name]) for name in description.buses}
-        master_buses = {name: open_bus("socketcan", channels[name]) for name in description.buses}
-        emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(modes_per_beam=2)),
-                                  period=period)
-        master = Cia402Master(master_buses, description)
-        emulator.start()
-        master.connect()
-        try:
-            lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario, steps, period,
-                                            direct=reference(f"cia402_{scenario}_guest")[:steps + 1])
-        finally:
-            master.disconnect()
-            emulator.stop()
-            for bus in (*emulator_buses.values(), *master_buses.values()):
-                bus.shutdown()
+    with one_cpu(), link_of(description, _socketcan_buses(channels), period) as (master, emulator):
+        lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario, steps, period,
+                                        direct=reference(f"cia402_{scenario}_guest")[:steps + 1])
 
 
 def test_the_fixed_scenario_over_two_vcan_buses_equals_the_direct_loop(channels, controller_fmu):
@@ -107,9 +98,6 @@ def test_a_stop_path_over_socketcan_ends_in_quick_stop_zero_torque_and_disabled_
     """As on the virtual buses, through Cia402Adapter over both vcan buses; the deadlines and
     the heartbeats' lockstep floor at 5 s, as only a lost frame waits for them in lockstep and
     the guest under load may take a second for a cycle."""
-    def buses(description):
-        return tuple({name: open_bus("socketcan", channels[name]) for name in description.buses} for _ in range(2))
-
     with one_cpu():
         stop_path_ends_as_the_table_says(controller_fmu, fault, tmp_path, deadline=5.0, ready_timeout=60.0,
-                                         buses=buses, clock=Lockstep(heartbeat_floor=5.0))
+                                         buses=_socketcan_buses(channels), clock=Lockstep(heartbeat_floor=5.0))

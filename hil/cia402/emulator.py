@@ -49,9 +49,7 @@ TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what a fau
 POWERED = (p.State.OPERATION_ENABLED, p.State.QUICK_STOP_ACTIVE)
 
 _INT16, _INT32 = struct.Struct("<h"), struct.Struct("<i")
-_FORMATS = {(8, True): "b", (16, True): "h", (32, True): "i", (8, False): "B", (16, False): "H", (32, False): "I"}
 _MEASURED = (p.POSITION_ACTUAL, p.VELOCITY_ACTUAL, p.ANALOG_INPUT_16)  # what out_of_range puts at its rail
-_SIGNED = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16, canopen.objectdictionary.INTEGER32}
 
 
 @dataclass
@@ -127,7 +125,6 @@ class Cia402Emulator:
         self._heartbeats: dict[int, float] = {}  # producer id -> when last heard (monotonic)
         self._watching: threading.Event | None = None
         self._pdo_cache: dict[tuple[int, int], list[_Pdo]] = {}
-        self._deadlines: dict[int, float] = {}  # id(node) -> its RPDO deadline, s
         self._pdo_generation = 0  # counts the master's writes to PDO parameters
         self._nodes: dict[tuple[str, int], canopen.LocalNode] = {}
         self.drives: list[DriveNode] = []
@@ -229,12 +226,9 @@ class Cia402Emulator:
 
     def _rpdo_deadline(self, drive: DriveNode) -> float:
         """The drive's RPDO deadline, s: the shortest event timer of its enabled RPDOs (0: none)."""
-        key = id(drive.node)
-        if key not in self._deadlines:
-            timers = [q.event_timer_ms for q in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING)
-                      if q.event_timer_ms]
-            self._deadlines[key] = min(timers) / 1000.0 if timers else 0.0
-        return self._deadlines[key]
+        timers = [q.event_timer_ms for q in self._pdos(drive.node, p.RPDO_COMMUNICATION, p.RPDO_MAPPING)
+                  if q.event_timer_ms]
+        return min(timers) / 1000.0 if timers else 0.0
 
     def _count_commands(self) -> None:
         """Lockstep: a drive in operation enabled that got no RPDO in a served cycle counts it;
@@ -306,7 +300,6 @@ class Cia402Emulator:
         if p.RPDO_COMMUNICATION <= index < p.TPDO_MAPPING + 0x200:
             for communication in (p.RPDO_COMMUNICATION, p.TPDO_COMMUNICATION):
                 self._pdo_cache.pop((id(node), communication), None)
-            self._deadlines.pop(id(node), None)
             self._pdo_generation += 1
 
     @staticmethod
@@ -328,12 +321,6 @@ class Cia402Emulator:
             slices = tuple((i, s, end - bits // 8, end) for (i, s, bits), end in zip(entries, ends))
             pdos.append(_Pdo(cob_id & 0x7FF, tuple(entries), ends[-1] if ends else 0, timer, rails, slices))
         return pdos
-
-    @staticmethod
-    def _signed(node: canopen.LocalNode, index: int, subindex: int) -> bool:
-        od = node.object_dictionary[index]
-        variable = od if isinstance(od, canopen.objectdictionary.ODVariable) else od[subindex]
-        return variable.data_type in _SIGNED
 
     def _subscribe_rpdos(self, side: _BusSide) -> None:
         """RPDOs as each drive on ``side`` maps them now (re-read when the mapping changed)."""
