@@ -11,17 +11,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coflex.controller import Controller, ControllerConfig, Measurements
-from coflex.plant import Plant, PlantError, SensorModel, Sensors, default_parameters
+from coflex.plant import ActuatorModel, Plant, PlantError, SensorModel, Sensors, default_parameters
 from coflex.plant.parameters import PlantParameters
 
 HOLD_TIME = 2.0  # s held at the final pose after the 5 T motion
 
 # The two settings every scenario runs in: the paper's simulations (the true payload pose and
-# rate fed back, exact signals) and the testbed's (the pose and rate estimated from encoders
-# and gauges, with testbed.md's sensor imperfections).
+# rate fed back, exact signals, ideal actuators) and the testbed's (the pose and rate estimated
+# from encoders and gauges, with testbed.md's sensor and actuator imperfections).
 SETTINGS: dict[str, dict] = {
-    "paper": {"controller": {"ideal_payload_sensor": True}, "sensors": SensorModel.exact()},
-    "testbed": {"controller": {"ideal_payload_sensor": False}, "sensors": SensorModel.testbed()},
+    "paper": {"controller": {"ideal_payload_sensor": True}, "sensors": SensorModel.exact(),
+              "actuators": ActuatorModel.ideal()},
+    "testbed": {"controller": {"ideal_payload_sensor": False}, "sensors": SensorModel.testbed(),
+                "actuators": ActuatorModel.testbed()},
 }
 
 SCENARIOS: dict[str, dict] = {
@@ -53,15 +55,18 @@ class ClosedLoopResult:
 
 
 def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters | None = None,
-                    stop_time: float | None = None, sensors: SensorModel | None = None) -> ClosedLoopResult:
+                    stop_time: float | None = None, sensors: SensorModel | None = None,
+                    actuators: ActuatorModel | None = None) -> ClosedLoopResult:
     """Run plant and controller with a zero-order hold of one sample period.
 
     ``sensors`` (default: exact signals) turns the plant's signals into the testbed's
-    measurements and rounds the torques as the drives apply them. Default stop time: the
+    measurements and rounds the torques as the drives apply them; ``actuators`` (default:
+    ideal) delays them, scales them and adds the joints' friction. Default stop time: the
     trajectory's 5 T plus 2 s of holding. A plant failure ends the run early and is recorded
     in ``error``; the samples up to it are kept.
     """
-    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters)
+    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters,
+                  actuators)
     controller = Controller(config)
     measure = Sensors(SensorModel.exact() if sensors is None else sensors)
     period = config.sample_period
@@ -97,13 +102,16 @@ def scenario_config(name: str, **overrides) -> ControllerConfig:
 
 
 def run_scenario(name: str, setting: str = "testbed", seed: int = 0, plant_parameters=None,
-                 stop_time: float | None = None, **overrides) -> ClosedLoopResult:
-    """One of the paper's scenarios in one of :data:`SETTINGS` (``seed`` selects the noise)."""
+                 stop_time: float | None = None, actuators: ActuatorModel | None = None,
+                 **overrides) -> ClosedLoopResult:
+    """One of the paper's scenarios in one of :data:`SETTINGS` (``seed`` selects the noise;
+    ``actuators`` replaces the setting's actuator model)."""
     if setting not in SETTINGS:
         raise KeyError(f"unknown setting {setting!r}: expected one of {sorted(SETTINGS)}")
     chosen = SETTINGS[setting]
     config = scenario_config(name, **{**chosen["controller"], **overrides})
-    return run_closed_loop(config, plant_parameters, stop_time, chosen["sensors"].replace(seed=seed))
+    return run_closed_loop(config, plant_parameters, stop_time, chosen["sensors"].replace(seed=seed),
+                           chosen["actuators"] if actuators is None else actuators)
 
 
 def scenario_metrics(result: ClosedLoopResult, motion_time: float | None = None) -> dict:

@@ -3,6 +3,7 @@
 Nothing here knows about FMI or CAN.
 """
 
+from .actuators import ActuatorModel
 from .chain import Chart
 from .errors import (
     ConfigurationError,
@@ -18,7 +19,7 @@ from .sensors import SensorModel, Sensors
 from .testbed import default_parameters
 
 __all__ = [
-    "BeamPart", "Chart", "ConfigurationError", "FlexibleBody", "MassDataError",
+    "ActuatorModel", "BeamPart", "Chart", "ConfigurationError", "FlexibleBody", "MassDataError",
     "MechanismSingularityError", "ParameterError", "Payload", "Plant", "PlantError", "PlantOutputs",
     "PlantParameters", "PlantState", "RigidPart", "SensorModel", "Sensors", "StepError", "default_parameters",
 ]

@@ -69,6 +69,18 @@ class JointStops(NamedTuple):
     damping: float  # N m s / rad
 
 
+class JointFriction(NamedTuple):
+    """Friction on the joint rates of one arm (arm order): -(coulomb tanh(rate / velocity) +
+    viscous rate) (:class:`plant.actuators.ActuatorModel`)."""
+
+    coulomb: tuple[float, float, float]  # N m
+    viscous: tuple[float, float, float]  # N m s / rad
+    velocity: float  # rad/s, > 0
+
+
+NO_FRICTION = JointFriction((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0)
+
+
 class FrameScratch(NamedTuple):
     """The frames' Jacobians during :func:`tree_terms` (separate arrays: numba's reference
     counts on views of one array serialize, and cost more than the arithmetic here)."""
@@ -92,10 +104,12 @@ class Arm(NamedTuple):
     inertia: ArmInertia
     stops: JointStops
     angle_reference: tuple[float, float, float]  # joint angles are reported within pi of these, rad
+    friction: JointFriction
 
 
 def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 0.0),
-              end_inertia: float = 0.0, stops: JointStops | None = None, angle_reference=(0.0, 0.0, 0.0)) -> Arm:
+              end_inertia: float = 0.0, stops: JointStops | None = None, angle_reference=(0.0, 0.0, 0.0),
+              friction: JointFriction = NO_FRICTION) -> Arm:
     """Arm ``arm`` (0 or 1) of ``model`` with an optional end body on its wrist (mass centre
     ``end_centroid`` in the wrist frame, centroidal inertia ``end_inertia``)."""
     bodies = [2 * arm, 2 * arm + 1]
@@ -132,7 +146,7 @@ def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 
     )
     if stops is None:
         stops = JointStops((-np.inf,) * 3, (np.inf,) * 3, 0.0, 0.0)
-    return Arm(arm_geometry(model, arm), inertia, stops, tuple(float(a) for a in angle_reference))
+    return Arm(arm_geometry(model, arm), inertia, stops, tuple(float(a) for a in angle_reference), friction)
 
 
 @njit(cache=True)
@@ -216,6 +230,17 @@ def stop_torque(stops, k, angle, rate):
         depth = stops.lower[k] - angle
         return max(0.0, stops.stiffness * depth - stops.damping * rate), 0.5 * stops.stiffness * depth * depth
     return 0.0, 0.0
+
+
+@njit(cache=True)
+def friction_torque(friction, k, rate):
+    """Joint k's friction torque (arm order) at relative rate ``rate`` and its slope d/d rate."""
+    c = friction.coulomb[k]
+    b = friction.viscous[k]
+    if c == 0.0:
+        return -b * rate, -b
+    t = math.tanh(rate / friction.velocity)
+    return -(c * t + b * rate), -(c * (1.0 - t * t) / friction.velocity + b)
 
 
 @njit(cache=True)
@@ -317,11 +342,12 @@ def tree_terms(arm, theta, theta_rate, q, q_rate, mass, force, frame_bias, frame
     for r in range(nx):
         for c in range(r):
             mass[r, c] = mass[c, r]
-    # f = Q - c: the end stops, elastic and damping forces
+    # f = Q - c: the end stops, joint friction, elastic and damping forces
     for k in range(3):
         mass[k, k] += inertia.rotor[k]
         torque, _ = stop_torque(arm.stops, k, theta[k], theta_rate[k])
-        force[k] = torque - force[k]
+        friction, _ = friction_torque(arm.friction, k, theta_rate[k])
+        force[k] = torque + friction - force[k]
     for k in range(2):
         for r in range(n):
             acc = 0.0

@@ -44,7 +44,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .arm_terms import Arm, ArmInertia, JointStops, arm_model
+from .arm_terms import NO_FRICTION, Arm, ArmInertia, JointFriction, JointStops, arm_model
 from .kinematics import (
     compose,
     flatten,
@@ -113,10 +113,11 @@ class Chart(NamedTuple):
 
 
 def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
-                stop_damping: float = 0.0, angle_reference=None) -> ChainModel:
+                stop_damping: float = 0.0, angle_reference=None, friction=None) -> ChainModel:
     """The kernel's view of ``model``: arm 1 carries the payload; optional end stops
     (``joint_limits``: six (lower, upper) pairs in rad, joints 1..6); joint angles reported
-    within pi of ``angle_reference`` (joints 1..6; default 0)."""
+    within pi of ``angle_reference`` (joints 1..6; default 0); joint friction from an
+    :class:`plant.actuators.ActuatorModel` (default none)."""
     p = model.payload  # m, c_x / m, c_y / m, J about the mass centre, half length
     # the payload's frame has its x axis from j4 to j3; arm 1's wrist frame sits at j3 with its
     # x axis towards j4, so the mass centre (c_x, c_y) / m lies at (half - c_x / m, -c_y / m) there
@@ -128,9 +129,16 @@ def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
             stops[arm] = JointStops(tuple(rows[:, 0].tolist()), tuple(rows[:, 1].tolist()),
                                     float(stop_stiffness), float(stop_damping))
     reference = np.zeros(6) if angle_reference is None else np.asarray(angle_reference, dtype=np.float64)
+    frictions = [NO_FRICTION, NO_FRICTION]
+    if friction is not None and friction.has_friction:
+        coulomb, viscous = friction.coulomb, friction.viscous
+        for arm, joints in enumerate(((1, 2, 3), (6, 5, 4))):
+            index = [j - 1 for j in joints]
+            frictions[arm] = JointFriction(tuple(coulomb[index].tolist()), tuple(viscous[index].tolist()),
+                                           float(friction.friction_velocity))
     arm1 = arm_model(model, 0, end_mass=p[0], end_centroid=(p[4] - p[1], -p[2]), end_inertia=p[3],
-                     stops=stops[0], angle_reference=reference[[0, 1, 2]])
-    arm2 = arm_model(model, 1, stops=stops[1], angle_reference=reference[[5, 4, 3]])
+                     stops=stops[0], angle_reference=reference[[0, 1, 2]], friction=frictions[0])
+    arm2 = arm_model(model, 1, stops=stops[1], angle_reference=reference[[5, 4, 3]], friction=frictions[1])
     return ChainModel((arm1, arm2), model.n)
 
 
@@ -167,7 +175,9 @@ def _unpack_arm(data, o, n, copy):
     stops = JointStops((data[o], data[o + 1], data[o + 2]), (data[o + 3], data[o + 4], data[o + 5]),
                        data[o + 6], data[o + 7])
     reference = (data[o + 8], data[o + 9], data[o + 10])
-    return Arm(geometry, inertia, stops, reference), o + 11
+    friction = JointFriction((data[o + 11], data[o + 12], data[o + 13]), (data[o + 14], data[o + 15], data[o + 16]),
+                             data[o + 17])
+    return Arm(geometry, inertia, stops, reference, friction), o + 18
 
 
 @njit(cache=True)

@@ -28,9 +28,11 @@ import math
 import numpy as np
 from numba import njit
 
-from .chain import next_chart, unpack
+from .arm_terms import friction_torque
+from .chain import arm_and_index, next_chart, unpack
 from .kernel import (
     MECHANISM_SINGULAR,
+    OMEGA,
     NOT_FINITE,
     NOT_POSITIVE_DEFINITE,
     OK,
@@ -94,6 +96,39 @@ def follow_chart(chain, pivot, branch, second_branch, z, v, tau, ws, a, counters
     return acceleration(chain, new, branch, second_branch, z, v, tau, ws, a), new, branch, second_branch
 
 
+@njit(cache=True)
+def has_friction(chain):
+    for arm in chain.arms:
+        for k in range(3):
+            if arm.friction.coulomb[k] != 0.0 or arm.friction.viscous[k] != 0.0:
+                return True
+    return False
+
+
+@njit(cache=True)
+def friction_damping(chain, damping, jacobian, omega, out):
+    """The W matrix's damping: the elastic ``damping`` plus the joint friction's slope at the
+    joint rates ``omega`` (joints 1..6) through the joint Jacobian, J^T diag(-d tau_f / d omega) J."""
+    out[:, :] = damping
+    for joint in range(6):
+        arm, index = arm_and_index(joint)
+        _, slope = friction_torque(chain.arms[arm].friction, index, omega[joint])
+        if slope != 0.0:
+            row = jacobian[joint]
+            for r in range(out.shape[0]):
+                if row[r] != 0.0:
+                    for c in range(out.shape[0]):
+                        out[r, c] -= slope * row[r] * row[c]
+
+
+@njit(cache=True)
+def joint_rates_of(ws, out):
+    """The joint rates 1..6 of the evaluation in ``ws``."""
+    for joint in range(6):
+        arm, index = arm_and_index(joint)
+        out[joint] = ws.theta_rate[arm, index]
+
+
 @njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
 def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, rtol, atol_position,
             atol_velocity, max_steps, counters, memo):
@@ -111,6 +146,11 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     ndof = z.shape[0]
     ws = workspace(chain.n)
     kf, df = elastic_matrices(chain)
+    # the friction's slope joins the elastic damping in W (a W-method keeps its order with
+    # any Jacobian; with it, the stiff smoothed Coulomb law near rest costs no small steps)
+    frictional = has_friction(chain)
+    damping0 = df.copy()
+    omega0 = np.empty(6)
     mass0 = np.empty((ndof, ndof))
     wmat = np.empty((ndof, ndof))
     wlow = np.empty((ndof, ndof))
@@ -132,8 +172,10 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     chart = (pivot, branch, second_branch)
     chart_now = chart
     if memo[0] == 1.0:
-        mass_m, force_m, jacobian_m, _ = memo_parts(memo, ndof)
+        mass_m, force_m, jacobian_m, outputs_m = memo_parts(memo, ndof)
         mass0[:, :] = mass_m
+        if frictional:
+            friction_damping(chain, df, jacobian_m, outputs_m[OMEGA:OMEGA + 6], damping0)
         status = solve_acceleration(mass_m, force_m, jacobian_m, tau, ws.lower, ws.applied, a0)
     else:
         status = acceleration(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0)
@@ -142,6 +184,9 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             status, p, b, b2 = follow_chart(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0, counters)
             chart_now = (p, b, b2)
         mass0[:, :] = ws.mass
+        if frictional and status == OK:
+            joint_rates_of(ws, omega0)
+            friction_damping(chain, df, ws.jacobian, omega0, damping0)
     memo[0] = 0.0
     if status != OK:
         return z, v, chart, status, h_start
@@ -159,7 +204,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
         gi = 1.0 / (h * GAMMA)
         for r in range(ndof):
             for c in range(ndof):
-                wmat[r, c] = gi * gi * mass0[r, c] + gi * df[r, c] + kf[r, c]
+                wmat[r, c] = gi * gi * mass0[r, c] + gi * damping0[r, c] + kf[r, c]
         counters[FACTORIZATIONS] += 1
         if not cholesky(wmat, wlow):
             return z, v, chart, NOT_POSITIVE_DEFINITE, h_start
@@ -197,7 +242,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             for r in range(ndof):
                 acc = 0.0
                 for c in range(ndof):
-                    acc += mass0[r, c] * (rv[c] + gi * rz[c]) + df[r, c] * rz[c]
+                    acc += mass0[r, c] * (rv[c] + gi * rz[c]) + damping0[r, c] * rz[c]
                 rhs[r] = acc
             cholesky_solve(wlow, rhs, sol)
             for r in range(ndof):
@@ -255,6 +300,9 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             a0 = a1
             chart_now = chart_next
             mass0[:, :] = ws.mass
+            if frictional:
+                joint_rates_of(ws, omega0)
+                friction_damping(chain, df, ws.jacobian, omega0, damping0)
             h_new = h * factor
             if last:
                 h_next = max(h_new, h_untruncated) if factor >= 1.0 else h_new

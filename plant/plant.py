@@ -1,10 +1,13 @@
 """The plant: the testbed's closed-chain flexible dynamics behind a small stepping interface.
 
 ``Plant.step(dt, tau)`` advances with the joint torques held (zero-order hold) by the
-error-controlled Rosenbrock-W integrator of :mod:`plant.integrator`; ``outputs()`` returns the
-signals of testbed.md's signal table; ``get_state()`` / ``set_state()`` restore everything,
-including the coordinate chart and the integrator's step size, so a rolled-back run repeats
-bit for bit.
+error-controlled Rosenbrock-W integrator of :mod:`plant.integrator`, through the plant's
+actuator model (:mod:`plant.actuators`: the torques act ``delay`` seconds after they are
+given, scaled by the drives' torque-constant errors, against the joints' friction, which the
+integrator integrates with the rest of the dynamics); ``outputs()`` returns the signals of
+testbed.md's signal table; ``get_state()`` / ``set_state()`` restore everything, including
+the coordinate chart, the integrator's step size and the torques still in transit, so a
+rolled-back run repeats bit for bit.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import chain, integrator, kernel
+from .actuators import ActuatorModel
 from .chain import Chart
 from .errors import ConfigurationError, MechanismSingularityError, ParameterError, StepError
 from .model import Model, build_model
@@ -25,6 +29,8 @@ from .testbed import ARM_BODIES, default_parameters
 INITIAL_STEP = 2.5e-4
 MAX_INTERNAL_STEPS = 200_000
 COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "chart_changes")
+# a delayed torque due within this of a step's end acts from there (the delay is a sum of floats)
+DUE_TOLERANCE = 1e-9  # s
 
 
 @dataclass(frozen=True)
@@ -51,7 +57,9 @@ class PlantOutputs:
 @dataclass
 class PlantState:
     """Everything needed to continue a run exactly: time, the coordinates z, z' in ``chart``
-    (:class:`plant.chain.Chart`), the step size and the counters.
+    (:class:`plant.chain.Chart`), the step size, the counters, and the actuators' torques:
+    ``applied`` (N m, joints 1..6, acting now) and ``pending`` (rows of the time a torque
+    will act and its six values: given, not yet acting).
 
     A state built with ``chart=None`` is in the chart the plant is in when it is set
     (for perturbing z of a state taken with :meth:`Plant.get_state`).
@@ -63,10 +71,12 @@ class PlantState:
     step_size: float
     counters: np.ndarray = field(default_factory=lambda: np.zeros(len(COUNTERS), dtype=np.int64))
     chart: Chart | None = None
+    applied: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
 
     def copy(self) -> PlantState:
         return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.counters.copy(),
-                          self.chart)
+                          self.chart, self.applied.copy(), self.pending.copy())
 
     def to_array(self) -> np.ndarray:
         """A flat float64 array (for FMU state serialization); the chart must be known."""
@@ -74,18 +84,23 @@ class PlantState:
             raise ParameterError("a plant state without its chart cannot be serialized: take it from "
                                  "Plant.get_state()")
         chart_ = self.chart
+        pending = np.asarray(self.pending, dtype=np.float64).reshape(-1, 7)
         return np.concatenate(([self.time, self.step_size, chart_.pivot, chart_.branch, chart_.second_branch],
-                               self.z, self.z_rate, self.counters.astype(np.float64)))
+                               self.z, self.z_rate, self.counters.astype(np.float64), self.applied,
+                               [len(pending)], pending.ravel()))
 
     @classmethod
     def from_array(cls, data: np.ndarray, dof: int) -> PlantState:
         data = np.asarray(data, dtype=np.float64)
-        size = 5 + 2 * dof + len(COUNTERS)
-        if data.shape != (size,):
-            raise ParameterError(f"plant state of shape {data.shape}: expected ({size},) "
-                                 f"for {dof} degrees of freedom")
+        fixed = 5 + 2 * dof + len(COUNTERS)
+        count = int(data[fixed + 6]) if data.ndim == 1 and data.size > fixed + 6 else -1
+        size = fixed + 7 + 7 * count
+        if count < 0 or data.shape != (size,):
+            raise ParameterError(f"plant state of shape {data.shape}: expected ({fixed + 7} + 7 x the torques in "
+                                 f"transit,) for {dof} degrees of freedom")
         return cls(float(data[0]), data[5:5 + dof].copy(), data[5 + dof:5 + 2 * dof].copy(), float(data[1]),
-                   data[5 + 2 * dof:].astype(np.int64), Chart(int(data[2]), int(data[3]), int(data[4])))
+                   data[5 + 2 * dof:fixed].astype(np.int64), Chart(int(data[2]), int(data[3]), int(data[4])),
+                   data[fixed:fixed + 6].copy(), data[fixed + 7:].reshape(count, 7).copy())
 
 
 class Plant:
@@ -99,12 +114,18 @@ class Plant:
     plant changes charts between integration steps, before the current one degenerates.
     """
 
-    def __init__(self, parameters: PlantParameters | None = None):
+    def __init__(self, parameters: PlantParameters | None = None, actuators: ActuatorModel | None = None):
         self.parameters = default_parameters() if parameters is None else parameters
+        self.actuators = ActuatorModel.ideal() if actuators is None else actuators
+        if not isinstance(self.actuators, ActuatorModel):
+            raise ParameterError(f"actuators = {self.actuators!r}: expected a plant.ActuatorModel")
         self.model: Model = build_model(self.parameters)
         p = self.parameters
         self._chain = chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
-                                        p.joint_stop_damping, self._initial_angles())
+                                        p.joint_stop_damping, self._initial_angles(), self.actuators)
+        self._gains = self.actuators.torque_gains
+        self._scaled = bool((self._gains != 1.0).any())
+        self._delay = float(self.actuators.delay)
         self._packed = chain.pack(self._chain)
         self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
         # (h/2) kappa at the two gauges of each beam, (4, 2, n): strain from the modal coordinates
@@ -170,6 +191,7 @@ class Plant:
             raise ConfigurationError(f"{where}: {_mechanism_text(_joint_order(theta), sines)}")
         state = PlantState(float(time), z, v, INITIAL_STEP, chart=_chart(pivot, branch, second_branch))
         self._snapshot(state.z, state.z_rate, state.chart)  # raises ConfigurationError if it cannot close
+        self._memo_state = None
         self._state = state
 
     def set_chart(self, pivot: int) -> None:
@@ -195,7 +217,8 @@ class Plant:
             z[0:3] = values[kernel.THETA:kernel.THETA + 6][joints]
             v[0:3] = values[kernel.OMEGA:kernel.OMEGA + 6][joints]
         self._snapshot(z, v, chart_)
-        self._state = PlantState(s.time, z, v, s.step_size, s.counters.copy(), chart_)
+        self._state = PlantState(s.time, z, v, s.step_size, s.counters.copy(), chart_, s.applied.copy(),
+                                 s.pending.copy())
 
     def get_state(self) -> PlantState:
         return self._state.copy()
@@ -211,17 +234,59 @@ class Plant:
                                  "pose) or Chart(pivot 1..6, +-1)")
         counters = np.zeros(len(COUNTERS), dtype=np.int64)
         counters[:min(len(COUNTERS), state.counters.size)] = state.counters[:len(COUNTERS)]
+        applied = _vector(state.applied, 6, "applied")
+        pending = np.array(state.pending, dtype=float).reshape(-1, 7)
         self._state = PlantState(float(state.time), np.array(state.z, dtype=float), np.array(state.z_rate, dtype=float),
-                                 float(state.step_size), counters, chart_)
+                                 float(state.step_size), counters, chart_, applied.copy(), pending)
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self, dt: float, tau) -> None:
-        """Advance by ``dt`` seconds with the joint torques ``tau`` (N m, joints 1..6) held."""
+        """Advance by ``dt`` seconds with the joint torques ``tau`` (N m, joints 1..6) given
+        now and held, acting through the actuator model: from ``actuators.delay`` seconds on
+        (until then the torques given before act), scaled by the torque-constant errors."""
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ParameterError(f"dt = {dt!r}: must be a finite number of seconds > 0")
         if not (type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == (6,)
                 and tau.flags.c_contiguous and math.isfinite(tau.sum())):  # else convert and check
             tau = _vector(tau, 6, "tau")
+        if self._scaled:
+            tau = tau * self._gains
+        if self._delay == 0.0:
+            self._advance(dt, tau)
+            self._state.applied = tau.copy()
+            return
+        s = self._state
+        start = s.time
+        end = start + dt
+        # the torques in transit after this step, should it fail: the state is kept from before it
+        pending = np.vstack((s.pending, np.concatenate(([start + self._delay], tau))))
+        applied = s.applied
+        due = 0
+        t = start
+        try:
+            while True:
+                while due < len(pending) and pending[due, 0] <= t + DUE_TOLERANCE:
+                    applied = np.ascontiguousarray(pending[due, 1:])
+                    due += 1
+                change = pending[due, 0] if due < len(pending) else math.inf
+                until = end if change >= end - DUE_TOLERANCE else change
+                self._advance(until - t, applied)
+                t = until
+                if until == end:
+                    break
+        except StepError:
+            self._state = s
+            self._memo_state = None
+            raise
+        while due < len(pending) and pending[due, 0] <= end + DUE_TOLERANCE:
+            applied = np.ascontiguousarray(pending[due, 1:])
+            due += 1
+        self._state.time = end
+        self._state.applied = applied.copy()
+        self._state.pending = pending[due:].copy()
+
+    def _advance(self, dt: float, tau: np.ndarray) -> None:
+        """Integrate ``dt`` seconds with ``tau`` acting (the actuator model applied)."""
         s = self._state
         p = self.parameters
         counters = s.counters.copy()
@@ -235,7 +300,7 @@ class Plant:
         if status != kernel.OK:
             raise self._step_error(status, dt)
         chart_ = s.chart if (pivot + 1, branch, second_branch) == s.chart else _chart(pivot, branch, second_branch)
-        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_)
+        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, s.applied, s.pending)
         self._memo_state = self._state
 
     # -- outputs ----------------------------------------------------------------------------

@@ -64,6 +64,13 @@ STRAIN_NOISE_RMS = 1e-6  # white at the sample rate (quarter bridge, 16-bit conv
 TORQUE_RESOLUTION = 1e-3  # N m, torques as the drives apply them
 TORQUE_LIMIT = 20.0  # N m per joint, assumption
 CONTROL_PERIOD = 0.002  # s (500 Hz), assumption, configurable
+# assumption, the testbed setting's actuator imperfections (the paper's simulations assume ideal
+# actuators): each torque acts one control period after its sample (a CiA 402 drive latches a
+# synchronous RPDO at the next SYNC); Coulomb and viscous friction at every (geared) joint
+ACTUATION_DELAY = CONTROL_PERIOD  # s
+JOINT_COULOMB_FRICTION = 0.1  # N m
+JOINT_VISCOUS_FRICTION = 0.01  # N m s/rad
+FRICTION_VELOCITY = 1e-3  # rad/s, assumption: the smooth Coulomb law's tanh(omega / this)
 
 # Sec. 5 of the paper and testbed.md "Desired trajectory" / "Controller".
 CIRCLE_CENTRE = (-0.3, 0.75, 0.0)  # rho_c: m, m, rad
