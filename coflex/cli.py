@@ -65,7 +65,9 @@ def _run(args: argparse.Namespace) -> int:
         stop_time=args.stop_time, step=args.step, modes_per_beam=args.modes_per_beam, mu=args.mu,
         omega_c=args.omega_c, load_share=args.load_share, ordering=args.ordering,
         settings=tuple(args.setting) if args.setting else tuple(SETTINGS), seed=args.seed,
-        estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth, torque_limit=args.torque_limit)
+        estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth, torque_limit=args.torque_limit,
+        actuation_delay=args.actuation_delay, coulomb_friction=args.coulomb_friction,
+        viscous_friction=args.viscous_friction)
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
@@ -159,8 +161,17 @@ def build_parser() -> argparse.ArgumentParser:
                      "scenario's own)")
     run.add_argument("--ordering", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
     run.add_argument("--setting", action="append", choices=("paper", "testbed"),
-                     help="paper (true payload pose, exact signals) or testbed (estimated from encoders and "
-                     "gauges with the testbed's sensor imperfections); repeatable (default: both)")
+                     help="paper (true payload pose, exact signals, ideal actuators) or testbed (estimated from "
+                     "encoders and gauges with the testbed's sensor and actuator imperfections); repeatable "
+                     "(default: both)")
+    run.add_argument("--actuation-delay", type=float, default=RUN.actuation_delay, metavar="S",
+                     help="the testbed setting's delay from a torque's sample to the instant it acts, s "
+                     f"(default: {RUN.actuation_delay:g}, one control period)")
+    run.add_argument("--coulomb-friction", type=float, default=RUN.coulomb_friction, metavar="NM",
+                     help=f"the testbed setting's Coulomb friction at every joint, N m (default: {RUN.coulomb_friction:g})")
+    run.add_argument("--viscous-friction", type=float, default=RUN.viscous_friction, metavar="NMS",
+                     help="the testbed setting's viscous friction at every joint, N m s/rad (default: "
+                     f"{RUN.viscous_friction:g})")
     run.add_argument("--seed", type=int, default=0, help="the testbed setting's sensor noise seed (default: 0)")
     run.add_argument("--torque-limit", type=float, default=RUN.torque_limit,
                      help=f"joint torque saturation, N m (default: {RUN.torque_limit:g})")

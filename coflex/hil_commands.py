@@ -127,7 +127,8 @@ def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.E
 
     description, buses, channels = _cia402_buses(args)
     try:
-        emulator = Cia402Emulator(buses, description, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
+        emulator = Cia402Emulator(buses, description, Plant(default_parameters(modes_per_beam=args.modes_per_beam),
+                                                            _actuators(args)),
                                   sensors, period=1.0 / args.rate, faults=tuple(faults), clock=args.clock)
         emulator.start()
         if not args.quiet:
@@ -151,6 +152,15 @@ def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.E
     return 0
 
 
+def _actuators(args: argparse.Namespace):
+    """The emulated drives' actuator model: ideal, or testbed.md's (one period of delay, joint friction)."""
+    from coflex.plant import ActuatorModel
+
+    if args.actuators == "ideal":
+        return ActuatorModel.ideal()
+    return ActuatorModel.testbed(delay=1.0 / args.rate)
+
+
 def _emulate(args: argparse.Namespace) -> int:
     from coflex.hil import DriveEmulator, Fault, open_bus
     from coflex.plant import Plant, SensorModel, default_parameters
@@ -164,7 +174,7 @@ def _emulate(args: argparse.Namespace) -> int:
         return _emulate_cia402(args, faults, sensors, stop)
     protocol = _protocol(args)
     bus = open_bus(args.interface, _channel(args), args.bitrate, protocol.fd, args.data_bitrate)
-    emulator = DriveEmulator(bus, protocol, Plant(default_parameters(modes_per_beam=args.modes_per_beam)),
+    emulator = DriveEmulator(bus, protocol, Plant(default_parameters(modes_per_beam=args.modes_per_beam), _actuators(args)),
                              clock=args.clock, period=1.0 / args.rate, faults=faults,
                              watchdog_cycles=args.watchdog_cycles, sensors=sensors)
     if not args.quiet:
@@ -289,6 +299,10 @@ def add_commands(sub) -> None:
                          help="the encoders, joint rates and gauges as the testbed's (counts, resolution, "
                               "1 microstrain of noise; the default) or exact")
     emulate.add_argument("--sensor-seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    emulate.add_argument("--actuators", choices=("ideal", "testbed"), default="ideal",
+                         help="the drives apply each torque as it arrives on frictionless joints (ideal; the default) "
+                              "or as the testbed's: one control period after its sample, against 0.1 N m Coulomb and "
+                              "0.01 N m s/rad viscous friction per joint")
     emulate.add_argument("--watchdog-cycles", type=int, default=3)
     emulate.add_argument("--max-cycles", type=int, default=None)
     emulate.add_argument("--idle-timeout", type=float, default=None, help="s without frames before exiting")

@@ -50,6 +50,10 @@ class RunSettings:
     estimator: str = controller_default("estimator")
     observer_bandwidth_hz: float = controller_default("observer_bandwidth_hz")
     torque_limit: float = controller_default("torque_limit")  # N m
+    # the testbed setting's actuators (the paper's setting keeps ideal ones)
+    actuation_delay: float = plant_default("actuation_delay")  # s
+    coulomb_friction: float = plant_default("coulomb_friction")  # N m, every joint
+    viscous_friction: float = plant_default("viscous_friction")  # N m s/rad, every joint
 
 
 def component_parameters(name: str, settings: RunSettings, setting: str = "testbed") -> dict[str, dict]:
@@ -59,7 +63,9 @@ def component_parameters(name: str, settings: RunSettings, setting: str = "testb
     chosen = SETTINGS[setting]
     return {
         "Plant": {"modes_per_beam": settings.modes_per_beam, "sensor_model": not chosen["sensors"].is_exact,
-                  "sensor_seed": settings.seed, "sensor_sample_period": settings.step},
+                  "sensor_seed": settings.seed, "sensor_sample_period": settings.step,
+                  "actuator_model": not chosen["actuators"].is_ideal, "actuation_delay": settings.actuation_delay,
+                  "coulomb_friction": settings.coulomb_friction, "viscous_friction": settings.viscous_friction},
         "Controller": {"mode": scenario["mode"], "load_share": share, "mu": settings.mu,
                        "omega_c": settings.omega_c, "sample_period": settings.step,
                        "trajectory_period": settings.trajectory_period,
@@ -77,7 +83,8 @@ def table_metrics(table: np.ndarray, settings: RunSettings, completed: bool) -> 
     pose = np.column_stack([table[n] for n in PLANT_POSE])
     return metrics(t, pose, desired, np.column_stack([table[n] for n in STRAINS]),
                    np.column_stack([table[n] for n in TORQUES]),
-                   np.column_stack([table[n] for n in ESTIMATES]), trajectory.duration, completed)
+                   np.column_stack([table[n] for n in ESTIMATES]), trajectory.duration, completed,
+                   torque_limit=settings.torque_limit)
 
 
 def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet: bool = False) -> dict:
@@ -132,7 +139,9 @@ def summary_table(summary: dict) -> str:
                 lines.append(f"{setting:8s} {name:18s} did not start: {m['error']}")
                 continue
             strain = max(m["residual_strain_rms"].values())
-            status = "ok" if m["completed"] else f"stopped at {m['simulated_time']:.2f} s"
+            status = ("ok" if m["completed"] else
+                      f"ran away at {m['ran_away']['time']:.2f} s: {m['ran_away']['reason']}" if m.get("ran_away")
+                      else f"stopped at {m['simulated_time']:.2f} s")
             lines.append(f"{setting:8s} {name:18s} {m['rms_position_error_mm']:10.2f} "
                          f"{m['max_position_error_mm']:10.2f} {m['rms_orientation_error_mrad']:12.2f} "
                          f"{m['peak_torque_nm']:8.2f} {strain:13.2e} {m['final_a_hat'][0]:8.2f}  {status}")

@@ -119,7 +119,7 @@ def main_job() -> Path:
         for name, m in runs.items():
             rows.append(f"| {setting} | {name} | {m['rms_position_error_mm']:.2f} | {m['max_position_error_mm']:.2f} "
                         f"| {m['rms_orientation_error_mrad']:.2f} | {m['peak_torque_nm']:.2f} "
-                        f"| {m['final_a_hat'][0]:.1f} | {'yes' if m['completed'] else 'no'} |")
+                        f"| {m['final_a_hat'][0]:.1f} | {'yes' if m['completed'] else m['status'].replace('_', ' ')} |")
     return _replace_between(HERE.parent / "README.md", "main-job", "\n".join(rows))
 
 

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 from coflex.fmus.slave_rules import SlaveRules
-from coflex.plant import ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
+from coflex.plant import ActuatorModel, ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
 from coflex.plant import Plant as PlantModel
 from coflex.plant.signals import PLANT_OUTPUTS, TORQUES
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
 
 SENSOR_DEFAULTS = SensorModel.testbed()
+ACTUATOR_DEFAULTS = ActuatorModel.testbed()
 
 PARAMETERS = {
     # name: (FMI type, default, description)
@@ -41,6 +42,17 @@ PARAMETERS = {
     "torque_resolution": (Real, SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
     "sensor_seed": (Integer, SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
     "sensor_sample_period": (Real, 0.002, "the noise's sample: output at time t is sample round(t / this), s"),
+    # the actuator model (plant.actuators): off, the paper's ideal actuators; on, the testbed's
+    "actuator_model": (Boolean, False, ("true: the torques act through the actuator parameters below (delay, "
+                                        "joint friction, torque-constant errors); false: ideal actuators")),
+    "actuation_delay": (Real, ACTUATOR_DEFAULTS.delay,
+                        "from the torques' sample to the instant they act, s (the inputs at t act from t + this)"),
+    "coulomb_friction": (Real, float(ACTUATOR_DEFAULTS.coulomb[0]), "Coulomb friction of every joint, N m"),
+    "viscous_friction": (Real, float(ACTUATOR_DEFAULTS.viscous[0]), "viscous friction of every joint, N m s/rad"),
+    "friction_velocity": (Real, ACTUATOR_DEFAULTS.friction_velocity,
+                          "the Coulomb law's smoothing rate: tanh(omega / this), rad/s"),
+    **{f"torque_constant_error_{j}": (Real, 0.0, f"joint {j}'s drive applies (1 + this) x tau_{j}")
+       for j in range(1, 7)},
 }
 
 
@@ -49,6 +61,8 @@ def default(name: str):
     return PARAMETERS[name][1]
 
 
+ACTUATOR_PARAMETERS = {"actuation_delay": "delay", "coulomb_friction": "coulomb_friction",
+                       "viscous_friction": "viscous_friction", "friction_velocity": "friction_velocity"}
 SENSOR_PARAMETERS = ("encoder_counts_per_rev", "rate_resolution", "rate_noise_rms", "strain_noise_rms",
                      "strain_offset", "strain_resolution", "torque_resolution")
 # outputs after the signal table's: (name, description)
@@ -106,13 +120,21 @@ class Plant(SlaveRules, Fmi2Slave):
     def sensor_model_on(self) -> bool:
         return bool(self.sensor_model)
 
+    def selected_actuator_model(self) -> ActuatorModel:
+        """The actuator model the parameters select (ideal when ``actuator_model`` is off)."""
+        if not self.actuator_model:
+            return ActuatorModel.ideal()
+        return ActuatorModel(**{field: float(getattr(self, name)) for name, field in ACTUATOR_PARAMETERS.items()},
+                             torque_constant_error=tuple(float(getattr(self, f"torque_constant_error_{j}"))
+                                                         for j in range(1, 7)))
+
     def _build(self) -> PlantModel:
         if self._model is None:
             if not float(self.sensor_sample_period) > 0.0:
                 raise ParameterError(f"sensor_sample_period = {self.sensor_sample_period!r}: must be > 0 s")
             self._sensors = Sensors(self.selected_sensor_model())
             self._exact_sensing = self._sensors.model.is_exact
-            self._model = PlantModel(self.parameters())
+            self._model = PlantModel(self.parameters(), self.selected_actuator_model())
             self._refresh()
         return self._model
 

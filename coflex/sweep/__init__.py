@@ -16,7 +16,9 @@ its own checked to have the same content) and unpacks them into the shared cache
 carry parameters and return metrics; full result tables, when asked for, are written by the
 worker to a folder all workers share, never sent through the scheduler.
 
-Outcomes: ``completed`` (the whole way: a run whose payload strayed is told by its metrics);
+Outcomes: ``completed`` (the whole way, and tracked); ``ran_away`` (the whole way, but the
+payload strayed, the torques stayed saturated or the adaptation reached its bound:
+:func:`coflex.closed_loop.runaway`, why and when in ``error``);
 ``diverged`` (the co-simulation advanced and then an FMU step failed, say the plant under
 torques it cannot follow: the metrics are those of the partial run, as ``coflex run`` reports
 them); ``failed`` (the run could not start or the task broke:

@@ -91,7 +91,7 @@ def _failure_row(task: Task, error: BaseException) -> dict:
 
 
 class _Progress:
-    """completed / diverged / failed / remaining and the rate, on a tqdm bar."""
+    """completed / ran away / diverged / failed / remaining and the rate, on a tqdm bar."""
 
     def __init__(self, total: int, enabled: bool):
         from tqdm import tqdm
@@ -105,7 +105,8 @@ class _Progress:
         self.counts[status] += 1
         done = sum(self.counts.values())
         minutes = (time.perf_counter() - self.start) / 60.0
-        self.bar.set_postfix_str(f"{self.counts['completed']} ok, {self.counts['diverged']} diverged, "
+        self.bar.set_postfix_str(f"{self.counts['completed']} ok, {self.counts['ran_away']} ran away, "
+                                 f"{self.counts['diverged']} diverged, "
                                  f"{self.counts['failed']} failed, {self.total - done} left, "
                                  f"{done / minutes:.1f} runs/min", refresh=False)
         self.bar.update(1)

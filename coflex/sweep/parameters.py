@@ -64,6 +64,7 @@ def _modes(value) -> str | None:
 
 _RUN = RunSettings()  # coflex run's settings: a study's task is one of its runs
 _TESTBED_SENSORS = not SETTINGS["testbed"]["sensors"].is_exact  # coflex run's testbed setting
+_TESTBED_ACTUATORS = not SETTINGS["testbed"]["actuators"].is_ideal
 FMU_DEFAULT = "the FMU's default"  # a Parameter's default: its FMU parameter's (the one registry)
 
 
@@ -121,6 +122,17 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
               "the testbed's sensor imperfections on (false: exact signals)"),
     Parameter("sensor_seed", int, "Plant", "sensor_seed", _RUN.seed, "", lambda v: None if v >= 0 else "must be >= 0",
               "seed of the sensor noise"),
+    Parameter("actuator_model", bool, "Plant", "actuator_model", _TESTBED_ACTUATORS, "", lambda v: None,
+              "the testbed's actuator imperfections on (false: ideal actuators)"),
+    Parameter("actuation_delay", float, "Plant", "actuation_delay", FMU_DEFAULT, "s",
+              lambda v: None if math.isfinite(v) and v >= 0.0 else "must be a finite number >= 0",
+              "from a torque's sample to the instant it acts"),
+    Parameter("coulomb_friction", float, "Plant", "coulomb_friction", FMU_DEFAULT, "N m",
+              lambda v: None if math.isfinite(v) and v >= 0.0 else "must be a finite number >= 0",
+              "Coulomb friction of every joint"),
+    Parameter("viscous_friction", float, "Plant", "viscous_friction", FMU_DEFAULT, "N m s/rad",
+              lambda v: None if math.isfinite(v) and v >= 0.0 else "must be a finite number >= 0",
+              "viscous friction of every joint"),
     Parameter("controller_modes_per_beam", int, "Controller", "modes_per_beam", FMU_DEFAULT, "", _modes,
               "modes per beam of the controller's own modal model"),
     Parameter("modes_per_beam", int, "Plant", "modes_per_beam", FMU_DEFAULT, "", _modes, "the plant's modes per beam"),

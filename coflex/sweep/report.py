@@ -67,7 +67,7 @@ def report(results: Path | str, figures: Sequence[Figure], out: Path | str | Non
             for k, (group, members) in enumerate(groups.items()):
                 members = sorted(members, key=lambda i: data[figure.x][i])
                 ok = [i for i in members if data["status"][i] == "completed"]
-                off = [i for i in members if data["status"][i] == "diverged"]
+                off = [i for i in members if data["status"][i] in ("diverged", "ran_away")]
                 label = ", ".join(f"{g} {v}" for g, v in zip(figure.group, group)) or "completed"
                 handles += ax.plot([data[figure.x][i] for i in ok], [data[metric][i] for i in ok],
                                    "o-" if figure.lines else "o", color=f"C{k}", ms=4, lw=1.2, label=label)

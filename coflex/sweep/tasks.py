@@ -24,7 +24,7 @@ from pathlib import Path
 from ..run import RunSettings, component_parameters, table_metrics
 from .parameters import PARAMETERS, flat_metrics
 
-STATUSES = ("completed", "diverged", "failed")
+STATUSES = ("completed", "ran_away", "diverged", "failed")
 
 
 @dataclass(frozen=True)
@@ -192,8 +192,12 @@ def _run(task: Task, row: dict) -> None:
         row["error"] = str(failure)
         row["status"] = "diverged" if failure.call == "doStep" and rows >= 2 else "failed"
     if row["status"] != "failed":
-        metrics = flat_metrics(table_metrics(result.table, settings, completed=failure is None))
+        verdict = table_metrics(result.table, settings, completed=failure is None)
+        metrics = flat_metrics(verdict)
         row.update({name: metrics[name] for name in task.metrics})
+        if verdict["ran_away"] is not None:
+            row["status"] = "ran_away" if row["status"] == "completed" else row["status"]
+            row["error"] = row["error"] or f"ran away at {verdict['ran_away']['time']:.3f} s: {verdict['ran_away']['reason']}"
     if task.tables is not None and result is not None:
         result.metadata.update({"task": task.id, "status": row["status"], "error": row["error"]})
         result.write(Path(task.tables) / task.id)
