@@ -28,8 +28,9 @@ import scipy.linalg
 from coflex.controller import Controller, ControllerConfig, Measurements, true_payload_parameters
 from coflex.controller import estimation as estimation_module
 from coflex.controller.law import S_A_HAT, S_ESTIMATOR
-from coflex.plant import Plant, PlantState, default_parameters
+from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters
 from coflex.plant.parameters import PlantParameters
+from coflex.plant.plant import DUE_TOLERANCE
 
 from .closed_loop import HOLD_TIME
 
@@ -100,35 +101,75 @@ class StabilityReport:
 class LinearizedLoop:
     """The one-period map of plant and controller and the names of its state groups.
 
-    Its state is (z, z') of the plant, then the controller's state at ``controller_indices``
-    (:func:`loop_state` reads it).
+    Its state is (z, z') of the plant, then the controller's state at ``controller_indices``,
+    then the ``transit`` torques in transit of an actuation ``delay`` (newest first: the
+    torques given at the samples k-1, k-2, ...; the oldest is the one acting at sample k, as
+    the plant holds them, torque-constant errors applied) (:func:`loop_state` reads it).
     """
 
     matrix: np.ndarray
     groups: tuple[tuple[str, slice], ...]
     period: float
     controller_indices: np.ndarray
+    delay: float = 0.0
+    transit: int = 0
+
+
+def split_delay(delay: float, period: float) -> tuple[int, float]:
+    """A delay as d = m T + f with 0 <= f < T, as the plant schedules it: over each period the
+    plant sees the command of sample k-m-1 for the first f seconds, then that of k-m (a torque
+    due within the plant's DUE_TOLERANCE of a period's boundary acts from the boundary)."""
+    if not (math.isfinite(delay) and delay >= 0.0):
+        raise ValueError(f"delay = {delay!r} s: must be a finite number >= 0")
+    if not (math.isfinite(period) and period > 0.0):
+        raise ValueError(f"period = {period!r} s: must be a finite number > 0")
+    whole = math.floor(delay / period)
+    fraction = delay - whole * period
+    if fraction >= period - DUE_TOLERANCE:
+        whole, fraction = whole + 1, 0.0
+    elif fraction <= DUE_TOLERANCE:
+        fraction = 0.0
+    return whole, fraction
+
+
+def transit_count(delay: float, period: float) -> int:
+    """How many torques a delay keeps in transit at a sample: m + (1 if f > 0)."""
+    whole, fraction = split_delay(delay, period)
+    return whole + (1 if fraction > 0.0 else 0)
 
 
 def loop_state(plant: Plant, controller: Controller, loop: LinearizedLoop) -> np.ndarray:
     """The loop's state vector, in the layout of ``loop.matrix``."""
     state = plant.get_state()
-    return np.concatenate((state.z, state.z_rate, controller.get_state()[loop.controller_indices]))
+    parts = [state.z, state.z_rate, controller.get_state()[loop.controller_indices]]
+    if loop.transit:
+        pending = np.asarray(state.pending).reshape(-1, 7)
+        if len(pending) >= loop.transit:
+            raise ValueError(f"the plant holds {len(pending)} torques in transit: a delay of {loop.delay} s at "
+                             f"{loop.period} s has at most {loop.transit - 1} pending beside the one acting")
+        # torques not given yet at the start of a run: the plant keeps the acting one meanwhile
+        parts += [row[1:] for row in pending[::-1]] + [state.applied] * (loop.transit - len(pending))
+    return np.concatenate(parts)
 
 
 def set_loop_state(plant: Plant, controller: Controller, loop: LinearizedLoop, x: np.ndarray) -> None:
-    """Put the loop into state ``x`` (the layout of ``loop.matrix``)."""
+    """Put the loop into state ``x`` (the layout of ``loop.matrix``), the torques in transit as
+    the plant would hold them had they been given at the samples before."""
     n = plant.dof
     state = plant.get_state()
-    plant.set_state(PlantState(state.time, x[:n].copy(), x[n:2 * n].copy(), state.step_size))
+    x = np.asarray(x, dtype=float)
+    count = len(loop.controller_indices)
+    applied, pending = state.applied, state.pending
+    if loop.transit:
+        torques = x[2 * n + count:].reshape(loop.transit, 6)
+        applied = torques[-1].copy()
+        due = state.time + loop.delay - loop.period * np.arange(1, loop.transit)  # given at k-1, k-2, ...
+        pending = np.column_stack((due, torques[:-1]))[::-1].copy()  # soonest due first
+    plant.set_state(PlantState(state.time, x[:n].copy(), x[n:2 * n].copy(), state.step_size, state.counters,
+                               state.chart, applied, pending))
     data = controller.get_state()
-    data[loop.controller_indices] = x[2 * n:]
+    data[loop.controller_indices] = x[2 * n:2 * n + count]
     controller.set_state(data)
-
-
-def _vector(measurements: np.ndarray) -> Measurements:
-    m = measurements
-    return Measurements(m[0:6], m[6:12], m[12:20], m[20:23], m[23:26])
 
 
 def _plant_outputs(plant: Plant) -> np.ndarray:
@@ -137,7 +178,8 @@ def _plant_outputs(plant: Plant) -> np.ndarray:
 
 
 def _plant_linearization(plant: Plant, tau: np.ndarray):
-    """A, B of z'' = f(z, z', tau) at the plant's state, and H of its outputs."""
+    """A, B of z'' = f(z, z', tau) at the plant's state (its joint friction included: the
+    plant's own equations of motion), and H of its outputs."""
     state = plant.get_state()
     z0, v0 = state.z, state.z_rate
     n = plant.dof
@@ -151,9 +193,9 @@ def _plant_linearization(plant: Plant, tau: np.ndarray):
         e[i] = steps[i]
         up, down = (z0 + e[:n], v0 + e[n:]), (z0 - e[:n], v0 - e[n:])
         a[n:, i] = (plant.acceleration(tau, *up) - plant.acceleration(tau, *down)) / (2 * steps[i])
-        plant.set_state(PlantState(state.time, up[0], up[1], state.step_size))
+        plant.set_state(PlantState(state.time, up[0], up[1], state.step_size, chart=state.chart))
         high = _plant_outputs(plant)
-        plant.set_state(PlantState(state.time, down[0], down[1], state.step_size))
+        plant.set_state(PlantState(state.time, down[0], down[1], state.step_size, chart=state.chart))
         h[:, i] = (high - _plant_outputs(plant)) / (2 * steps[i])
     plant.set_state(state)
     for j in range(6):
@@ -184,18 +226,20 @@ def _controller_states(controller: Controller) -> tuple[np.ndarray, tuple[tuple[
 
 
 def _controller_linearization(controller: Controller, measurements: np.ndarray, indices: np.ndarray):
-    """Torques and the perturbed part of the next state against measurements and state."""
+    """Torques and the perturbed part of the next state against measurements and state (the
+    measurements the law reads: the payload pose and rate only with the ideal sensor)."""
     saved = controller.get_state()
+    read = 26 if controller.config.ideal_payload_sensor else 20
 
     def sample(state, inputs):
         controller.set_state(state)
-        tau = controller.step(_vector(inputs)).tau
+        tau = controller.step_flat(inputs)[:6].copy()
         return tau, controller.get_state()[indices]
 
     tau0, _ = sample(saved, measurements)
     d_input = np.zeros((6, 26))
     e_input = np.zeros((len(indices), 26))
-    for j in range(26):
+    for j in range(read):
         e = np.zeros(26)
         e[j] = _STEP_INPUTS[j]
         (t1, x1), (t2, x2) = sample(saved, measurements + e), sample(saved, measurements - e)
@@ -215,20 +259,33 @@ def _controller_linearization(controller: Controller, measurements: np.ndarray, 
     return tau0, d_input, e_input, d_state, e_state
 
 
-def linearize(plant: Plant, controller: Controller) -> LinearizedLoop:
-    """The one-period map of the sampled loop at the plant's and controller's current states."""
+@dataclass(frozen=True)
+class _Pieces:
+    """The loop's parts linearized at one instant, before the hold and the delay compose them:
+    the plant's x' = A x + B tau (x = (z, z')) and outputs y = H x, the controller's
+    tau = D_y y + D_c c and c+ = E_y y + E_c c, the drives' torque gains."""
+
+    a: np.ndarray
+    b: np.ndarray
+    h: np.ndarray
+    d_input: np.ndarray
+    e_input: np.ndarray
+    d_state: np.ndarray
+    e_state: np.ndarray
+    gains: np.ndarray
+    period: float
+    indices: np.ndarray
+    groups: tuple[tuple[str, slice], ...]  # the plant's and the controller's
+
+
+def _pieces(plant: Plant, controller: Controller) -> _Pieces:
     period = controller.config.sample_period
     measurements = _plant_outputs(plant)
     indices, controller_groups = _controller_states(controller)
     tau, d_input, e_input, d_state, e_state = _controller_linearization(controller, measurements, indices)
-    a, b, h = _plant_linearization(plant, tau)
-    n2 = a.shape[0]
-    augmented = np.zeros((n2 + 6, n2 + 6))
-    augmented[:n2, :n2] = a
-    augmented[:n2, n2:] = b
-    held = scipy.linalg.expm(augmented * period)  # zero-order hold over one period
-    a_d, b_d = held[:n2, :n2], held[:n2, n2:]
-    matrix = np.block([[a_d + b_d @ d_input @ h, b_d @ d_state], [e_input @ h, e_state]])
+    # the torque acting at the start of the period: this sample's without a delay, else the plant's
+    acting = plant.get_state().applied if plant.actuators.delay > 0.0 else tau * plant.actuators.torque_gains
+    a, b, h = _plant_linearization(plant, acting)
     n = plant.dof
     modes = (n - 3) // 4
     beams = ("B1", "B2", "B5", "B4")
@@ -240,7 +297,69 @@ def linearize(plant: Plant, controller: Controller) -> LinearizedLoop:
         groups.append((f"{name}", slice(3 + b_index * modes, 3 + (b_index + 1) * modes)))
         groups.append((f"{name} rate", slice(n + 3 + b_index * modes, n + 3 + (b_index + 1) * modes)))
     groups += [(name, slice(2 * n + s.start, 2 * n + s.stop)) for name, s in controller_groups]
-    return LinearizedLoop(matrix, tuple((g, s) for g, s in groups if s.stop > s.start), period, indices)
+    return _Pieces(a, b, h, d_input, e_input, d_state, e_state, plant.actuators.torque_gains, period, indices,
+                   tuple((g, s) for g, s in groups if s.stop > s.start))
+
+
+def _hold(a: np.ndarray, b: np.ndarray, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """exp(A t) and integral_0^t exp(A s) ds B over ``duration`` (a torque held)."""
+    n2 = a.shape[0]
+    augmented = np.zeros((n2 + b.shape[1], n2 + b.shape[1]))
+    augmented[:n2, :n2] = a
+    augmented[:n2, n2:] = b
+    held = scipy.linalg.expm(augmented * duration)
+    return held[:n2, :n2], held[:n2, n2:]
+
+
+def _compose(p: _Pieces, delay: float) -> LinearizedLoop:
+    """The one-period map of the parts with an actuation ``delay`` = m T + f: the plant sees
+    the torque of sample k-m-1 for the first f seconds of the period, then that of k-m; the
+    state carries the torques in transit."""
+    period = p.period
+    whole, fraction = split_delay(delay, period)
+    transit = whole + (1 if fraction > 0.0 else 0)
+    n2 = p.a.shape[0]
+    nc = len(p.indices)
+    size = n2 + nc + 6 * transit
+    gain = np.diag(p.gains)
+    feedback_x = gain @ p.d_input @ p.h  # the torque given now (as the drives apply it) from x and c
+    feedback_c = gain @ p.d_state
+    m = np.zeros((size, size))
+    m[n2:n2 + nc, :n2] = p.e_input @ p.h
+    m[n2:n2 + nc, n2:n2 + nc] = p.e_state
+    slot = [slice(n2 + nc + 6 * i, n2 + nc + 6 * (i + 1)) for i in range(transit)]  # slot i: given at k-1-i
+
+    def acting(columns: np.ndarray, which: int) -> None:  # x+ += columns @ (torque of sample k - which)
+        if which == 0:
+            m[:n2, :n2] += columns @ feedback_x
+            m[:n2, n2:n2 + nc] += columns @ feedback_c
+        else:
+            m[:n2, slot[which - 1]] += columns
+
+    if fraction == 0.0:
+        a_d, b_d = _hold(p.a, p.b, period)
+        m[:n2, :n2] += a_d
+        acting(b_d, whole)
+    else:
+        a_first, b_first = _hold(p.a, p.b, fraction)
+        a_then, b_then = _hold(p.a, p.b, period - fraction)
+        m[:n2, :n2] += a_then @ a_first
+        acting(a_then @ b_first, whole + 1)
+        acting(b_then, whole)
+    if transit:
+        m[slot[0], :n2] = feedback_x
+        m[slot[0], n2:n2 + nc] = feedback_c
+        for i in range(1, transit):
+            m[slot[i], slot[i - 1]] = np.eye(6)
+    groups = p.groups + ((("torques in transit", slice(n2 + nc, size)),) if transit else ())
+    return LinearizedLoop(m, groups, period, p.indices, float(delay), transit)
+
+
+def linearize(plant: Plant, controller: Controller) -> LinearizedLoop:
+    """The one-period map of the sampled loop at the plant's and controller's current states,
+    through the plant's actuator model: its delay (the torques in transit join the state), its
+    torque-constant errors and its joints' friction."""
+    return _compose(_pieces(plant, controller), plant.actuators.delay)
 
 
 def modes_of(loop: LinearizedLoop) -> tuple[list[Mode], int]:

@@ -24,7 +24,10 @@ from pathlib import Path
 import can
 import numpy as np
 
+from ..controller.config import DEFAULT_ADAPTATION_BOUNDS
+from ..controller.verdict import runaway
 from ..fmus.master import write_table_csv
+from ..plant.signals import TORQUES
 from ..plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
 from . import clock
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
@@ -130,6 +133,29 @@ class HilSummary:
     controller_guid: str = ""
     controller_parameters: dict = field(default_factory=dict)
     latency_tuning: dict = field(default_factory=dict)
+    # the run's verdict from its record (coflex.controller.verdict): completed / ran_away / stopped
+    status: str = "completed"
+    ran_away: dict | None = None
+
+    def judge(self, table: np.ndarray) -> None:
+        """The status from the record: a run that went the whole way but whose estimated payload
+        strayed, whose torques stayed saturated or whose adaptation reached its bound ran away."""
+        if self.stop_reason != StopReason.completed.name:
+            self.status = "stopped"
+            return
+        if not len(table):
+            return
+        column = lambda names: np.column_stack([table[n] for n in names])  # noqa: E731
+        parameters = self.controller_parameters
+        limit = parameters.get("torque_limit")
+        self.ran_away = runaway(table["time"], column(("estimated_x", "estimated_y", "estimated_phi")),
+                                column(("desired_x", "desired_y", "desired_phi")),
+                                column(tuple(f"{s.name}_sent" for s in TORQUES)),
+                                column(tuple(f"a_hat_{i}" for i in range(1, 5))),
+                                None if limit is None else float(limit),
+                                DEFAULT_ADAPTATION_BOUNDS if parameters.get("mode", "adaptive") == "adaptive" else None)
+        if self.ran_away is not None:
+            self.status = "ran_away"
 
     def text(self) -> str:
         lat = (f"latency SYNC -> torques: median {self.latency_median_us:.0f} us, p99 {self.latency_p99_us:.0f} us, "
@@ -138,7 +164,8 @@ class HilSummary:
                 f"{self.stop_reason}{(' (' + self.detail + ')') if self.detail else ''}\n"
                 f"deadline misses {self.deadline_misses}, overruns {self.overruns}, clamped torques "
                 f"{self.clamped_torques}, error frames {self.error_frames}; {lat}\n"
-                f"drives disabled at the end: {'yes' if self.drives_disabled else 'NOT CONFIRMED'}")
+                f"drives disabled at the end: {'yes' if self.drives_disabled else 'NOT CONFIRMED'}"
+                + (f"\nRAN AWAY at {self.ran_away['time']:.3f} s: {self.ran_away['reason']}" if self.ran_away else ""))
 
 
 @dataclass
@@ -273,7 +300,9 @@ class HilAdapter:
             log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
         self._finish_summary()
         rows = self._rows[:max(self._cycle + 1, 0)]
-        return HilRun(record_table(rows), summary)
+        table = record_table(rows)
+        summary.judge(table)
+        return HilRun(table, summary)
 
     # -- start and stop ----------------------------------------------------------------
     def _start(self) -> ControllerLink:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from coflex.controller import Controller, ControllerConfig, Measurements
 from coflex.controller.trajectory import DesiredState
-from coflex.plant import Plant, default_parameters
+from coflex.plant import ActuatorModel, Plant, default_parameters
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 from tests.helpers import spatial_cross, spatial_mass_matrix
@@ -201,7 +201,7 @@ def test_the_sensed_loop_completes_and_tracks_like_the_ideal_sensor(ideal_and_se
 
 def _testbed_run(name_seed):
     name, seed = name_seed
-    result = run_scenario(name, "testbed", seed=seed)
+    result = run_scenario(name, "testbed", seed=seed, actuators=ActuatorModel.ideal())  # the sensors' part alone
     return result.error, result.metrics()["rms_position_error_mm"]
 
 

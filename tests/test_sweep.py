@@ -27,7 +27,8 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 # a small study: three controllers, one other mu, a coarse sample period with the first (derivative)
 # estimator and torques up to 10 kN m (the plant fails after about 0.3 s: diverged), and a task
 # whose 2 ms communication step exceeds its 1 ms sample period (the controller FMU refuses its
-# first step: recorded as failed)
+# first step: recorded as failed), and one whose torques are held at 0.3 N m (saturated from the
+# start: it goes the whole way but ran away)
 SMALL = """
 name = "ci"
 save_tables = true
@@ -53,6 +54,11 @@ name = "coarse"
 sample_period = 0.03
 estimator = "derivative"
 torque_limit = 1e4
+
+[[sweeps]]
+name = "starved"
+[sweeps.parameters]
+torque_limit = 0.3
 
 [[sweeps]]
 name = "bad"
@@ -259,8 +265,8 @@ def rows_by_sweep(table: dict) -> dict[str, dict]:
 
 def test_every_task_has_a_row_with_its_outcome(study):
     rows = study["rows"]
-    assert len(rows["task"]) == 6 and rows["index"] == list(range(6))
-    assert study["run"].counts == {"completed": 4, "diverged": 1, "failed": 1}
+    assert len(rows["task"]) == 7 and rows["index"] == list(range(7))
+    assert study["run"].counts == {"completed": 4, "ran_away": 1, "diverged": 1, "failed": 1}
     by = rows_by_sweep(rows)
     for key in ("modes:pd", "modes:fixed", "modes:adaptive", "mu"):
         assert by[key]["status"] == "completed" and by[key]["error"] is None
@@ -277,7 +283,15 @@ def test_a_failed_task_is_recorded_with_its_error_and_no_metrics(study):
     assert "communication step 0.002 s exceeds the sample period 0.001 s" in failed["error"]
     assert failed["rms_position_error_mm"] is None and failed["simulated_time"] == 0.0
     csv = (study["out"] / "results.csv").read_text()
-    assert csv.count("\n") == 7 and "exceeds the sample period" in csv
+    assert csv.count("\n") == 8 and "exceeds the sample period" in csv
+
+
+def test_a_task_that_went_the_whole_way_saturated_ran_away(study):
+    starved = rows_by_sweep(study["rows"])["starved"]
+    assert starved["status"] == "ran_away"
+    assert starved["simulated_time"] == pytest.approx(1.5)
+    assert "at its 0.3 N m limit for 0.5 s" in starved["error"]
+    assert starved["peak_torque_nm"] == pytest.approx(0.3)
 
 
 def test_a_diverged_task_keeps_the_partial_runs_metrics(study):

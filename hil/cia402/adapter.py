@@ -121,6 +121,7 @@ class Cia402Adapter:
             log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
         rows = self._rows[:max(self._cycle + 1, 0)]
         table = record_table(rows)
+        summary.judge(table)
         latency = rows[:, 3][np.isfinite(rows[:, 3])] if len(rows) else np.zeros(0)
         if latency.size:
             summary.latency_median_us = float(np.median(latency) * 1e6)
