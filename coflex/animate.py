@@ -37,6 +37,7 @@ import numpy as np
 from coflex.plant import default_parameters
 from coflex.plant.kinematics import arm_forward, arm_geometry, arm_joint_angles, compose, link
 from coflex.plant.model import L_BASE, L_BEAM, L_FAR, Model, build_model
+from coflex.plant.parameters import PlantParameters
 from coflex.plant.testbed import ARM_BODIES, TRAJECTORY_PERIOD
 
 if TYPE_CHECKING:
@@ -117,7 +118,7 @@ class FrameArtists:
 @lru_cache(maxsize=1)
 def drawing_model() -> Model:
     """The testbed plant's model with two modes per beam: the two gauges fix both exactly."""
-    return build_model(default_parameters(modes_per_beam=2))
+    return build_model(default_parameters())
 
 
 def modal_coordinates(model: Model, strain) -> np.ndarray:
@@ -295,7 +296,7 @@ def _run_metadata(table: Path) -> tuple[float, int]:
     meta = table.with_suffix(".json")
     parameters = json.loads(meta.read_text()).get("parameters", {}) if meta.is_file() else {}
     return (float(parameters.get("Controller", {}).get("trajectory_period", TRAJECTORY_PERIOD)),
-            int(parameters.get("Plant", {}).get("modes_per_beam", 2)))
+            int(parameters.get("Plant", {}).get("modes_per_beam", PlantParameters.modes_per_beam)))
 
 
 # -- the animation -----------------------------------------------------------------------------

@@ -10,13 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coflex.controller import Controller, ControllerConfig, Measurements
+from coflex.controller import CircleTrajectory, Controller, ControllerConfig, Measurements
 from coflex.controller.config import DEFAULT_ADAPTATION_BOUNDS
 from coflex.controller.verdict import runaway
 from coflex.plant import ActuatorModel, Plant, PlantError, SensorModel, Sensors, default_parameters
 from coflex.plant.parameters import PlantParameters
-
-HOLD_TIME = 2.0  # s held at the final pose after the 5 T motion
+from coflex.plant.testbed import HOLD_TIME, LOAD_SHARE_BALANCED, LOAD_SHARE_SECOND
 
 
 # The two settings every scenario runs in: the paper's simulations (the true payload pose and
@@ -30,11 +29,17 @@ SETTINGS: dict[str, dict] = {
 }
 
 SCENARIOS: dict[str, dict] = {
-    "pd": {"mode": "pd", "load_share": 0.5},
-    "fixed": {"mode": "fixed", "load_share": 0.5},
-    "adaptive": {"mode": "adaptive", "load_share": 0.5},
-    "adaptive_c1_0.25": {"mode": "adaptive", "load_share": 0.25},
+    "pd": {"mode": "pd", "load_share": LOAD_SHARE_BALANCED},
+    "fixed": {"mode": "fixed", "load_share": LOAD_SHARE_BALANCED},
+    "adaptive": {"mode": "adaptive", "load_share": LOAD_SHARE_BALANCED},
+    f"adaptive_c1_{LOAD_SHARE_SECOND:g}": {"mode": "adaptive", "load_share": LOAD_SHARE_SECOND},
 }
+
+
+def scenario_stop_time(trajectory_period: float | None = None) -> float:
+    """A scenario's length: its trajectory's 5 T of motion, then HOLD_TIME at rest."""
+    trajectory = CircleTrajectory() if trajectory_period is None else CircleTrajectory(period=trajectory_period)
+    return trajectory.duration + HOLD_TIME
 
 
 @dataclass
@@ -68,12 +73,11 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
     trajectory's 5 T plus 2 s of holding. A plant failure ends the run early and is recorded
     in ``error``; the samples up to it are kept.
     """
-    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters,
-                  actuators)
+    plant = Plant(default_parameters() if plant_parameters is None else plant_parameters, actuators)
     controller = Controller(config)
     measure = Sensors(SensorModel.exact() if sensors is None else sensors)
     period = config.sample_period
-    stop = config.trajectory.duration + HOLD_TIME if stop_time is None else stop_time
+    stop = scenario_stop_time(config.trajectory.period) if stop_time is None else stop_time
     count = round(stop / period) + 1
     rows: dict[str, list] = {k: [] for k in ("time", "payload_pose", "payload_rate", "desired_pose",
                                              "estimated_pose", "strain", "tau", "a_hat", "s_mu")}

@@ -14,7 +14,7 @@ from coflex.controller.config import IMPLEMENTATIONS
 from coflex.fmus.controller_fmu import default as controller_default
 from coflex.fmus.plant_fmu import default as plant_default
 
-from .closed_loop import HOLD_TIME, SCENARIOS
+from .closed_loop import SCENARIOS, scenario_stop_time
 
 
 def _protocol(args: argparse.Namespace):
@@ -54,7 +54,6 @@ def _cia402_buses(args: argparse.Namespace):
 
 
 def _hil(args: argparse.Namespace) -> int:
-    from coflex.controller.trajectory import CircleTrajectory
     from coflex.hil import AdapterSettings, HilAdapter, open_bus
     from coflex.hil.realtime import LatencySettings
 
@@ -81,7 +80,7 @@ def _hil(args: argparse.Namespace) -> int:
         fmu = build_fmus(out / "fmus")["Controller"]
     parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu,
                   "implementation": args.controller_implementation}
-    stop_time = args.stop_time if args.stop_time is not None else CircleTrajectory().duration + HOLD_TIME
+    stop_time = args.stop_time if args.stop_time is not None else scenario_stop_time()
     if not args.quiet:  # the adapter logs every 5 s of waiting for the drives
         logging.basicConfig(format="coflex hil: %(message)s", level=logging.WARNING)
         logging.getLogger("coflex.hil.adapter").setLevel(logging.INFO)

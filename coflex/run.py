@@ -22,7 +22,7 @@ from coflex.controller.config import true_payload_parameters
 from coflex.fmus.controller_fmu import default as controller_default
 from coflex.fmus.plant_fmu import default as plant_default
 
-from .closed_loop import HOLD_TIME, SCENARIOS, SETTINGS, metrics
+from .closed_loop import SCENARIOS, SETTINGS, metrics, scenario_stop_time
 
 METRICS_KEYS = {"paper": "scenarios", "testbed": "testbed"}  # metrics.json's key of each setting
 
@@ -37,7 +37,7 @@ class RunSettings:
     """What ``coflex run`` co-simulates; defaults are the paper's."""
 
     scenarios: tuple[str, ...] = tuple(SCENARIOS)
-    stop_time: float = 5 * controller_default("trajectory_period") + HOLD_TIME
+    stop_time: float = scenario_stop_time(controller_default("trajectory_period"))
     step: float = controller_default("sample_period")
     modes_per_beam: int = plant_default("modes_per_beam")
     mu: float = controller_default("mu")

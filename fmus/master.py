@@ -34,6 +34,8 @@ from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave, fmi2Fatal, fmi2Warning
 
+from ..plant.testbed import CONTROL_PERIOD
+
 SSD = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
 DEFAULT_SSD = Path(__file__).with_name("SystemStructure.ssd")
 ORDERINGS = ("gauss-seidel", "jacobi")
@@ -267,7 +269,7 @@ class CoSimulation:
     """Two or more FMUs coupled by a system description, stepped with a fixed step."""
 
     def __init__(self, fmus: dict[str, Path | str], system: SystemDescription | None = None,
-                 parameters: dict[str, dict] | None = None, step: float = 0.002,
+                 parameters: dict[str, dict] | None = None, step: float = CONTROL_PERIOD,
                  ordering: str = "gauss-seidel", start_time: float = 0.0, cache: Path | None = None):
         if ordering not in ORDERINGS:
             raise ValueError(f"ordering = {ordering!r}: expected one of {ORDERINGS}")

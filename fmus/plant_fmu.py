@@ -11,6 +11,8 @@ import numpy as np
 from coflex.fmus.slave_rules import SlaveRules
 from coflex.plant import ActuatorModel, ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
 from coflex.plant import Plant as PlantModel
+from coflex.plant import testbed
+from coflex.plant.parameters import PlantParameters
 from coflex.plant.signals import PLANT_OUTPUTS, TORQUES
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
@@ -20,7 +22,7 @@ ACTUATOR_DEFAULTS = ActuatorModel.testbed()
 
 PARAMETERS = {
     # name: (FMI type, default, description)
-    "modes_per_beam": (Integer, 2, "assumed modes per beam (0 = rigid, up to 8)"),
+    "modes_per_beam": (Integer, PlantParameters.modes_per_beam, "assumed modes per beam (0 = rigid, up to 8)"),
     "damping_ratio": (Real, 0.01, "modal damping ratio of every beam mode"),
     "bending_stiffness_scale": (Real, 1.0, "factor on every beam's EI (39.3 N m^2)"),
     "payload_mass_scale": (Real, 1.0, "factor on the payload's m, c and J"),
@@ -41,7 +43,7 @@ PARAMETERS = {
     "strain_resolution": (Real, SENSOR_DEFAULTS.strain_resolution, "gauge resolution (0: exact)"),
     "torque_resolution": (Real, SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
     "sensor_seed": (Integer, SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
-    "sensor_sample_period": (Real, 0.002, "the noise's sample: output at time t is sample round(t / this), s"),
+    "sensor_sample_period": (Real, testbed.CONTROL_PERIOD, "the noise's sample: output at time t is sample round(t / this), s"),
     # the actuator model (plant.actuators): off, the paper's ideal actuators; on, the testbed's
     "actuator_model": (Boolean, False, ("true: the torques act through the actuator parameters below (delay, "
                                         "joint friction, torque-constant errors); false: ideal actuators")),

@@ -30,6 +30,7 @@ import can
 import numpy as np
 
 from ..plant import Plant, SensorModel
+from ..plant.testbed import CONTROL_PERIOD
 from .clock import Clock, clock_of, slip_note
 from .faults import FAULT_KINDS, Fault, FaultInjector, bus_off_frame
 from .protocol import CONTROLLER_NODE, DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
@@ -65,7 +66,7 @@ class DriveEmulator:
     """Serves the drive side of ``protocol`` on ``bus`` with ``plant`` (2 modes per beam by default)."""
 
     def __init__(self, bus: can.BusABC, protocol: Protocol, plant: Plant | None = None,
-                 clock: str | Clock = "lockstep", period: float = 0.002, faults: tuple[Fault, ...] | list[Fault] = (),
+                 clock: str | Clock = "lockstep", period: float = CONTROL_PERIOD, faults: tuple[Fault, ...] | list[Fault] = (),
                  watchdog_cycles: int = 3, watchdog_timeout: float | None = None, status_period: float = 0.1,
                  timer: Callable[[], float] = time.perf_counter, sensors: SensorModel | None = None):
         if watchdog_cycles < 1:

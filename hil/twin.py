@@ -11,6 +11,7 @@ import numpy as np
 
 from ..plant import Plant, PlantError, SensorModel, Sensors, default_parameters
 from ..plant.kernel import S_POSE, S_STRAIN, SIGNALS
+from ..plant.testbed import CONTROL_PERIOD
 
 
 @dataclass(frozen=True)
@@ -31,10 +32,11 @@ class PlantTwin:
     ``failure`` is the plant's error once it has failed (a stretched elbow, a solver that
     gives up): it then stays where it was, and the emulator faults its drives."""
 
-    def __init__(self, plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002):
+    def __init__(self, plant: Plant | None = None, sensor_model: SensorModel | None = None,
+                 period: float = CONTROL_PERIOD):
         if not period > 0:
             raise ValueError(f"period = {period!r} s: must be > 0")
-        self.plant = plant if plant is not None else Plant(default_parameters(modes_per_beam=2))
+        self.plant = plant if plant is not None else Plant(default_parameters())
         self.sensors = Sensors(SensorModel.exact() if sensor_model is None else sensor_model)
         self.period = float(period)
         self.failure: str | None = None

@@ -80,6 +80,7 @@ MU = 0.8
 OMEGA_C = 4.0  # rad/s
 LOAD_SHARE_BALANCED = 0.5  # C1 = C2 = 0.5
 LOAD_SHARE_SECOND = 0.25  # C1 of the second load-sharing scenario (assumption)
+HOLD_TIME = 2.0  # s, assumption: every scenario holds the final pose this long after its 5 T of motion
 
 # Joints in chain order per arm, from each arm's base outwards (motor convention).
 ARM_JOINTS = ((1, 2, 3), (6, 5, 4))

@@ -11,7 +11,7 @@ import pytest
 from coflex.controller.config import IMPLEMENTATIONS
 from coflex.fmus.build import build_fmus, vendored_name
 from coflex.fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted
-from coflex.plant import Plant
+from coflex.plant import ActuatorModel, Plant
 from fmpy import instantiate_fmu, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 
@@ -97,6 +97,23 @@ def test_co_simulation_equals_the_direct_loop(fmus, cache):
     # the torque recorded at t_(k+1) is the one held over [t_k, t_(k+1)]
     np.testing.assert_array_equal(result.table["Controller.tau_2"][1:], direct.tau[:-1, 1])
     np.testing.assert_array_equal(result.table["Controller.a_hat_1"][1:], direct.a_hat[:-1, 0])
+
+
+def test_plant_fmus_actuator_model_equals_the_direct_loops(fmus, cache):
+    """A delay of 1.5 periods, friction and torque-constant errors, set as Plant.fmu's parameters."""
+    errors = (0.1, 0.05, 0.0, 0.0, -0.05, -0.1)
+    plant = {"actuator_model": True, "actuation_delay": 0.003, "coulomb_friction": 0.2, "viscous_friction": 0.02,
+             **{f"torque_constant_error_{j}": e for j, e in enumerate(errors, start=1)}}
+    simulation = CoSimulation(fmus, parameters={"Plant": plant, "Controller": {"mode": "adaptive"}}, cache=cache)
+    result = simulation.run(1.0)
+    simulation.terminate()
+    actuators = ActuatorModel(delay=0.003, coulomb_friction=0.2, viscous_friction=0.02, torque_constant_error=errors)
+    direct = run_closed_loop(scenario_config("adaptive", implementation="compiled"), stop_time=1.0,
+                             actuators=actuators)
+    pose = np.column_stack([result.table[f"Plant.payload_{k}"] for k in ("x", "y", "phi")])
+    np.testing.assert_allclose(pose, direct.payload_pose, rtol=0, atol=1e-9)
+    ideal = run_closed_loop(scenario_config("adaptive", implementation="compiled"), stop_time=1.0)
+    assert np.abs(ideal.payload_pose - direct.payload_pose).max() > 1e-4  # the actuators did act
 
 
 def test_compiled_controller_fmu_follows_the_python_reference(fmus, cache):

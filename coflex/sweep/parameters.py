@@ -22,7 +22,7 @@ from typing import Any
 
 from coflex.controller import ESTIMATORS, MODES
 
-from ..closed_loop import HOLD_TIME, SCENARIOS, SETTINGS
+from ..closed_loop import SCENARIOS, SETTINGS, scenario_stop_time
 from ..run import RunSettings
 
 ORDERINGS = ("gauss-seidel", "jacobi")  # fmus.master.ORDERINGS, without importing fmpy to read a spec
@@ -187,7 +187,7 @@ def effective(scenario: str, values: dict) -> dict:
     if out["step"] is None:
         out["step"] = out["sample_period"]
     if out["stop_time"] is None:
-        out["stop_time"] = 5 * out["trajectory_period"] + HOLD_TIME
+        out["stop_time"] = scenario_stop_time(out["trajectory_period"])
     return out
 
 

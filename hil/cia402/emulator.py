@@ -37,6 +37,7 @@ import canopen
 import numpy as np
 
 from ...plant import Plant, SensorModel
+from ...plant.testbed import CONTROL_PERIOD
 from ..clock import Clock, clock_of, slip_note
 from ..faults import Fault, FaultInjector, bus_off_frame
 from ..twin import PlantTwin
@@ -105,7 +106,7 @@ class Cia402Emulator:
     exact) and rounded by the description's scalings, on ``clock`` (lockstep or realtime)."""
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
-                 plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = 0.002,
+                 plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = CONTROL_PERIOD,
                  faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep"):
         self.description = description or BusDescription.load()
         self.faults = FaultInjector(faults, kinds=FAULT_KINDS, targets=TARGETS, codes=p.EMCY_CODES, protocol="CiA 402")

@@ -25,6 +25,8 @@ import can
 import canopen
 import numpy as np
 
+from ...plant.testbed import CONTROL_PERIOD
+
 from . import profile as p
 from .description import BusDescription, Drive
 from .network import Network
@@ -191,7 +193,7 @@ class Cia402Master:
                          timeout - (deadline - now), timeout)
                 report += 5.0
 
-    def configure(self, period: float = 0.002, rpdo_timeout_cycles: int = 3) -> None:
+    def configure(self, period: float = CONTROL_PERIOD, rpdo_timeout_cycles: int = 3) -> None:
         """Every node pre-operational and configured by SDO, then operational. Each drive's
         RPDO deadline (event timer, 0x1400 sub 5) is ``rpdo_timeout_cycles`` control periods
         of ``period`` s, in whole milliseconds."""
