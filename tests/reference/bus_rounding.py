@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 from coflex.controller import Controller, Measurements
-from coflex.plant import Plant, SensorModel, Sensors, default_parameters
+from coflex.plant import ActuatorModel, Plant, SensorModel, Sensors, default_parameters
 
 
 def rounding(protocol):
@@ -22,11 +22,12 @@ def rounding(protocol):
 
 
 def rounded_loop(protocol, config, cycles: int, torque_limit: float = 20.0,
-                 sensors: SensorModel | None = None) -> np.ndarray:
+                 sensors: SensorModel | None = None, actuators: ActuatorModel | None = None) -> np.ndarray:
     """The payload pose at each of ``cycles`` samples (as the emulator records it at SYNC);
-    ``sensors`` (default exact) measure the plant's signals before the bus carries them."""
+    ``sensors`` (default exact) measure the plant's signals before the bus carries them,
+    ``actuators`` (default ideal) apply the torques."""
     r = rounding(protocol)
-    plant = Plant(default_parameters(modes_per_beam=2))
+    plant = Plant(default_parameters(modes_per_beam=2), actuators)
     controller = Controller(config)
     measure = Sensors(SensorModel.exact() if sensors is None else sensors)
     poses = []
@@ -52,13 +53,16 @@ def cia402_rounding(description) -> SensorModel:
                        torque_resolution=drive.newton_metres_per_unit)
 
 
-def cia402_loop(scenario: str, cycles: int, period: float, description=None) -> np.ndarray:
+def cia402_loop(scenario: str, cycles: int, period: float, description=None,
+                actuators: ActuatorModel | None = None) -> np.ndarray:
     """The payload pose at each of ``cycles`` samples of ``scenario`` at ``period`` s, the
-    direct loop with the rounding of ``description`` (default: the testbed's)."""
+    direct loop with the rounding of ``description`` (default: the testbed's) and ``actuators``
+    (default ideal)."""
     from coflex.hil.cia402.description import BusDescription
 
     from coflex.closed_loop import run_closed_loop, scenario_config
 
     rounding = cia402_rounding(description or BusDescription.load())
     config = scenario_config(scenario, implementation="compiled", sample_period=period)
-    return run_closed_loop(config, stop_time=(cycles - 1) * period, sensors=rounding).payload_pose
+    return run_closed_loop(config, stop_time=(cycles - 1) * period, sensors=rounding,
+                           actuators=actuators).payload_pose
