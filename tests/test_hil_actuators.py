@@ -54,7 +54,18 @@ def test_the_dbc_emulators_actuators_are_the_direct_loops(controller_fmu):
     assert np.abs(ideal - direct).max() > 1e-4  # the actuators act
 
 
-def test_the_cia402_emulators_actuators_are_the_direct_loops(controller_fmu):
+def test_latching_drives_refuse_a_delay_shorter_than_their_latching():
+    from coflex.hil.cia402.emulator import latched_plant
+
+    with pytest.raises(ValueError, match="actuation delay 0.001 s: the drives latch each torque at the next SYNC"):
+        latched_plant(Plant(default_parameters(), ActuatorModel(delay=0.001)), 0.002)
+    assert latched_plant(Plant(default_parameters(), ActuatorModel.testbed()), 0.002).actuators.delay == 0.0
+
+
+@pytest.mark.parametrize("rpdo_timing", ["arrival", "sync"])
+def test_the_cia402_emulators_actuators_are_the_direct_loops(controller_fmu, rpdo_timing):
+    """With the standard's timing the drives' next-SYNC latching is one period of the actuator
+    model's 1.5 (the plant gets the other half), not an addition to it."""
     from coflex.hil.cia402.description import BusDescription
     from coflex.hil.cia402.emulator import Cia402Emulator
     from coflex.hil.cia402.master import Cia402Master
@@ -63,7 +74,8 @@ def test_the_cia402_emulators_actuators_are_the_direct_loops(controller_fmu):
 
     description = BusDescription.load()
     emulator_buses, master_buses = _virtual_buses(description)
-    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(), ACTUATORS))
+    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(), ACTUATORS),
+                              rpdo_timing=rpdo_timing)
     master = Cia402Master(master_buses, description)
     emulator.start()
     master.connect()

@@ -14,6 +14,13 @@ The parts it shares with the DBC emulator (:mod:`hil.emulator`): the drive model
 (:mod:`hil.faults`: drop, delay, freeze, out_of_range, drive_fault, not_ready, silent,
 error_frame, each on ``joint1`` .. ``joint6`` or ``amplifier``).
 
+RPDO timing (``rpdo_timing``): ``sync``, CiA 301's for a synchronous RPDO, latches each
+drive's target torque at the next SYNC, so the torque computed from the sample of SYNC k acts
+from SYNC k+1: one period of transport delay, as on every real CiA 402 drive; ``arrival``
+applies it as it arrives (an idealized drive, for comparison). The plant's actuator model
+(:class:`plant.ActuatorModel`) gives the total delay from sample to torque: with ``sync`` the
+latching is one period of it (the plant is given the rest), never added on top.
+
 Lockstep: the plant advances one control period when every bus has seen the next SYNC (on one
 bus, frames keep their order, so each bus's RPDOs of the cycle before have arrived by then),
 with the torques held since; the TPDOs of the new sample then go out on every bus. Time is the
@@ -36,7 +43,7 @@ import can
 import canopen
 import numpy as np
 
-from ...plant import Plant, SensorModel
+from ...plant import Plant, SensorModel, default_parameters
 from ...plant.testbed import CONTROL_PERIOD
 from ..clock import Clock, clock_of, slip_note
 from ..faults import Fault, FaultInjector, bus_off_frame
@@ -71,6 +78,7 @@ class DriveNode:
     node: canopen.LocalNode
     state: p.State = p.State.SWITCH_ON_DISABLED
     torque_units: int = 0  # target torque received, per mille of rated
+    latched_units: int = 0  # the target torque latched at the last SYNC (rpdo_timing "sync")
     fault_code: int = 0
     commanded: bool = False  # an RPDO came in the current cycle
     quiet_cycles: int = 0  # lockstep: cycles in operation enabled without an RPDO
@@ -100,14 +108,42 @@ class _BusSide:
     subscribed: int = -1  # the PDO configuration its RPDO subscriptions follow (see _pdo_generation)
 
 
+RPDO_TIMINGS = ("sync", "arrival")
+
+
+def latched_plant(plant: Plant | None, period: float) -> Plant:
+    """The plant behind drives that latch their torque at the next SYNC: ``plant``'s actuator
+    model with one period less delay (that period is the latching's). Default: the testbed's
+    plant with ideal actuators behind the latching."""
+    if plant is None:
+        return Plant(default_parameters())
+    actuators = plant.actuators
+    if actuators.delay < period - 1e-12:
+        raise ValueError(f"actuation delay {actuators.delay:g} s: the drives latch each torque at the next SYNC, "
+                         f"so it acts at least one period ({period:g} s) after its sample; give an actuator model "
+                         "with delay >= the period, or rpdo_timing='arrival' (an idealized drive)")
+    if len(plant.get_state().pending):
+        raise ValueError("a plant with torques in transit cannot be handed to a latching drive: give a fresh one")
+    reduced = Plant(plant.parameters, actuators.replace(delay=max(0.0, actuators.delay - period)))
+    reduced.set_state(plant.get_state())
+    return reduced
+
+
 class Cia402Emulator:
     """The drives and the amplifier of ``description`` on ``buses`` (bus name -> python-can
     bus), around one plant (default: the testbed's) seen through ``sensor_model`` (default:
-    exact) and rounded by the description's scalings, on ``clock`` (lockstep or realtime)."""
+    exact) and rounded by the description's scalings, on ``clock`` (lockstep or realtime),
+    applying synchronous RPDOs as ``rpdo_timing`` says (see the module's description)."""
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
                  plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = CONTROL_PERIOD,
-                 faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep"):
+                 faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep", rpdo_timing: str = "arrival"):
+        if rpdo_timing not in RPDO_TIMINGS:
+            raise ValueError(f"rpdo_timing = {rpdo_timing!r}: expected one of {RPDO_TIMINGS}")
+        self.rpdo_timing = rpdo_timing
+        self._latching = rpdo_timing == "sync"
+        if self._latching:
+            plant = latched_plant(plant, period)
         self.description = description or BusDescription.load()
         self.faults = FaultInjector(faults, kinds=FAULT_KINDS, targets=TARGETS, codes=p.EMCY_CODES, protocol="CiA 402")
         for fault in self.faults.faults:
@@ -153,6 +189,7 @@ class Cia402Emulator:
                                       lambda can_id, data, timestamp: self._on_master_heartbeat(can_id))
             self.sides[name] = side
         self.drives.sort(key=lambda d: d.spec.joint)
+        self._drives_on = {name: [d for d in self.drives if d.spec.bus == name] for name in self.sides}
         self._joints = np.array([d.spec.joint - 1 for d in self.drives])
         self._radians_per_count = np.array([d.spec.radians_per_count for d in self.drives])
         self._velocity_units = np.array([d.spec.velocity_unit_rad_s for d in self.drives])
@@ -258,7 +295,7 @@ class Cia402Emulator:
             before = drive.state
             drive.state = p.next_state(drive.state, word)
             if drive.state is p.State.QUICK_STOP_ACTIVE:  # the emulated quick stop is immediate
-                drive.torque_units = 0
+                drive.torque_units = drive.latched_units = 0
                 drive.state = p.after_quick_stop(drive.state)
             if drive.state is p.State.OPERATION_ENABLED and before is not p.State.OPERATION_ENABLED:
                 drive.quiet_cycles, drive.last_command = 0, None
@@ -280,7 +317,7 @@ class Cia402Emulator:
             return
         error = p.EMCY_CODES[code]
         drive.state = p.State.FAULT
-        drive.torque_units = 0
+        drive.torque_units = drive.latched_units = 0
         drive.fault_code = error
         drive.node.data_store.setdefault(p.ERROR_CODE, {})[0] = struct.pack("<H", error)
         self._publish_status(drive)
@@ -364,10 +401,11 @@ class Cia402Emulator:
                 behind = self.clock.keep_up(now, self.twin.time, self.period)
                 if behind:
                     self.events.append((self.cycle, slip_note(behind)))
+                self._at_wall(now)
                 if side.syncs > self.cycle:  # the cycle's first SYNC: sample now, send on this bus
-                    self._at_wall(now)
                     self._sample()
                     self._begin_cycle()
+                self._latch(self._drives_on[side.name])
                 if side.syncs == self.cycle:
                     self._transmit(side)
             elif all(s.syncs > self.cycle for s in self.sides.values()):
@@ -375,6 +413,7 @@ class Cia402Emulator:
                     self._count_commands()
                     self._plant_failed_with(self.twin.step(self.period, self._torques()))
                     self._sample()
+                self._latch(self.drives)  # every RPDO of the cycle before has arrived on its bus
                 self._begin_cycle()
                 for s in self.sides.values():
                     self._transmit(s)
@@ -395,8 +434,16 @@ class Cia402Emulator:
             t = self.clock.plant_time(now, self.twin.time)
             self._plant_failed_with(self.twin.advance_to(t, self._torques))
 
+    def _latch(self, drives) -> None:
+        """A SYNC: ``drives`` latch the target torque received since the last one."""
+        for drive in drives:
+            drive.latched_units = drive.torque_units
+
     def _torques(self) -> np.ndarray:
-        return np.array([d.torque_units * d.spec.newton_metres_per_unit if d.applying else 0.0 for d in self.drives])
+        """The torques the drives apply now: the latched (or, arriving, the last received)
+        target torques of the drives in operation enabled."""
+        return np.array([(d.latched_units if self._latching else d.torque_units) * d.spec.newton_metres_per_unit
+                         if d.applying else 0.0 for d in self.drives])
 
     def _plant_failed_with(self, error: str | None) -> None:
         if error is not None:
@@ -414,7 +461,8 @@ class Cia402Emulator:
             store = drive.node.data_store
             store.setdefault(p.POSITION_ACTUAL, {})[0] = _INT32.pack(position)
             store.setdefault(p.VELOCITY_ACTUAL, {})[0] = _INT32.pack(velocity)
-            store.setdefault(p.TORQUE_ACTUAL, {})[0] = _INT16.pack(drive.torque_units if drive.applying else 0)
+            applied = drive.latched_units if self._latching else drive.torque_units
+            store.setdefault(p.TORQUE_ACTUAL, {})[0] = _INT16.pack(applied if drive.applying else 0)
         amplifier = self.description.amplifier
         store = self.node_of(amplifier).data_store.setdefault(p.ANALOG_INPUT_16, {})
         for k, count in enumerate(_saturated(sample.strain[:8] / amplifier.strain_per_count, 16)):
