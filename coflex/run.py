@@ -21,6 +21,8 @@ from coflex.controller import CircleTrajectory
 from coflex.controller.config import true_payload_parameters
 from coflex.fmus.controller_fmu import default as controller_default
 from coflex.fmus.plant_fmu import default as plant_default
+from coflex.fmus.plant_fmu import sensor_parameters
+from coflex.plant import SensorModel
 
 from .closed_loop import SCENARIOS, SETTINGS, metrics, scenario_stop_time
 
@@ -54,6 +56,7 @@ class RunSettings:
     actuation_delay: float = plant_default("actuation_delay")  # s
     coulomb_friction: float = plant_default("coulomb_friction")  # N m, every joint
     viscous_friction: float = plant_default("viscous_friction")  # N m s/rad, every joint
+    sensors: SensorModel | None = None  # the testbed setting's sensor model (None: testbed.md's)
 
 
 def component_parameters(name: str, settings: RunSettings, setting: str = "testbed") -> dict[str, dict]:
@@ -61,9 +64,10 @@ def component_parameters(name: str, settings: RunSettings, setting: str = "testb
     scenario = SCENARIOS[name]
     share = scenario["load_share"] if settings.load_share is None else settings.load_share
     chosen = SETTINGS[setting]
+    sensors = chosen["sensors"] if settings.sensors is None or setting != "testbed" else settings.sensors
     return {
-        "Plant": {"modes_per_beam": settings.modes_per_beam, "sensor_model": not chosen["sensors"].is_exact,
-                  "sensor_seed": settings.seed, "sensor_sample_period": settings.step,
+        "Plant": {"modes_per_beam": settings.modes_per_beam, **sensor_parameters(sensors.replace(seed=settings.seed)),
+                  "sensor_sample_period": settings.step,
                   "actuator_model": not chosen["actuators"].is_ideal, "actuation_delay": settings.actuation_delay,
                   "coulomb_friction": settings.coulomb_friction, "viscous_friction": settings.viscous_friction},
         "Controller": {"mode": scenario["mode"], "load_share": share, "mu": settings.mu,

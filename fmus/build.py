@@ -53,8 +53,10 @@ _EXTRA_UNITS = {"closure_error": "m", "energy": "J", "sample_period": "s", "traj
                 **{f"desired_{k}": u for k, u in (("x", "m"), ("y", "m"), ("phi", "rad"))},
                 **{f"estimated_{k}": u for k, u in (("x", "m"), ("y", "m"), ("phi", "rad"))},
                 "a_hat_1": "kg", "a_hat_2": "kg.m", "a_hat_3": "kg.m", "a_hat_4": "kg.m2",
-                "observer_bandwidth_hz": "Hz", "rate_resolution": "rad/s", "rate_noise_rms": "rad/s",
-                "torque_resolution": "N.m", "sensor_sample_period": "s",
+                "observer_bandwidth_hz": "Hz", "rate_resolution": "rad/s",
+                **{f"rate_noise_rms_{j}": "rad/s" for j in range(1, 7)},
+                "torque_resolution": "N.m", "sensor_sample_period": "s", "actuation_delay": "s",
+                "coulomb_friction": "N.m", "viscous_friction": "N.m.s/rad", "friction_velocity": "rad/s",
                 **{f"{name}_{end}": unit for name, unit in (("m", "kg"), ("c_x", "kg.m"), ("c_y", "kg.m"),
                                                             ("j_zz", "kg.m2")) for end in ("min", "max")}}
 

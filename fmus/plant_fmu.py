@@ -37,9 +37,11 @@ PARAMETERS = {
     "encoder_counts_per_rev": (Integer, SENSOR_DEFAULTS.encoder_counts_per_rev,
                                "encoder counts per revolution (0: exact angles)"),
     "rate_resolution": (Real, SENSOR_DEFAULTS.rate_resolution, "joint-rate resolution, rad/s (0: exact)"),
-    "rate_noise_rms": (Real, SENSOR_DEFAULTS.rate_noise_rms, "white joint-rate noise per sample, rad/s RMS"),
-    "strain_noise_rms": (Real, SENSOR_DEFAULTS.strain_noise_rms, "white gauge noise per sample, RMS"),
-    "strain_offset": (Real, 0.0, "offset added to every gauge"),
+    **{f"rate_noise_rms_{j}": (Real, float(SENSOR_DEFAULTS.rate_noise_rms),
+                               f"white noise on omega_{j} per sample, rad/s RMS") for j in range(1, 7)},
+    **{f"strain_noise_rms_{g}": (Real, float(SENSOR_DEFAULTS.strain_noise_rms), f"white noise on strain_{g} per sample, RMS")
+       for g in range(1, 9)},
+    **{f"strain_offset_{g}": (Real, 0.0, f"offset added to strain_{g}") for g in range(1, 9)},
     "strain_resolution": (Real, SENSOR_DEFAULTS.strain_resolution, "gauge resolution (0: exact)"),
     "torque_resolution": (Real, SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
     "sensor_seed": (Integer, SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
@@ -65,8 +67,19 @@ def default(name: str):
 
 ACTUATOR_PARAMETERS = {"actuation_delay": "delay", "coulomb_friction": "coulomb_friction",
                        "viscous_friction": "viscous_friction", "friction_velocity": "friction_velocity"}
-SENSOR_PARAMETERS = ("encoder_counts_per_rev", "rate_resolution", "rate_noise_rms", "strain_noise_rms",
-                     "strain_offset", "strain_resolution", "torque_resolution")
+SENSOR_PARAMETERS = ("encoder_counts_per_rev", "rate_resolution", "strain_resolution", "torque_resolution")
+# the sensor model's per-channel fields and their FMU parameters (name_1 .. name_n)
+SENSOR_CHANNELS = {"rate_noise_rms": 6, "strain_noise_rms": 8, "strain_offset": 8}
+
+
+def sensor_parameters(model: SensorModel) -> dict:
+    """Plant.fmu's parameters that select ``model`` (the inverse of selected_sensor_model)."""
+    values = {"sensor_model": not model.is_exact, "sensor_seed": int(model.seed)}
+    values.update({name: getattr(model, name) for name in SENSOR_PARAMETERS})
+    for name, count in SENSOR_CHANNELS.items():
+        channels = np.broadcast_to(np.asarray(getattr(model, name), dtype=float), (count,))
+        values.update({f"{name}_{k}": float(v) for k, v in enumerate(channels, start=1)})
+    return values
 # outputs after the signal table's: (name, description)
 EXTRA_OUTPUTS = (("closure_error", "loop closure error, position norm (m)"), ("energy", "mechanical energy (J)"))
 
@@ -113,10 +126,11 @@ class Plant(SlaveRules, Fmi2Slave):
         """The sensor model the parameters select (exact signals when ``sensor_model`` is off)."""
         if not self.sensor_model_on:
             return SensorModel.exact()
-        values = {name: getattr(self, name) for name in SENSOR_PARAMETERS}
-        values["encoder_counts_per_rev"] = int(values["encoder_counts_per_rev"])
-        return SensorModel(**{k: v if k == "encoder_counts_per_rev" else float(v) for k, v in values.items()},
-                           seed=int(self.sensor_seed))
+        values = {name: float(getattr(self, name)) for name in SENSOR_PARAMETERS}
+        values["encoder_counts_per_rev"] = int(self.encoder_counts_per_rev)
+        for name, count in SENSOR_CHANNELS.items():
+            values[name] = tuple(float(getattr(self, f"{name}_{k}")) for k in range(1, count + 1))
+        return SensorModel(**values, seed=int(self.sensor_seed))
 
     @property
     def sensor_model_on(self) -> bool:

@@ -15,7 +15,9 @@ an FMU whose state was restored, measures exactly the same noise again.
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -32,16 +34,17 @@ class SensorModel:
 
     ``encoder_counts_per_rev``: encoder angles are rounded to whole counts (0: exact).
     ``rate_resolution`` (rad/s): joint rates are rounded to it (0: exact), after adding
-    white noise of ``rate_noise_rms``. ``strain_noise_rms``: white noise on every gauge, per
-    sample; ``strain_offset``: a constant added to every gauge (one value, or eight);
+    white noise of ``rate_noise_rms`` (one value, or six). ``strain_noise_rms``: white noise
+    on the gauges, per sample (one value, or eight); ``strain_offset``: a constant added to
+    every gauge (one value, or eight);
     ``strain_resolution``: gauges rounded to it (0: exact). ``torque_resolution`` (N m): the
     drives apply torques rounded to it (0: exact). ``seed`` selects the noise.
     """
 
     encoder_counts_per_rev: int = testbed.ENCODER_COUNTS_PER_REV
     rate_resolution: float = testbed.JOINT_RATE_RESOLUTION
-    rate_noise_rms: float = 0.0
-    strain_noise_rms: float = testbed.STRAIN_NOISE_RMS
+    rate_noise_rms: float | tuple[float, ...] = 0.0
+    strain_noise_rms: float | tuple[float, ...] = testbed.STRAIN_NOISE_RMS
     strain_offset: float | tuple[float, ...] = 0.0
     strain_resolution: float = 0.0
     torque_resolution: float = testbed.TORQUE_RESOLUTION
@@ -52,11 +55,19 @@ class SensorModel:
         counts = self.encoder_counts_per_rev
         if not (isinstance(counts, (int, np.integer)) and not isinstance(counts, bool) and counts >= 0):
             problems.append(f"encoder_counts_per_rev = {counts!r}: a whole number >= 0 (0: exact angles)")
-        for name in ("rate_resolution", "rate_noise_rms", "strain_noise_rms", "strain_resolution",
-                     "torque_resolution"):
+        for name in ("rate_resolution", "strain_resolution", "torque_resolution"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
                 problems.append(f"{name} = {value!r}: must be a finite number >= 0")
+        for name, channels in (("rate_noise_rms", 6), ("strain_noise_rms", 8)):
+            value = getattr(self, name)
+            try:
+                rms = np.atleast_1d(np.asarray(value, dtype=float))
+            except (TypeError, ValueError):
+                rms = np.array([np.nan])
+            if isinstance(value, bool) or rms.shape not in ((1,), (channels,)) or not (np.isfinite(rms).all()
+                                                                                         and (rms >= 0).all()):
+                problems.append(f"{name} = {value!r}: one finite value >= 0 or {channels}")
         offset = np.atleast_1d(np.asarray(self.strain_offset, dtype=float))
         if offset.shape not in ((1,), (8,)) or not np.isfinite(offset).all():
             problems.append(f"strain_offset = {self.strain_offset!r}: one finite value or eight")
@@ -85,6 +96,39 @@ class SensorModel:
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    @classmethod
+    def load(cls, path: str | Path) -> SensorModel:
+        """A sensor model from a TOML file of its fields (those missing keep testbed.md's), as
+        :meth:`write` writes it (a HIL dry run's measured offsets and noise, say)."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as error:
+            raise ParameterError(f"sensor model file {path}: {error}") from error
+        data = data.get("sensors", data)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ParameterError(f"sensor model file {path}: unknown field(s) {unknown}: expected any of {sorted(known)}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        try:
+            return cls(**values)
+        except ParameterError as error:
+            raise ParameterError(f"sensor model file {path}: {error}") from error
+
+    def write(self, path: str | Path, comment: str = "") -> Path:
+        """This model as a TOML file that :meth:`load` reads back exactly (floats in repr)."""
+        def text(value):
+            if isinstance(value, (tuple, list, np.ndarray)):
+                return "[" + ", ".join(repr(float(v)) for v in value) + "]"
+            return repr(int(value)) if isinstance(value, (int, np.integer)) and not isinstance(value, bool) \
+                else repr(float(value))
+        lines = [f"# {line}" for line in comment.splitlines()] + ["[sensors]"]
+        lines += [f"{name} = {text(value)}" for name, value in self.as_dict().items()]
+        path = Path(path)
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
 
 class Sensors:
     """The sensor model applied to exact signals; sample ``k`` is the k-th control sample."""
@@ -94,6 +138,9 @@ class Sensors:
         m = self.model
         self._angle_step = 2.0 * math.pi / m.encoder_counts_per_rev if m.encoder_counts_per_rev else 0.0
         self._offset = np.broadcast_to(np.asarray(m.strain_offset, dtype=float), (8,)).copy()
+        self._rate_noise = np.broadcast_to(np.asarray(m.rate_noise_rms, dtype=float), (6,)).copy()
+        self._strain_noise = np.broadcast_to(np.asarray(m.strain_noise_rms, dtype=float), (8,)).copy()
+        self._noisy = bool(self._rate_noise.any() or self._strain_noise.any())
         self._block_index = -1
         self._block = np.zeros((_BLOCK, _CHANNELS))
 
@@ -114,10 +161,10 @@ class Sensors:
         theta = np.array(theta, dtype=float)
         omega = np.array(omega, dtype=float)
         strain = np.array(strain, dtype=float)
-        if m.rate_noise_rms or m.strain_noise_rms:
+        if self._noisy:
             drawn = self.noise(sample)
-            omega += m.rate_noise_rms * drawn[:6]
-            strain += m.strain_noise_rms * drawn[6:]
+            omega += self._rate_noise * drawn[:6]
+            strain += self._strain_noise * drawn[6:]
         if self._angle_step:
             theta = np.round(theta / self._angle_step) * self._angle_step
         if m.rate_resolution:

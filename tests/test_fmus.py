@@ -116,6 +116,27 @@ def test_plant_fmus_actuator_model_equals_the_direct_loops(fmus, cache):
     assert np.abs(ideal.payload_pose - direct.payload_pose).max() > 1e-4  # the actuators did act
 
 
+def test_coflex_run_takes_the_testbed_settings_sensor_model_from_a_file(fmus, tmp_path):
+    """A dry run's measurement (per-gauge offsets and noise) as coflex run's sensor model: the
+    co-simulation through Plant.fmu equals the direct loop with the same model."""
+    from coflex.plant import SensorModel
+    from coflex.run import RunSettings, run_scenarios
+
+    model = SensorModel.load(SensorModel.testbed(strain_offset=tuple(2e-6 * np.arange(-4, 4)),
+                                                 strain_noise_rms=tuple(np.linspace(5e-7, 2e-6, 8)),
+                                                 rate_noise_rms=1e-4).write(tmp_path / "measured.toml"))
+    settings = RunSettings(scenarios=("fixed",), settings=("testbed",), stop_time=0.4, sensors=model, seed=2)
+    entry = run_scenarios(fmus, tmp_path / "out", settings, quiet=True)["testbed"]["fixed"]
+    config = scenario_config("fixed", ideal_payload_sensor=False, implementation="compiled")
+    direct = run_closed_loop(config, stop_time=0.4, sensors=model.replace(seed=2),
+                             actuators=ActuatorModel.testbed()).metrics()
+    default = run_closed_loop(config, stop_time=0.4, sensors=SensorModel.testbed(seed=2),
+                              actuators=ActuatorModel.testbed()).metrics()
+    for name in ("rms_position_error_mm", "max_position_error_mm", "rms_orientation_error_mrad"):
+        assert entry[name] == pytest.approx(direct[name], rel=1e-9), name
+    assert entry["rms_orientation_error_mrad"] != pytest.approx(default["rms_orientation_error_mrad"], rel=1e-6)
+
+
 def test_compiled_controller_fmu_follows_the_python_reference(fmus, cache):
     """implementation = compiled (the HIL default): the same closed loop through fmpy, to rounding."""
     poses, torques = {}, {}

@@ -64,7 +64,8 @@ def test_offsets_resolution_and_rate_noise_apply():
 
 
 @pytest.mark.parametrize("changes, message", [
-    ({"strain_noise_rms": -1e-6}, "strain_noise_rms = -1e-06: must be a finite number >= 0"),
+    ({"strain_noise_rms": -1e-6}, "strain_noise_rms = -1e-06: one finite value >= 0 or 8"),
+    ({"rate_noise_rms": (0.1, 0.2)}, "rate_noise_rms = (0.1, 0.2): one finite value >= 0 or 6"),
     ({"rate_resolution": float("nan")}, "rate_resolution = nan"),
     ({"encoder_counts_per_rev": 1.5}, "encoder_counts_per_rev = 1.5: a whole number >= 0"),
     ({"strain_offset": (1.0, 2.0)}, "strain_offset = (1.0, 2.0): one finite value or eight"),
@@ -73,3 +74,30 @@ def test_offsets_resolution_and_rate_noise_apply():
 def test_bad_sensor_parameters_are_named(changes, message):
     with pytest.raises(ParameterError, match=message.replace("(", r"\(").replace(")", r"\)")):
         SensorModel.testbed(**changes)
+
+
+def test_per_channel_noise_has_each_channels_rms():
+    """Eight gauges' noise RMS given one by one: over 20 000 samples each gauge's measured RMS
+    equals its own, to the estimate's standard error (RMS / sqrt(2 n)), five of them."""
+    rms = np.array([1e-7, 2e-7, 5e-7, 1e-6, 2e-6, 0.0, 3e-6, 1e-7])
+    sensors = Sensors(SensorModel.exact().replace(strain_noise_rms=tuple(rms), seed=11))
+    n = 20_000
+    noise = np.array([sensors.measure(k, THETA, OMEGA, STRAIN)[2] - STRAIN for k in range(n)])
+    measured = np.sqrt(np.mean(noise ** 2, axis=0))
+    assert np.all(np.abs(measured - rms) <= 5 * rms / np.sqrt(2 * n) + 1e-18), (measured, rms)
+
+
+def test_a_sensor_model_file_reads_back_exactly(tmp_path):
+    model = SensorModel.testbed(strain_offset=tuple(1e-6 * np.arange(8)), strain_noise_rms=tuple(np.linspace(1e-7, 8e-7, 8)),
+                                rate_noise_rms=2e-5, seed=3)
+    path = model.write(tmp_path / "measured.toml", comment="dry run of the testbed\n2026-12-23")
+    assert path.read_text().startswith("# dry run of the testbed\n# 2026-12-23\n[sensors]\n")
+    assert SensorModel.load(path) == model
+    (tmp_path / "partial.toml").write_text("strain_offset = 2e-6\n")
+    assert SensorModel.load(tmp_path / "partial.toml") == SensorModel.testbed(strain_offset=2e-6)
+    (tmp_path / "bad.toml").write_text("[sensors]\nstrain_gain = 1.0\n")
+    with pytest.raises(ParameterError, match=r"unknown field\(s\) \['strain_gain'\]"):
+        SensorModel.load(tmp_path / "bad.toml")
+    (tmp_path / "bad.toml").write_text("[sensors]\nstrain_noise_rms = -1.0\n")
+    with pytest.raises(ParameterError, match="bad.toml: invalid sensor model: strain_noise_rms = -1.0"):
+        SensorModel.load(tmp_path / "bad.toml")
