@@ -7,7 +7,7 @@ import json
 import sys
 
 from coflex.fmus.controller_fmu import default as controller_default
-from coflex.plant import ParameterError, PlantError, default_parameters
+from coflex.plant import ParameterError, PlantError, SensorModel, default_parameters
 from coflex.plant.modal import JOINT_CONDITIONS, modal_analysis
 
 from .run import RunSettings
@@ -67,7 +67,8 @@ def _run(args: argparse.Namespace) -> int:
         settings=tuple(args.setting) if args.setting else tuple(SETTINGS), seed=args.seed,
         estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth, torque_limit=args.torque_limit,
         actuation_delay=args.actuation_delay, coulomb_friction=args.coulomb_friction,
-        viscous_friction=args.viscous_friction)
+        viscous_friction=args.viscous_friction,
+        sensors=None if args.sensors is None else SensorModel.load(args.sensors))
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
@@ -86,29 +87,47 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _stability(args: argparse.Namespace) -> int:
+    from coflex.plant import ActuatorModel, SensorModel
+
     from . import stability
-    from .closed_loop import SCENARIOS, scenario_config
+    from .closed_loop import SCENARIOS, SETTINGS, scenario_config
 
     if args.scenario not in SCENARIOS:
         raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
     if not (args.rate > 0):
         raise ValueError(f"rate = {args.rate} Hz: must be > 0")
+    setting = SETTINGS.get(args.setting, {"controller": {}, "sensors": SensorModel.exact(),
+                                          "actuators": ActuatorModel.ideal()})
     changes = {k: v for k, v in (("mode", args.mode), ("load_share", args.load_share), ("mu", args.mu),
                                  ("omega_c", args.omega_c), ("estimator", args.estimator),
                                  ("observer_bandwidth_hz", args.bandwidth)) if v is not None}
+    ideal = args.ideal_payload_sensor or setting["controller"].get("ideal_payload_sensor", False)
     config = scenario_config(args.scenario, sample_period=1.0 / args.rate, modes_per_beam=args.controller_modes,
-                             ideal_payload_sensor=args.ideal_payload_sensor, **changes)
+                             ideal_payload_sensor=ideal, **changes)
+    actuators = setting["actuators"]
+    if args.friction is False:
+        actuators = actuators.replace(coulomb_friction=0.0, viscous_friction=0.0)
+    elif args.friction:
+        actuators = actuators.replace(coulomb_friction=ActuatorModel.testbed().coulomb_friction,
+                                      viscous_friction=ActuatorModel.testbed().viscous_friction)
+    if args.delay is not None:
+        actuators = actuators.replace(delay=args.delay)
+    sensors = setting["sensors"].replace(seed=args.seed)
     plant = default_parameters(modes_per_beam=args.plant_modes)
     if args.payload_mass is not None:
         if not args.payload_mass > 0:
             raise ValueError(f"payload mass = {args.payload_mass} kg: must be > 0")
         plant = plant.scaled(payload_mass=args.payload_mass / plant.payload.mass)
+    run = {"stop_time": args.stop_time, "window": args.window, "stride": args.stride}
+    if args.delay_margin:
+        return _delay_margins(args, config, plant, actuators, sensors, run)
     if args.m_hat:
         masses = [float(m) for m in args.m_hat.split(",")]
-        report = stability.held_masses(config, masses, plant)
+        report = stability.held_masses(config, masses, plant, actuators)
     else:
         times = [float(t) for t in args.times.split(",")] if args.times else None
-        report = stability.analyze(config, times=times, plant_parameters=plant)
+        report = stability.analyze(config, times=times, plant_parameters=plant, actuators=actuators,
+                                   sensors=sensors, **{k: v for k, v in run.items() if v is not None})
     if args.json:
         json.dump(report.as_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")
@@ -119,6 +138,47 @@ def _stability(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"figure: {args.figure}")
     return 0 if report.stable else 3
+
+
+def _delay_margins(args: argparse.Namespace, config, plant, actuators, sensors, run: dict) -> int:
+    """coflex stability --delay-margin: the margins at rest and along the motion."""
+    from dataclasses import asdict
+
+    import numpy as np
+
+    from . import stability
+
+    period = config.sample_period
+    rest = stability.delay_margin_at_rest(config, plant, actuators)
+    if not args.json:
+        print(stability.heading(stability.config_summary(config), actuators.as_dict(),
+                                stability.signals_summary(sensors)))
+        print(rest.describe(period) + " (a_hat at its initial value; the loop's spectral radius, exact there)")
+
+    def progress(delay, report):
+        if not args.json:
+            verdict = "stable" if report.stable else "NOT stable"
+            number = f"largest exponent {report.largest_exponent:+.4f} 1/s" if report.windows else report.error
+            print(f"  delay {1e3 * delay:7.4g} ms: {verdict} along the motion ({number})", flush=True)
+
+    motion = stability.delay_margin_along_motion(config, plant, actuators, sensors, progress=progress,
+                                                 **{k: v for k, v in run.items() if v is not None})
+    if args.json:
+        json.dump({"config": stability.config_summary(config), "actuators": actuators.as_dict(),
+                   "at_rest": asdict(rest), "along_the_motion": asdict(motion)}, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        print(motion.describe(period) + " (by the verdict along the motion; a run per delay tried)")
+    if args.figure:
+        top = max(2.0 * (rest.unstable or rest.margin or period), 4 * period)
+        delays = np.linspace(0.0, top, int(round(top / (0.125 * period))) + 1)
+        label = f"{args.scenario}, {config.estimator}" + (", ideal payload sensor" if config.ideal_payload_sensor
+                                                          else "")
+        stability.plot_delay({label: (delays.tolist(), stability.rest_radii(config, delays, plant, actuators), rest)},
+                             args.figure, period, {label: motion})
+        if not args.json:
+            print(f"figure: {args.figure}")
+    return 0 if motion.margin is not None else 3
 
 
 def _animate(args: argparse.Namespace) -> int:
@@ -164,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="paper (true payload pose, exact signals, ideal actuators) or testbed (estimated from "
                      "encoders and gauges with the testbed's sensor and actuator imperfections); repeatable "
                      "(default: both)")
+    run.add_argument("--sensors", metavar="FILE", help="the testbed setting's sensor model from a TOML file (as "
+                     "coflex.plant.SensorModel.write writes it, e.g. the offsets and noise a HIL dry run measured; "
+                     "default: testbed.md's)")
     run.add_argument("--actuation-delay", type=float, default=RUN.actuation_delay, metavar="S",
                      help="the testbed setting's delay from a torque's sample to the instant it acts, s "
                      f"(default: {RUN.actuation_delay:g}, one control period)")
@@ -193,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     animate.set_defaults(run=_animate)
 
     stable = sub.add_parser("stability", help="linear stability of the sampled closed loop (plant, hold, "
-                            "controller, estimator): spectral radius, least stable modes, margin")
+                            "delay, controller, estimator): its growth along the run (the verdict, exit status 3 "
+                            "when not stable), frozen-time eigenvalues, delay margins")
     stable.add_argument("--scenario", default="adaptive", help="pd, fixed, adaptive or adaptive_c1_0.25 "
                         "(default: adaptive)")
     stable.add_argument("--rate", type=float, default=1.0 / RUN.step,
@@ -213,11 +277,31 @@ def build_parser() -> argparse.ArgumentParser:
     stable.add_argument("--plant-modes", type=int, default=RUN.modes_per_beam,
                         help=f"modes per beam of the plant (default: {RUN.modes_per_beam})")
     stable.add_argument("--payload-mass", type=float, help="the plant's payload mass, kg (default: 15.7)")
-    stable.add_argument("--times", help="instants of the run to linearize at, s, comma-separated (default: every "
-                        "second of the run and its end)")
+    stable.add_argument("--setting", choices=("paper", "testbed"),
+                        help="paper (the true payload pose fed back, exact signals, ideal actuators) or testbed "
+                        "(the pose estimated; the run through the testbed's sensor noise and rounding, linearized "
+                        "as exact; its actuators: one period of delay and joint friction) (default: neither: the "
+                        "pose estimated, exact signals, ideal actuators)")
+    stable.add_argument("--delay", type=float, metavar="S", help="actuation delay from a torque's sample to the "
+                        "instant it acts, s, any value >= 0 (default: the setting's; 0 without one)")
+    stable.add_argument("--friction", action=argparse.BooleanOptionalAction, default=None,
+                        help="testbed.md's joint friction in the plant (default: the setting's; linearized at rest "
+                        "it is a stiff damper, see docs/stability.md)")
+    stable.add_argument("--seed", type=int, default=0, help="the testbed setting's sensor noise seed (default: 0)")
+    stable.add_argument("--times", help="instants of the run for the frozen-time eigenvalues (a diagnostic), s, "
+                        "comma-separated (default: every second of the run and its end)")
+    stable.add_argument("--stop-time", type=float, metavar="S", help="length of the run, s (default: 22 = 5 T + "
+                        "2 s hold)")
+    stable.add_argument("--window", type=float, metavar="S", help="the windows the growth along the run is "
+                        "measured over, s (default: the trajectory's period T = 4 s)")
+    stable.add_argument("--stride", type=int, metavar="N", help="linearize every N-th sample along the run "
+                        "(default: 10)")
     stable.add_argument("--m-hat", help="instead: at rest with m_hat held at these masses, kg, comma-separated")
+    stable.add_argument("--delay-margin", action="store_true", help="instead: the largest delay that keeps the "
+                        "loop stable, at rest (exact, cheap) and along the motion (a run per delay tried: minutes)")
     stable.add_argument("--json", action="store_true", help="print the report as JSON")
-    stable.add_argument("--figure", help="write a PNG: eigenvalues and spectral radius")
+    stable.add_argument("--figure", help="write a PNG: eigenvalues and spectral radius (with --delay-margin: the "
+                        "loop at rest against the delay, the margins marked)")
     stable.set_defaults(run=_stability)
 
     from .hil_commands import add_commands as add_hil_commands

@@ -1,20 +1,26 @@
-"""Linear stability of the sampled closed loop: plant, zero-order hold, controller, estimator.
+"""Linear stability of the sampled closed loop: plant, zero-order hold, actuation delay,
+controller, estimator.
 
-Over one sample period the loop is a map x_{k+1} = Phi(x_k) of the plant's state (z, z') and
-the controller's (a_hat, the estimator's filter). Linearized at a point of a run, its
-eigenvalues tell whether small perturbations grow: |lambda| > 1 grows by |lambda| per period.
+Over one sample period the loop is a map x_{k+1} = Phi_k(x_k) of the plant's state (z, z'),
+the controller's (a_hat, the estimator's filter) and the torques in transit of an actuation
+delay. Linearized at a sample, it tells how small perturbations grow over that period.
 
-- The plant's continuous dynamics z'' = f(z, z', tau) are linearized by central differences
-  (A, B) and discretized exactly over the period with the torque held (the zero-order hold:
-  expm of [[A, B], [0, 0]] h); its outputs (encoders, joint rates, gauges, the true payload
-  pose and rate) by central differences too (H).
+- The plant's continuous dynamics z'' = f(z, z', tau) (its joint friction included) are
+  linearized by central differences (A, B) and discretized exactly over the period with the
+  torque held (expm of [[A, B], [0, 0]] t); its outputs (encoders, joint rates, gauges, the
+  true payload pose and rate) by central differences too (H).
+- A delay d = m T + f (0 <= f < T) as the plant's actuator model schedules it: over each
+  period the plant sees the torque of sample k-m-1 for the first f seconds, then that of k-m;
+  the m (f = 0) or m + 1 torques given and not yet done join the state.
 - The controller's sample (torques and next state from measurements and state) by central
-  differences of :meth:`controller.Controller.step` itself, so the analysis covers exactly the
-  law that runs, in either implementation.
+  differences of the controller's own step, so the analysis covers exactly the law that runs.
 
-At rest the regressor vanishes and a_hat does not move: its four eigenvalues are exactly 1
-(neutral, reported apart). Along the motion the map is frozen at each instant (the loop is
-time-varying, so frozen eigenvalues are a guide there, exact only at rest).
+At rest the loop is time-invariant and its eigenvalues are exact: |lambda| > 1 grows by
+|lambda| per period (there the regressor vanishes and a_hat does not move: its four
+eigenvalues are exactly 1, neutral, reported apart). Along the motion the loop is
+time-varying and frozen eigenvalues prove nothing: :func:`analyze` multiplies the one-period
+maps along the actual run into state-transition matrices and judges the growth from each
+window's start to the end of the run (finite-time exponents). docs/stability.md says how.
 """
 
 from __future__ import annotations
@@ -25,10 +31,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import scipy.linalg
 
-from coflex.controller import Controller, ControllerConfig, Measurements, true_payload_parameters
+from coflex.controller import Controller, ControllerConfig, ControllerError, Measurements, true_payload_parameters
 from coflex.controller import estimation as estimation_module
 from coflex.controller.law import S_A_HAT, S_ESTIMATOR
-from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters
+from coflex.controller.trajectory import CircleTrajectory
+from coflex.plant import ActuatorModel, Plant, PlantError, PlantState, SensorModel, Sensors, default_parameters
 from coflex.plant.parameters import PlantParameters
 from coflex.plant.plant import DUE_TOLERANCE
 
@@ -38,6 +45,7 @@ NEUTRAL_TOLERANCE = 1e-9  # |lambda - 1| below this: a neutral (parameter) mode
 # central-difference steps: plant positions (m, rad; modal q in m), rates, torques, measurements
 _STEP_POSE, _STEP_ELASTIC, _STEP_RATE, _STEP_TORQUE = 1e-7, 1e-8, 1e-6, 1e-3
 _STEP_INPUTS = np.array([1e-7] * 6 + [1e-6] * 6 + [1e-9] * 8 + [1e-7] * 3 + [1e-6] * 3)
+STRIDE = 10  # samples between two linearizations along a run (20 ms at 2 ms)
 
 
 @dataclass(frozen=True)
@@ -71,30 +79,114 @@ class StabilityPoint:
     margin: float
 
 
+@dataclass(frozen=True)
+class Growth:
+    """How much the linearized loop grows from ``start`` to ``stop`` (s) of a run: the spectral
+    radius of the state-transition matrix (the one-period maps along the run multiplied),
+    ``growth``, and ``exponent`` = ln(growth) / (stop - start), 1/s (the finite-time
+    exponent; below 0: it decays), for the feedback loop (a_hat held at its values along the
+    run) and, ``whole_*``, with the adaptation's states (whose parameter directions are
+    neutral at rest, so their exponent cannot be below 0 where the run ends at rest)."""
+
+    start: float
+    stop: float
+    growth: float
+    exponent: float
+    whole_growth: float
+    whole_exponent: float
+
+
+@dataclass(frozen=True)
+class Window:
+    """One window of a run: the growth over it (``over``, a diagnostic: a perturbation may grow
+    for a while and decay later) and from its start to the end of the run (``to_end``: the
+    verdict's, has a perturbation of that instant grown by the end?)."""
+
+    over: Growth
+    to_end: Growth
+
+    @property
+    def start(self) -> float:
+        return self.over.start
+
+    @property
+    def stop(self) -> float:
+        return self.over.stop
+
+
 @dataclass
 class StabilityReport:
-    """Stability along a run of one controller configuration at one sample rate."""
+    """Stability along a run of one controller configuration at one sample rate, or at rest.
+
+    Along a run (``windows``), the verdict is the growth along it: from every window's start
+    to the end of the run, the feedback loop's exponent below 0. The frozen-time ``points``
+    are a diagnostic there (eigenvalues of a time-varying loop prove nothing); at rest (a
+    report of points only) they are exact.
+    """
 
     config: dict
     sample_rate_hz: float
     points: list[StabilityPoint] = field(default_factory=list)
-    error: str | None = None  # a run that ended early: the points before it are kept
+    error: str | None = None  # a run that ended early: what it measured before is kept
+    windows: list[Window] = field(default_factory=list)
+    delay: float = 0.0  # s, the actuation delay
+    actuators: dict | None = None
+    sensors: str = "exact"
+    window_length: float | None = None  # s; None: a report at rest
+    stride: int = 1
+    chart_changes: int = 0
+
+    @property
+    def along_run(self) -> bool:
+        """A report of a run (:func:`analyze`), not of the loop at rest."""
+        return self.window_length is not None
 
     @property
     def stable(self) -> bool:
-        """The feedback loop is stable at every point (a_hat held), and so is the whole loop at
-        the last point when the run ends at rest (where its linearization is exact)."""
-        if not self.points or self.error:
+        """Along a run: it ran to the end, and from every window's start to the end the feedback
+        loop's exponent is below 0. At rest: the feedback loop's spectral radius (a_hat held) is
+        below 1 at every point (exact there)."""
+        if self.error:
             return False
-        return all(p.margin > 0.0 for p in self.points)
+        if self.along_run:
+            return bool(self.windows) and all(w.to_end.exponent < 0.0 for w in self.windows)
+        return self.frozen_stable
+
+    @property
+    def frozen_stable(self) -> bool:
+        """Every frozen point's feedback loop (a_hat held) has its spectral radius below 1."""
+        return bool(self.points) and all(p.margin > 0.0 for p in self.points)
 
     @property
     def worst(self) -> StabilityPoint:
         return min(self.points, key=lambda p: p.margin)
 
+    @property
+    def worst_window(self) -> Window:
+        """The window whose start the loop grows most from, to the end of the run."""
+        return max(self.windows, key=lambda w: w.to_end.exponent)
+
+    @property
+    def largest_exponent(self) -> float:
+        """The verdict's number: the largest exponent from a window's start to the end, 1/s
+        (nan without windows)."""
+        return self.worst_window.to_end.exponent if self.windows else math.nan
+
     def as_dict(self) -> dict:
         return {"config": self.config, "sample_rate_hz": self.sample_rate_hz, "stable": self.stable,
-                "error": self.error, "points": [asdict(p) for p in self.points]}
+                "frozen_stable": self.frozen_stable,
+                "largest_exponent": self.largest_exponent if self.windows else None,
+                "delay": self.delay, "actuators": self.actuators, "sensors": self.sensors,
+                "window_length": self.window_length, "stride": self.stride, "chart_changes": self.chart_changes,
+                "error": self.error, "windows": [_finite(asdict(w)) for w in self.windows],
+                "points": [asdict(p) for p in self.points]}
+
+
+def _finite(value):
+    """``value`` with its infinite floats (a growth beyond a float's range) as None, for JSON."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
 @dataclass(frozen=True)
@@ -132,12 +224,6 @@ def split_delay(delay: float, period: float) -> tuple[int, float]:
     return whole, fraction
 
 
-def transit_count(delay: float, period: float) -> int:
-    """How many torques a delay keeps in transit at a sample: m + (1 if f > 0)."""
-    whole, fraction = split_delay(delay, period)
-    return whole + (1 if fraction > 0.0 else 0)
-
-
 def loop_state(plant: Plant, controller: Controller, loop: LinearizedLoop) -> np.ndarray:
     """The loop's state vector, in the layout of ``loop.matrix``."""
     state = plant.get_state()
@@ -173,8 +259,9 @@ def set_loop_state(plant: Plant, controller: Controller, loop: LinearizedLoop, x
 
 
 def _plant_outputs(plant: Plant) -> np.ndarray:
-    o = plant.outputs()
-    return np.concatenate((o.theta, o.omega, o.strain, o.payload_pose, o.payload_rate))
+    """The controller's 26 measurements (theta, omega, strain, payload pose and rate): the
+    first entries of :meth:`plant.Plant.signals`."""
+    return plant.signals()[:26].copy()
 
 
 def _plant_linearization(plant: Plant, tau: np.ndarray):
@@ -278,9 +365,11 @@ class _Pieces:
     groups: tuple[tuple[str, slice], ...]  # the plant's and the controller's
 
 
-def _pieces(plant: Plant, controller: Controller) -> _Pieces:
+def _pieces(plant: Plant, controller: Controller, measurements: np.ndarray | None = None) -> _Pieces:
+    """The parts at the current states; the controller's at ``measurements`` (default: the
+    plant's exact signals)."""
     period = controller.config.sample_period
-    measurements = _plant_outputs(plant)
+    measurements = _plant_outputs(plant) if measurements is None else measurements
     indices, controller_groups = _controller_states(controller)
     tau, d_input, e_input, d_state, e_state = _controller_linearization(controller, measurements, indices)
     # the torque acting at the start of the period: this sample's without a delay, else the plant's
@@ -390,27 +479,29 @@ def modes_of(loop: LinearizedLoop) -> tuple[list[Mode], int]:
 
 
 def _without(loop: LinearizedLoop, name: str) -> LinearizedLoop:
-    """The map without the states of group ``name``: with a_hat held those are constant by
-    construction, their eigenvalues exactly 1 (numerically 1 +- 1e-9), and the rest of the map
-    (block triangular) keeps the feedback loop's own eigenvalues."""
+    """The map without the states of group ``name``. For "a_hat": the loop with a_hat held at
+    its value (the adaptation's rows dropped; the torques and every other state's update read
+    a_hat before this sample's adaptation step, so the rest of the map is the feedback loop's
+    own, and its eigenvalues are the held loop's)."""
+    keep = _keep(loop, name)
+    position = np.cumsum(keep) - 1
+    groups = tuple((g, slice(int(position[sl.start]), int(position[sl.stop - 1]) + 1))
+                   for g, sl in loop.groups if g != name)
+    return LinearizedLoop(loop.matrix[np.ix_(keep, keep)], groups, loop.period, loop.controller_indices,
+                          loop.delay, loop.transit)
+
+
+def _keep(loop: LinearizedLoop, name: str) -> np.ndarray:
     keep = np.ones(loop.matrix.shape[0], dtype=bool)
     for group, sl in loop.groups:
         if group == name:
             keep[sl] = False
-    position = np.cumsum(keep) - 1
-    groups = tuple((g, slice(int(position[sl.start]), int(position[sl.stop - 1]) + 1))
-                   for g, sl in loop.groups if g != name)
-    return LinearizedLoop(loop.matrix[np.ix_(keep, keep)], groups, loop.period, loop.controller_indices)
+    return keep
 
 
-def point(plant: Plant, controller: Controller) -> StabilityPoint:
-    """The stability of the loop at the current states, with and without the adaptation."""
-    modes, neutral = modes_of(linearize(plant, controller))
-    held = controller
-    if controller.config.mode == "adaptive":
-        held = Controller(controller.config.replace(adaptation_gain=(0.0, 0.0, 0.0, 0.0)))
-        held.set_state(controller.get_state())
-    held_modes = modes_of(_without(linearize(plant, held), "a_hat"))[0] if held is not controller else modes
+def _point(loop: LinearizedLoop, controller: Controller) -> StabilityPoint:
+    modes, neutral = modes_of(loop)
+    held_modes = modes_of(_without(loop, "a_hat"))[0] if controller.config.mode == "adaptive" else modes
     held_radius = held_modes[0].magnitude if held_modes else 0.0
     return StabilityPoint(time=controller.time, a_hat=tuple(float(a) for a in controller.a_hat),
                           spectral_radius=modes[0].magnitude if modes else 0.0, modes=tuple(modes),
@@ -418,65 +509,256 @@ def point(plant: Plant, controller: Controller) -> StabilityPoint:
                           held_mode=held_modes[0] if held_modes else None, margin=1.0 - held_radius)
 
 
+def point(plant: Plant, controller: Controller) -> StabilityPoint:
+    """The stability of the loop at the current states, with and without the adaptation (the
+    plant's actuator model included: its delay's torques in transit are part of the state)."""
+    return _point(linearize(plant, controller), controller)
+
+
+def _fast(config: ControllerConfig) -> ControllerConfig:
+    """The compiled implementation of the same law where it can follow the trajectory (the two
+    agree to rounding; a run's linearizations call the law some 70 times per sample)."""
+    if config.implementation == "python" and type(config.trajectory) is CircleTrajectory:
+        return config.replace(implementation="compiled")
+    return config
+
+
+def _actuators(actuators: ActuatorModel | None, delay: float | None) -> ActuatorModel:
+    model = ActuatorModel.ideal() if actuators is None else actuators
+    return model if delay is None else model.replace(delay=float(delay))
+
+
+class _Product:
+    """A product of one-period maps, kept as a matrix of unit size and its log scale (a run's
+    growth or decay stays in range)."""
+
+    def __init__(self, matrix: np.ndarray, log_scale: float = 0.0):
+        self.matrix = matrix
+        self.log_scale = log_scale
+
+    @classmethod
+    def identity(cls, size: int) -> _Product:
+        return cls(np.eye(size))
+
+    def apply(self, step: np.ndarray) -> None:
+        self.matrix = step @ self.matrix
+        self._rescale()
+
+    def then(self, later: _Product) -> _Product:
+        """This product followed by ``later``."""
+        product = _Product(later.matrix @ self.matrix, self.log_scale + later.log_scale)
+        product._rescale()
+        return product
+
+    def _rescale(self) -> None:
+        size = float(np.abs(self.matrix).max())
+        if size > 1e30 or 0.0 < size < 1e-30:
+            self.matrix = self.matrix / size
+            self.log_scale += math.log(size)
+
+    def log_radius(self) -> float:
+        radius = float(np.max(np.abs(np.linalg.eigvals(self.matrix))))
+        return self.log_scale + math.log(radius) if radius > 0.0 else -math.inf
+
+
+def _growth(start: float, stop: float, held: _Product, whole: _Product) -> Growth:
+    span = stop - start
+    h, w = held.log_radius(), whole.log_radius()
+    return Growth(start, stop, _exp(h), h / span, _exp(w), w / span)
+
+
+def _exp(value: float) -> float:
+    return math.exp(value) if value < 709.0 else math.inf
+
+
+def _factor(growth: float, exponent: float, span: float) -> str:
+    """A growth factor for the table: e^(exponent span) where it does not fit a float."""
+    return f"{growth:10.4g}" if math.isfinite(growth) else f"{'e^' + format(exponent * span, '.0f'):>10s}"
+
+
+def _chart_jacobian(plant: Plant, old) -> np.ndarray:
+    """d (z, z') in the plant's current chart / d (z, z') in chart ``old``, at the current state
+    (central differences through :meth:`plant.Plant.set_chart`)."""
+    n = plant.dof
+    current = plant.get_state()
+    plant.set_chart(old.pivot)
+    before = plant.get_state()
+    steps = np.array([_STEP_POSE] * 3 + [_STEP_ELASTIC] * (n - 3) + [_STEP_RATE] * n)
+    jacobian = np.zeros((2 * n, 2 * n))
+    for i in range(2 * n):
+        columns = []
+        for sign in (1.0, -1.0):
+            x = np.concatenate((before.z, before.z_rate))
+            x[i] += sign * steps[i]
+            plant.set_state(PlantState(before.time, x[:n], x[n:], before.step_size, chart=before.chart))
+            plant.set_chart(current.chart.pivot)
+            moved = plant.get_state()
+            columns.append(np.concatenate((moved.z, moved.z_rate)))
+        jacobian[:, i] = (columns[0] - columns[1]) / (2 * steps[i])
+    plant.set_state(current)
+    return jacobian
+
+
 def analyze(config: ControllerConfig, times=None, plant_parameters: PlantParameters | None = None,
-            stop_time: float | None = None, progress=None) -> StabilityReport:
-    """Run ``config`` in closed loop with exact signals and linearize at each of ``times``
-    (default: every second of the motion and the end of the hold). A run that fails keeps
-    the points before it."""
-    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters)
-    controller = Controller(config)
+            stop_time: float | None = None, progress=None, *, delay: float | None = None,
+            actuators: ActuatorModel | None = None, sensors: SensorModel | None = None,
+            window: float | None = None, stride: int = STRIDE) -> StabilityReport:
+    """Run ``config`` in closed loop and measure the linearized loop's growth along the run.
+
+    The run: plant (``actuators``, default ideal; ``delay`` replaces its delay, s) and
+    controller at the sample period, the measurements through ``sensors`` (default exact;
+    the testbed's noise and rounding enter the linearization as inputs, not as states), the
+    compiled implementation of the law where it can follow the trajectory. Along it, the
+    one-period map (:func:`linearize`) at every ``stride``-th sample, held over the next
+    ``stride`` samples, multiplied into state-transition matrices (through the plant's change
+    of coordinates where it changes charts). The run is cut into windows ``window`` s long
+    (default: the trajectory's period T, so that they start at its phases: the acceleration,
+    each circle, the deceleration, the hold; the last ends with the run). The verdict
+    (:attr:`StabilityReport.stable`): from every window's start to the end of the run, the
+    feedback loop's transition matrix (a_hat held at its values along the run) has a spectral
+    radius below 1 (its exponent below 0).
+
+    At each of ``times`` (default: every second and the end) it also records the frozen-time
+    eigenvalues (:class:`StabilityPoint`), a diagnostic only along the motion. A run that
+    fails keeps what it measured before, and is not stable.
+    """
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"stride = {stride!r}: a whole number of samples >= 1")
+    model = _actuators(actuators, delay)
+    run_config = _fast(config)
+    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters, model)
+    controller = Controller(run_config)
+    measure = Sensors(SensorModel.exact() if sensors is None else sensors)
     period = config.sample_period
     stop = config.trajectory.duration + HOLD_TIME if stop_time is None else stop_time
+    length = config.trajectory.period if window is None else window
+    if not (length > 0.0 and stop > 0.0):
+        raise ValueError(f"window = {length!r} s and stop_time = {stop!r} s: both must be > 0")
     times = sorted(np.arange(1.0, stop, 1.0).tolist() + [stop]) if times is None else sorted(times)
-    report = StabilityReport(config=_config_dict(config), sample_rate_hz=1.0 / period)
-    samples = [max(1, round(t / period)) for t in times]
+    report = StabilityReport(config=config_summary(run_config), sample_rate_hz=1.0 / period, delay=model.delay,
+                             actuators=model.as_dict(), sensors=signals_summary(measure.model), window_length=length,
+                             stride=stride)
+    count = round(stop / period)
+    window_samples = max(1, round(length / period))
+    frozen = {max(1, round(t / period)) for t in times}
+    spans: list[tuple[int, int, _Product, _Product]] = []  # each window's (start, stop, held, whole)
+    held = whole = None
+    started, maps = 0, None
     k = 0
-    for target in samples:
-        while k < target:
-            out = plant.outputs()
-            command = controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
-                                                   out.payload_rate))
-            try:
-                plant.step(period, command.tau)
-            except Exception as failure:  # noqa: BLE001 - the plant's own error, kept in the report
-                report.error = f"the run ended at t = {k * period:.3f} s: {failure}"
-                return report
+    try:
+        while k <= count:
+            out = plant.signals()
+            theta, omega, strain = measure.measure(k, out[0:6], out[6:12], out[12:20])
+            inputs = np.concatenate((theta, omega, strain, out[20:26]))
+            if k % stride == 0 and k < count or k in frozen or maps is None:
+                loop = _compose(_pieces(plant, controller, inputs), model.delay)
+                if k in frozen:
+                    report.points.append(_point(loop, controller))
+                    if progress is not None:
+                        progress(report.points[-1])
+                if k % stride == 0 or maps is None:
+                    keep = _keep(loop, "a_hat")
+                    maps = (loop.matrix[np.ix_(keep, keep)], loop.matrix, keep)
+            if k == count:
+                break
+            if held is None:
+                held, whole = _Product.identity(len(maps[0])), _Product.identity(len(maps[1]))
+            chart = plant.chart
+            plant.step(period, measure.actuate(controller.step_flat(inputs)[:6]))
+            if plant.chart == chart:
+                held.apply(maps[0])
+                whole.apply(maps[1])
+            else:  # the same perturbation in the plant's new coordinates
+                report.chart_changes += 1
+                change = np.eye(len(maps[1]))
+                n2 = 2 * plant.dof
+                change[:n2, :n2] = _chart_jacobian(plant, chart)
+                held.apply(change[np.ix_(maps[2], maps[2])] @ maps[0])
+                whole.apply(change @ maps[1])
+                maps = None  # linearize again in the new chart
             k += 1
-        report.points.append(point(plant, controller))
-        if progress is not None:
-            progress(report.points[-1])
+            if k % window_samples == 0 or k == count:
+                spans.append((started, k, held, whole))
+                held = whole = None
+                started = k
+    except (PlantError, ControllerError) as failure:  # the loop's own error, kept in the report
+        report.error = f"the run ended at t = {k * period:.3f} s: {failure}"
+        if held is not None and k > started:
+            spans.append((started, k, held, whole))
+    # from each window's start to the end: the later windows' products after its own
+    end = spans[-1][1] if spans else 0
+    tail_held = tail_whole = None
+    for first, last, h, w in reversed(spans):
+        tail_held = h if tail_held is None else h.then(tail_held)
+        tail_whole = w if tail_whole is None else w.then(tail_whole)
+        report.windows.insert(0, Window(_growth(first * period, last * period, h, w),
+                                        _growth(first * period, end * period, tail_held, tail_whole)))
     return report
 
 
-def at_rest(config: ControllerConfig, plant_parameters: PlantParameters | None = None) -> StabilityPoint:
+def signals_summary(model: SensorModel) -> str:
+    """How a run's signals are measured, in words."""
+    if model == SensorModel.exact():
+        return "exact"
+    kind = "testbed" if model.replace(seed=0) == SensorModel.testbed() else "modelled"
+    return f"{kind} (seed {model.seed}: noise and rounding along the run, linearized as exact)"
+
+
+def at_rest(config: ControllerConfig, plant_parameters: PlantParameters | None = None,
+            actuators: ActuatorModel | None = None, delay: float | None = None) -> StabilityPoint:
     """The loop at rest during the hold after the motion, at the start point where the circle
-    ends (the plant's initial configuration), with a_hat at its initial value."""
-    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters)
+    ends (the plant's initial configuration), with a_hat at its initial value; through
+    ``actuators`` (default ideal) with ``delay`` (s) in place of theirs."""
+    return point(*_rest(config, plant_parameters, _actuators(actuators, delay)))
+
+
+def _rest(config: ControllerConfig, plant_parameters: PlantParameters | None, actuators: ActuatorModel):
+    plant = Plant(default_parameters(modes_per_beam=2) if plant_parameters is None else plant_parameters, actuators)
     controller = Controller(config)
     state = controller.get_state()
     state[4] = round((config.trajectory.duration + 0.5 * HOLD_TIME) / config.sample_period)
     controller.set_state(state)
     out = plant.outputs()  # one sample starts the estimator; the plant stays where it is
     controller.step(Measurements(out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate))
-    return point(plant, controller)
+    return plant, controller
 
 
-def _config_dict(config: ControllerConfig) -> dict:
+def config_summary(config: ControllerConfig) -> dict:
     keys = ("mode", "mu", "load_share", "omega_c", "sample_period", "estimator", "observer_bandwidth_hz",
             "rate_filter_hz", "ideal_payload_sensor", "modes_per_beam", "implementation")
     return {k: getattr(config, k) for k in keys}
 
 
+def describe_delay(delay: float, period: float) -> str:
+    """A delay in seconds and as d = m T + f."""
+    whole, fraction = split_delay(delay, period)
+    return f"{1e3 * delay:g} ms (m = {whole}, f = {1e3 * fraction:g} ms at T = {1e3 * period:g} ms)"
+
+
+def heading(config: dict, actuators: dict | None = None, sensors: str = "exact") -> str:
+    """One line naming the loop: the controller (:func:`config_summary`'s keys), the actuators
+    (:meth:`ActuatorModel.as_dict`) and the signals."""
+    c = config
+    actuators = actuators or {}
+    friction = np.any(actuators.get("coulomb_friction", 0.0)) or np.any(actuators.get("viscous_friction", 0.0))
+    return (f"sampled loop at {1.0 / c['sample_period']:g} Hz: mode {c['mode']}, C1 {c['load_share']}, mu {c['mu']}, "
+            f"Omega_c {c['omega_c']}, estimator {c['estimator']}"
+            + (f" ({c['observer_bandwidth_hz']:g} Hz)" if c["estimator"] == "observer" else "")
+            + (", ideal payload sensor" if c["ideal_payload_sensor"] else "")
+            + f"; actuation delay {describe_delay(actuators.get('delay', 0.0), c['sample_period'])}"
+            + (", joint friction" if friction else "") + f"; {sensors} signals")
+
+
 def table(report: StabilityReport) -> str:
-    """The report as text: one line per point, the feedback loop's least stable mode and the
-    whole loop's."""
-    c = report.config
-    lines = [f"sampled loop at {report.sample_rate_hz:g} Hz: mode {c['mode']}, C1 {c['load_share']}, mu {c['mu']}, "
-             f"Omega_c {c['omega_c']}, estimator {c['estimator']}"
-             + (f" ({c['observer_bandwidth_hz']:g} Hz)" if c["estimator"] == "observer" else "")
-             + (", ideal payload sensor" if c["ideal_payload_sensor"] else ""),
-             ("a_hat held (the feedback loop) | with the adaptation (frozen at each instant); a mode as "
-              "f (Hz), growth (1/s) [carried by]"),
+    """The report as text: the frozen-time eigenvalues (one line per point: the feedback loop's
+    least stable mode and the whole loop's), then, along a run, the growth over each window and
+    the verdict (the last line)."""
+    along = report.along_run
+    frozen = "frozen-time eigenvalues (diagnostic, not a proof for a time-varying loop)" if along else \
+        "eigenvalues of the loop at rest (time-invariant there: conclusive)"
+    lines = [heading(report.config, report.actuators, report.sensors),
+             f"{frozen}: a_hat held (the feedback loop) | with the adaptation; a mode as f (Hz), growth (1/s) "
+             "[carried by]",
              (f"{'t (s)':>7s} {'m_hat':>7s} {'held':>8s} {'margin':>9s} {'least stable, a_hat held':46s} "
               f"{'whole':>8s}  least stable")]
 
@@ -486,15 +768,42 @@ def table(report: StabilityReport) -> str:
     for p in report.points:
         lines.append(f"{p.time:7.2f} {p.a_hat[0]:7.2f} {p.held_radius:8.5f} {p.margin:+9.5f} {mode(p.held_mode):46s} "
                      f"{p.spectral_radius:8.5f}  {mode(p.modes[0] if p.modes else None)}")
-    if report.error:
-        lines.append(report.error)
     if report.points:
         worst = report.worst
-        lines.append(("stable at every point" if report.stable else "NOT stable")
-                     + f" with a_hat held: least margin {worst.margin:+.5f} (radius {worst.held_radius:.5f}) at "
-                     f"t = {worst.time:.2f} s; with the adaptation the frozen radius reaches "
-                     f"{max(p.spectral_radius for p in report.points):.5f} (frozen eigenvalues of a time-varying "
-                     "loop: exact only at rest)")
+        summary = (f"least margin {worst.margin:+.5f} (radius {worst.held_radius:.5f}) at t = {worst.time:.2f} s with "
+                   f"a_hat held; with the adaptation the radius reaches "
+                   f"{max(p.spectral_radius for p in report.points):.5f}")
+        if along:
+            lines.append(f"frozen-time eigenvalues (diagnostic): {summary}")
+        else:
+            lines.append(("stable at rest" if report.stable else "NOT stable at rest") + f": {summary}")
+    if report.windows:
+        lines.append(f"growth along the run: the one-period maps (linearized every {report.stride} samples) multiplied "
+                     f"over windows of {report.window_length:g} s"
+                     + (f" (across {report.chart_changes} changes of the plant's coordinates)"
+                        if report.chart_changes else "")
+                     + "; growth = spectral radius of the state-transition matrix, exponent = ln(growth) / time")
+        lines.append(f"{'':13s}  a_hat held: over the window      from its start to the end  "
+                     "| with the adaptation's states: over, to the end")
+        lines.append(f"{'window (s)':>13s}  {'growth':>10s} {'exponent':>12s}   {'growth':>10s} {'exponent':>12s}  "
+                     f"| {'exponent':>12s} {'exponent':>12s}")
+        for w in report.windows:
+            o, e = w.over, w.to_end
+            lines.append(f"{w.start:6.2f}-{w.stop:6.2f}  {_factor(o.growth, o.exponent, o.stop - o.start)} "
+                         f"{o.exponent:+8.4f} 1/s   {_factor(e.growth, e.exponent, e.stop - e.start)} "
+                         f"{e.exponent:+8.4f} 1/s  | {o.whole_exponent:+8.4f} 1/s {e.whole_exponent:+8.4f} 1/s")
+    if report.error:
+        lines.append(report.error)
+    if along:
+        if report.windows:
+            w = report.worst_window
+            lines.append(("stable along the motion" if report.stable else "NOT stable along the motion")
+                         + f": largest finite-time exponent {w.to_end.exponent:+.4f} 1/s (a_hat held; growth "
+                         f"{_factor(w.to_end.growth, w.to_end.exponent, w.to_end.stop - w.start).strip()} from "
+                         f"t = {w.start:.2f} s to the end, {w.to_end.stop:.2f} s)"
+                         + ("" if report.error is None else "; the run did not reach its end"))
+        else:
+            lines.append("NOT stable along the motion: the run ended before its first sample")
     return "\n".join(lines)
 
 
@@ -540,13 +849,204 @@ def plot(reports: dict[str, StabilityReport], path, x: str | dict = "time", held
     plt.close(fig)
 
 
-def held_masses(config: ControllerConfig, masses, plant_parameters: PlantParameters | None = None) -> StabilityReport:
+def held_masses(config: ControllerConfig, masses, plant_parameters: PlantParameters | None = None,
+                actuators: ActuatorModel | None = None) -> StabilityReport:
     """The loop at rest with m_hat held at each of ``masses`` (the other estimates at the
-    payload's): how much estimated mass the sampled loop takes."""
-    report = StabilityReport(config=_config_dict(config), sample_rate_hz=1.0 / config.sample_period)
+    payload's): how much estimated mass the sampled loop takes (through ``actuators``,
+    default ideal)."""
+    model = _actuators(actuators, None)
+    report = StabilityReport(config=config_summary(config), sample_rate_hz=1.0 / config.sample_period,
+                             delay=model.delay, actuators=model.as_dict())
     a = tuple(float(v) for v in true_payload_parameters())
     for mass in masses:
         held = config.replace(mode="adaptive", adaptation_gain=(0.0, 0.0, 0.0, 0.0), a_hat_initial=(float(mass), *a[1:]),
                               adaptation_bounds=None)
-        report.points.append(at_rest(held, plant_parameters))
+        report.points.append(at_rest(held, plant_parameters, model))
     return report
+
+
+@dataclass(frozen=True)
+class DelayMargin:
+    """The largest actuation delay found stable, by a scan upwards and a bisection.
+
+    ``margin`` (s): the largest delay found stable (None: not stable without a delay);
+    ``unstable`` (s): the smallest found unstable above it (None: none up to the scan's end),
+    so the loop's margin lies between the two; ``evaluations``: (delay s, stable, number) in
+    the order tried, the number the verdict's (the feedback loop's spectral radius at rest,
+    the largest window exponent along the motion, 1/s).
+    """
+
+    where: str
+    margin: float | None
+    unstable: float | None
+    evaluations: tuple[tuple[float, bool, float], ...]
+
+    def describe(self, period: float) -> str:
+        if self.margin is None:
+            return f"delay margin {self.where}: none (not stable without a delay)"
+        above = ("no delay tried was unstable" if self.unstable is None else
+                 f"unstable from {1e3 * self.unstable:.4g} ms")
+        return (f"delay margin {self.where}: {1e3 * self.margin:.4g} ms = {self.margin / period:.3g} periods "
+                f"(stable up to it, {above})")
+
+
+def _search(stable, start: float, step: float, max_delay: float, tolerance: float) -> tuple:
+    """Scan from ``start`` by ``step`` up to ``max_delay`` for the first unstable delay, then
+    bisect down to ``tolerance``. ``stable(d)`` returns (stable, number)."""
+    tried: list[tuple[float, bool, float]] = []
+
+    def check(d: float) -> bool:
+        verdict, number = stable(d)
+        tried.append((d, bool(verdict), float(number)))
+        return bool(verdict)
+
+    low, high = None, None
+    if check(start):
+        low = start
+        d = start
+        while d + step <= max_delay + 1e-12:
+            d = d + step
+            if check(d):
+                low = d
+            else:
+                high = d
+                break
+    else:
+        high = start
+        if start > 0.0 and check(0.0):
+            low = 0.0
+    while low is not None and high is not None and high - low > tolerance:
+        middle = 0.5 * (low + high)
+        if check(middle):
+            low = middle
+        else:
+            high = middle
+    return low, high, tuple(tried)
+
+
+def rest_radii(config: ControllerConfig, delays, plant_parameters: PlantParameters | None = None,
+               actuators: ActuatorModel | None = None) -> list[float]:
+    """The feedback loop's spectral radius at rest (:func:`at_rest`, a_hat held) at each of
+    ``delays`` (s): the plant and the controller linearized once, the hold and the delay
+    composed for each."""
+    pieces = _pieces(*_rest(config, plant_parameters, _actuators(actuators, 0.0)))
+    return [_held_radius(_compose(pieces, float(d))) for d in delays]
+
+
+def _held_radius(loop: LinearizedLoop) -> float:
+    keep = _keep(loop, "a_hat")
+    values = np.linalg.eigvals(loop.matrix[np.ix_(keep, keep)])
+    # a neutral mode (|lambda - 1| tiny) is a parameter's held in a controller without the a_hat group
+    values = values[np.abs(values - 1.0) >= NEUTRAL_TOLERANCE]
+    return float(np.max(np.abs(values))) if len(values) else 0.0
+
+
+def delay_margin_at_rest(config: ControllerConfig, plant_parameters: PlantParameters | None = None,
+                         actuators: ActuatorModel | None = None, step: float | None = None,
+                         max_delay: float | None = None, tolerance: float = 1e-6) -> DelayMargin:
+    """The largest delay that keeps the loop at rest (:func:`at_rest`) stable: its feedback
+    loop's spectral radius below 1, scanned from 0 by ``step`` (default a quarter period) up to
+    ``max_delay`` (default 20 periods), then bisected to ``tolerance`` (s). Exact at rest (the
+    loop is time-invariant there), and cheap: one linearization for every delay."""
+    period = config.sample_period
+    pieces = _pieces(*_rest(config, plant_parameters, _actuators(actuators, 0.0)))
+
+    def stable(d: float):
+        radius = _held_radius(_compose(pieces, d))
+        return radius < 1.0, radius
+
+    low, high, tried = _search(stable, 0.0, 0.25 * period if step is None else step,
+                               20 * period if max_delay is None else max_delay, tolerance)
+    return DelayMargin("at rest", low, high, tried)
+
+
+def delay_margin_along_motion(config: ControllerConfig, plant_parameters: PlantParameters | None = None,
+                              actuators: ActuatorModel | None = None, sensors: SensorModel | None = None,
+                              start: float = 0.0, step: float | None = None, max_delay: float | None = None,
+                              tolerance: float | None = None, progress=None, **options) -> DelayMargin:
+    """The largest delay that keeps the loop stable along the motion by :func:`analyze`'s
+    verdict (every window's exponent below 0), scanned from ``start`` by ``step`` (default one
+    period) up to ``max_delay`` (default 10 periods), then bisected to ``tolerance`` (default a
+    twentieth of a period). Each delay is one run (``options``: :func:`analyze`'s
+    ``stop_time``, ``window``, ``stride``); ``progress(delay, report)`` after each."""
+    period = config.sample_period
+
+    def stable(d: float):
+        report = analyze(config, times=[], plant_parameters=plant_parameters, actuators=actuators, sensors=sensors,
+                         delay=d, **options)
+        if progress is not None:
+            progress(d, report)
+        return report.stable, report.largest_exponent if report.windows else math.inf
+
+    low, high, tried = _search(stable, start, period if step is None else step,
+                               10 * period if max_delay is None else max_delay,
+                               period / 20 if tolerance is None else tolerance)
+    return DelayMargin("along the motion", low, high, tried)
+
+
+def plot_delay(curves: dict[str, tuple[list[float], list[float], DelayMargin | None]], path, period: float,
+               motion: dict[str, DelayMargin] | None = None, styles: dict[str, dict] | None = None) -> None:
+    """Stability at rest against the actuation delay: each curve's growth rate
+    ln(spectral radius) / period of the feedback loop at rest (label -> (delays s, radii,
+    its margin at rest)), the margins marked (a circle at rest; a triangle along the motion,
+    from ``motion``, label -> margin) on a symmetric log axis; ``styles``: label -> the
+    curve's matplotlib colour and linestyle (default: a colour each)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for k, (label, (delays, radii, margin)) in enumerate(curves.items()):
+        style = {"color": f"C{k}", "linestyle": "-", **((styles or {}).get(label, {}))}
+        colour = style["color"]
+        growth = np.log(np.asarray(radii)) / period
+        ax.plot(1e3 * np.asarray(delays), growth, lw=1.4, label=label, **style)
+        if margin is not None and margin.margin is not None:
+            ax.plot([1e3 * margin.margin], [0.0], "o", color=colour, ms=7, mfc="none", mew=1.2)
+            ax.axvline(1e3 * margin.margin, color=colour, lw=0.7, ls=":")
+        if motion and motion.get(label) is not None and motion[label].margin is not None:
+            filled = style["linestyle"] in ("-", "solid")  # hollow beside a dashed curve
+            ax.plot([1e3 * motion[label].margin], [0.0], "v", color=colour, ms=8, mew=1.6,
+                    mfc=colour if filled else "none")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_xlabel("actuation delay (ms)")
+    ax.set_ylabel("ln(spectral radius) / period at rest (1/s)")
+    title = "the sampled loop at rest against the actuation delay (above 0: unstable)"
+    ax.set_title(title + ("\no: margin at rest, v: margin along the motion" if motion else "\no: margin at rest"),
+                 fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def delay_figure(path, scenarios=("pd", "fixed", "adaptive", "adaptive_c1_0.25"), settings=("paper", "testbed"),
+                 max_delay: float = 0.012, along_motion: bool = False, progress=None) -> dict:
+    """The figure of docs/stability.md: each scenario's loop at rest against the delay in each
+    setting (paper: the true payload pose fed back; testbed: the pose estimated; both with
+    exact signals and no friction at rest), the margins at rest marked, and with
+    ``along_motion`` the margins along the motion too (:func:`delay_margin_along_motion`, in
+    the testbed setting with its sensors' noise; a run per delay tried, minutes per scenario).
+    Returns the margins, label -> {"at rest": DelayMargin, "along the motion": DelayMargin}."""
+    from .closed_loop import SETTINGS, scenario_config
+
+    curves, motion, margins, styles = {}, {}, {}, {}
+    for setting in settings:
+        for k, name in enumerate(scenarios):
+            config = scenario_config(name, **SETTINGS[setting]["controller"])
+            label = f"{name}, {setting}"
+            styles[label] = {"color": f"C{k}", "linestyle": "-" if setting == settings[0] else "--"}
+            delays = np.linspace(0.0, max_delay, int(round(max_delay / (0.125 * config.sample_period))) + 1)
+            rest = delay_margin_at_rest(config)
+            curves[label] = (delays.tolist(), rest_radii(config, delays), rest)
+            margins[label] = {"at rest": rest}
+            if along_motion:
+                sensors = SETTINGS[setting]["sensors"]
+                motion[label] = delay_margin_along_motion(config, sensors=sensors)
+                margins[label]["along the motion"] = motion[label]
+            if progress is not None:
+                progress(label, margins[label])
+    plot_delay(curves, path, config.sample_period, motion or None, styles)
+    return margins
