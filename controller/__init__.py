@@ -7,7 +7,9 @@ Uses the plant's testbed data and kinematics only; nothing here knows about FMI 
 
 from .config import (
     ESTIMATORS,
+    FRICTION_REGRESSORS,
     IMPLEMENTATIONS,
+    MAX_PREDICTED_PERIODS,
     MODES,
     ControllerConfig,
     adaptation_gain,
@@ -20,7 +22,8 @@ from .estimation import PayloadEstimate, PayloadEstimator
 from .trajectory import CircleTrajectory, DesiredState
 
 __all__ = [
-    "ESTIMATORS", "IMPLEMENTATIONS", "MODES", "CircleTrajectory", "ConfigurationError", "Controller",
+    "ESTIMATORS", "FRICTION_REGRESSORS", "IMPLEMENTATIONS", "MAX_PREDICTED_PERIODS", "MODES", "CircleTrajectory",
+    "ConfigurationError", "Controller",
     "ControllerConfig", "ControllerError", "ControllerOutput", "DesiredState", "Measurements",
     "PayloadEstimate", "PayloadEstimator", "adaptation_gain", "feedback_gain", "true_payload_parameters",
 ]

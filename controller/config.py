@@ -17,6 +17,11 @@ from .trajectory import CircleTrajectory
 MODES = ("pd", "fixed", "adaptive")
 IMPLEMENTATIONS = ("python", "compiled")
 ESTIMATORS = ("observer", "derivative")
+# the joint rates the friction regressor Y_f is evaluated at (:mod:`controller.friction`)
+FRICTION_REGRESSORS = ("desired", "reference", "measured")
+# the longest actuation delay the controller predicts over, in sample periods: its memory of the
+# torques it gave (:mod:`controller.prediction`) covers this many and the two samples before
+MAX_PREDICTED_PERIODS = 10
 # the observer's bandwidth may not exceed this fraction of the sample rate
 MAX_OBSERVER_BANDWIDTH_FRACTION = 0.25
 # The default projection of a_hat (the paper's law inside it). Without it, the testbed's gauge
@@ -56,6 +61,19 @@ class ControllerConfig:
     adaptation step in a sample whose torques saturate. ``implementation``: "python" (the
     reference) or "compiled" (numba, a tenth of the time per sample, for the HIL loop; agrees
     to rounding, see :mod:`controller.law`).
+
+    ``actuation_delay`` (s, 0: the paper's law unchanged): the actuators' transport delay, from
+    a sample to the instant its torques act, at most :data:`MAX_PREDICTED_PERIODS` sample
+    periods; the law then runs on the state predicted for that instant
+    (:mod:`controller.prediction`; ``prediction_filter_hz``: the corner of its low pass of the
+    joints' free acceleration). ``adapt_friction``: the joints' Coulomb and viscous
+    friction coefficients as 12 more adapted parameters, fed forward (:mod:`controller.friction`):
+    Coulomb law tanh(omega / ``friction_velocity``), regressor at the ``friction_regressor``
+    joint rates (one of :data:`FRICTION_REGRESSORS`), gain ``friction_adaptation_gain`` (12
+    values: Coulomb of joints 1..6, then viscous) or by the rule of
+    :func:`controller.friction.friction_adaptation_gain` with decay rate
+    ``friction_adaptation_rate`` Omega_c, from ``friction_initial`` (12 values >= 0; None: 0; read only
+    with ``adapt_friction``).
     """
 
     mode: str = "adaptive"
@@ -75,6 +93,14 @@ class ControllerConfig:
     freeze_adaptation_when_saturated: bool = False
     trajectory: CircleTrajectory = dataclasses.field(default_factory=CircleTrajectory)
     implementation: str = "python"
+    actuation_delay: float = 0.0
+    prediction_filter_hz: float = 20.0
+    adapt_friction: bool = False
+    friction_velocity: float = testbed.FRICTION_VELOCITY
+    friction_regressor: str = "desired"
+    friction_adaptation_rate: float = 4.0
+    friction_adaptation_gain: tuple[float, ...] | None = None
+    friction_initial: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         problems = []
@@ -110,6 +136,7 @@ class ControllerConfig:
             problems.append(f"a_hat_initial = {self.a_hat_initial!r}: four finite values (m, c_x, c_y, J_zz)")
         if not (isinstance(self.modes_per_beam, int) and 0 <= self.modes_per_beam <= 8):
             problems.append(f"modes_per_beam = {self.modes_per_beam!r}: an integer in [0, 8]")
+        problems += self._delay_problems() + self._friction_problems()
         if problems:
             raise ConfigurationError("; ".join(problems))
 
@@ -136,12 +163,60 @@ class ControllerConfig:
                          if low < high and not low <= value <= high]
         return problems
 
+    def _delay_problems(self) -> list[str]:
+        delay = self.actuation_delay
+        if not (_number(delay) and math.isfinite(delay) and delay >= 0.0):
+            return [f"actuation_delay = {delay!r}: must be a finite number of seconds >= 0 "
+                    "(0: the paper's law)"]
+        period = self.sample_period
+        corner = self.prediction_filter_hz
+        if not (_number(corner) and math.isfinite(corner) and corner > 0.0):
+            return [f"prediction_filter_hz = {corner!r}: must be a finite number > 0"]
+        if _number(period) and math.isfinite(period) and period > 0.0:
+            longest = MAX_PREDICTED_PERIODS * period
+            if delay > longest * (1.0 + 1e-12):
+                return [f"actuation_delay = {delay!r} s: the controller predicts at most "
+                        f"{MAX_PREDICTED_PERIODS} sample periods ahead ({longest:g} s at a sample period of "
+                        f"{period:g} s)"]
+        return []
+
+    def _friction_problems(self) -> list[str]:
+        problems = []
+        if not isinstance(self.adapt_friction, (bool, np.bool_)):
+            problems.append(f"adapt_friction = {self.adapt_friction!r}: expected True or False")
+        if self.friction_regressor not in FRICTION_REGRESSORS:
+            problems.append(f"friction_regressor = {self.friction_regressor!r}: expected one of "
+                            f"{FRICTION_REGRESSORS}")
+        velocity = self.friction_velocity
+        if not (_number(velocity) and math.isfinite(velocity) and velocity > 0.0):
+            problems.append(f"friction_velocity = {velocity!r} rad/s: must be a finite number > 0")
+        rate = self.friction_adaptation_rate
+        if not (_number(rate) and math.isfinite(rate) and rate >= 0.0):
+            problems.append(f"friction_adaptation_rate = {rate!r}: must be a finite number >= 0")
+        for name in ("friction_adaptation_gain", "friction_initial"):
+            values = getattr(self, name)
+            if values is None:
+                continue
+            try:
+                array = np.asarray(values, dtype=float)
+            except (TypeError, ValueError):
+                array = np.zeros(0)
+            if array.shape != (12,) or not (np.isfinite(array).all() and (array >= 0.0).all()):
+                problems.append(f"{name} = {values!r}: twelve finite values >= 0 (Coulomb of joints "
+                                "1..6, then viscous)")
+        return problems
+
     def replace(self, **changes) -> ControllerConfig:
         return dataclasses.replace(self, **changes)
 
     @property
     def load_shares(self) -> tuple[float, float]:
         return (self.load_share, 1.0 - self.load_share)
+
+
+def _number(value) -> bool:
+    numeric = isinstance(value, (int, float, np.integer, np.floating))
+    return numeric and not isinstance(value, (bool, np.bool_))
 
 
 def true_payload_parameters() -> np.ndarray:

@@ -26,6 +26,7 @@ from .law import (
     NOT_FINITE,
     O_A_HAT,
     O_DESIRED,
+    O_FRICTION,
     O_RHO,
     O_RHO_MU,
     O_RHO_RATE,
@@ -66,6 +67,7 @@ class ControllerOutput:
     s_mu: np.ndarray
     a_hat: np.ndarray  # the estimate used for this sample's torques
     saturated: bool
+    friction: np.ndarray  # theta_f_hat used (Coulomb of joints 1..6, then viscous; 0 without adapt_friction)
 
 
 class Controller:
@@ -110,6 +112,11 @@ class Controller:
         return self.law.a_hat
 
     @property
+    def friction(self) -> np.ndarray:
+        """The current theta_f_hat: Coulomb (N m) of joints 1..6, then viscous (N m s/rad) (a view)."""
+        return self.law.friction
+
+    @property
     def samples(self) -> int:
         return self.law.samples
 
@@ -118,7 +125,8 @@ class Controller:
         return self.samples * self.config.sample_period
 
     def get_state(self) -> np.ndarray:
-        """a_hat, the sample count and the estimator's state, as one flat array."""
+        """a_hat, the sample count, the estimator's state, theta_f_hat and the prediction's memory
+        (the last joint rates and torques), as one flat array (``controller.law.state_offsets``)."""
         return self.law.get_state()
 
     def set_state(self, data) -> None:
@@ -148,7 +156,8 @@ class Controller:
         v = self.step_flat(inputs).copy()
         return ControllerOutput(t, v[O_TAU:O_TAU + 6], v[O_TAU_HAT:O_TAU_HAT + 3], v[O_DESIRED:O_DESIRED + 3],
                                 v[O_RHO:O_RHO + 3], v[O_RHO_RATE:O_RHO_RATE + 3], v[O_RHO_MU:O_RHO_MU + 3],
-                                v[O_S_MU:O_S_MU + 3], v[O_A_HAT:O_A_HAT + 4], bool(v[O_SATURATED]))
+                                v[O_S_MU:O_S_MU + 3], v[O_A_HAT:O_A_HAT + 4], bool(v[O_SATURATED]),
+                                v[O_FRICTION:O_FRICTION + 12])
 
     def step_flat(self, inputs: np.ndarray) -> np.ndarray:
         """One sample on the flat inputs of :mod:`controller.law` (theta, omega, strain, then

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from coflex.controller import ConfigurationError, ControllerConfig, ControllerError
 from coflex.controller import Controller as ControllerModel
-from coflex.controller.config import DEFAULT_ADAPTATION_BOUNDS
+from coflex.controller.config import DEFAULT_ADAPTATION_BOUNDS, FRICTION_REGRESSORS, MAX_PREDICTED_PERIODS
 from coflex.controller.law import O_A_HAT, O_DESIRED, O_RHO, O_S_MU, O_TAU
 from coflex.controller.trajectory import CircleTrajectory
 from coflex.fmus.slave_rules import SlaveRules
@@ -49,6 +49,20 @@ PARAMETERS = {
                                        "(with adaptation_projection)"))
        for name, bounds in zip(("m", "c_x", "c_y", "j_zz"), PROJECTION_DEFAULTS)
        for end, value in zip(("min", "max"), bounds)},
+    "actuation_delay": (Real, _DEFAULTS.actuation_delay,
+                        (f"actuators' transport delay (s) the law predicts the state over, at most "
+                         f"{MAX_PREDICTED_PERIODS} sample periods; 0: the paper's law unchanged")),
+    "prediction_filter_hz": (Real, _DEFAULTS.prediction_filter_hz,
+                             "corner (Hz) of the prediction's low pass of the joints' free acceleration"),
+    "adapt_friction": (Boolean, _DEFAULTS.adapt_friction,
+                       "adapt each joint's Coulomb and viscous friction and feed it forward"),
+    "friction_regressor": (String, _DEFAULTS.friction_regressor,
+                           f"joint rates of the friction regressor: one of {', '.join(FRICTION_REGRESSORS)}"),
+    "friction_velocity": (Real, _DEFAULTS.friction_velocity,
+                          "v_s (rad/s) of the adapted Coulomb law tanh(omega / v_s)"),
+    "friction_adaptation_rate": (Real, _DEFAULTS.friction_adaptation_rate,
+                                 ("the friction gain rule's decay rate, in units of Omega_c (0: no friction "
+                                  "adaptation)")),
 }
 
 
@@ -101,7 +115,13 @@ class Controller(SlaveRules, Fmi2Slave):
                                 estimator=str(self.estimator), observer_bandwidth_hz=float(self.observer_bandwidth_hz),
                                 freeze_adaptation_when_saturated=bool(self.freeze_adaptation_when_saturated),
                                 adaptation_bounds=self._bounds(),
-                                trajectory=CircleTrajectory(period=float(self.trajectory_period)))
+                                trajectory=CircleTrajectory(period=float(self.trajectory_period)),
+                                actuation_delay=float(self.actuation_delay),
+                                prediction_filter_hz=float(self.prediction_filter_hz),
+                                adapt_friction=bool(self.adapt_friction),
+                                friction_regressor=str(self.friction_regressor),
+                                friction_velocity=float(self.friction_velocity),
+                                friction_adaptation_rate=float(self.friction_adaptation_rate))
 
     def _bounds(self):
         if not self.adaptation_projection:
