@@ -33,8 +33,9 @@ EFFECTS = {
     "payload 30 % heavier than nominal": (IDEAL, 1.3),
     "testbed.md's actuators (1 period, Coulomb 0.1, viscous 0.01)": (ActuatorModel.testbed(), 1.0),
 }
-# the controller's options against the effects (empty: the paper's law)
-CONTROLLERS: dict[str, dict] = {"paper's law": {}}
+# the controller's options against the effects (empty: the paper's law); "compensated" knows
+# the row's actuation delay and adapts the joints' friction
+CONTROLLERS: dict[str, dict] = {"paper's law": {}, "compensated": {"adapt_friction": True}}
 
 
 def _run(job):
@@ -42,7 +43,10 @@ def _run(job):
     actuators, payload_scale = EFFECTS[effect]
     start = time.perf_counter()
     plant = default_parameters(modes_per_beam=2).scaled(payload_mass=payload_scale)
-    result = run_scenario(scenario, "testbed", plant_parameters=plant, actuators=actuators, **CONTROLLERS[controller])
+    options = dict(CONTROLLERS[controller])
+    if controller == "compensated":
+        options["actuation_delay"] = actuators.delay
+    result = run_scenario(scenario, "testbed", plant_parameters=plant, actuators=actuators, **options)
     m = result.metrics()
     return {"rms": m["rms_position_error_mm"], "m_hat": m["final_a_hat"][0], "status": m["status"],
             "why": (m["ran_away"] or {}).get("reason", ""), "wall": time.perf_counter() - start}

@@ -68,7 +68,8 @@ def _run(args: argparse.Namespace) -> int:
         estimator=args.estimator, observer_bandwidth_hz=args.observer_bandwidth, torque_limit=args.torque_limit,
         actuation_delay=args.actuation_delay, coulomb_friction=args.coulomb_friction,
         viscous_friction=args.viscous_friction,
-        sensors=None if args.sensors is None else SensorModel.load(args.sensors))
+        sensors=None if args.sensors is None else SensorModel.load(args.sensors),
+        controller_delay=args.controller_delay, adapt_friction=args.adapt_friction)
     out = Path(args.out)
     fmus = build_fmus(out / "fmus")
     summary = run_scenarios(fmus, out, settings, quiet=args.quiet)
@@ -224,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="paper (true payload pose, exact signals, ideal actuators) or testbed (estimated from "
                      "encoders and gauges with the testbed's sensor and actuator imperfections); repeatable "
                      "(default: both)")
+    run.add_argument("--controller-delay", type=float, default=RUN.controller_delay, metavar="S",
+                     help="the actuation delay the controller predicts over (e.g. the testbed setting's 0.002; "
+                     f"default: {RUN.controller_delay:g}, the paper's law)")
+    run.add_argument("--adapt-friction", action="store_true", default=RUN.adapt_friction,
+                     help="adapt each joint's Coulomb and viscous friction as well (default: the paper's law)")
     run.add_argument("--sensors", metavar="FILE", help="the testbed setting's sensor model from a TOML file (as "
                      "coflex.plant.SensorModel.write writes it, e.g. the offsets and noise a HIL dry run measured; "
                      "default: testbed.md's)")

@@ -55,6 +55,7 @@ class ClosedLoopResult:
     tau: np.ndarray
     a_hat: np.ndarray
     s_mu: np.ndarray
+    friction: np.ndarray  # the adapted Coulomb (joints 1..6) and viscous friction (0 without adapt_friction)
     error: str | None = None
     config: ControllerConfig = field(default_factory=ControllerConfig)
 
@@ -80,7 +81,7 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
     stop = scenario_stop_time(config.trajectory.period) if stop_time is None else stop_time
     count = round(stop / period) + 1
     rows: dict[str, list] = {k: [] for k in ("time", "payload_pose", "payload_rate", "desired_pose",
-                                             "estimated_pose", "strain", "tau", "a_hat", "s_mu")}
+                                             "estimated_pose", "strain", "tau", "a_hat", "s_mu", "friction")}
     error = None
     for k in range(count):
         out = plant.outputs()
@@ -89,7 +90,8 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
         for name, value in (("time", k * period), ("payload_pose", out.payload_pose),
                             ("payload_rate", out.payload_rate), ("desired_pose", command.desired_pose),
                             ("estimated_pose", command.estimated_pose), ("strain", out.strain),
-                            ("tau", command.tau), ("a_hat", command.a_hat), ("s_mu", command.s_mu)):
+                            ("tau", command.tau), ("a_hat", command.a_hat), ("s_mu", command.s_mu),
+                            ("friction", command.friction)):
             rows[name].append(value)
         if k == count - 1:
             break

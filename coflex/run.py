@@ -57,6 +57,9 @@ class RunSettings:
     coulomb_friction: float = plant_default("coulomb_friction")  # N m, every joint
     viscous_friction: float = plant_default("viscous_friction")  # N m s/rad, every joint
     sensors: SensorModel | None = None  # the testbed setting's sensor model (None: testbed.md's)
+    # the controller's compensation of its actuators (0 / False: the paper's law)
+    controller_delay: float = controller_default("actuation_delay")  # s, the delay it predicts over
+    adapt_friction: bool = controller_default("adapt_friction")
 
 
 def component_parameters(name: str, settings: RunSettings, setting: str = "testbed") -> dict[str, dict]:
@@ -74,7 +77,8 @@ def component_parameters(name: str, settings: RunSettings, setting: str = "testb
                        "omega_c": settings.omega_c, "sample_period": settings.step,
                        "trajectory_period": settings.trajectory_period,
                        "estimator": settings.estimator, "observer_bandwidth_hz": settings.observer_bandwidth_hz,
-                       "torque_limit": settings.torque_limit,
+                       "torque_limit": settings.torque_limit, "actuation_delay": settings.controller_delay,
+                       "adapt_friction": settings.adapt_friction,
                        **chosen["controller"]},
     }
 
