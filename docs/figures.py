@@ -133,8 +133,17 @@ def _replace_between(path: Path, name: str, text: str) -> Path:
     return path
 
 
+def stability_with_delay() -> dict:
+    """The sampled loop's spectral radius at rest against the actuation delay, and the delay
+    margins at rest and along the motion (docs/stability.md; about 25 minutes)."""
+    from coflex import stability
+
+    return stability.delay_figure(HERE / "stability_delay.png", along_motion=True)
+
+
 FIGURES = {"stability_m_hat": stability_against_m_hat, "stability_payload_mass": stability_against_payload_mass,
-           "drift_at_rest": drift_at_rest, "scenarios": scenarios, "main_job": main_job}
+           "stability_delay": stability_with_delay, "drift_at_rest": drift_at_rest, "scenarios": scenarios,
+           "main_job": main_job}
 
 
 def main() -> None:
