@@ -93,7 +93,8 @@ def _hil(args: argparse.Namespace) -> int:
             print(f"waiting up to {args.ready_timeout:g} s for the nodes of {description.path.name} on "
                   f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())}", flush=True)
         try:
-            run = Cia402Adapter(buses, description, fmu, parameters, settings).run(stop_time=stop_time)
+            run = Cia402Adapter(buses, description, fmu, parameters, settings,
+                                reset_faults=args.reset_faults).run(stop_time=stop_time)
         finally:
             for bus in buses.values():
                 bus.shutdown()
@@ -269,6 +270,9 @@ def add_commands(sub) -> None:
     hil.add_argument("--max-missed", type=int, default=3, help="cycles in a row without fresh sensors (default 3)")
     hil.add_argument("--ready-timeout", type=float, default=30.0,
                      help="s to wait for every drive to report ready, and then enabled (default 30)")
+    hil.add_argument("--reset-faults", action="store_true",
+                     help="cia402: reset a drive found in fault at the start (controlword bit 7), once its "
+                          "cause is cleared (default: refuse to start, naming the drive and its error code)")
     hil.add_argument("--mu", type=float, default=controller_default("mu"),
                      help=f"mu-tip weight (default: {controller_default('mu'):g})")
     hil.add_argument("--omega-c", type=float, default=controller_default("omega_c"),
@@ -310,7 +314,8 @@ def add_commands(sub) -> None:
     emulate.set_defaults(run=_emulate)
 
     budget = sub.add_parser("can-budget", help="frames per cycle and worst-case bus load of the protocol")
-    budget.add_argument("--rate", type=float, required=True, help="control rate, Hz")
+    budget.add_argument("--rate", type=float, default=1.0 / controller_default("sample_period"),
+                        help=f"control rate, Hz (default {1.0 / controller_default('sample_period'):g})")
     budget.add_argument("--bitrate", type=float, default=1e6, help="(nominal) bit/s (default 1e6)")
     budget.add_argument("--fd", action="store_true", help="the CAN FD variant")
     budget.add_argument("--data-bitrate", type=float, default=None, help="CAN FD data bit/s (default 5e6)")

@@ -43,7 +43,8 @@ CONTROLLER_STATES = {"init": 0, "ready": 1, "running": 2, "stopping": 3}  # HEAR
 
 
 class StopReason(enum.IntEnum):
-    """Why a run ended; the values are the DBC's EMERGENCY_STOP reasons."""
+    """Why a run ended; the values are the DBC's EMERGENCY_STOP reasons (``configuration``, 10,
+    comes after the DBC's table: only the CiA 402 link stops for it, before any drive is enabled)."""
 
     completed = 1
     sensor_timeout = 2
@@ -54,6 +55,7 @@ class StopReason(enum.IntEnum):
     controller_error = 7
     signal = 8
     drives_not_ready = 9
+    configuration = 10  # a node does not offer what the loop needs (its EDS, or what it refuses)
 
 
 class _Stop(Exception):
@@ -136,6 +138,13 @@ class HilSummary:
     # the run's verdict from its record (coflex.controller.verdict): completed / ran_away / stopped
     status: str = "completed"
     ran_away: dict | None = None
+    # CiA 402: each drive's watchdogs as configured (node id -> {"rpdo_deadline_ms": ms or None,
+    # "heartbeat_consumer_ms": ms or None}); the drives without an RPDO deadline (their EDS has no
+    # event timer), whose only protection against a stalled loop is the master's heartbeat (sent by
+    # the loop itself then); the drives found in fault at the start (node, joint, error code, reset)
+    watchdogs: dict = field(default_factory=dict)
+    heartbeat_only: list = field(default_factory=list)
+    faults_at_start: list = field(default_factory=list)
 
     def judge(self, table: np.ndarray) -> None:
         """The status from the record: a run that went the whole way but whose estimated payload

@@ -2,14 +2,20 @@
 amplifier, with the DBC adapter's settings, record, summary and stop reasons
 (:mod:`hil.adapter`).
 
-Start: configure every node by SDO and enable the drives (:class:`~hil.cia402.master.Cia402Master`),
-load the controller, start the master's heartbeat. Each cycle: SYNC on every bus, the cycle's
-TPDOs, one controller step, the RPDOs (enable operation and the target torques, limited). A
-cycle without its complete TPDO set (or with a late frame of an earlier cycle mixed in) sends
-zero torque and steps the controller on the values held. The drives watch the master in turn:
-its heartbeat, and each RPDO's deadline (``rpdo_timeout_cycles`` periods).
+Start: configure every node by SDO from what its EDS offers, and enable the drives
+(:class:`~hil.cia402.master.Cia402Master`; a drive found in fault is reset only with
+``reset_faults``), load the controller, start the master's heartbeat. Each cycle: SYNC on
+every bus, the cycle's TPDOs, one controller step, the RPDOs (enable operation and the target
+torques, limited). A cycle without its complete TPDO set (or with a late frame of an earlier
+cycle mixed in) sends zero torque and steps the controller on the values held. The drives
+watch the master in turn: its heartbeat, and each RPDO's deadline (``rpdo_timeout_cycles``
+periods) where the drive has one (else the loop itself sends the heartbeat; ``hil.json``'s
+``watchdogs`` and ``heartbeat_only`` say which).
 
-Stops, each ending in quick stop with zero torque, switch on disabled and NMT pre-operational:
+Stops, each ending in quick stop with zero torque, switch on disabled, the drives' watchdogs
+disarmed and NMT pre-operational: a node that does not offer what the loop needs
+(configuration), a node that does not answer or a drive that is in fault or does not enable
+(drives_not_ready),
 TPDOs missing or late for ``max_missed`` cycles in a row, a drive's position frozen while its
 velocity says it moves (sensor_timeout), an EMCY or a drive leaving operation enabled
 (drive_fault), a node's heartbeat older than the description's timeout (in lockstep at least
@@ -46,7 +52,7 @@ from ..controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
 from ..realtime import LatencyTuning
 from . import profile as p
 from .description import BusDescription
-from .master import Cia402Master, LinkError
+from .master import Cia402Master, ConfigurationError, LinkError
 
 log = logging.getLogger(__name__)
 _SENSORS = slice(5, 5 + len(INPUT_NAMES))
@@ -62,9 +68,10 @@ class Cia402Adapter:
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None, controller_fmu: Path | str,
                  controller_parameters: dict | None = None, settings: AdapterSettings | None = None,
-                 cache: Path | None = None, rpdo_timeout_cycles: int = 3):
+                 cache: Path | None = None, rpdo_timeout_cycles: int = 3, reset_faults: bool = False):
         self.description = description or BusDescription.load()
         self.rpdo_timeout_cycles = rpdo_timeout_cycles
+        self.reset_faults = reset_faults
         self.master = Cia402Master(buses, self.description)
         self.controller_fmu = Path(controller_fmu)
         self.controller_parameters = dict(controller_parameters or {})
@@ -93,7 +100,14 @@ class Cia402Adapter:
             try:
                 self.master.wait_ready(s.ready_timeout)
                 self.master.configure(s.period, self.rpdo_timeout_cycles)
-                self.master.enable()
+                summary.watchdogs = {str(n): w for n, w in sorted(self.master.watchdogs.items())}
+                summary.heartbeat_only = self.master.heartbeat_only
+                try:
+                    self.master.enable(self.reset_faults)
+                finally:
+                    summary.faults_at_start = list(self.master.faults_at_start)
+            except ConfigurationError as error:
+                raise _Stop(StopReason.configuration, str(error)) from error
             except LinkError as error:
                 raise _Stop(StopReason.drives_not_ready, str(error)) from error
             controller = ControllerLink(self.controller_fmu, s.period, self.controller_parameters, cache=self.cache)
@@ -206,9 +220,8 @@ class Cia402Adapter:
         if master.emergencies:
             node, data = master.emergencies[0]
             code, register = struct.unpack_from("<HB", data)
-            names = {v: k for k, v in p.EMCY_CODES.items()}
             raise _Stop(StopReason.drive_fault, f"EMCY from node {node}: error code 0x{code:04X} "
-                        f"({names.get(code, 'see the drive manual')}), error register 0x{register:02X}")
+                        f"({p.error_name(code)}), error register 0x{register:02X}")
         if sample is not None:
             for drive, state in zip(self.description.drives, sample.states):
                 if state is not p.State.OPERATION_ENABLED:

@@ -1,5 +1,7 @@
-"""Electronic data sheets (CiA 306 EDS) for the emulated nodes, written from the standard's
-objects: a CiA 402 servo drive and a CiA 401 analog input module.
+"""Electronic data sheets (CiA 306 EDS): written for the emulated nodes from the standard's
+objects (a CiA 402 servo drive and a CiA 401 analog input module), and read for the master:
+what a node's EDS offers (:func:`read_offer`: its PDOs, 1 to 512 per direction, with the
+sub-indices and mapping entries each has; its objects, and whether each can be mapped).
 
 The shipped files (``hil/cia402/drive.eds``, ``amplifier.eds``) are this module's output
 (``python -m coflex.hil.cia402.eds``); a test writes a drive of another vendor (other
@@ -164,3 +166,95 @@ def main(out: str = str(Path(__file__).parent)) -> None:
 
 if __name__ == "__main__":
     main(*sys.argv[1:])
+
+
+# -- what a node's EDS offers (read by the master) -------------------------------------------------
+CLASSIC_PDO_BITS = 64  # CiA 301: a PDO on classic CAN carries at most 8 bytes
+
+
+@dataclass(frozen=True)
+class PdoOffer:
+    """One PDO a node's EDS has: its number (1..512), its communication and mapping records,
+    the sub-indices its communication record has (sub 5, the event timer, is optional), how
+    many entries its mapping takes, and whether the master can write them. A mapping that
+    cannot be written is the EDS's default one, ``fixed``."""
+
+    number: int
+    communication: int
+    mapping: int
+    subindices: frozenset[int]
+    slots: int
+    dynamic: bool
+    fixed: tuple[tuple[int, int, int], ...]  # (index, subindex, bits) of the default mapping
+    default_cob_id: int
+    configurable: bool  # COB-ID and transmission type writable
+    event_timer_writable: bool
+
+    @property
+    def has_event_timer(self) -> bool:
+        return 5 in self.subindices and self.event_timer_writable
+
+
+@dataclass(frozen=True)
+class NodeOffer:
+    """What one node's object dictionary (its EDS) offers the link: its receive and transmit
+    PDOs and its objects, looked up by index and sub-index."""
+
+    od: object  # canopen.ObjectDictionary
+    rpdos: tuple[PdoOffer, ...]
+    tpdos: tuple[PdoOffer, ...]
+
+    def has(self, index: int, subindex: int | None = None) -> bool:
+        if index not in self.od:
+            return False
+        return subindex is None or not hasattr(self.od[index], "subindices") or subindex in self.od[index].subindices
+
+    def variable(self, index: int, subindex: int = 0):
+        """The object's ODVariable (None if the EDS has no such object)."""
+        if not self.has(index, subindex):
+            return None
+        entry = self.od[index]
+        return entry[subindex] if hasattr(entry, "subindices") else entry
+
+    def unmappable(self, index: int, subindex: int, receive: bool) -> str | None:
+        """Why the object cannot go into a PDO of that direction (None: it can)."""
+        var = self.variable(index, subindex)
+        if var is None:
+            return "not in its EDS"
+        if not var.pdo_mappable:
+            return "not PDO-mappable in its EDS (PDOMapping=0)"
+        if receive and not var.writable:
+            return f"not writable (AccessType={var.access_type}), so not in an RPDO"
+        if not receive and not var.readable:
+            return f"not readable (AccessType={var.access_type}), so not in a TPDO"
+        if len(var) % 8 or len(var) > CLASSIC_PDO_BITS:
+            return f"{len(var)} bits: not a whole number of bytes up to 64"
+        return None
+
+
+def read_offer(od) -> NodeOffer:
+    """The PDOs (1 to 512 per direction) and objects that a node's object dictionary, read from
+    its EDS by the canopen library, offers."""
+    return NodeOffer(od, _pdo_offers(od, p.RPDO_COMMUNICATION, p.RPDO_MAPPING),
+                     _pdo_offers(od, p.TPDO_COMMUNICATION, p.TPDO_MAPPING))
+
+
+def _pdo_offers(od, communication: int, mapping: int) -> tuple[PdoOffer, ...]:
+    offers = []
+    for n in range(512):
+        if communication + n not in od or mapping + n not in od:
+            continue
+        comm, mapped = od[communication + n], od[mapping + n]
+        subs = frozenset(comm.subindices)
+        if not {1, 2} <= subs or 0 not in mapped.subindices:
+            continue  # not a PDO the master can use: no COB-ID or transmission type, no mapping count
+        slots = min(max(mapped.subindices), 64)
+        entries = []
+        for sub in range(1, min(int(mapped[0].default or 0), slots) + 1):
+            value = int(mapped[sub].default or 0) if sub in mapped.subindices else 0
+            entries.append((value >> 16, (value >> 8) & 0xFF, value & 0xFF))
+        dynamic = mapped[0].writable and all(mapped[s].writable for s in mapped.subindices if 1 <= s <= slots)
+        offers.append(PdoOffer(n + 1, communication + n, mapping + n, subs, slots, dynamic, tuple(entries),
+                               int(comm[1].default or 0), comm[1].writable and comm[2].writable,
+                               5 in subs and comm[5].writable))
+    return tuple(offers)

@@ -34,15 +34,25 @@ VELOCITY_ACTUAL = 0x606C  # INTEGER32, velocity units
 TARGET_TORQUE = 0x6071  # INTEGER16, per mille of the rated torque
 RATED_TORQUE = 0x6076  # UNSIGNED32, mN m
 TORQUE_ACTUAL = 0x6077  # INTEGER16, per mille of the rated torque
+SUPPORTED_DRIVE_MODES = 0x6502  # UNSIGNED32
 CYCLIC_SYNCHRONOUS_TORQUE = 10  # modes of operation
+CST_SUPPORTED = 1 << 9  # its bit in the supported drive modes
 
 # -- CiA 401 ---------------------------------------------------------------------------------
 ANALOG_INPUT_16 = 0x6401  # sub 1..8: INTEGER16
 DEVICE_TYPE_DRIVE = 0x00020192  # CiA 402, servo drive (bit 17)
 DEVICE_TYPE_IO = 0x00080191  # CiA 401, analog inputs (bit 19)
 
-# -- the PDOs the link configures (the drives' factory mapping does not matter) --------------
-# (PDO number, ((index, subindex, bits), ...)); the bus budget uses the same layout
+# -- what the loop exchanges every cycle -----------------------------------------------------
+# (what, index, subindex, needed), in the order the master packs them into the PDOs a node's
+# EDS offers (first fit, 64 bits per PDO); an object not needed is left out where it does not fit
+DRIVE_INPUTS = (("position", POSITION_ACTUAL, 0, True), ("velocity", VELOCITY_ACTUAL, 0, True),
+                ("status", STATUSWORD, 0, True), ("torque", TORQUE_ACTUAL, 0, False))
+DRIVE_OUTPUTS = (("controlword", CONTROLWORD, 0, True), ("target", TARGET_TORQUE, 0, True))
+AMPLIFIER_INPUTS = tuple(("gauge", ANALOG_INPUT_16, k, True) for k in range(1, 9))
+
+# the PDOs that packing gives on nodes with four 64-bit PDOs per direction, as the testbed's
+# (PDO number, ((index, subindex, bits), ...)); the bus budget uses this layout
 DRIVE_RPDOS = ((1, ((CONTROLWORD, 0, 16), (TARGET_TORQUE, 0, 16))),)
 DRIVE_TPDOS = ((1, ((POSITION_ACTUAL, 0, 32), (VELOCITY_ACTUAL, 0, 32))),
                (2, ((STATUSWORD, 0, 16), (TORQUE_ACTUAL, 0, 16))))
@@ -175,3 +185,10 @@ EMCY_CODES = {
     "watchdog": 0x8130,  # life guard / heartbeat error
     "stale_command": 0x8250,  # RPDO timeout
 }
+_ERROR_NAMES = {**{v: k for k, v in EMCY_CODES.items()}, 0x0000: "no error", 0x8100: "communication",
+                0x8130: "heartbeat or life guard", 0x8210: "PDO too short", 0x8220: "PDO too long"}
+
+
+def error_name(code: int) -> str:
+    """A CiA 301 / 402 error code as words ("see the drive manual" for a vendor's own)."""
+    return _ERROR_NAMES.get(code, "see the drive manual")
