@@ -225,9 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="paper (true payload pose, exact signals, ideal actuators) or testbed (estimated from "
                      "encoders and gauges with the testbed's sensor and actuator imperfections); repeatable "
                      "(default: both)")
-    run.add_argument("--controller-delay", type=float, default=RUN.controller_delay, metavar="S",
-                     help="the actuation delay the controller predicts over (e.g. the testbed setting's 0.002; "
-                     f"default: {RUN.controller_delay:g}, the paper's law)")
+    run.add_argument("--controller-delay", type=float, default=None, metavar="S",
+                     help="the actuation delay the controller predicts over, in both settings (default: each "
+                     "setting's: 0, the paper's law, in the paper's; one control period in the testbed's)")
     run.add_argument("--adapt-friction", action="store_true", default=RUN.adapt_friction,
                      help="adapt each joint's Coulomb and viscous friction as well (default: the paper's law)")
     run.add_argument("--sensors", metavar="FILE", help="the testbed setting's sensor model from a TOML file (as "

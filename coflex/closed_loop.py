@@ -15,17 +15,20 @@ from coflex.controller.config import DEFAULT_ADAPTATION_BOUNDS
 from coflex.controller.verdict import runaway
 from coflex.plant import ActuatorModel, Plant, PlantError, SensorModel, Sensors, default_parameters
 from coflex.plant.parameters import PlantParameters
-from coflex.plant.testbed import HOLD_TIME, LOAD_SHARE_BALANCED, LOAD_SHARE_SECOND
+from coflex.plant.testbed import ACTUATION_DELAY, HOLD_TIME, LOAD_SHARE_BALANCED, LOAD_SHARE_SECOND
 
 
 # The two settings every scenario runs in: the paper's simulations (the true payload pose and
-# rate fed back, exact signals, ideal actuators) and the testbed's (the pose and rate estimated
-# from encoders and gauges, with testbed.md's sensor and actuator imperfections).
+# rate fed back, exact signals, ideal actuators, the paper's law) and the testbed's (the pose
+# and rate estimated from encoders and gauges, with testbed.md's sensor and actuator
+# imperfections, and a controller that knows its actuators' one period of delay: without it a
+# long hold, where m_hat creeps to its bound, runs away after about 40 s with the delay; with
+# it the payload stays within 0.2 mm for 150 s; docs/controller.md).
 SETTINGS: dict[str, dict] = {
-    "paper": {"controller": {"ideal_payload_sensor": True}, "sensors": SensorModel.exact(),
+    "paper": {"controller": {"ideal_payload_sensor": True, "actuation_delay": 0.0}, "sensors": SensorModel.exact(),
               "actuators": ActuatorModel.ideal()},
-    "testbed": {"controller": {"ideal_payload_sensor": False}, "sensors": SensorModel.testbed(),
-                "actuators": ActuatorModel.testbed()},
+    "testbed": {"controller": {"ideal_payload_sensor": False, "actuation_delay": ACTUATION_DELAY},
+                "sensors": SensorModel.testbed(), "actuators": ActuatorModel.testbed()},
 }
 
 SCENARIOS: dict[str, dict] = {

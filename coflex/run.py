@@ -58,7 +58,7 @@ class RunSettings:
     viscous_friction: float = plant_default("viscous_friction")  # N m s/rad, every joint
     sensors: SensorModel | None = None  # the testbed setting's sensor model (None: testbed.md's)
     # the controller's compensation of its actuators (0 / False: the paper's law)
-    controller_delay: float = controller_default("actuation_delay")  # s, the delay it predicts over
+    controller_delay: float | None = None  # s, the delay it predicts over (None: the setting's)
     adapt_friction: bool = controller_default("adapt_friction")
 
 
@@ -68,18 +68,21 @@ def component_parameters(name: str, settings: RunSettings, setting: str = "testb
     share = scenario["load_share"] if settings.load_share is None else settings.load_share
     chosen = SETTINGS[setting]
     sensors = chosen["sensors"] if settings.sensors is None or setting != "testbed" else settings.sensors
+    if settings.controller_delay is not None:
+        delay = settings.controller_delay
+    else:  # the setting's: none in the paper's, the actuators' own in the testbed's
+        delay = settings.actuation_delay if chosen["controller"]["actuation_delay"] else 0.0
     return {
         "Plant": {"modes_per_beam": settings.modes_per_beam, **sensor_parameters(sensors.replace(seed=settings.seed)),
                   "sensor_sample_period": settings.step,
                   "actuator_model": not chosen["actuators"].is_ideal, "actuation_delay": settings.actuation_delay,
                   "coulomb_friction": settings.coulomb_friction, "viscous_friction": settings.viscous_friction},
-        "Controller": {"mode": scenario["mode"], "load_share": share, "mu": settings.mu,
+        "Controller": {**chosen["controller"], "mode": scenario["mode"], "load_share": share, "mu": settings.mu,
                        "omega_c": settings.omega_c, "sample_period": settings.step,
                        "trajectory_period": settings.trajectory_period,
                        "estimator": settings.estimator, "observer_bandwidth_hz": settings.observer_bandwidth_hz,
-                       "torque_limit": settings.torque_limit, "actuation_delay": settings.controller_delay,
-                       "adapt_friction": settings.adapt_friction,
-                       **chosen["controller"]},
+                       "torque_limit": settings.torque_limit, "actuation_delay": delay,
+                       "adapt_friction": settings.adapt_friction},
     }
 
 
