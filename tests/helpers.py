@@ -57,3 +57,24 @@ def one_cpu():
         yield
     finally:
         os.sched_setaffinity(0, before)
+
+
+def both_implementations(plant, config, samples: int = 1000, swap_at: int = 500, ideal_sensor: bool = False):
+    """The Python and the compiled law fed the same measurements of ``plant`` (driven by the
+    Python law's torques) for ``samples`` samples, the compiled one taking the Python one's
+    state at ``swap_at``: ((python outputs, compiled outputs), (python law, compiled law))."""
+    from coflex.controller import Controller, Measurements
+
+    python, compiled = Controller(config), Controller(config.replace(implementation="compiled"))
+    outputs = ([], [])
+    for k in range(samples):
+        if k == swap_at:
+            compiled.set_state(python.get_state())
+        out = plant.outputs()
+        pose = (out.payload_pose, out.payload_rate) if ideal_sensor else ()
+        measurements = Measurements(out.theta, out.omega, out.strain, *pose)
+        outputs[0].append(python.step(measurements))
+        outputs[1].append(compiled.step(measurements))
+        plant.step(config.sample_period, outputs[0][-1].tau)
+    return outputs, (python, compiled)
+

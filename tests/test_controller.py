@@ -15,7 +15,7 @@ from coflex.controller import (
 from coflex.controller.config import IMPLEMENTATIONS, adaptation_gain, feedback_gain, true_payload_parameters
 from coflex.plant import Plant, default_parameters
 
-from tests.helpers import circle_pose, spatial_cross, spatial_mass_matrix
+from tests.helpers import both_implementations, circle_pose, spatial_cross, spatial_mass_matrix
 
 
 def _spatial(a, nu_dot, nu_r, nu):
@@ -208,16 +208,7 @@ def test_compiled_law_agrees_with_the_python_reference_along_a_closed_loop_run(c
     plant.reset(elastic=1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2]))
     assert np.abs(plant.outputs().strain).min() > 1e-6
     config = ControllerConfig(**COMPILED_CASES[case])
-    python, compiled = Controller(config), Controller(config.replace(implementation="compiled"))
-    outputs = ([], [])
-    for k in range(1000):
-        if k == 500:
-            compiled.set_state(python.get_state())
-        out = plant.outputs()
-        measurements = Measurements(out.theta, out.omega, out.strain, out.payload_pose, out.payload_rate)
-        outputs[0].append(python.step(measurements))
-        outputs[1].append(compiled.step(measurements))
-        plant.step(0.002, outputs[0][-1].tau)
+    outputs, (python, compiled) = both_implementations(plant, config, ideal_sensor=True)
     assert_same_outputs(*outputs)
     # at rest with deformed beams: the first sample's rate is 0 by definition (no sample before
     # it), the next ones are not (the observer predicts from the samples before: from the third)

@@ -15,6 +15,7 @@ from coflex.fmus.master import CoSimulation
 from coflex.plant import ActuatorModel, Plant, default_parameters
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
+from tests.helpers import both_implementations
 from tests.test_controller import assert_same_outputs
 
 DEFORMED = 1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2])
@@ -129,16 +130,7 @@ def test_compiled_law_with_a_delay_agrees_with_the_python_reference(delay, load_
     plant = Plant(default_parameters(modes_per_beam=2), ActuatorModel(delay=delay))
     plant.reset(elastic=DEFORMED)
     config = ControllerConfig(actuation_delay=delay, load_share=load_share)
-    python, compiled = Controller(config), Controller(config.replace(implementation="compiled"))
-    outputs = ([], [])
-    for k in range(1000):
-        if k == 500:
-            compiled.set_state(python.get_state())
-        out = plant.outputs()
-        measurements = Measurements(out.theta, out.omega, out.strain)
-        outputs[0].append(python.step(measurements))
-        outputs[1].append(compiled.step(measurements))
-        plant.step(0.002, outputs[0][-1].tau)
+    outputs, (python, compiled) = both_implementations(plant, config)
     assert_same_outputs(*outputs)
     state, reference = compiled.get_state(), python.get_state()
     assert np.abs(state - reference).max() <= 1e-12 * np.abs(reference).max()

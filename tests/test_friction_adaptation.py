@@ -12,7 +12,7 @@ from coflex.fmus import controller_fmu
 from coflex.plant import ActuatorModel, Plant, default_parameters, testbed
 
 from coflex.closed_loop import run_scenario
-from tests.helpers import circle_pose
+from tests.helpers import both_implementations, circle_pose
 from tests.test_controller import assert_same_outputs
 
 DEFORMED = 1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2])
@@ -121,16 +121,7 @@ def test_compiled_law_with_adapted_friction_agrees_with_the_python_reference(cha
     plant = Plant(default_parameters(modes_per_beam=2), joints)
     plant.reset(elastic=DEFORMED)
     config = ControllerConfig(adapt_friction=True, **changes)
-    python, compiled = Controller(config), Controller(config.replace(implementation="compiled"))
-    outputs = ([], [])
-    for k in range(1000):
-        if k == 500:
-            compiled.set_state(python.get_state())
-        out = plant.outputs()
-        measurements = Measurements(out.theta, out.omega, out.strain)
-        outputs[0].append(python.step(measurements))
-        outputs[1].append(compiled.step(measurements))
-        plant.step(0.002, outputs[0][-1].tau)
+    outputs, (python, compiled) = both_implementations(plant, config)
     assert_same_outputs(*outputs)
     reference, estimates = (np.array([o.friction for o in run]) for run in outputs)
     assert np.abs(estimates - reference).max() <= 1e-12 * np.abs(reference).max()
