@@ -78,3 +78,24 @@ def both_implementations(plant, config, samples: int = 1000, swap_at: int = 500,
         plant.step(config.sample_period, outputs[0][-1].tau)
     return outputs, (python, compiled)
 
+
+DEFORMED = 1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2])  # the beams bent, at rest (m)
+
+
+def closed_loop_outputs(config, actuators=None, samples: int = 1000, deformed: bool = True) -> list:
+    """The controller's outputs over ``samples`` samples of a direct loop on the 2-mode plant
+    (with ``actuators``), from rest with the beams bent (``deformed``) or straight."""
+    from coflex.controller import Controller, Measurements
+    from coflex.plant import Plant, default_parameters
+
+    plant = Plant(default_parameters(modes_per_beam=2), actuators)
+    if deformed:
+        plant.reset(elastic=DEFORMED)
+    controller = Controller(config)
+    outputs = []
+    for _ in range(samples):
+        out = plant.outputs()
+        outputs.append(controller.step(Measurements(out.theta, out.omega, out.strain)))
+        plant.step(config.sample_period, outputs[-1].tau)
+    return outputs
+

@@ -15,7 +15,7 @@ from coflex.controller import (
 from coflex.controller.config import IMPLEMENTATIONS, adaptation_gain, feedback_gain, true_payload_parameters
 from coflex.plant import Plant, default_parameters
 
-from tests.helpers import both_implementations, circle_pose, spatial_cross, spatial_mass_matrix
+from tests.helpers import both_implementations, circle_pose, closed_loop_outputs, spatial_cross, spatial_mass_matrix
 
 
 def _spatial(a, nu_dot, nu_r, nu):
@@ -263,18 +263,6 @@ def test_ideal_payload_sensor_refuses_missing_or_non_finite_values_without_touch
     np.testing.assert_array_equal(controller.get_state(), saved)
 
 
-def _run_from_deformed_beams(config: ControllerConfig, samples: int = 1000) -> list:
-    plant = Plant(default_parameters(modes_per_beam=2))
-    plant.reset(elastic=1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2]))
-    controller = Controller(config)
-    outputs = []
-    for _ in range(samples):
-        out = plant.outputs()
-        outputs.append(controller.step(Measurements(out.theta, out.omega, out.strain)))
-        plant.step(config.sample_period, outputs[-1].tau)
-    return outputs
-
-
 BOUNDS = ((0.0, 18.0), (-0.5, 0.5), (-0.5, 0.5), (0.0, 3.0))
 
 
@@ -282,18 +270,18 @@ BOUNDS = ((0.0, 18.0), (-0.5, 0.5), (-0.5, 0.5), (0.0, 3.0))
 def test_projection_keeps_a_hat_in_its_bounds(implementation):
     """a_hat never leaves the bounds, and one is reached where the paper's law alone crosses it."""
     config = ControllerConfig(adaptation_bounds=BOUNDS, implementation=implementation)
-    a_hat = np.array([o.a_hat for o in _run_from_deformed_beams(config)])
+    a_hat = np.array([o.a_hat for o in closed_loop_outputs(config)])
     low, high = np.array(BOUNDS).T
     assert np.all(a_hat >= low) and np.all(a_hat <= high)
     assert np.sum(a_hat[:, 0] == high[0]) > 10
-    free = np.array([o.a_hat for o in _run_from_deformed_beams(config.replace(adaptation_bounds=None))])
+    free = np.array([o.a_hat for o in closed_loop_outputs(config.replace(adaptation_bounds=None))])
     assert free[:, 0].max() > high[0]
 
 
 @pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 def test_no_adaptation_step_follows_a_saturated_sample(implementation):
     config = ControllerConfig(torque_limit=1.0, freeze_adaptation_when_saturated=True, implementation=implementation)
-    outputs = _run_from_deformed_beams(config)
+    outputs = closed_loop_outputs(config)
     saturated = [k for k, o in enumerate(outputs[:-1]) if o.saturated]
     moving = [k for k, o in enumerate(outputs[:-1]) if not o.saturated and np.any(outputs[k + 1].a_hat != o.a_hat)]
     assert len(saturated) > 10 and len(moving) > 10

@@ -15,10 +15,9 @@ from coflex.fmus.master import CoSimulation
 from coflex.plant import ActuatorModel, Plant, default_parameters
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
-from tests.helpers import both_implementations
+from tests.helpers import DEFORMED, both_implementations, closed_loop_outputs
 from tests.test_controller import assert_same_outputs
 
-DEFORMED = 1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2])
 
 
 @pytest.mark.parametrize("delay, message", [
@@ -83,24 +82,11 @@ def test_the_prediction_is_exact_for_joints_that_are_inertias_under_a_steady_loa
     np.testing.assert_allclose(last.sum(), h, rtol=1e-12)
 
 
-def _closed_loop(config: ControllerConfig, actuators: ActuatorModel, samples: int, deformed: bool = True):
-    plant = Plant(default_parameters(modes_per_beam=2), actuators)
-    if deformed:
-        plant.reset(elastic=DEFORMED)
-    controller = Controller(config)
-    outputs = []
-    for _ in range(samples):
-        out = plant.outputs()
-        outputs.append(controller.step(Measurements(out.theta, out.omega, out.strain)))
-        plant.step(config.sample_period, outputs[-1].tau)
-    return outputs
-
-
 def test_a_vanishing_delay_tends_to_the_papers_law():
     """The predicted law is continuous in the delay: 1 ns of delay gives the undelayed torques to
     well within the torques' resolution (1e-3 N m), 0 s exactly the paper's law."""
-    paper = _closed_loop(ControllerConfig(), ActuatorModel(), 300)
-    tiny = _closed_loop(ControllerConfig(actuation_delay=1e-9), ActuatorModel(delay=1e-9), 300)
+    paper = closed_loop_outputs(ControllerConfig(), ActuatorModel(), 300)
+    tiny = closed_loop_outputs(ControllerConfig(actuation_delay=1e-9), ActuatorModel(delay=1e-9), 300)
     worst = max(np.abs(a.tau - b.tau).max() for a, b in zip(paper, tiny))
     assert 0.0 < worst < 1e-5
 

@@ -5,17 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from coflex.controller import ConfigurationError, Controller, ControllerConfig, Measurements, payload_model
+from coflex.controller import ConfigurationError, Controller, ControllerConfig, payload_model
 from coflex.controller import friction
 from coflex.controller.config import FRICTION_REGRESSORS, true_payload_parameters
 from coflex.fmus import controller_fmu
 from coflex.plant import ActuatorModel, Plant, default_parameters, testbed
 
 from coflex.closed_loop import run_scenario
-from tests.helpers import both_implementations, circle_pose
+from tests.helpers import DEFORMED, both_implementations, circle_pose, closed_loop_outputs
 from tests.test_controller import assert_same_outputs
 
-DEFORMED = 1e-3 * np.array([1.0, -0.5, 0.8, 0.3, -1.0, 0.4, 0.6, -0.2])
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -76,23 +75,11 @@ def test_friction_gain_follows_the_documented_rule():
     np.testing.assert_allclose(slower, gamma / 4.0, rtol=1e-12)
 
 
-def _run(config: ControllerConfig, actuators: ActuatorModel, samples: int = 1000) -> list:
-    plant = Plant(default_parameters(modes_per_beam=2), actuators)
-    plant.reset(elastic=DEFORMED)
-    controller = Controller(config)
-    outputs = []
-    for _ in range(samples):
-        out = plant.outputs()
-        outputs.append(controller.step(Measurements(out.theta, out.omega, out.strain)))
-        plant.step(config.sample_period, outputs[-1].tau)
-    return outputs
-
-
 @pytest.mark.parametrize("regressor", FRICTION_REGRESSORS)
 def test_the_projection_keeps_the_friction_estimates_non_negative(regressor):
     """On frictionless joints the unprojected law would take some coefficients below 0."""
     config = ControllerConfig(adapt_friction=True, friction_regressor=regressor, implementation="compiled")
-    estimates = np.array([o.friction for o in _run(config, ActuatorModel())])
+    estimates = np.array([o.friction for o in closed_loop_outputs(config, ActuatorModel())])
     assert estimates.min() == 0.0
     assert np.sum(estimates[1:] == 0.0) > 100  # held at 0 at times
     assert estimates.max() > 1e-3  # and moving at others
@@ -100,9 +87,9 @@ def test_the_projection_keeps_the_friction_estimates_non_negative(regressor):
 
 def test_without_adapt_friction_nothing_is_fed_forward_or_adapted():
     config = ControllerConfig(friction_initial=(0.3,) * 12, friction_adaptation_gain=(100.0,) * 12)
-    outputs = _run(config, ActuatorModel(coulomb_friction=0.2), samples=200)
+    outputs = closed_loop_outputs(config, ActuatorModel(coulomb_friction=0.2), samples=200)
     np.testing.assert_array_equal(np.array([o.friction for o in outputs]), 0.0)
-    paper = _run(ControllerConfig(), ActuatorModel(coulomb_friction=0.2), samples=200)
+    paper = closed_loop_outputs(ControllerConfig(), ActuatorModel(coulomb_friction=0.2), samples=200)
     np.testing.assert_array_equal(np.array([o.tau for o in outputs]), np.array([o.tau for o in paper]))
 
 
