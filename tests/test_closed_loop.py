@@ -201,7 +201,8 @@ def test_the_sensed_loop_completes_and_tracks_like_the_ideal_sensor(ideal_and_se
 
 def _testbed_run(name_seed):
     name, seed = name_seed
-    result = run_scenario(name, "testbed", seed=seed, actuators=ActuatorModel.ideal())  # the sensors' part alone
+    # the sensors' part alone: ideal actuators and the paper's law, which predicts no delay
+    result = run_scenario(name, "testbed", seed=seed, actuators=ActuatorModel.ideal(), actuation_delay=0.0)
     return result.error, result.metrics()["rms_position_error_mm"]
 
 
