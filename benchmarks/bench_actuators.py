@@ -35,7 +35,7 @@ EFFECTS = {
 }
 # the controller's options against the effects (empty: the paper's law); "compensated" knows
 # the row's actuation delay and adapts the joints' friction
-CONTROLLERS: dict[str, dict] = {"paper's law": {}, "compensated": {"adapt_friction": True}}
+CONTROLLERS: dict[str, dict] = {"paper's law": {"actuation_delay": 0.0}, "compensated": {"adapt_friction": True}}
 
 
 def _run(job):

@@ -117,11 +117,15 @@ def run_scenario(name: str, setting: str = "testbed", seed: int = 0, plant_param
                  stop_time: float | None = None, actuators: ActuatorModel | None = None,
                  **overrides) -> ClosedLoopResult:
     """One of the paper's scenarios in one of :data:`SETTINGS` (``seed`` selects the noise;
-    ``actuators`` replaces the setting's actuator model)."""
+    ``actuators`` replaces the setting's actuator model, and in the testbed setting the
+    controller then predicts over its delay unless ``actuation_delay`` is given)."""
     if setting not in SETTINGS:
         raise KeyError(f"unknown setting {setting!r}: expected one of {sorted(SETTINGS)}")
     chosen = SETTINGS[setting]
-    config = scenario_config(name, **{**chosen["controller"], **overrides})
+    controller = dict(chosen["controller"])
+    if actuators is not None and controller["actuation_delay"]:
+        controller["actuation_delay"] = actuators.delay
+    config = scenario_config(name, **{**controller, **overrides})
     return run_closed_loop(config, plant_parameters, stop_time, chosen["sensors"].replace(seed=seed),
                            chosen["actuators"] if actuators is None else actuators)
 

@@ -68,10 +68,11 @@ def test_the_earliest_reason_is_reported():
 
 @pytest.mark.slow
 def test_two_periods_of_actuation_delay_make_the_adaptive_loop_run_away():
-    late = run_scenario("adaptive", "testbed", actuators=ActuatorModel.testbed(delay=0.004)).metrics()
+    late = run_scenario("adaptive", "testbed", actuators=ActuatorModel.testbed(delay=0.004),
+                        actuation_delay=0.0).metrics()  # the paper's law
     assert late["status"] == "ran_away" and not late["completed"]
     assert late["ran_away"]["reason"] == "m_hat at its bound 100"
-    on_time = run_scenario("adaptive", "testbed", actuators=ActuatorModel.testbed()).metrics()
+    on_time = run_scenario("adaptive", "testbed", actuators=ActuatorModel.testbed(), actuation_delay=0.0).metrics()
     assert on_time["status"] == "completed" and on_time["ran_away"] is None
 
 

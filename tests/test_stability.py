@@ -162,7 +162,8 @@ def test_the_delay_margin_at_rest_parts_the_decaying_loops_at_rest_from_the_grow
 def _status(delay: float, stop_time: float | None = None) -> str:
     """The direct loop's verdict: the adaptive scenario in the testbed setting with this delay
     (the testbed's sensors, no friction)."""
-    result = run_scenario("adaptive", "testbed", actuators=ActuatorModel(delay=delay), stop_time=stop_time,
+    result = run_scenario("adaptive", "testbed", actuators=ActuatorModel(delay=delay), actuation_delay=0.0,
+                          stop_time=stop_time,
                           implementation="compiled")
     return result.metrics()["status"]
 
