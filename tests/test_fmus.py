@@ -127,7 +127,8 @@ def test_coflex_run_takes_the_testbed_settings_sensor_model_from_a_file(fmus, tm
                                                  rate_noise_rms=1e-4).write(tmp_path / "measured.toml"))
     settings = RunSettings(scenarios=("fixed",), settings=("testbed",), stop_time=0.4, sensors=model, seed=2)
     entry = run_scenarios(fmus, tmp_path / "out", settings, quiet=True)["testbed"]["fixed"]
-    config = scenario_config("fixed", ideal_payload_sensor=False, implementation="compiled")
+    config = scenario_config("fixed", ideal_payload_sensor=False, implementation="compiled",
+                             actuation_delay=ActuatorModel.testbed().delay)  # the testbed setting's controller
     direct = run_closed_loop(config, stop_time=0.4, sensors=model.replace(seed=2),
                              actuators=ActuatorModel.testbed()).metrics()
     default = run_closed_loop(config, stop_time=0.4, sensors=SensorModel.testbed(seed=2),
