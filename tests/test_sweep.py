@@ -27,8 +27,8 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 # a small study: three controllers, one other mu, a coarse sample period with the first (derivative)
 # estimator and torques up to 10 kN m (the plant fails after about 0.3 s: diverged), and a task
 # whose 2 ms communication step exceeds its 1 ms sample period (the controller FMU refuses its
-# first step: recorded as failed), and one whose torques are held at 0.3 N m (saturated from the
-# start: it goes the whole way but ran away)
+# first step: recorded as failed), and one whose torques are held at 0.3 N m (saturated, the
+# adaptation drives m_hat to its bound: it goes the whole way but ran away)
 SMALL = """
 name = "ci"
 save_tables = true
@@ -290,7 +290,7 @@ def test_a_task_that_went_the_whole_way_saturated_ran_away(study):
     starved = rows_by_sweep(study["rows"])["starved"]
     assert starved["status"] == "ran_away"
     assert starved["simulated_time"] == pytest.approx(1.5)
-    assert "at its 0.3 N m limit for 0.5 s" in starved["error"]
+    assert starved["error"].startswith("ran away at ") and "m_hat at its bound 100" in starved["error"]
     assert starved["peak_torque_nm"] == pytest.approx(0.3)
 
 
@@ -341,7 +341,7 @@ def test_resume_skips_finished_tasks(study, fmus, tmp_path):
     out = tmp_path / "resumed"
     shutil.copytree(study["out"], out)
     again = run_study(study["spec"], out, fmus=fmus, progress=False)  # nothing left: no cluster started
-    assert (again.executed, again.skipped) == (0, 6)
+    assert (again.executed, again.skipped) == (0, 7)
     assert read_results(out / "results.parquet") == study["rows"]
 
     journal = out / "journal.jsonl"
@@ -349,7 +349,7 @@ def test_resume_skips_finished_tasks(study, fmus, tmp_path):
     removed = {json.loads(lines[1])["task"], json.loads(lines[4])["task"]}
     journal.write_text("\n".join(line for k, line in enumerate(lines) if k not in (1, 4)) + '\n{"task": "cut of')
     resumed = run_study(study["spec"], out, workers=2, fmus=fmus, progress=False)  # a local cluster
-    assert (resumed.executed, resumed.skipped) == (2, 4)
+    assert (resumed.executed, resumed.skipped) == (2, 5)
     before, after = study["rows"], read_results(out / "results.parquet")
     assert after["task"] == before["task"] and after["status"] == before["status"]
     for i, task in enumerate(before["task"]):
