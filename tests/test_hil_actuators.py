@@ -6,7 +6,6 @@ written from the DBC's numbers and the bus description's scalings) to 1e-9 m."""
 from __future__ import annotations
 
 import threading
-import time
 import uuid
 
 import numpy as np
@@ -39,8 +38,7 @@ def test_the_dbc_emulators_actuators_are_the_direct_loops(controller_fmu):
     try:
         run = HilAdapter(buses[1], protocol, controller_fmu, {"mode": "adaptive"},
                          AdapterSettings(clock="lockstep", deadline=5.0)).run(cycles=CYCLES)
-    finally:
-        time.sleep(0.3)  # the shutdown frames
+    finally:  # run() returns once the drives have confirmed the shutdown
         stop.set()
         thread.join(timeout=10)
         for bus in buses:

@@ -544,8 +544,7 @@ def test_sync_rpdo_acts_at_the_next_sync(one_bus):
     assert status & 0x6F == 0x27 and torque == 0
     assert position == round(devices.plant.outputs().theta[0] / (2 * math.pi) * CPR)
     client.send(0x201, struct.pack("<Hh", 0x0F, 400))
-    time.sleep(0.05)
-    # not on arrival: neither the target nor the torque has changed before the next SYNC
+    # not on arrival (the SDO reads below are answered after the RPDO, by the same reader): neither the target nor the torque has changed before the next SYNC
     assert client.read(node, 0x6071, fmt="<h") == 0 and client.read(node, 0x6077, fmt="<h") == 0
     _, (status, torque) = cycle()  # SYNC 1: the sample before the latched data act
     assert torque == 0
@@ -566,7 +565,7 @@ def test_sync_rpdo_acts_at_the_next_sync(one_bus):
     # a controlword in a synchronous RPDO also waits for the SYNC
     client.write(node, 0x1400, 2, 1, "<B")
     client.send(0x201, struct.pack("<Hh", 0x07, 0))
-    time.sleep(0.05)
+    client.read(node, 0x6041, fmt="<H")  # answered after the RPDO was handled
     assert devices.cia402_state(node) == "operation enabled"
     _, (status, torque) = cycle()
     assert status & 0x6F == 0x27 and devices.cia402_state(node) == "switched on"
@@ -653,7 +652,7 @@ def test_event_driven_tpdos_inhibit_time_and_cia401_interrupt_enable(one_bus):
     assert second.timestamp - first.timestamp >= 0.095
     # the amplifier's factory TPDOs 2 and 3 are event-driven: nothing until 0x6423 is TRUE
     client.sync()
-    time.sleep(0.05)
+    client.read(7, 0x1000, fmt="<I")  # answered after the SYNC (and anything it sends) was handled
     assert client.seen(0x287, start) == [] and client.seen(0x387, start) == []
     client.write(7, 0x6423, 0, 1, "<B")
     assert client.wait(0x287, start) is not None and client.wait(0x387, start) is not None
