@@ -247,6 +247,10 @@ def study(tmp_path_factory, fmus):
         with Client(cluster) as client:
             collectors = client.run(gc.isenabled)
     finally:
+        # Each nanny gets a minute to see its worker process out (dask's own close allows 4 s,
+        # then kills: on a machine loaded by the vcan guest that is a timing, not a crash).
+        for worker in list(cluster.workers.values()):
+            cluster.sync(worker.close, timeout=60)
         cluster.close()
         nanny.removeHandler(records)
         nanny.setLevel(level)
