@@ -318,7 +318,9 @@ def _writer(out: Path, fps: float):
     if suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):
         raise AnimationError(f"output {out}: .mp4 needs the program ffmpeg, which is not installed (or not on "
                              "PATH, see matplotlib's rcParams['animation.ffmpeg_path']); .gif works without it")
-    return animation.PillowWriter(fps=fps) if suffix == ".gif" else animation.FFMpegWriter(fps=fps)
+    # matplotlib annotates fps as int; both writers take any positive frame rate
+    writer = animation.PillowWriter if suffix == ".gif" else animation.FFMpegWriter
+    return writer(fps=fps)  # type: ignore[arg-type]
 
 
 def check_options(exaggeration: float, fps: float, every: int | None) -> None:

@@ -172,7 +172,7 @@ def _delay_margins(args: argparse.Namespace, config, plant, actuators, sensors, 
         print(motion.describe(period) + " (by the verdict along the motion; a run per delay tried)")
     if args.figure:
         top = max(2.0 * (rest.unstable or rest.margin or period), 4 * period)
-        delays = np.linspace(0.0, top, int(round(top / (0.125 * period))) + 1)
+        delays = np.linspace(0.0, top, round(top / (0.125 * period)) + 1)
         label = f"{args.scenario}, {config.estimator}" + (", ideal payload sensor" if config.ideal_payload_sensor
                                                           else "")
         stability.plot_delay({label: (delays.tolist(), stability.rest_radii(config, delays, plant, actuators), rest)},

@@ -17,7 +17,6 @@ from coflex.plant import ActuatorModel, Plant, PlantError, SensorModel, Sensors,
 from coflex.plant.parameters import PlantParameters
 from coflex.plant.testbed import ACTUATION_DELAY, HOLD_TIME, LOAD_SHARE_BALANCED, LOAD_SHARE_SECOND
 
-
 # The two settings every scenario runs in: the paper's simulations (the true payload pose and
 # rate fed back, exact signals, ideal actuators, the paper's law) and the testbed's (the pose
 # and rate estimated from encoders and gauges, with testbed.md's sensor and actuator

@@ -26,16 +26,31 @@ window's start to the end of the run (finite-time exponents). docs/stability.md 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import scipy.linalg
 
-from coflex.controller import Controller, ControllerConfig, ControllerError, Measurements, true_payload_parameters
+from coflex.controller import (
+    Controller,
+    ControllerConfig,
+    ControllerError,
+    Measurements,
+    true_payload_parameters,
+)
 from coflex.controller import estimation as estimation_module
 from coflex.controller.law import S_A_HAT, S_ESTIMATOR
 from coflex.controller.trajectory import CircleTrajectory
-from coflex.plant import ActuatorModel, Plant, PlantError, PlantState, SensorModel, Sensors, default_parameters
+from coflex.plant import (
+    ActuatorModel,
+    Plant,
+    PlantError,
+    PlantState,
+    SensorModel,
+    Sensors,
+    default_parameters,
+)
 from coflex.plant.parameters import PlantParameters
 from coflex.plant.plant import DUE_TOLERANCE
 
@@ -70,7 +85,7 @@ class StabilityPoint:
     """
 
     time: float
-    a_hat: tuple[float, float, float, float]
+    a_hat: tuple[float, ...]  # the four estimates
     spectral_radius: float  # over the non-neutral modes
     modes: tuple[Mode, ...]  # least stable first
     neutral_modes: int
@@ -581,6 +596,7 @@ def _chart_jacobian(plant: Plant, old) -> np.ndarray:
     (central differences through :meth:`plant.Plant.set_chart`)."""
     n = plant.dof
     current = plant.get_state()
+    assert current.chart is not None, "a flexible plant always has a chart"
     plant.set_chart(old.pivot)
     before = plant.get_state()
     steps = np.array([_STEP_POSE] * 3 + [_STEP_ELASTIC] * (n - 3) + [_STEP_RATE] * n)
@@ -642,7 +658,8 @@ def analyze(config: ControllerConfig, times=None, plant_parameters: PlantParamet
     window_samples = max(1, round(length / period))
     frozen = {max(1, round(t / period)) for t in times}
     spans: list[tuple[int, int, _Product, _Product]] = []  # each window's (start, stop, held, whole)
-    held = whole = None
+    held: _Product | None = None
+    whole: _Product | None = None
     started, maps = 0, None
     k = 0
     try:
@@ -661,7 +678,7 @@ def analyze(config: ControllerConfig, times=None, plant_parameters: PlantParamet
                     maps = (loop.matrix[np.ix_(keep, keep)], loop.matrix, keep)
             if k == count:
                 break
-            if held is None:
+            if held is None or whole is None:
                 held, whole = _Product.identity(len(maps[0])), _Product.identity(len(maps[1]))
             chart = plant.chart
             plant.step(period, measure.actuate(controller.step_flat(inputs)[:6]))
@@ -683,7 +700,7 @@ def analyze(config: ControllerConfig, times=None, plant_parameters: PlantParamet
                 started = k
     except (PlantError, ControllerError) as failure:  # the loop's own error, kept in the report
         report.error = f"the run ended at t = {k * period:.3f} s: {failure}"
-        if held is not None and k > started:
+        if held is not None and whole is not None and k > started:
             spans.append((started, k, held, whole))
     # from each window's start to the end: the later windows' products after its own
     end = spans[-1][1] if spans else 0
@@ -984,8 +1001,8 @@ def delay_margin_along_motion(config: ControllerConfig, plant_parameters: PlantP
     return DelayMargin("along the motion", low, high, tried)
 
 
-def plot_delay(curves: dict[str, tuple[list[float], list[float], DelayMargin | None]], path, period: float,
-               motion: dict[str, DelayMargin] | None = None, styles: dict[str, dict] | None = None) -> None:
+def plot_delay(curves: Mapping[str, tuple[list[float], list[float], DelayMargin | None]], path, period: float,
+               motion: Mapping[str, DelayMargin] | None = None, styles: dict[str, dict] | None = None) -> None:
     """Stability at rest against the actuation delay: each curve's growth rate
     ln(spectral radius) / period of the feedback loop at rest (label -> (delays s, radii,
     its margin at rest)), the margins marked (a circle at rest; a triangle along the motion,
@@ -1005,9 +1022,10 @@ def plot_delay(curves: dict[str, tuple[list[float], list[float], DelayMargin | N
         if margin is not None and margin.margin is not None:
             ax.plot([1e3 * margin.margin], [0.0], "o", color=colour, ms=7, mfc="none", mew=1.2)
             ax.axvline(1e3 * margin.margin, color=colour, lw=0.7, ls=":")
-        if motion and motion.get(label) is not None and motion[label].margin is not None:
+        along = (motion or {}).get(label)
+        if along is not None and along.margin is not None:
             filled = style["linestyle"] in ("-", "solid")  # hollow beside a dashed curve
-            ax.plot([1e3 * motion[label].margin], [0.0], "v", color=colour, ms=8, mew=1.6,
+            ax.plot([1e3 * along.margin], [0.0], "v", color=colour, ms=8, mew=1.6,
                     mfc=colour if filled else "none")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_yscale("symlog", linthresh=1.0)
@@ -1038,7 +1056,7 @@ def delay_figure(path, scenarios=("pd", "fixed", "adaptive", "adaptive_c1_0.25")
             config = scenario_config(name, **SETTINGS[setting]["controller"])
             label = f"{name}, {setting}"
             styles[label] = {"color": f"C{k}", "linestyle": "-" if setting == settings[0] else "--"}
-            delays = np.linspace(0.0, max_delay, int(round(max_delay / (0.125 * config.sample_period))) + 1)
+            delays = np.linspace(0.0, max_delay, round(max_delay / (0.125 * config.sample_period)) + 1)
             rest = delay_margin_at_rest(config)
             curves[label] = (delays.tolist(), rest_radii(config, delays), rest)
             margins[label] = {"at rest": rest}

@@ -171,7 +171,7 @@ class Controller:
 
 
 def _raise_not_finite(inputs: np.ndarray, ideal: bool) -> None:
-    names = (("theta", I_THETA, 6), ("omega", I_OMEGA, 6), ("strain", I_STRAIN, 8))
+    names: tuple[tuple[str, int, int], ...] = (("theta", I_THETA, 6), ("omega", I_OMEGA, 6), ("strain", I_STRAIN, 8))
     if ideal:
         names += (("payload_pose", I_POSE, 3), ("payload_rate", I_RATE, 3))
     for name, start, size in names:

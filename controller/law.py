@@ -35,8 +35,13 @@ from ..plant import testbed
 from ..plant.kinematics import flatten, forward, take
 from ..plant.model import build_model
 from . import estimation, friction, payload_model, prediction
-from .config import (FRICTION_REGRESSORS, ControllerConfig, adaptation_gain, feedback_gain,
-                     true_payload_parameters)
+from .config import (
+    FRICTION_REGRESSORS,
+    ControllerConfig,
+    adaptation_gain,
+    feedback_gain,
+    true_payload_parameters,
+)
 from .estimation import E_PREVIOUS, E_STARTED, EstimatorParameters, arm_order, estimate, unpack_estimator
 from .payload_model import body_rate_map_into, regressor_into
 from .prediction import HISTORY, predict_joint_rates, remember

@@ -60,7 +60,7 @@ def report(results: Path | str, figures: Sequence[Figure], out: Path | str | Non
             groups.setdefault(tuple(data[g][i] for g in figure.group), []).append(i)
         fig, axes = plt.subplots(len(figure.metrics), 1, figsize=(7.5, 2.3 * len(figure.metrics) + 1.4),
                                  sharex=True, squeeze=False)
-        handles = []
+        handles: list = []
         failed = 0
         for ax, metric in zip(axes[:, 0], figure.metrics):
             handles = []

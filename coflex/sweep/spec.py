@@ -198,7 +198,7 @@ class Sweep:
         import numpy as np
 
         rng = np.random.default_rng(self.seed)
-        draws = [{a.parameter: a.draw(rng) for a in random} for _ in range(self.samples)]
+        draws = [{a.parameter: a.draw(rng) for a in random} for _ in range(self.samples or 0)]
         return [({**point, **draw}, k) for point in grid for k, draw in enumerate(draws)]
 
 
@@ -264,7 +264,7 @@ class Figure:
             problems.append(f"{label}: title = {title!r}: expected a string")
         if problems:
             raise SpecError(problems)
-        return cls(file, x, tuple(metrics), tuple(group), dict(where), title, **flags,
+        return cls(str(file), str(x), tuple(metrics), tuple(group), dict(where), title, **flags,
                    marks=tuple(float(m) for m in marks))
 
 
@@ -396,7 +396,7 @@ class StudySpec:
         figures = _parse_report(data.get("report", []), kept, problems)
         if problems:
             raise SpecError(problems, source)
-        spec = cls(name, scenario, settings, tuple(sweeps), tuple(kept), save_tables, tuple(figures), source)
+        spec = cls(str(name), scenario, settings, tuple(sweeps), tuple(kept), save_tables, tuple(figures), source)
         try:
             spec.tasks()
         except SpecError as error:
@@ -405,7 +405,7 @@ class StudySpec:
 
     def tasks(self, fmus: FmuSource | None = None, tables: Path | str | None = None) -> list[Task]:
         """Every run of the study, in order; ``tables`` is where full result tables go."""
-        tasks = []
+        tasks: list[Task] = []
         for sweep in self.sweeps:
             for values, sample in sweep.points():
                 merged = {**self.settings, **values}
