@@ -133,3 +133,29 @@ def test_without_a_c_compiler_the_build_says_what_to_install(monkeypatch, tmp_pa
     monkeypatch.delenv("CC", raising=False)
     with pytest.raises(NativeBuildError, match=r"no C compiler found .* install one \(Debian: apt-get install gcc\)"):
         compiler()
+
+
+def test_a_python_error_at_instantiation_names_its_cause_first_and_is_never_cut(host, unpacked, tmp_path):
+    """A slave that cannot import a module, unpacked under a path so long that its traceback
+    runs to several kilobytes: the log's first line is the call and the exception ("No module
+    named ..."), and the whole traceback follows to its last line (the runtime once cut every
+    message at 1024 characters, in the middle of a file path)."""
+    import shutil
+
+    deep = tmp_path.joinpath(*[f"folder_{k:02d}_" + "x" * 40 for k in range(40)])
+    copy = deep / "Plant"
+    shutil.copytree(unpacked["Plant"], copy)
+    module = (copy / "resources" / "slavemodule.txt").read_text().strip()
+    script = copy / "resources" / f"{module}.py"
+    script.write_text(script.read_text() + "\nimport coflex_no_such_module\n")
+    description = read_model_description(str(copy))
+    (tmp_path / "plan.txt").write_text(f"fmu Plant {copy} Plant {description.guid}\nrun 0.0 0.002 1 1\n")
+    completed = subprocess.run([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], check=False, env={},
+                               capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 1, completed.stderr
+    logged = completed.stderr[completed.stderr.index("[Plant] Error"):]
+    first, *rest = logged.splitlines()
+    assert first == ("[Plant] Error logStatusError: fmi2Instantiate: ModuleNotFoundError: "
+                     "No module named 'coflex_no_such_module'"), first
+    assert len(logged) > 2000 and str(script) in logged  # the traceback, whole, with the long path
+    assert rest[-3] == "ModuleNotFoundError: No module named 'coflex_no_such_module'", rest[-3:]  # its end

@@ -85,14 +85,23 @@ static void emit(const Component *c, fmi2Status status, const char *category, co
     free(escaped);
 }
 
+/* emit() of a printf-formatted message, whatever its length (a traceback is never cut). */
 static void emitf(const Component *c, fmi2Status status, const char *category, const char *format, ...)
 {
-    char message[1024];
-    va_list args;
+    va_list args, again;
     va_start(args, format);
-    vsnprintf(message, sizeof message, format, args);
+    va_copy(again, args);
+    int length = vsnprintf(NULL, 0, format, args);
     va_end(args);
-    emit(c, status, category, message);
+    char *message = length >= 0 ? malloc((size_t)length + 1) : NULL;
+    if (message != NULL) {
+        vsnprintf(message, (size_t)length + 1, format, again);
+        emit(c, status, category, message);
+        free(message);
+    } else {
+        emit(c, status, category, format); /* out of memory: the message's pattern at least */
+    }
+    va_end(again);
 }
 
 /* -- Python errors and the slave's messages (the GIL held) --------------------------------- */
@@ -103,23 +112,37 @@ static fmi2Status python_error(const Component *c, const char *call)
     PyObject *type, *value, *traceback;
     PyErr_Fetch(&type, &value, &traceback);
     PyErr_NormalizeException(&type, &value, &traceback);
-    PyObject *text = NULL;
+    PyObject *cause = NULL, *text = NULL;
     PyObject *module = PyImport_ImportModule("traceback");
     if (module != NULL && type != NULL) {
+        PyObject *empty = PyUnicode_FromString("");
+        /* the exception itself first (what is wrong: "ModuleNotFoundError: No module named
+           'numba'"), then where: the whole traceback */
+        PyObject *only = PyObject_CallMethod(module, "format_exception_only", "OO", type, value ? value : Py_None);
         PyObject *lines = PyObject_CallMethod(module, "format_exception", "OOO", type,
                                               value ? value : Py_None, traceback ? traceback : Py_None);
-        if (lines != NULL) {
-            PyObject *empty = PyUnicode_FromString("");
-            if (empty != NULL) text = PyUnicode_Join(empty, lines);
-            Py_XDECREF(empty);
-            Py_DECREF(lines);
-        }
+        if (empty != NULL && only != NULL) cause = PyUnicode_Join(empty, only);
+        if (empty != NULL && lines != NULL) text = PyUnicode_Join(empty, lines);
+        Py_XDECREF(empty);
+        Py_XDECREF(only);
+        Py_XDECREF(lines);
     }
     Py_XDECREF(module);
     PyErr_Clear(); /* anything formatting itself raised */
-    const char *utf8 = text ? PyUnicode_AsUTF8(text) : NULL;
-    emitf(c, fmi2Error, "logStatusError", "%s: Python exception: %s", call, utf8 ? utf8 : "(no description)");
+    const char *first = cause ? PyUnicode_AsUTF8(cause) : NULL;
     PyErr_Clear();
+    const char *utf8 = text ? PyUnicode_AsUTF8(text) : NULL;
+    PyErr_Clear();
+    /* its first line that is not a location (a SyntaxError's "  File ..." lines come first) */
+    while (first != NULL && first[0] == ' ') {
+        const char *next = strchr(first, '\n');
+        first = next ? next + 1 : NULL;
+    }
+    if (first == NULL || first[0] == '\0') first = "Python exception";
+    int first_length = (int)strcspn(first, "\n");
+    emitf(c, fmi2Error, "logStatusError", "%s: %.*s\nPython exception: %s", call, first_length, first,
+          utf8 ? utf8 : "(no traceback)");
+    Py_XDECREF(cause);
     Py_XDECREF(text);
     Py_XDECREF(type);
     Py_XDECREF(value);
