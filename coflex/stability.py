@@ -40,7 +40,7 @@ from coflex.controller import (
     true_payload_parameters,
 )
 from coflex.controller import estimation as estimation_module
-from coflex.controller.law import S_A_HAT, S_ESTIMATOR
+from coflex.controller.law import S_ESTIMATOR, state_offsets
 from coflex.controller.trajectory import CircleTrajectory
 from coflex.plant import (
     ActuatorModel,
@@ -57,6 +57,7 @@ from coflex.plant.plant import DUE_TOLERANCE
 from .closed_loop import HOLD_TIME
 
 NEUTRAL_TOLERANCE = 1e-9  # |lambda - 1| below this: a neutral (parameter) mode
+ADAPTED = ("a_hat", "friction")  # the adapted estimates: held, the loop is the feedback loop alone
 # central-difference steps: plant positions (m, rad; modal q in m), rates, torques, measurements
 _STEP_POSE, _STEP_ELASTIC, _STEP_RATE, _STEP_TORQUE = 1e-7, 1e-8, 1e-6, 1e-3
 _STEP_INPUTS = np.array([1e-7] * 6 + [1e-6] * 6 + [1e-9] * 8 + [1e-7] * 3 + [1e-6] * 3)
@@ -308,13 +309,23 @@ def _plant_linearization(plant: Plant, tau: np.ndarray):
 
 
 def _controller_states(controller: Controller) -> tuple[np.ndarray, tuple[tuple[str, slice], ...]]:
-    """Indices of the controller's state that the linearization perturbs, and their groups."""
+    """Indices of the controller's state that the linearization perturbs, and their groups: every
+    part the next sample reads (the prediction's memory with an actuation delay, the friction
+    estimates when they adapt)."""
     config = controller.config
     modes = controller.parameters.estimator.arms[0].tip_phi.shape[1]
-    indices, groups = [], []
+    offsets = state_offsets(controller.parameters)
+    indices: list[int] = []
+    groups: list[tuple[str, slice]] = []
+
+    def add(name: str, part: slice) -> None:
+        groups.append((name, slice(len(indices), len(indices) + part.stop - part.start)))
+        indices.extend(range(part.start, part.stop))
+
     if config.mode == "adaptive":
-        indices += list(range(S_A_HAT, S_A_HAT + 4))
-        groups.append(("a_hat", slice(0, 4)))
+        add("a_hat", offsets["a_hat"])
+        if config.adapt_friction:
+            add("friction", offsets["friction"])
     start = len(indices)
     if config.estimator == "observer":
         first = S_ESTIMATOR + estimation_module.E_OBSERVER
@@ -324,6 +335,10 @@ def _controller_states(controller: Controller) -> tuple[np.ndarray, tuple[tuple[
         first = S_ESTIMATOR + estimation_module.E_PREVIOUS
         indices += list(range(first, first + 8 * modes))
         groups.append(("rate filter", slice(start, start + 8 * modes)))
+    if config.actuation_delay > 0.0:  # the prediction over the delay (controller/prediction.py)
+        add("previous rates", offsets["rates"])
+        add("free acceleration", offsets["free"])
+        add("torques given", offsets["torques"])
     return np.array(indices, dtype=int), tuple(groups)
 
 
@@ -493,30 +508,30 @@ def modes_of(loop: LinearizedLoop) -> tuple[list[Mode], int]:
     return found, neutral
 
 
-def _without(loop: LinearizedLoop, name: str) -> LinearizedLoop:
-    """The map without the states of group ``name``. For "a_hat": the loop with a_hat held at
-    its value (the adaptation's rows dropped; the torques and every other state's update read
-    a_hat before this sample's adaptation step, so the rest of the map is the feedback loop's
-    own, and its eigenvalues are the held loop's)."""
-    keep = _keep(loop, name)
+def _without(loop: LinearizedLoop, names: tuple[str, ...]) -> LinearizedLoop:
+    """The map without the states of groups ``names``. For :data:`ADAPTED`: the loop with the
+    estimates held at their values (the adaptation's rows dropped; the torques and every other
+    state's update read the estimates before this sample's adaptation step, so the rest of the
+    map is the feedback loop's own, and its eigenvalues are the held loop's)."""
+    keep = _keep(loop, names)
     position = np.cumsum(keep) - 1
     groups = tuple((g, slice(int(position[sl.start]), int(position[sl.stop - 1]) + 1))
-                   for g, sl in loop.groups if g != name)
+                   for g, sl in loop.groups if g not in names)
     return LinearizedLoop(loop.matrix[np.ix_(keep, keep)], groups, loop.period, loop.controller_indices,
                           loop.delay, loop.transit)
 
 
-def _keep(loop: LinearizedLoop, name: str) -> np.ndarray:
+def _keep(loop: LinearizedLoop, names: tuple[str, ...]) -> np.ndarray:
     keep = np.ones(loop.matrix.shape[0], dtype=bool)
     for group, sl in loop.groups:
-        if group == name:
+        if group in names:
             keep[sl] = False
     return keep
 
 
 def _point(loop: LinearizedLoop, controller: Controller) -> StabilityPoint:
     modes, neutral = modes_of(loop)
-    held_modes = modes_of(_without(loop, "a_hat"))[0] if controller.config.mode == "adaptive" else modes
+    held_modes = modes_of(_without(loop, ADAPTED))[0] if controller.config.mode == "adaptive" else modes
     held_radius = held_modes[0].magnitude if held_modes else 0.0
     return StabilityPoint(time=controller.time, a_hat=tuple(float(a) for a in controller.a_hat),
                           spectral_radius=modes[0].magnitude if modes else 0.0, modes=tuple(modes),
@@ -674,7 +689,7 @@ def analyze(config: ControllerConfig, times=None, plant_parameters: PlantParamet
                     if progress is not None:
                         progress(report.points[-1])
                 if k % stride == 0 or maps is None:
-                    keep = _keep(loop, "a_hat")
+                    keep = _keep(loop, ADAPTED)
                     maps = (loop.matrix[np.ix_(keep, keep)], loop.matrix, keep)
             if k == count:
                 break
@@ -951,7 +966,7 @@ def rest_radii(config: ControllerConfig, delays, plant_parameters: PlantParamete
 
 
 def _held_radius(loop: LinearizedLoop) -> float:
-    keep = _keep(loop, "a_hat")
+    keep = _keep(loop, ADAPTED)
     values = np.linalg.eigvals(loop.matrix[np.ix_(keep, keep)])
     # a neutral mode (|lambda - 1| tiny) is a parameter's held in a controller without the a_hat group
     values = values[np.abs(values - 1.0) >= NEUTRAL_TOLERANCE]

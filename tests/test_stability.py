@@ -24,8 +24,9 @@ from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 
 
 def _at_rest(config: ControllerConfig):
-    """Plant and controller at rest in the hold after the motion (an equilibrium)."""
-    plant = Plant(default_parameters(modes_per_beam=2))
+    """Plant and controller at rest in the hold after the motion (an equilibrium); the plant's
+    actuators as late as the controller predicts."""
+    plant = Plant(default_parameters(modes_per_beam=2), ActuatorModel(delay=config.actuation_delay))
     controller = Controller(config)
     state = controller.get_state()
     state[4] = round(21.0 / config.sample_period)
@@ -46,6 +47,9 @@ CASES = {
     "derivative, m_hat 70 kg: grows": (_held(70.0, estimator="derivative"), lambda m: m.frequency_hz > 249.0),
     # the observer: arm 2's first flexible mode of the chain decays
     "observer, m_hat 15.7 kg: decays": (_held(15.7), lambda m: 6.0 < m.frequency_hz < 10.0),
+    # the same, one period late and predicted over (the prediction's memory is part of the loop)
+    "observer, 2 ms late, predicted: decays": (_held(15.7, actuation_delay=0.002),
+                                              lambda m: 6.0 < m.frequency_hz < 10.0),
 }
 
 
