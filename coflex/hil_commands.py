@@ -16,6 +16,9 @@ from coflex.fmus.plant_fmu import default as plant_default
 
 from .closed_loop import SCENARIOS, scenario_stop_time
 
+RPDO_TIMINGS = ("sync", "arrival")  # hil.cia402.emulator.RPDO_TIMINGS, without importing the CAN stack
+RPDO_TIMING_DEFAULT = "sync"
+
 
 def _protocol(args: argparse.Namespace):
     from coflex.hil import Protocol
@@ -53,6 +56,17 @@ def _cia402_buses(args: argparse.Namespace):
     return description, buses, channels
 
 
+def _envelope(args: argparse.Namespace):
+    """The safety envelope of --envelope FILE (default: the testbed's), or None with --no-envelope."""
+    from coflex.hil.supervisor import Envelope
+
+    if args.no_envelope:
+        if args.envelope:
+            raise ValueError("--envelope FILE and --no-envelope: give one of them")
+        return None
+    return Envelope.load(args.envelope) if args.envelope else Envelope()
+
+
 def _hil(args: argparse.Namespace) -> int:
     from coflex.hil import AdapterSettings, HilAdapter, open_bus
     from coflex.hil.realtime import LatencySettings
@@ -61,6 +75,13 @@ def _hil(args: argparse.Namespace) -> int:
         raise ValueError(f"scenario {args.scenario!r}: expected one of {sorted(SCENARIOS)}")
     if not args.rate > 0:
         raise ValueError(f"rate = {args.rate} Hz: must be > 0")
+    if args.dry_run_time is not None and not args.dry_run:
+        raise ValueError("--dry-run-time S goes with --dry-run")
+    if args.sensors_out is not None and not args.dry_run:
+        raise ValueError("--sensors-out FILE goes with --dry-run")
+    dry_time = 2.0 if args.dry_run_time is None else args.dry_run_time
+    if args.dry_run and not dry_time > 0:
+        raise ValueError(f"--dry-run-time {dry_time!r} s: must be > 0")
     protocol = None if args.protocol == "cia402" else _protocol(args)
     channel = None if protocol is None else _channel(args)  # checked before anything is built
     try:
@@ -70,9 +91,12 @@ def _hil(args: argparse.Namespace) -> int:
     latency = LatencySettings(pm_qos=not args.no_pm_qos, priority=args.priority, cpus=cpus,
                               lock_memory=args.lock_memory)
     settings = AdapterSettings(period=1.0 / args.rate, clock=args.clock, deadline=args.deadline,
-                               max_missed=args.max_missed, latency=latency, ready_timeout=args.ready_timeout)
+                               max_missed=args.max_missed, latency=latency, ready_timeout=args.ready_timeout,
+                               envelope=_envelope(args), stop=args.stop.replace("-", "_"))
     out = Path(args.out)
-    if args.controller_fmu:
+    if args.dry_run:
+        fmu = None
+    elif args.controller_fmu:
         fmu = Path(args.controller_fmu)
     else:
         from coflex.fmus.build import build_fmus
@@ -80,11 +104,11 @@ def _hil(args: argparse.Namespace) -> int:
         fmu = build_fmus(out / "fmus")["Controller"]
     parameters = {**SCENARIOS[args.scenario], "omega_c": args.omega_c, "mu": args.mu,
                   "implementation": args.controller_implementation}
-    stop_time = args.stop_time if args.stop_time is not None else scenario_stop_time()
+    stop_time = dry_time if args.dry_run else args.stop_time if args.stop_time is not None else scenario_stop_time()
     if not args.quiet:  # the adapter logs every 5 s of waiting for the drives
         logging.basicConfig(format="coflex hil: %(message)s", level=logging.WARNING)
-        logging.getLogger("coflex.hil.adapter").setLevel(logging.INFO)
-        logging.getLogger("coflex.hil.cia402.master").setLevel(logging.INFO)
+        for name in ("coflex.hil.adapter", "coflex.hil.loop", "coflex.hil.cia402.master"):
+            logging.getLogger(name).setLevel(logging.INFO)
     if protocol is None:
         from coflex.hil.cia402.adapter import Cia402Adapter
 
@@ -93,8 +117,9 @@ def _hil(args: argparse.Namespace) -> int:
             print(f"waiting up to {args.ready_timeout:g} s for the nodes of {description.path.name} on "
                   f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())}", flush=True)
         try:
-            run = Cia402Adapter(buses, description, fmu, parameters, settings,
-                                reset_faults=args.reset_faults).run(stop_time=stop_time)
+            adapter = Cia402Adapter(buses, description, fmu, parameters, settings, reset_faults=args.reset_faults,
+                                    dry_run=args.dry_run)
+            run = adapter.run(stop_time=stop_time)
         finally:
             for bus in buses.values():
                 bus.shutdown()
@@ -106,7 +131,7 @@ def _hil(args: argparse.Namespace) -> int:
         bus = open_bus(args.interface, channel, args.bitrate, protocol.fd, args.data_bitrate)
         try:
             adapter = HilAdapter(bus, protocol, fmu, parameters, settings,
-                                 traffic_log=args.log if args.log else out / "traffic.asc")
+                                 traffic_log=args.log if args.log else out / "traffic.asc", dry_run=args.dry_run)
             run = adapter.run(stop_time=stop_time)
         finally:
             bus.shutdown()
@@ -115,73 +140,102 @@ def _hil(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(run.summary.text())
         print(f"per-cycle table {csv}, summary {summary}{log_note}")
+    if args.dry_run:
+        return _dry_run_result(args, adapter.loop.report, run.summary, out)
     return 0 if run.summary.stop_reason == "completed" else 1
 
 
-def _emulate_cia402(args: argparse.Namespace, faults, sensors, stop: threading.Event) -> int:
-    """The CANopen nodes until a signal, --max-cycles SYNCs, or --idle-timeout s without one."""
-    import time
-
-    from coflex.hil.cia402 import Cia402Emulator
-    from coflex.plant import Plant, default_parameters
-
-    description, buses, channels = _cia402_buses(args)
-    try:
-        emulator = Cia402Emulator(buses, description, Plant(default_parameters(modes_per_beam=args.modes_per_beam),
-                                                            _actuators(args)),
-                                  sensors, period=1.0 / args.rate, faults=tuple(faults), clock=args.clock)
-        emulator.start()
-        if not args.quiet:
-            print(f"emulating the nodes of {description.path.name} on "
-                  f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())} ({args.clock}, "
-                  f"{args.rate:g} Hz)", flush=True)
-        last, seen = time.monotonic(), 0
-        while not stop.is_set() and (args.max_cycles is None or emulator.cycle < args.max_cycles):
-            stop.wait(0.05)
-            if emulator.cycle != seen:
-                last, seen = time.monotonic(), emulator.cycle
-            elif args.idle_timeout is not None and seen and time.monotonic() - last > args.idle_timeout:
-                break
-        emulator.stop()
-    finally:
-        for bus in buses.values():
-            bus.shutdown()
+def _dry_run_result(args: argparse.Namespace, report, summary, out: Path) -> int:
+    """The dry run's checks on the terminal and its sensor model in --sensors-out (default
+    OUT/sensors.toml), written when the run completed; 0 when it completed and passed."""
+    if summary.stop_reason != "completed":
+        return 1
+    path = Path(args.sensors_out) if args.sensors_out else out / "sensors.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    report.sensor_model().write(path, comment=(
+        f"coflex hil --dry-run: {report.samples} samples at {args.rate:g} Hz over {summary.protocol}, "
+        f"the drives disabled; the gauges' zero offsets and every joint rate's and gauge's noise RMS measured, "
+        f"the rest testbed.md's" + ("" if report.passed else "\nTHE DRY RUN'S CHECKS FAILED: "
+                                    + "; ".join(report.problems))))
     if not args.quiet:
-        print(json.dumps({"cycles": emulator.cycle, "plant_time": emulator.plant.time,
-                          "states": {f"joint{d.spec.joint}": d.state.value for d in emulator.drives}}, indent=1))
-    return 0
+        for problem in report.problems:
+            print(f"dry run: {problem}")
+        print(f"dry run {'passed' if report.passed else 'FAILED'}: {report.samples} samples; sensor model {path}")
+    return 0 if report.passed else 1
+
+
+def _sensor_model(args: argparse.Namespace):
+    """--sensors testbed | exact | FILE (a sensor-model TOML, e.g. a dry run's), seeded by --sensor-seed."""
+    from coflex.plant import SensorModel
+
+    if args.sensors == "exact":
+        return SensorModel.exact()
+    if args.sensors == "testbed":
+        return SensorModel.testbed(seed=args.sensor_seed)
+    path = Path(args.sensors)
+    if not path.is_file():
+        raise ValueError(f"--sensors {args.sensors!r}: expected testbed, exact or a sensor-model file")
+    return SensorModel.load(path).replace(seed=args.sensor_seed)
 
 
 def _actuators(args: argparse.Namespace):
-    """The emulated drives' actuator model: ideal, or testbed.md's (one period of delay, joint friction)."""
+    """The emulated drives' actuator model: ideal, or testbed.md's (one period of delay, joint
+    friction). CiA 402 drives that latch at the next SYNC take one period from sample to torque
+    whatever the model: that latching is the delay (an ideal model gets exactly it), never
+    added on top."""
     from coflex.plant import ActuatorModel
 
+    period = 1.0 / args.rate
     if args.actuators == "ideal":
-        return ActuatorModel.ideal()
-    return ActuatorModel.testbed(delay=1.0 / args.rate)
+        latching = args.protocol == "cia402" and args.rpdo_timing == "sync"
+        return ActuatorModel.ideal().replace(delay=period) if latching else ActuatorModel.ideal()
+    return ActuatorModel.testbed(delay=period)
 
 
 def _emulate(args: argparse.Namespace) -> int:
+    """The drives of either protocol on the bus until a signal, --max-cycles cycles or
+    --idle-timeout s without one (hil.link.serve_until)."""
     from coflex.hil import DriveEmulator, Fault, open_bus
-    from coflex.plant import Plant, SensorModel, default_parameters
+    from coflex.hil.link import serve_until
+    from coflex.plant import Plant, default_parameters
 
     faults = [Fault.parse(text) for text in args.fault or []]
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    sensors = SensorModel.exact() if args.sensors == "exact" else SensorModel.testbed(seed=args.sensor_seed)
+    sensors = _sensor_model(args)
+    plant = Plant(default_parameters(modes_per_beam=args.modes_per_beam), _actuators(args))
     if args.protocol == "cia402":
-        return _emulate_cia402(args, faults, sensors, stop)
+        from coflex.hil.cia402 import Cia402Emulator
+
+        description, buses, channels = _cia402_buses(args)
+        where = ", ".join(f"{n} = {args.interface}:{c}" for n, c in channels.items())
+        try:
+            emulator = Cia402Emulator(buses, description, plant, sensors, period=1.0 / args.rate, faults=tuple(faults),
+                                      clock=args.clock, rpdo_timing=args.rpdo_timing)
+            if not args.quiet:
+                print(f"emulating the nodes of {description.path.name} on {where} ({args.clock}, {args.rate:g} Hz, "
+                      f"RPDOs acting {'at the next SYNC' if args.rpdo_timing == 'sync' else 'on arrival'})",
+                      flush=True)
+            serve_until(emulator, stop, args.max_cycles, args.idle_timeout)
+        finally:
+            for bus in buses.values():
+                bus.shutdown()
+        if not args.quiet:
+            print(json.dumps({"cycles": emulator.cycle, "plant_time": emulator.plant.time,
+                              "states": {f"joint{d.spec.joint}": d.state.value for d in emulator.drives}}, indent=1))
+        return 0
+    if args.rpdo_timing != RPDO_TIMING_DEFAULT:
+        raise ValueError("--rpdo-timing is CiA 402's (--protocol cia402): the DBC drives apply a torque as it arrives")
     protocol = _protocol(args)
     bus = open_bus(args.interface, _channel(args), args.bitrate, protocol.fd, args.data_bitrate)
-    emulator = DriveEmulator(bus, protocol, Plant(default_parameters(modes_per_beam=args.modes_per_beam), _actuators(args)),
-                             clock=args.clock, period=1.0 / args.rate, faults=faults,
+    emulator = DriveEmulator(bus, protocol, plant, clock=args.clock, period=1.0 / args.rate, faults=faults,
                              watchdog_cycles=args.watchdog_cycles, sensors=sensors)
     if not args.quiet:
         print(f"emulating {', '.join(protocol.nodes)} on {args.interface}:{_channel(args)} "
               f"({args.clock} clock, {args.rate:g} Hz)", flush=True)
     try:
-        emulator.serve(stop=stop, max_cycles=args.max_cycles, idle_timeout=args.idle_timeout)
+        serve_until(emulator, stop, args.max_cycles, args.idle_timeout)
     finally:
         bus.shutdown()
     snapshot = emulator.snapshot()
@@ -288,6 +342,22 @@ def add_commands(sub) -> None:
     hil.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority 1-99 (default: none)")
     hil.add_argument("--cpus", default=None, help="CPUs to run on, e.g. 1 or 2,3 (default: all)")
     hil.add_argument("--lock-memory", action="store_true", help="mlockall for the run")
+    hil.add_argument("--envelope", default=None, metavar="FILE",
+                     help="the safety envelope, a TOML file of hil.supervisor.Envelope's limits (default: the "
+                          "testbed's, docs/hil.md); a breach ends the run with stop reason envelope")
+    hil.add_argument("--no-envelope", action="store_true", help="no supervision of what the arms do")
+    hil.add_argument("--stop", choices=("brake", "torque-off"), default="brake",
+                     help="how a breach of the envelope is stopped: the braking stop (damping torques from the "
+                          "drives' rates until at rest, the default) or torque-off at once")
+    hil.add_argument("--dry-run", action="store_true",
+                     help="commissioning: the drives stay disabled at zero torque, no controller; every node and "
+                          "signal checked against the initial pose, the gauges' zero offsets and every channel's "
+                          "noise measured and written as a sensor model (--sensors-out)")
+    hil.add_argument("--dry-run-time", type=float, default=None, metavar="S",
+                     help="seconds a dry run samples (default 2)")
+    hil.add_argument("--sensors-out", default=None, metavar="FILE",
+                     help="the dry run's sensor model (TOML; default OUT/sensors.toml), for coflex run --sensors "
+                          "FILE and coflex emulate --sensors FILE")
     hil.add_argument("--quiet", action="store_true")
     hil.set_defaults(run=_hil)
 
@@ -298,12 +368,17 @@ def add_commands(sub) -> None:
                          help="kind[:target][=seconds]@start[+cycles], e.g. drop:ENCODER_ARM1@100+5, with "
                               "--protocol cia402 freeze:joint2@300 (targets joint1-6, amplifier) (repeatable)")
     emulate.add_argument("--modes-per-beam", type=int, default=plant_default("modes_per_beam"))
-    emulate.add_argument("--sensors", choices=("testbed", "exact"), default="testbed",
+    emulate.add_argument("--sensors", default="testbed", metavar="testbed|exact|FILE",
                          help="the encoders, joint rates and gauges as the testbed's (counts, resolution, "
-                              "1 microstrain of noise; the default) or exact")
+                              "1 microstrain of noise; the default), exact, or a sensor-model file (TOML, e.g. "
+                              "the one coflex hil --dry-run writes)")
+    emulate.add_argument("--rpdo-timing", choices=RPDO_TIMINGS, default=RPDO_TIMING_DEFAULT,
+                         help="cia402: synchronous RPDOs act at the next SYNC (sync, CiA 301's: one period from "
+                              f"sample to torque) or on arrival (an idealized drive) (default {RPDO_TIMING_DEFAULT})")
     emulate.add_argument("--sensor-seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     emulate.add_argument("--actuators", choices=("ideal", "testbed"), default="ideal",
-                         help="the drives apply each torque as it arrives on frictionless joints (ideal; the default) "
+                         help="the drives apply each torque as it arrives (with --protocol cia402 and --rpdo-timing "
+                              "sync: at the next SYNC) on frictionless joints (ideal; the default) "
                               "or as the testbed's: one control period after its sample, against 0.1 N m Coulomb and "
                               "0.01 N m s/rad viscous friction per joint")
     emulate.add_argument("--watchdog-cycles", type=int, default=3)

@@ -38,6 +38,7 @@ from .twin import Measurement, PlantTwin
 
 log = logging.getLogger(__name__)
 
+DBC_FAULT_KINDS = tuple(k for k in FAULT_KINDS if k != "invert")  # invert is the CiA 402 emulator's
 DRAIN_FRAMES = 32  # frames taken from the bus before the wall watchdog decides
 
 
@@ -76,7 +77,7 @@ class DriveEmulator:
         self.bus, self.protocol, self.period = bus, protocol, float(period)
         self.timer = timer  # the wall clock, s (a test may replace it)
         self._wall_offset = time.time() - time.perf_counter()  # receive timestamps to perf_counter
-        self.faults = FaultInjector(faults, kinds=FAULT_KINDS, codes=FAULT_CODES, protocol=protocol.path.name,
+        self.faults = FaultInjector(faults, kinds=DBC_FAULT_KINDS, codes=FAULT_CODES, protocol=protocol.path.name,
                                     targets={m.name for m in protocol.database.messages} | set(protocol.nodes))
         for fault in self.faults.faults:
             if fault.kind == "out_of_range":
@@ -93,6 +94,8 @@ class DriveEmulator:
         self._status_cycles = max(1, round(status_period / self.period))
         self._last_sync: float | None = None
         self._stop: threading.Event | None = None  # serve()'s, while it runs
+        self._thread: threading.Thread | None = None  # start()'s serving thread
+        self._stopping_event = threading.Event()
         owner = {}
         for message in protocol.sensor_messages:
             for signal in message.signals:
@@ -132,6 +135,30 @@ class DriveEmulator:
     def clock_slips(self) -> int:
         """Real time: times the plant fell SLIP_AFTER behind the wall clock (a host too slow)."""
         return self.clock.slips
+
+    @property
+    def served(self) -> int:
+        """The cycles served: SYNCs answered whose commands have been applied."""
+        return self.cycle + (1 if self.pending is None else 0)
+
+    # -- lifetime (hil.link.Emulator) -------------------------------------------------------
+    def start(self) -> None:
+        """Serve the bus in a thread of its own (:meth:`serve`) until :meth:`stop`."""
+        if self._thread is not None:
+            raise RuntimeError("the emulator is already serving: stop() it first")
+        self._stopping_event = threading.Event()
+        self._thread = threading.Thread(target=self.serve, kwargs={"stop": self._stopping_event}, daemon=True,
+                                        name="dbc-drive-emulator")
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """End what :meth:`start` began; returns once the serving thread has finished."""
+        thread = self._thread
+        if thread is None:
+            return
+        self._stopping_event.set()
+        thread.join(timeout=timeout)
+        self._thread = None
 
     # -- the serving loop ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,

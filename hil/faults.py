@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import can
 
 FAULT_KINDS = ("drop", "delay", "corrupt", "freeze", "out_of_range", "drive_fault", "not_ready", "silent",
-               "error_frame")
+               "error_frame", "invert")  # invert: a drive applies its torque with the wrong sign (CiA 402)
 UNTARGETED = ("silent", "error_frame")  # the whole bus, not one frame or node
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h: error class "bus off"
 

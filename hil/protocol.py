@@ -19,6 +19,7 @@ import cantools
 from cantools.database.can import Message
 
 from ..plant.signals import ANGLES, RATES, STRAINS, TORQUES
+from .errors import HilError
 
 PROTOCOLS = {
     "classic": Path(__file__).with_name("coflex.dbc"),
@@ -58,7 +59,7 @@ def crc8_sae_j1850(data: bytes | bytearray) -> int:
     return register ^ CRC8_SAE_J1850["xorout"]
 
 
-class ProtocolError(ValueError):
+class ProtocolError(HilError, ValueError):
     """A DBC that lacks what the adapter needs, or a value that cannot be encoded."""
 
 

@@ -1,10 +1,11 @@
-"""The HIL adapter over CANopen: Controller.fmu against CiA 402 drives and a CiA 401 strain
-amplifier, with the DBC adapter's settings, record, summary and stop reasons
-(:mod:`hil.adapter`).
+"""The HIL link over CANopen (:class:`Cia402Link`) and :class:`Cia402Adapter`, the loop of
+:mod:`hil.loop` over it: Controller.fmu against CiA 402 drives and a CiA 401 strain
+amplifier, with the same settings, record, summary, stop reasons and supervisor as the DBC
+protocol's.
 
 Start: configure every node by SDO from what its EDS offers, and enable the drives
 (:class:`~hil.cia402.master.Cia402Master`; a drive found in fault is reset only with
-``reset_faults``), load the controller, start the master's heartbeat. Each cycle: SYNC on
+``reset_faults``), start the master's heartbeat (the loop has loaded the controller before). Each cycle: SYNC on
 every bus, the cycle's TPDOs, one controller step, the RPDOs (enable operation and the target
 torques, limited). A cycle without its complete TPDO set (or with a late frame of an earlier
 cycle mixed in) sends zero torque and steps the controller on the values held. The drives
@@ -27,216 +28,157 @@ signal.
 from __future__ import annotations
 
 import logging
-import math
-import signal
 import struct
-import time
 from pathlib import Path
 
 import can
 import numpy as np
 
-from ..adapter import (
-    CAN_ERR_BUSOFF,
-    TABLE_COLUMNS,
-    AdapterSettings,
-    HilRun,
-    HilSummary,
-    StopReason,
-    _Stop,
-    cycle_count,
-    record_table,
-    stop_of,
-)
-from ..controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
-from ..realtime import LatencyTuning
+from ..errors import Stop
+from ..link import DriveLink
+from ..loop import AdapterSettings, HilLoop, HilRun, HilSummary, StopReason
 from . import profile as p
 from .description import BusDescription
 from .master import Cia402Master, ConfigurationError, LinkError
 
 log = logging.getLogger(__name__)
-_SENSORS = slice(5, 5 + len(INPUT_NAMES))
-_OUTPUTS = slice(_SENSORS.stop, _SENSORS.stop + len(OUTPUT_NAMES))
+CAN_ERR_BUSOFF = 0x040  # linux/can/error.h
 # a drive whose TPDO 1 repeats bit for bit while its velocity adds up to this many encoder
 # counts is frozen: real motion of that much moves the position (velocity rounding included)
 FROZEN_COUNTS = 10
 
 
-class Cia402Adapter:
-    """Runs ``controller_fmu`` against the nodes of ``description`` on ``buses`` (bus name ->
-    python-can bus, opened by the caller)."""
+class Cia402Link(DriveLink):
+    """The nodes of ``description`` on ``buses`` (bus name -> python-can bus, opened by the
+    caller), for :class:`hil.loop.HilLoop`: ``rpdo_timeout_cycles``, each drive's RPDO deadline
+    in periods; ``reset_faults``, whether a drive found in fault is reset at the start."""
 
-    def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None, controller_fmu: Path | str,
-                 controller_parameters: dict | None = None, settings: AdapterSettings | None = None,
-                 cache: Path | None = None, rpdo_timeout_cycles: int = 3, reset_faults: bool = False):
+    def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
+                 settings: AdapterSettings | None = None, rpdo_timeout_cycles: int = 3, reset_faults: bool = False):
         self.description = description or BusDescription.load()
+        self.settings = settings or AdapterSettings()
         self.rpdo_timeout_cycles = rpdo_timeout_cycles
         self.reset_faults = reset_faults
         self.master = Cia402Master(buses, self.description)
-        self.controller_fmu = Path(controller_fmu)
-        self.controller_parameters = dict(controller_parameters or {})
+        self.label = f"cia402 ({self.description.path.name})"
+        self._units = [d.newton_metres_per_unit for d in self.description.drives]
+        self._connected = False
+        self._enabled = True
+        self._sample = None
+
+    def start(self, summary: HilSummary, enable: bool = True) -> None:
+        """Connect, wait for every node, configure from the EDS files, enable (unless a dry
+        run), start the master's heartbeat."""
+        s, master = self.settings, self.master
+        self._summary = summary
+        self._enabled = enable
+        self._words = [p.Command.ENABLE_OPERATION if enable else p.Command.DISABLE_VOLTAGE] * 6
+        timeout = self.description.heartbeat.timeout_ms / 1000.0
+        if s.clock == "lockstep":  # the machine's scheduling, not the bus, paces the heartbeat threads
+            timeout = max(timeout, s.sensor_deadline)
+        self._heartbeat_timeout = timeout
+        self._frozen = _FrozenPositions(self.description, s.period, s.max_missed)
+        master.connect()
+        self._connected = True
+        try:
+            master.wait_ready(s.ready_timeout)
+            master.configure(s.period, self.rpdo_timeout_cycles)
+            summary.watchdogs = {str(n): w for n, w in sorted(master.watchdogs.items())}
+            summary.heartbeat_only = master.heartbeat_only
+            if enable:
+                try:
+                    master.enable(self.reset_faults)
+                finally:
+                    summary.faults_at_start = list(master.faults_at_start)
+        except ConfigurationError as error:
+            raise Stop(StopReason.configuration, str(error)) from error
+        except LinkError as error:
+            raise Stop(StopReason.drives_not_ready, str(error)) from error
+        master.start_heartbeat()
+
+    def sample(self, cycle: int, deadline: float):
+        sample = self._sample = self.master.sample(deadline)
+        if sample is None:
+            return None
+        return np.concatenate((sample.theta, sample.omega, sample.strain))
+
+    def missing(self) -> list[str]:
+        return sorted(f"0x{cob:03X}@{bus}" for bus, cob in self.master.missing)
+
+    def lost(self, missed_in_row: int, deadline: float) -> Exception:
+        return Stop(StopReason.sensor_timeout, f"TPDOs {self.missing()} missing or late for {missed_in_row} "
+                    f"cycles in a row (deadline {1e3 * deadline:.3g} ms after SYNC)")
+
+    def command(self, cycle: int, tau) -> None:
+        self.master.command([round(t / u) for t, u in zip(tau, self._units)], self._words)
+
+    def health(self, cycle: int, fresh: bool) -> None:
+        """EMCY, a bus-off error frame, a drive out of operation enabled (in a dry run: one
+        that is not disabled), an input at its rail, a frozen position, a stale heartbeat: stop."""
+        master = self.master
+        summary = self._summary
+        if len(master.error_frames) > summary.error_frames:
+            summary.error_frames = len(master.error_frames)
+            off = [bus for bus, bits in master.error_frames if bits & CAN_ERR_BUSOFF]
+            if off:
+                raise Stop(StopReason.bus_error, f"the controller on bus {off[0]} reported bus-off")
+        if master.emergencies:
+            node, data = master.emergencies[0]
+            code, register = struct.unpack_from("<HB", data)
+            raise Stop(StopReason.drive_fault, f"EMCY from node {node}: error code 0x{code:04X} "
+                       f"({p.error_name(code)}), error register 0x{register:02X}")
+        sample = self._sample
+        if fresh and sample is not None:
+            expected = p.State.OPERATION_ENABLED if self._enabled else p.State.SWITCH_ON_DISABLED
+            for drive, state in zip(self.description.drives, sample.states):
+                if state is not expected:
+                    raise Stop(StopReason.drive_fault, f"node {drive.node_id} (joint {drive.joint}) "
+                               + ("left operation enabled: " if self._enabled else "not disabled in a dry run: ")
+                               + (state.value if state else "no CiA 402 state"))
+            if sample.rails:
+                raise Stop(StopReason.out_of_range, f"{', '.join(sample.rails)} at the limit of their "
+                           "converter's range")
+            frozen = self._frozen.check(sample)
+            if frozen:
+                raise Stop(StopReason.sensor_timeout, frozen)
+        for node, age in master.heartbeat_ages().items():
+            if age is None or age > self._heartbeat_timeout:
+                what = "no heartbeat yet" if age is None else f"last heartbeat {age:.3f} s ago"
+                raise Stop(StopReason.sensor_timeout, f"node {node}: {what} (timeout {self._heartbeat_timeout:g} s)")
+
+    def shutdown(self, reason: StopReason, cycle: int) -> tuple[bool, list[str]]:
+        """Quick stop with zero torque, switch on disabled, the watchdogs disarmed, NMT
+        pre-operational (:meth:`Cia402Master.shutdown`)."""
+        if not self._connected:
+            return False, ["the master never connected"]
+        problems = self.master.shutdown(self.settings.sensor_deadline)
+        return not problems, problems
+
+    def close(self) -> None:
+        if self._connected:
+            self.master.disconnect()
+            self._connected = False
+
+
+class Cia402Adapter:
+    """Runs ``controller_fmu`` against the nodes of ``description`` on ``buses`` (bus name ->
+    python-can bus, opened by the caller): :class:`hil.loop.HilLoop` over a :class:`Cia402Link`."""
+
+    def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None, controller_fmu: Path | str | None,
+                 controller_parameters: dict | None = None, settings: AdapterSettings | None = None,
+                 cache: Path | None = None, rpdo_timeout_cycles: int = 3, reset_faults: bool = False,
+                 supervisor=None, dry_run: bool = False):
         self.settings = settings or AdapterSettings()
-        self.cache = cache
-        self._interrupted: int | None = None
+        self.link = Cia402Link(buses, description, self.settings, rpdo_timeout_cycles, reset_faults)
+        self.description = self.link.description
+        self.master = self.link.master
+        self.loop = HilLoop(self.link, controller_fmu, controller_parameters, self.settings, cache, supervisor,
+                            dry_run)
 
     def run(self, stop_time: float | None = None, cycles: int | None = None) -> HilRun:
         """Run ``cycles`` control cycles (or up to ``stop_time`` seconds); always ends with the
         drives quick-stopped and disabled, and returns what was recorded even on a fault."""
-        s = self.settings
-        cycles = cycle_count(stop_time, cycles, s.period)
-        summary = HilSummary(protocol=f"cia402 ({self.description.path.name})", period=s.period, clock=s.clock,
-                             controller_parameters=self.controller_parameters)
-        self._summary = summary
-        self._rows = np.full((cycles, len(TABLE_COLUMNS)), np.nan)
-        self._cycle = -1
-        controller = None
-        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-        reason, detail = StopReason.completed, ""
-        tuning = LatencyTuning(s.latency)  # PM QoS, and the scheduler settings asked for, while it runs
-        try:
-            tuning.__enter__()
-            summary.latency_tuning = dict(tuning.applied)
-            self.master.connect()
-            try:
-                self.master.wait_ready(s.ready_timeout)
-                self.master.configure(s.period, self.rpdo_timeout_cycles)
-                summary.watchdogs = {str(n): w for n, w in sorted(self.master.watchdogs.items())}
-                summary.heartbeat_only = self.master.heartbeat_only
-                try:
-                    self.master.enable(self.reset_faults)
-                finally:
-                    summary.faults_at_start = list(self.master.faults_at_start)
-            except ConfigurationError as error:
-                raise _Stop(StopReason.configuration, str(error)) from error
-            except LinkError as error:
-                raise _Stop(StopReason.drives_not_ready, str(error)) from error
-            controller = ControllerLink(self.controller_fmu, s.period, self.controller_parameters, cache=self.cache)
-            summary.controller_guid = controller.guid
-            self.master.start_heartbeat()
-            self._loop(controller, cycles)
-        except (Exception, KeyboardInterrupt) as error:  # noqa: BLE001 - any doubt ends in zero torque
-            reason, detail = stop_of(error)
-        finally:
-            start = time.perf_counter()
-            problems = self.master.shutdown(s.sensor_deadline)
-            summary.shutdown_cycles = math.ceil((time.perf_counter() - start) / s.period)
-            summary.drives_disabled = not problems
-            for problem in problems:
-                summary.faults.append({"cycle": self._cycle, "reason": "shutdown", "detail": problem})
-            self.master.disconnect()
-            tuning.__exit__(None, None, None)
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-            if controller is not None:
-                controller.close()
-        summary.stop_reason, summary.detail = reason.name, detail
-        if reason is not StopReason.completed:
-            summary.faults.append({"cycle": self._cycle, "reason": reason.name, "detail": detail})
-            log.warning("HIL run stopped at cycle %d: %s (%s)", self._cycle, reason.name, detail)
-        rows = self._rows[:max(self._cycle + 1, 0)]
-        table = record_table(rows)
-        summary.judge(table)
-        latency = rows[:, 3][np.isfinite(rows[:, 3])] if len(rows) else np.zeros(0)
-        if latency.size:
-            summary.latency_median_us = float(np.median(latency) * 1e6)
-            summary.latency_p99_us = float(np.percentile(latency, 99) * 1e6)
-            summary.latency_max_us = float(latency.max() * 1e6)
-        return HilRun(table, summary)
-
-    def _on_signal(self, signum, frame) -> None:
-        self._interrupted = signum
-
-    def _loop(self, controller: ControllerLink, cycles: int) -> None:
-        s = self.settings
-        master = self.master
-        drives = self.description.drives
-        units = [d.newton_metres_per_unit for d in drives]
-        limit = s.torque_limit
-        enable = [p.Command.ENABLE_OPERATION] * 6
-        timeout = self.description.heartbeat.timeout_ms / 1000.0
-        if s.clock == "lockstep":  # the machine's scheduling, not the bus, paces the heartbeat threads
-            timeout = max(timeout, s.sensor_deadline)
-        held = None
-        missed_in_row = 0
-        self._frozen = _FrozenPositions(self.description, s.period, s.max_missed)
-        start = time.perf_counter()
-        for k in range(cycles):
-            if self._interrupted is not None:
-                raise _Stop(StopReason.signal, f"signal {signal.Signals(self._interrupted).name}")
-            if s.clock == "realtime":
-                pause = start + k * s.period - time.perf_counter()
-                if pause > 0:
-                    time.sleep(pause)
-            self._cycle = k
-            self._summary.cycles = k + 1
-            row = self._rows[k]
-            row[0], row[1] = k, k * s.period
-            t_sync = time.perf_counter()
-            sample = master.sample(s.sensor_deadline)
-            row[4] = time.perf_counter() - t_sync
-            self._check_node_health(sample, timeout)
-            if sample is not None:
-                held = np.concatenate((sample.theta, sample.omega, sample.strain))
-                missed_in_row = 0
-            else:
-                missed_in_row += 1
-                self._summary.deadline_misses += 1
-                missing = sorted(f"0x{cob:03X}@{bus}" for bus, cob in master.missing)
-                for name in missing:
-                    self._summary.missed_frames[name] = self._summary.missed_frames.get(name, 0) + 1
-                if missed_in_row >= s.max_missed:
-                    raise _Stop(StopReason.sensor_timeout, f"TPDOs {missing} missing or late for {missed_in_row} "
-                                f"cycles in a row (deadline {1e3 * s.sensor_deadline:.3g} ms after SYNC)")
-            tau = [0.0] * 6
-            if held is not None:
-                row[_SENSORS] = held
-                outputs = controller.step(held)
-                row[_OUTPUTS] = outputs
-                commanded = outputs[:6].tolist()
-                if not all(map(math.isfinite, commanded)):
-                    raise _Stop(StopReason.controller_error, f"controller torques not finite: {commanded}")
-                limited = [min(max(x, -limit), limit) for x in commanded]
-                self._summary.clamped_torques += sum(a != b for a, b in zip(limited, commanded))
-                if sample is not None:
-                    tau = limited
-            master.command([round(t / u) for t, u in zip(tau, units)], enable)
-            t_torques = time.perf_counter()
-            row[2], row[3] = float(sample is not None), t_torques - t_sync
-            row[_OUTPUTS.start:_OUTPUTS.start + 6] = tau
-            if sample is not None:
-                self._summary.controlled_cycles += 1
-            if s.clock == "realtime" and t_torques - t_sync > s.period:
-                self._summary.overruns += 1
-
-    def _check_node_health(self, sample, heartbeat_timeout: float) -> None:
-        """EMCY, a bus-off error frame, a drive out of operation enabled, an input at its rail,
-        a frozen position, a stale heartbeat: stop."""
-        master = self.master
-        if len(master.error_frames) > self._summary.error_frames:
-            self._summary.error_frames = len(master.error_frames)
-            off = [bus for bus, bits in master.error_frames if bits & CAN_ERR_BUSOFF]
-            if off:
-                raise _Stop(StopReason.bus_error, f"the controller on bus {off[0]} reported bus-off")
-        if master.emergencies:
-            node, data = master.emergencies[0]
-            code, register = struct.unpack_from("<HB", data)
-            raise _Stop(StopReason.drive_fault, f"EMCY from node {node}: error code 0x{code:04X} "
-                        f"({p.error_name(code)}), error register 0x{register:02X}")
-        if sample is not None:
-            for drive, state in zip(self.description.drives, sample.states):
-                if state is not p.State.OPERATION_ENABLED:
-                    raise _Stop(StopReason.drive_fault, f"node {drive.node_id} (joint {drive.joint}) left operation "
-                                f"enabled: {state.value if state else 'no CiA 402 state'}")
-            if sample.rails:
-                raise _Stop(StopReason.out_of_range, f"{', '.join(sample.rails)} at the limit of their "
-                            "converter's range")
-            frozen = self._frozen.check(sample)
-            if frozen:
-                raise _Stop(StopReason.sensor_timeout, frozen)
-        for node, age in master.heartbeat_ages().items():
-            if age is None or age > heartbeat_timeout:
-                what = "no heartbeat yet" if age is None else f"last heartbeat {age:.3f} s ago"
-                raise _Stop(StopReason.sensor_timeout, f"node {node}: {what} (timeout {heartbeat_timeout:g} s)")
+        return self.loop.run(stop_time, cycles)
 
 
 class _FrozenPositions:

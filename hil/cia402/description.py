@@ -18,12 +18,14 @@ from pathlib import Path
 
 import yaml
 
+from ..errors import HilError
+
 DEFAULT = Path(__file__).with_name("testbed.toml")
 AMPLIFIER_ROLE = "strain amplifier"
 JOINT_ROLES = tuple(f"joint {n}" for n in range(1, 7))
 
 
-class BusDescriptionError(ValueError):
+class BusDescriptionError(HilError, ValueError):
     """A bus description that cannot describe the testbed; the message lists every problem."""
 
 

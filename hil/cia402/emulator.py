@@ -12,7 +12,8 @@ stalls while its heartbeat thread goes on beating.
 The parts it shares with the DBC emulator (:mod:`hil.emulator`): the drive model
 (:class:`hil.twin.PlantTwin`), the clock (:mod:`hil.clock`) and the fault injector
 (:mod:`hil.faults`: drop, delay, freeze, out_of_range, drive_fault, not_ready, silent,
-error_frame, each on ``joint1`` .. ``joint6`` or ``amplifier``).
+error_frame, each on ``joint1`` .. ``joint6`` or ``amplifier``; invert, a drive that applies
+its torque with the wrong sign while reporting the torque it was told).
 
 RPDO timing (``rpdo_timing``): ``sync``, CiA 301's for a synchronous RPDO, latches each
 drive's target torque at the next SYNC, so the torque computed from the sample of SYNC k acts
@@ -52,7 +53,8 @@ from . import profile as p
 from .description import Amplifier, BusDescription, Drive
 from .network import Network
 
-FAULT_KINDS = ("drop", "delay", "freeze", "out_of_range", "drive_fault", "not_ready", "silent", "error_frame")
+FAULT_KINDS = ("drop", "delay", "freeze", "out_of_range", "drive_fault", "not_ready", "silent", "error_frame",
+               "invert")
 TARGETS = tuple(f"joint{n}" for n in range(1, 7)) + ("amplifier",)  # what a fault names
 POWERED = (p.State.OPERATION_ENABLED, p.State.QUICK_STOP_ACTIVE)
 
@@ -147,6 +149,8 @@ class Cia402Emulator:
         self.description = description or BusDescription.load()
         self.faults = FaultInjector(faults, kinds=FAULT_KINDS, targets=TARGETS, codes=p.EMCY_CODES, protocol="CiA 402")
         for fault in self.faults.faults:
+            if fault.kind == "invert" and fault.target not in TARGETS[:6]:
+                raise ValueError(f"fault {fault.kind}:{fault.target}: it names a drive, joint1 .. joint6")
             if fault.kind == "drive_fault" and fault.target == "amplifier":
                 raise ValueError("fault drive_fault:amplifier: a drive fault names a drive, joint1 .. joint6")
         missing = set(self.description.buses) - set(buses)
@@ -201,7 +205,12 @@ class Cia402Emulator:
     def plant(self) -> Plant:
         return self.twin.plant
 
-    # -- lifetime -----------------------------------------------------------------------------
+    @property
+    def served(self) -> int:
+        """The cycles served (the SYNCs every bus has seen)."""
+        return self.cycle
+
+    # -- lifetime (hil.link.Emulator) ---------------------------------------------------------------
     def start(self) -> None:
         """Listen on every bus (canopen's notifier thread per bus), and run the drives' watchdogs."""
         for side in self.sides.values():
@@ -442,8 +451,11 @@ class Cia402Emulator:
     def _torques(self) -> np.ndarray:
         """The torques the drives apply now: the latched (or, arriving, the last received)
         target torques of the drives in operation enabled."""
-        return np.array([(d.latched_units if self._latching else d.torque_units) * d.spec.newton_metres_per_unit
-                         if d.applying else 0.0 for d in self.drives])
+        tau = np.array([(d.latched_units if self._latching else d.torque_units) * d.spec.newton_metres_per_unit
+                        if d.applying else 0.0 for d in self.drives])
+        for target in self.faults.targets("invert", self.cycle) if self.faults else ():
+            tau[int(target[-1]) - 1] *= -1.0  # a motor wired or parametrized with the wrong sign
+        return tau
 
     def _plant_failed_with(self, error: str | None) -> None:
         if error is not None:

@@ -43,7 +43,7 @@ import numpy as np
 from canopen.objectdictionary import datatypes as dt
 
 from ...plant.testbed import CONTROL_PERIOD
-
+from ..errors import HilError
 from . import profile as p
 from .description import Amplifier, BusDescription, Drive
 from .eds import CLASSIC_PDO_BITS, NodeOffer, PdoOffer, read_offer
@@ -52,7 +52,7 @@ from .network import Network
 log = logging.getLogger(__name__)
 
 
-class LinkError(RuntimeError):
+class LinkError(HilError):
     """A node does not answer or does not fit the description: ``node`` (its id, the first one's
     when several are named) and why (``named``: the detail names the nodes itself)."""
 
