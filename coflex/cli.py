@@ -38,14 +38,19 @@ def _build_fmus(args: argparse.Namespace) -> int:
 
     try:
         target = TargetPython.of(args.python)
-        fmus = build_fmus(args.out, python=target)
+        fmus = build_fmus(args.out, python=target, standalone=args.standalone)
     except NativeBuildError as error:
         print(f"coflex build-fmus: {error}", file=sys.stderr)
         return 2
     for name, path in fmus.items():
         print(f"{name}: {path}")
-    print(f"for Python {target.version} ({target.executable}); hosts without Python load "
-          f"{target.libpython or 'nothing: this interpreter has no shared libpython, so only Python hosts work'}")
+    if args.standalone:
+        print(f"standalone: each carries Python {target.version} and its packages; in the environment "
+              f"{target.prefix} it runs in process, in any other host in a worker process "
+              "(COFLEX_FMU_PROCESS=in|out forces one path)")
+    else:
+        print(f"for Python {target.version} ({target.executable}); hosts without Python load "
+              f"{target.libpython or 'nothing: this interpreter has no shared libpython, so only Python hosts work'}")
     return 0
 
 
@@ -205,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--python", metavar="PATH",
                        help="the interpreter the FMUs run in (its environment needs numpy, scipy, numba and "
                             "pythonfmu; default: this one)")
+    build.add_argument("--standalone", action="store_true",
+                       help="each FMU carries that interpreter, its standard library and the packages it imports, "
+                            "and runs where none of them is installed, in any FMI host (docs/fmus.md)")
     build.set_defaults(run=_build_fmus)
 
     run = sub.add_parser("run", help="co-simulate the paper's scenarios through the two FMUs")

@@ -37,7 +37,8 @@ from pythonfmu.builder import FmuBuilder
 
 from ..plant.signals import PLANT_OUTPUTS, TORQUES
 from ..plant.signals import Signal as _Signal
-from .native import PLATFORM, RUNTIME_NAME, TargetPython, build_binaries
+from .native import PLATFORM, RUNTIME_NAME, WORKER_NAME, StandaloneBundle, TargetPython, _elf_facts, \
+    _version_key, build_binaries, build_standalone
 
 ROOT = Path(__file__).resolve().parent.parent
 FMUS = {
@@ -141,11 +142,23 @@ def _complete_model_description(xml: bytes) -> bytes:
     return ElementTree.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def _finish(fmu_path: Path, binaries: tuple[Path, Path]) -> None:
-    """The model description completed, and pythonfmu's binaries (every platform's) replaced
-    by the loader and runtime built for the target interpreter."""
+def _manifest(bundle: StandaloneBundle, binaries: tuple[Path, Path, Path]) -> str:
+    """resources/python/standalone.txt: the glibc the FMU needs (its bundle's and its own
+    binaries' newest symbol version), why, and what the worker loads in which order."""
+    glibc, why = bundle.glibc, bundle.glibc_why
+    for path, (_, versions) in _elf_facts(list(binaries)).items():
+        for version in versions:
+            if _version_key(version.split("_", 1)[1]) > _version_key(glibc):
+                glibc, why = version.split("_", 1)[1], f"{path.name} binds to {version}; {why.split('; ', 1)[-1]}"
+    return "\n".join([f"glibc {glibc}", f"glibc-why {why}", *bundle.manifest]) + "\n"
+
+
+def _finish(fmu_path: Path, binaries: tuple[Path, Path, Path], bundle: StandaloneBundle | None = None) -> None:
+    """The model description completed, pythonfmu's binaries (every platform's) replaced by
+    the loader and runtime built for the target interpreter; for a standalone FMU also the
+    worker and the Python it runs (resources/python)."""
     temporary = fmu_path.with_suffix(".tmp")
-    loader, runtime = binaries
+    loader, runtime, worker = binaries
     with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as target:
         identifier = ElementTree.fromstring(source.read("modelDescription.xml")).find("CoSimulation").get(
             "modelIdentifier")
@@ -156,12 +169,25 @@ def _finish(fmu_path: Path, binaries: tuple[Path, Path]) -> None:
             if item.filename == "modelDescription.xml":
                 data = _complete_model_description(data)
             target.writestr(item, data)
-        for name, path in ((f"{identifier}.so", loader), (RUNTIME_NAME, runtime)):
-            entry = zipfile.ZipInfo(f"binaries/{PLATFORM}/{name}", date_time=(1980, 1, 1, 0, 0, 0))
-            entry.external_attr = 0o755 << 16
-            entry.compress_type = zipfile.ZIP_DEFLATED
-            target.writestr(entry, path.read_bytes())
+        libraries = [(f"{identifier}.so", loader), (RUNTIME_NAME, runtime)]
+        if bundle is not None:
+            libraries.append((WORKER_NAME, worker))
+        for name, path in libraries:
+            _add(target, f"binaries/{PLATFORM}/{name}", path.read_bytes(), 0o755)
+        if bundle is not None:
+            _add(target, "resources/python/standalone.txt", _manifest(bundle, binaries).encode(), 0o644)
+            for path in sorted(bundle.home.rglob("*")):
+                if path.is_file():
+                    _add(target, f"resources/python/{path.relative_to(bundle.home).as_posix()}", path.read_bytes(),
+                         path.stat().st_mode & 0o777)
     temporary.replace(fmu_path)
+
+
+def _add(archive: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
+    entry = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
+    entry.external_attr = mode << 16
+    entry.compress_type = zipfile.ZIP_DEFLATED
+    archive.writestr(entry, data)
 
 
 def _forget_staged_modules(stage: Path) -> None:
@@ -181,12 +207,16 @@ def _forget_staged_modules(stage: Path) -> None:
             del sys.modules[name]
 
 
-def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetPython | None = None) -> Path:
+def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetPython | None = None,
+              standalone: bool = False) -> Path:
     """Build one FMU ("Plant" or "Controller") into ``out_dir`` for the interpreter ``python``
-    (a path, default: this one); returns its path."""
+    (a path, default: this one); returns its path. ``standalone``: the FMU carries that
+    interpreter and the packages it imports, and runs on machines without them."""
     if fmu not in FMUS:
         raise ValueError(f"unknown FMU {fmu!r}: expected one of {sorted(FMUS)}")
-    binaries = build_binaries(python if isinstance(python, TargetPython) else TargetPython.of(python))
+    interpreter = python if isinstance(python, TargetPython) else TargetPython.of(python)
+    binaries = build_binaries(interpreter)
+    bundle = build_standalone(interpreter) if standalone else None
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="coflex_fmu_") as stage:
@@ -199,11 +229,13 @@ def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetP
     target = out_dir / f"{fmu}.fmu"
     if Path(built) != target:
         shutil.move(built, target)
-    _finish(target, binaries)
+    _finish(target, binaries, bundle)
     return target
 
 
-def build_fmus(out_dir: Path | str = "build/fmus", python: str | os.PathLike | None = None) -> dict[str, Path]:
-    """Build Plant.fmu and Controller.fmu for the interpreter ``python`` (default: this one)."""
+def build_fmus(out_dir: Path | str = "build/fmus", python: str | os.PathLike | None = None,
+               standalone: bool = False) -> dict[str, Path]:
+    """Build Plant.fmu and Controller.fmu for the interpreter ``python`` (default: this one);
+    ``standalone``: each carries its Python and packages (docs/fmus.md, "What a machine needs")."""
     target = python if isinstance(python, TargetPython) else TargetPython.of(python)
-    return {name: build_fmu(name, out_dir, target) for name in FMUS}
+    return {name: build_fmu(name, out_dir, target, standalone) for name in FMUS}

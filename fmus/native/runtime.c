@@ -32,6 +32,9 @@
 #ifndef COFLEX_SITE_DIRS
 #define COFLEX_SITE_DIRS ""
 #endif
+#ifndef COFLEX_BUILD_PREFIX
+#define COFLEX_BUILD_PREFIX ""
+#endif
 
 #define STRINGIFY_(x) #x
 #define STRINGIFY(x) STRINGIFY_(x)
@@ -177,7 +180,54 @@ static void flush_log(const Component *c)
 
 /* -- the interpreter ---------------------------------------------------------------------- */
 
+static char *copy(const char *text);
+
 static pthread_mutex_t start_lock = PTHREAD_MUTEX_INITIALIZER;
+static char *standalone_home; /* set by the worker: the Python the FMU carries (resources/python) */
+
+#define EXPORTED __attribute__((visibility("default")))
+
+/* Run the Python the FMU carries, under `home`, instead of the build environment's: called
+   by the worker process (worker.c) before its first fmi2Instantiate. */
+EXPORTED void coflex_runtime_use_home(const char *home)
+{
+    free(standalone_home);
+    standalone_home = copy(home);
+}
+
+/* 1 if the process' Python is the environment the FMU was built from (its sys.prefix), so
+   that the FMU can run in process with that environment's packages; the loader asks before
+   it chooses. 0 for any other interpreter or environment; the caller holds no GIL. */
+EXPORTED int coflex_runtime_host_is_build_environment(void)
+{
+    if (!Py_IsInitialized()) return 0;
+    PyGILState_STATE gil = PyGILState_Ensure();
+    PyObject *prefix = PySys_GetObject("prefix"); /* borrowed */
+    const char *text = prefix && PyUnicode_Check(prefix) ? PyUnicode_AsUTF8(prefix) : NULL;
+    int same = text != NULL && strcmp(text, COFLEX_BUILD_PREFIX) == 0;
+    PyErr_Clear();
+    PyGILState_Release(gil);
+    return same;
+}
+
+/* The FMU's own Python, as from its home alone: isolated (no environment variables, no
+   user site-packages), its standard library and site-packages under `home`. */
+static PyStatus start_standalone(void)
+{
+    PyConfig config;
+    PyConfig_InitIsolatedConfig(&config);
+    config.install_signal_handlers = 0;
+    config.parse_argv = 0;
+    config.site_import = 1;
+    config.write_bytecode = 1;
+    char program[4096];
+    snprintf(program, sizeof program, "%s/bin/python" BUILT_FOR_VERSION, standalone_home);
+    PyStatus status = PyConfig_SetBytesString(&config, &config.home, standalone_home);
+    if (!PyStatus_Exception(status)) status = PyConfig_SetBytesString(&config, &config.program_name, program);
+    if (!PyStatus_Exception(status)) status = Py_InitializeFromConfig(&config);
+    PyConfig_Clear(&config);
+    return status;
+}
 
 /* Starts the build environment's interpreter unless the process has one; 0 when ready, else
    -1 with the reason in `error`. An interpreter of another version is refused: this library
@@ -194,6 +244,15 @@ static int ensure_interpreter(char *error, size_t size)
                      " (" COFLEX_PYTHON_EXECUTABLE "): rebuild it with `coflex build-fmus --python PATH`",
                      running);
             result = -1;
+        }
+    } else if (standalone_home != NULL) {
+        PyStatus status = start_standalone();
+        if (PyStatus_Exception(status)) {
+            snprintf(error, size, "cannot start the FMU's own Python " BUILT_FOR_VERSION " in %s: %s", standalone_home,
+                     status.err_msg ? status.err_msg : "unknown error");
+            result = -1;
+        } else {
+            PyEval_SaveThread();
         }
     } else {
         PyConfig config;
@@ -248,6 +307,7 @@ static int add_to_path(const char *path, int front)
    already but not from that environment): the host's packages stay first. */
 static int add_site_dirs(void)
 {
+    if (standalone_home != NULL) return 0; /* the FMU's own Python has its own site-packages */
     char dirs[] = COFLEX_SITE_DIRS;
     for (char *save = NULL, *dir = strtok_r(dirs, ":", &save); dir; dir = strtok_r(NULL, ":", &save)) {
         if (add_to_path(dir, 0) != 0) return -1;
