@@ -456,8 +456,8 @@ class HilLoop:
         """After a breach: the braking stop (damping torques from each drive's own joint rate,
         within the torque limit) from the next cycle until every joint is at rest for the
         stop's ``rest_cycles`` or its timeout; torque-off at once where the style says so,
-        the rates are lost, or a joint speeds up under the braking (a drive that does not
-        brake: its torque sign inverted, say)."""
+        the rates are lost, or the fastest joint grows faster than a quarter above the fastest
+        at the breach (a drive that does not brake: its torque sign inverted, say)."""
         s = self.settings
         brake = s.braking
         link, summary = self.link, self._summary
@@ -469,7 +469,9 @@ class HilLoop:
             report["ended"] = "torque off at once"
             return
         omega0 = np.abs(self._rows[self._cycle, _RATES])
-        bound = 1.25 * omega0 + 0.1  # rad/s: a joint faster than this is not being braked
+        # the chain's joints trade motion while it is braked, but its energy only falls: the
+        # fastest joint faster than this is a drive that does not brake
+        bound = 1.25 * float(omega0.max()) + 0.1  # rad/s
         report["rates_at_start"] = omega0.tolist()
         quiet = 0
         limit = min(brake.torque_limit, s.torque_limit)
@@ -495,10 +497,10 @@ class HilLoop:
             row[SENSORS] = sensors
             row[_SENT] = tau
             link.after_cycle()
-            faster = np.flatnonzero(np.abs(omega) > bound)
-            if faster.size:
-                j = int(faster[0])
-                report["ended"] = (f"omega_{j + 1} = {omega[j]:.4g} rad/s rose above {bound[j]:.4g} rad/s under the "
+            fastest = int(np.argmax(np.abs(omega)))
+            if abs(omega[fastest]) > bound:
+                report["ended"] = (f"omega_{fastest + 1} = {omega[fastest]:.4g} rad/s rose above {bound:.4g} rad/s "
+                                   f"(1.25 times the fastest joint's rate at the breach, + 0.1 rad/s) under the "
                                    f"braking at cycle {k}: torque off")
                 return
             quiet = quiet + 1 if brake.at_rest(omega) else 0
