@@ -169,7 +169,7 @@ _PACKAGE_EXCLUDED_DIRS = frozenset({"tests", "test", "__pycache__", "include", "
                                     "doc", "benchmarks"})
 _PACKAGE_EXCLUDED_SUFFIXES = (".pyi", ".pxd", ".pyx", ".h", ".hpp", ".c", ".cpp", ".f", ".f90", ".a", ".pc",
                               ".cmake", ".pyc", ".typed")
-_BUNDLE_FORMAT = "3"  # raised when what a bundle holds changes, so that cached bundles are rebuilt
+_BUNDLE_FORMAT = "4"  # raised when what a bundle holds changes, so that cached bundles are rebuilt
 
 _BUNDLE_PROBE = r"""
 import importlib, importlib.metadata as metadata, json, os, sys, sysconfig
@@ -335,7 +335,8 @@ def _assemble(found: dict, scipy_parts: list[str], target: TargetPython, home: P
         top = relative.parts[0]
         if top in _STDLIB_EXCLUDED or top.startswith("config-") or "__pycache__" in relative.parts:
             return True
-        if path.is_relative_to(dynload) or "tests" in relative.parts or relative.suffix in (".pyc", ".exe"):
+        if path.is_relative_to(dynload) or {"test", "tests"} & set(relative.parts[:-1]) or \
+                relative.suffix in (".pyc", ".exe"):
             return True
         return False
 

@@ -1,0 +1,301 @@
+"""Standalone FMUs (``coflex build-fmus --standalone``) on a machine that has never seen coflex.
+
+Each FMU carries its Python and packages, and outside the environment it was built from runs
+its instances in worker processes. "A machine without coflex" is this one with every Python
+hidden: a private mount namespace (``unshare -m``, root needed) with an empty tmpfs over the
+checkout (and its virtual environment), pyenv, ``/usr/lib/python3*`` and coflex's caches. In
+it the native C host runs both FMUs coupled, and fmpy from a second environment (Debian's
+Python, numpy < 2, no numba, scipy, pythonfmu or coflex) co-simulates them; both equal the
+fmpy master's run in the build environment to 1e-12. Workers end with their host, even one
+killed by SIGKILL, and a worker's death is an error that names it.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from coflex.fmus.build import build_fmus
+from coflex.fmus.master import CoSimulation, SystemDescription, extracted
+from fmpy import read_model_description
+
+from tests.test_native_host import PARAMETERS, STEP, STEPS, _plan, host  # noqa: F401 (host: a fixture)
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = {"Controller": {"mode": "adaptive"}}
+SCENARIO_STEPS = 1000  # the 2 s adaptive scenario
+HOST_PACKAGES = ("numpy<2", "fmpy")  # the second environment: no numba, scipy, pythonfmu, coflex
+WORKER = "coflex_fmu_work"  # the worker's process name (comm: 15 characters)
+
+
+def _hidden() -> list[str]:
+    """Every folder a Python of this machine lives in, and coflex's caches."""
+    pyenv = Path(os.environ.get("PYENV_ROOT", Path.home() / ".pyenv"))
+    folders = [str(ROOT), str(Path(sys.base_prefix).resolve()), str(Path(sys.prefix).resolve()),
+               str(Path.home() / ".cache" / "coflex"), *glob.glob("/usr/lib/python3*"),
+               *glob.glob("/usr/local/lib/python3*")]
+    if pyenv.is_dir():
+        folders.append(str(pyenv))
+    folders = sorted({f for f in folders if Path(f).is_dir()})
+    # a folder inside another hidden one is hidden with it (and its mount point is gone)
+    return [f for f in folders if not any(f != g and f.startswith(g.rstrip("/") + "/") for g in folders)]
+
+
+def _run_hidden(command: list[str], hide: list[str], **kwargs) -> subprocess.CompletedProcess:
+    """``command`` in a private mount namespace with an empty tmpfs over each of ``hide``;
+    it first checks that none of them shows anything."""
+    mounts = " && ".join(f"mount -t tmpfs coflex-hidden '{folder}'" for folder in hide)
+    checks = " && ".join(f"[ -z \"$(ls -A '{folder}')\" ]" for folder in hide)
+    script = f"{mounts} && {checks} && exec \"$@\""
+    return subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script, "hidden", *command],
+                          capture_output=True, text=True, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def standalone(tmp_path_factory) -> dict:
+    """Both FMUs built standalone once, unpacked once outside every hidden folder (their
+    numba kernels compile there once, by the first run, and serve every later one)."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.fail("these tests need root and unshare (util-linux) for a private mount namespace")
+    fmus = build_fmus(tmp_path_factory.mktemp("fmus_standalone"), standalone=True)
+    cache = tmp_path_factory.mktemp("unpacked_standalone")
+    return {"fmus": fmus, "cache": cache, **{name: extracted(path, cache) for name, path in fmus.items()}}
+
+
+def _master(standalone, parameters, steps) -> dict[str, np.ndarray]:
+    simulation = CoSimulation(standalone["fmus"], parameters=parameters, ordering="jacobi",
+                              cache=standalone["cache"])
+    table = simulation.run(steps * STEP).table
+    simulation.terminate()
+    return {name: table[name] for name in table.dtype.names}
+
+
+@pytest.fixture(scope="module")
+def jacobi(standalone) -> dict[str, np.ndarray]:
+    """The fmpy master's Jacobi run in the build environment (the in-process path)."""
+    return _master(standalone, PARAMETERS, STEPS)
+
+
+def test_a_standalone_fmu_carries_its_python_and_no_tests_headers_or_installers(standalone):
+    import zipfile
+
+    names = zipfile.ZipFile(standalone["fmus"]["Controller"]).namelist()
+    python = [n for n in names if n.startswith("resources/python/")]
+    assert "binaries/linux64/coflex_fmu_worker" in names
+    assert any(n.endswith("/libpython3.%d.so.1.0" % sys.version_info[1]) for n in python)
+    for package in ("numpy", "numba", "llvmlite", "scipy/linalg", "pythonfmu"):
+        assert any(f"/site-packages/{package}/__init__.py" in n for n in python), package
+    unwanted = [n for n in python if "/tests/" in n or "/test/" in n or n.endswith((".h", ".pyi", ".pyx"))
+                or "/ensurepip/" in n or "/idlelib/" in n or "/tkinter/" in n or "/site-packages/pip/" in n
+                or "/site-packages/setuptools/" in n or "/scipy/stats/" in n]
+    assert unwanted == []
+    manifest = zipfile.ZipFile(standalone["fmus"]["Controller"]).read("resources/python/standalone.txt").decode()
+    assert manifest.startswith("glibc 2.") and "manylinux_2_" in manifest
+
+
+def test_the_native_host_runs_both_fmus_twice_with_every_python_hidden(host, standalone, jacobi, tmp_path):  # noqa: F811
+    plan, columns = _plan(standalone, ["Controller", "Plant"])
+    (tmp_path / "plan.txt").write_text(plan)
+    completed = _run_hidden([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], _hidden(), env={},
+                            timeout=1800)
+    assert completed.returncode == 0, (completed.stdout + completed.stderr)[-3000:]
+    for repeat in range(2):
+        table = np.genfromtxt(tmp_path / f"run.{repeat}.csv", delimiter=",", names=True)
+        for position, column in enumerate(columns, start=1):
+            np.testing.assert_allclose(table[table.dtype.names[position]], jacobi[column], rtol=0, atol=1e-12,
+                                       err_msg=f"repeat {repeat}: {column}")
+    assert np.ptp(jacobi["Plant.payload_x"]) > 1e-5 and np.ptp(jacobi["Controller.tau_1"]) > 0.1
+
+
+_FMPY_HOST = r"""
+import json, sys
+import numpy
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+plan = json.load(open(sys.argv[1]))
+before = numpy.__version__
+slaves, outputs = {}, {}
+for name, folder in plan["fmus"].items():
+    description = read_model_description(folder)
+    slave = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                      modelIdentifier=description.coSimulation.modelIdentifier, instanceName=name)
+    slave.instantiate()
+    slave.setupExperiment(startTime=0.0)
+    slaves[name] = slave
+for name, vr, kind, value in plan["parameters"]:
+    getattr(slaves[name], "set" + kind)([vr], [value])
+for slave in slaves.values():
+    slave.enterInitializationMode()
+
+def propagate():
+    for name, slave in slaves.items():
+        outputs[name] = slave.getReal(plan["outputs"][name])
+    for source, position, target, vr in plan["connections"]:
+        slaves[target].setReal([vr], [outputs[source][position]])
+
+propagate()
+for slave in slaves.values():
+    slave.exitInitializationMode()
+propagate()
+rows = [[value for name in plan["fmus"] for value in outputs[name]]]
+for n in range(plan["steps"]):
+    for slave in slaves.values():
+        slave.doStep(currentCommunicationPoint=n * plan["step"], communicationStepSize=plan["step"])
+    propagate()
+    rows.append([value for name in plan["fmus"] for value in outputs[name]])
+for slave in slaves.values():
+    slave.terminate()
+    slave.freeInstance()
+numpy.save(sys.argv[2], numpy.array(rows))
+print(json.dumps({"before": before, "after": numpy.__version__, "numba": "numba" in sys.modules}))
+"""
+
+
+@pytest.fixture(scope="module")
+def other_host() -> Path:
+    """A second environment from Debian's Python with fmpy and numpy < 2 only, kept between
+    sessions (outside coflex's cache, which the tests hide)."""
+    python = shutil.which("python3", path="/usr/bin")
+    if python is None:
+        pytest.fail("no /usr/bin/python3 for the second environment (Debian: apt-get install python3-venv)")
+    venv = Path.home() / ".cache" / "coflex-test-hosts" / "fmpy-numpy1"
+    if not (venv / "ready").exists():
+        shutil.rmtree(venv, ignore_errors=True)
+        subprocess.run([python, "-m", "venv", str(venv)], check=True, capture_output=True)
+        subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", *HOST_PACKAGES], check=True,
+                       capture_output=True, timeout=900)
+        (venv / "ready").write_text("")
+    return venv / "bin" / "python"
+
+
+def test_fmpy_from_another_environment_runs_the_adaptive_scenario_with_the_build_environment_hidden(
+        standalone, other_host, tmp_path):
+    reference = _master(standalone, SCENARIO, SCENARIO_STEPS)
+    names = ["Controller", "Plant"]
+    variables = {n: {v.name: v for v in read_model_description(str(standalone[n])).modelVariables} for n in names}
+    outputs = {n: [v.valueReference for v in variables[n].values() if v.causality == "output" and v.type == "Real"]
+               for n in names}
+    connections = [(c.start_element, outputs[c.start_element].index(
+        variables[c.start_element][c.start_connector].valueReference), c.end_element,
+        variables[c.end_element][c.end_connector].valueReference) for c in SystemDescription.read().connections]
+    parameters = [(n, variables[n][k].valueReference, "String" if isinstance(v, str) else "Real", v)
+                  for n, values in SCENARIO.items() for k, v in values.items()]
+    plan = {"fmus": {n: str(standalone[n]) for n in names}, "parameters": parameters, "outputs": outputs,
+            "connections": connections, "steps": SCENARIO_STEPS, "step": STEP}
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    (tmp_path / "host.py").write_text(_FMPY_HOST)
+    hide = [f for f in _hidden() if not f.startswith("/usr/lib/python3")]  # the second environment's Python
+    completed = _run_hidden([str(other_host), str(tmp_path / "host.py"), str(tmp_path / "plan.json"),
+                             str(tmp_path / "rows.npy")], hide, timeout=1800)
+    assert completed.returncode == 0, (completed.stdout + completed.stderr)[-3000:]
+    versions = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert versions["before"].startswith("1.") and versions["after"] == versions["before"], versions
+    assert not versions["numba"]  # nothing of the FMUs' Python entered the host
+    rows = np.load(tmp_path / "rows.npy")
+    columns = [f"{n}.{v.name}" for n in names for v in variables[n].values()
+               if v.causality == "output" and v.type == "Real"]
+    for position, column in enumerate(columns):
+        np.testing.assert_allclose(rows[:, position], reference[column], rtol=0, atol=1e-12, err_msg=column)
+    assert np.ptp(reference["Plant.payload_x"]) > 1e-4
+
+
+def _workers_of(pid: int) -> list[int]:
+    children = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        children += [int(c) for c in (task / "children").read_text().split()]
+    return [c for c in children if Path(f"/proc/{c}/comm").read_text().strip() == WORKER]
+
+
+def _start_long_run(host, standalone, tmp_path):  # noqa: F811
+    plan, _ = _plan(standalone, ["Controller", "Plant"])
+    (tmp_path / "plan.txt").write_text(plan.replace(f"run 0.0 {STEP!r} {STEPS} 2", f"run 0.0 {STEP!r} 10000000 1"))
+    process = subprocess.Popen([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], env={},
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers: list[int] = []
+    for _ in range(6000):  # the run has started once both workers run and rows come out
+        if process.poll() is not None:
+            break
+        workers = _workers_of(process.pid)
+        if len(workers) == 2 and (tmp_path / "run.0.csv").exists() and (tmp_path / "run.0.csv").stat().st_size > 10000:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None and len(workers) == 2, process.communicate()[1][-3000:]
+    return process, workers
+
+
+def test_a_host_killed_by_sigkill_leaves_no_worker_behind(host, standalone, jacobi, tmp_path):  # noqa: F811
+    process, workers = _start_long_run(host, standalone, tmp_path)
+    process.send_signal(signal.SIGKILL)
+    process.communicate()
+    for _ in range(1200):  # each worker sees its socket's end of file and exits
+        if not any(Path(f"/proc/{w}").exists() and "zombie" not in Path(f"/proc/{w}/status").read_text()
+                   for w in workers):
+            break
+        time.sleep(0.05)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "zombie" not in Path(f"/proc/{w}/status").read_text()]
+    assert alive == []
+
+
+def test_an_instance_whose_worker_dies_is_an_error_that_names_it(host, standalone, jacobi, tmp_path):  # noqa: F811
+    process, workers = _start_long_run(host, standalone, tmp_path)
+    os.kill(workers[1], signal.SIGKILL)
+    _, stderr = process.communicate(timeout=600)
+    assert process.returncode == 1, stderr[-3000:]
+    assert f"the FMU's worker process (pid {workers[1]}) died: killed by signal 9" in stderr, stderr[-3000:]
+    assert "status Error (3)" in stderr, stderr[-3000:]
+
+
+def test_an_older_glibc_than_the_fmu_needs_is_refused_at_instantiation_naming_both(host, standalone, tmp_path):  # noqa: F811
+    copy = tmp_path / "Plant"
+    shutil.copytree(standalone["Plant"], copy, symlinks=True)
+    manifest = copy / "resources" / "python" / "standalone.txt"
+    lines = manifest.read_text().splitlines()
+    manifest.write_text("\n".join(["glibc 9.99" if line.startswith("glibc ") else line for line in lines]) + "\n")
+    description = read_model_description(str(copy))
+    (tmp_path / "plan.txt").write_text(f"fmu Plant {copy} Plant {description.guid}\nrun 0.0 0.002 1 1\n")
+    completed = subprocess.run([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], check=False, env={},
+                               capture_output=True, text=True, timeout=300)
+    import platform
+
+    assert completed.returncode == 1, completed.stderr
+    assert (f"wrong glibc: this machine has glibc {platform.libc_ver()[1]}, the FMU needs glibc 9.99 or newer"
+            in completed.stderr), completed.stderr
+
+
+def test_the_build_environment_runs_in_process_and_forcing_the_worker_gives_the_same_run(standalone, jacobi):
+    """The master in the build environment runs a standalone FMU in process (no worker);
+    COFLEX_FMU_PROCESS=out makes the same master use workers, with an equal result."""
+    script = (
+        "import json, sys, numpy as np\n"
+        "from pathlib import Path\n"
+        "from coflex.fmus.master import CoSimulation\n"
+        "from tests.test_standalone import _workers_of\n"
+        "fmus = {n: Path(p) for n, p in json.loads(sys.argv[1]).items()}\n"
+        "simulation = CoSimulation(fmus, parameters=json.loads(sys.argv[2]), ordering='jacobi', cache=Path(sys.argv[3]))\n"
+        "table = simulation.run(float(sys.argv[4])).table\n"
+        "workers = len(_workers_of(__import__('os').getpid()))  # the instances live until terminate\n"
+        "simulation.terminate()\n"
+        "np.save(sys.argv[5], table['Plant.payload_x'])\n"
+        "print(workers)\n")
+    found = {}
+    for mode in ("auto", "out"):
+        out = standalone["cache"].parent / f"payload_{mode}.npy"
+        completed = subprocess.run([sys.executable, "-c", script, json.dumps({k: str(v) for k, v in standalone["fmus"].items()}),
+                                    json.dumps(PARAMETERS), str(standalone["cache"]), str(STEPS * STEP), str(out)],
+                                   cwd=ROOT, env={**os.environ, "COFLEX_FMU_PROCESS": mode}, capture_output=True,
+                                   text=True, timeout=900)
+        assert completed.returncode == 0, completed.stderr[-3000:]
+        found[mode] = (int(completed.stdout.split()[-1]), np.load(out))
+    assert found["auto"][0] == 0 and found["out"][0] == 2
+    for mode in ("auto", "out"):
+        np.testing.assert_allclose(found[mode][1], jacobi["Plant.payload_x"], rtol=0, atol=1e-12, err_msg=mode)
