@@ -13,7 +13,12 @@
      version, other numpy or numba versions imported, or no Python at all.
    A standalone FMU runs in process only in the Python environment it was built from (the
    runtime checks the host's sys.prefix), out of process everywhere else;
-   COFLEX_FMU_PROCESS=in or =out forces one path (docs/fmus.md). */
+   COFLEX_FMU_PROCESS=in or =out forces one path (docs/fmus.md).
+   Out of process, a co-simulation step costs one round trip to the worker: fmi2Set* calls
+   are sent with the next call that waits for a reply (their errors surface there, wire.h),
+   and fmi2DoStep's reply carries the Real values the host read after its previous step,
+   from which the following fmi2GetReal is answered (COFLEX_FMU_PIPELINE=off: every call
+   waits for its reply and nothing is kept). */
 
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -46,6 +51,9 @@
 #define RUNTIME_NAME "coflex_fmi2_runtime.so"
 #define WORKER_NAME "coflex_fmu_worker"
 #define MODE_VARIABLE "COFLEX_FMU_PROCESS"
+#define PIPELINE_VARIABLE "COFLEX_FMU_PIPELINE"
+#define PENDING_LIMIT (1u << 20) /* bytes of set calls kept before one waits for its reply */
+#define WANTED_LIMIT 65536       /* value references read after a step */
 #define OUTPUT_LINES 20 /* of a dead worker's output, in the error */
 
 extern char **environ;
@@ -110,8 +118,19 @@ typedef struct {
     pid_t pid;
     int dead;
     Buffer frame;
+    Inbox inbox;
     char **strings; /* what the last fmi2GetString's pointers point to */
     size_t string_count;
+    int pipeline;   /* set calls not waited for, values read with the step (COFLEX_FMU_PIPELINE) */
+    Buffer pending; /* the set calls not sent yet, as frames */
+    /* the Real variables the host read since its last fmi2DoStep: read by the next one */
+    fmi2ValueReference *wanted;
+    size_t wanted_count, wanted_capacity;
+    /* what the last fmi2DoStep read for the host, while nothing since could change it */
+    int cached;
+    fmi2ValueReference *cached_refs;
+    fmi2Real *cached_values;
+    size_t cached_count, cached_capacity;
 } Instance;
 
 /* -- messages to the host ------------------------------------------------------------------ */
@@ -334,9 +353,19 @@ static fmi2Status call(Instance *i, const char *name)
         i->frame.failed = 0;
         return fmi2Error;
     }
-    if (send_frame(i->socket, &i->frame) != 0) return worker_died(i, name);
+    if (i->pending.size > 0) { /* the set calls kept, then this request: one write */
+        append_frame(&i->pending, &i->frame);
+        int failed = i->pending.failed || write_all(i->socket, i->pending.data, i->pending.size) != 0;
+        buffer_reset(&i->pending);
+        if (failed) {
+            i->pending.failed = 0;
+            return worker_died(i, name);
+        }
+    } else if (send_frame(i->socket, &i->frame) != 0) {
+        return worker_died(i, name);
+    }
     for (;;) {
-        if (receive_frame(i->socket, &i->frame) != 0) return worker_died(i, name);
+        if (receive_frame(i->socket, &i->inbox, &i->frame) != 0) return worker_died(i, name);
         uint32_t kind = get_u32(&i->frame);
         int32_t status = get_i32(&i->frame);
         if (kind == FRAME_REPLY) return (fmi2Status)status;
@@ -347,8 +376,10 @@ static fmi2Status call(Instance *i, const char *name)
     }
 }
 
+/* A new request in i->frame; any but a get may change what the last step read. */
 static void request(Instance *i, uint32_t op)
 {
+    if (op < OP_GET_REAL || op > OP_GET_STRING) i->cached = 0;
     buffer_reset(&i->frame);
     put_u32(&i->frame, op);
 }
@@ -458,6 +489,11 @@ static void free_instance(Instance *i)
     }
     for (size_t k = 0; k < i->string_count; k++) free(i->strings[k]);
     free(i->strings);
+    free(i->pending.data);
+    free(i->inbox.data);
+    free(i->wanted);
+    free(i->cached_refs);
+    free(i->cached_values);
     free(i->frame.data);
     free(i->name);
     free(i);
@@ -497,10 +533,14 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               fmi2Boolean visible, fmi2Boolean loggingOn)
 {
     const char *name = instanceName ? instanceName : "";
-    const char *mode = getenv(MODE_VARIABLE);
+    const char *mode = getenv(MODE_VARIABLE), *pipeline = getenv(PIPELINE_VARIABLE);
     if (mode != NULL && mode[0] != '\0' && strcmp(mode, "in") != 0 && strcmp(mode, "out") != 0 &&
         strcmp(mode, "auto") != 0) {
         tellf(functions, name, fmi2Fatal, "fmi2Instantiate: " MODE_VARIABLE "=%s: expected in, out or auto", mode);
+        return NULL;
+    }
+    if (pipeline != NULL && pipeline[0] != '\0' && strcmp(pipeline, "on") != 0 && strcmp(pipeline, "off") != 0) {
+        tellf(functions, name, fmi2Fatal, "fmi2Instantiate: " PIPELINE_VARIABLE "=%s: expected on or off", pipeline);
         return NULL;
     }
     if (binaries[0] == '\0' && find_binaries() != 0) {
@@ -538,6 +578,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         return NULL;
     }
     i->socket = i->output = -1;
+    i->pipeline = pipeline == NULL || strcmp(pipeline, "off") != 0;
     if (functions != NULL) i->callbacks = *functions;
     if (out) return instantiate_remote(i, fmuType, fmuGUID, fmuResourceLocation, visible, loggingOn);
     pthread_once(&load_once, load);
@@ -605,9 +646,61 @@ static fmi2Status remote_setup(Instance *i, fmi2Boolean td, fmi2Real tol, fmi2Re
 static const char *const GET_NAMES[] = {"fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2GetString"};
 static const char *const SET_NAMES[] = {"fmi2SetReal", "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString"};
 
+/* the position of `ref` in refs[0..count) from `hint` on, or count */
+static size_t position_of(const fmi2ValueReference *refs, size_t count, fmi2ValueReference ref, size_t hint)
+{
+    for (size_t k = 0; k < count; k++) {
+        size_t at = (hint + k) % count;
+        if (refs[at] == ref) return at;
+    }
+    return count;
+}
+
+/* Remember that the host reads vr[0..n) (each reference once, up to WANTED_LIMIT). */
+static void want(Instance *i, const fmi2ValueReference vr[], size_t n)
+{
+    if (!i->pipeline || (i->wanted_count == n && memcmp(i->wanted, vr, n * sizeof *vr) == 0)) return;
+    for (size_t k = 0, hint = 0; k < n && i->wanted_count < WANTED_LIMIT; k++) {
+        size_t at = position_of(i->wanted, i->wanted_count, vr[k], hint);
+        if (at < i->wanted_count) {
+            hint = at + 1;
+            continue;
+        }
+        if (i->wanted_count == i->wanted_capacity) {
+            size_t capacity = i->wanted_capacity ? 2 * i->wanted_capacity : 64;
+            fmi2ValueReference *grown = realloc(i->wanted, capacity * sizeof *grown);
+            if (grown == NULL) return;
+            i->wanted = grown;
+            i->wanted_capacity = capacity;
+        }
+        i->wanted[i->wanted_count++] = vr[k];
+    }
+}
+
+/* fmi2GetReal from what the last step read: 1 if every reference is there. */
+static int from_cache(Instance *i, const fmi2ValueReference vr[], size_t n, fmi2Real values[])
+{
+    if (!i->cached) return 0;
+    if (n == i->cached_count && memcmp(vr, i->cached_refs, n * sizeof *vr) == 0) {
+        memcpy(values, i->cached_values, n * sizeof *values);
+        return 1;
+    }
+    for (size_t k = 0, hint = 0; k < n; k++) { /* in the host's order, usually the cache's */
+        size_t at = position_of(i->cached_refs, i->cached_count, vr[k], hint);
+        if (at == i->cached_count) return 0;
+        values[k] = i->cached_values[at];
+        hint = at + 1;
+    }
+    return 1;
+}
+
 static fmi2Status remote_get(Instance *i, uint32_t op, const fmi2ValueReference vr[], size_t n, void *values)
 {
     const char *name = GET_NAMES[op - OP_GET_REAL];
+    if (op == OP_GET_REAL && n > 0) {
+        want(i, vr, n);
+        if (from_cache(i, vr, n, values)) return fmi2OK;
+    }
     request(i, op);
     put_u32(&i->frame, (uint32_t)n);
     put(&i->frame, vr, n * sizeof *vr);
@@ -639,23 +732,57 @@ static fmi2Status remote_get(Instance *i, uint32_t op, const fmi2ValueReference 
     return status;
 }
 
+/* Pipelined (wire.h) unless COFLEX_FMU_PIPELINE=off or PENDING_LIMIT bytes of them wait:
+   fmi2OK now, and the next call that waits for the worker returns their failure. */
 static fmi2Status remote_set(Instance *i, uint32_t op, const fmi2ValueReference vr[], size_t n, const void *values)
 {
-    request(i, op);
+    const char *name = SET_NAMES[op - OP_SET_REAL];
+    int pipelined = i->pipeline && i->pending.size < PENDING_LIMIT;
+    request(i, pipelined ? op | PIPELINED : op);
     put_u32(&i->frame, (uint32_t)n);
     put(&i->frame, vr, n * sizeof *vr);
     if (op == OP_SET_STRING) for (size_t k = 0; k < n; k++) put_string(&i->frame, ((const fmi2String *)values)[k]);
     else put(&i->frame, values, n * (op == OP_SET_REAL ? sizeof(fmi2Real) : sizeof(fmi2Integer)));
-    return call(i, SET_NAMES[op - OP_SET_REAL]);
+    if (!pipelined) return call(i, name);
+    if (i->dead) return worker_died(i, name);
+    if (i->frame.failed) {
+        tellf(&i->callbacks, i->name, fmi2Error, "%s: out of memory", name);
+        i->frame.failed = 0;
+        return fmi2Error;
+    }
+    append_frame(&i->pending, &i->frame);
+    return fmi2OK;
 }
 
+/* The step, and the Real variables the host read since the last one read with it. */
 static fmi2Status remote_step(Instance *i, fmi2Real t, fmi2Real h, fmi2Boolean no_prior)
 {
     request(i, OP_DO_STEP);
     put_f64(&i->frame, t);
     put_f64(&i->frame, h);
     put_u32(&i->frame, (uint32_t)no_prior);
-    return call(i, "fmi2DoStep");
+    size_t n = i->wanted_count;
+    put_u32(&i->frame, (uint32_t)n);
+    put(&i->frame, i->wanted, n * sizeof *i->wanted);
+    i->wanted_count = 0;
+    fmi2Status status = call(i, "fmi2DoStep");
+    if (status > fmi2Warning || get_u32(&i->frame) != 1) return status;
+    if (n > i->cached_capacity) {
+        fmi2ValueReference *refs = realloc(i->cached_refs, n * sizeof *refs);
+        if (refs != NULL) i->cached_refs = refs;
+        fmi2Real *values = realloc(i->cached_values, n * sizeof *values);
+        if (values != NULL) i->cached_values = values;
+        if (refs == NULL || values == NULL) return status; /* read by the host's own fmi2GetReal */
+        i->cached_capacity = n;
+    }
+    if (get(&i->frame, i->cached_values, n * sizeof *i->cached_values) != 0) {
+        i->frame.failed = 0;
+        return status;
+    }
+    memcpy(i->cached_refs, i->wanted, n * sizeof *i->cached_refs);
+    i->cached_count = n;
+    i->cached = 1;
+    return status;
 }
 
 /* an FMU state of a worker is the worker's own pointer, which only it dereferences */

@@ -6,8 +6,25 @@
    request with any number of LOG frames (the FMU's log messages, in order, while the call
    runs) and one REPLY frame: the call's int32 status, then what it returns. Numbers are in
    the machine's byte order (both ends run on one machine); a string is a uint32 length and
-   its bytes (NO_STRING for a NULL pointer). */
+   its bytes (NO_STRING for a NULL pointer).
 
+   Pipelined requests (the operation or'ed with PIPELINED: fmi2Set* calls) get no REPLY. The
+   client keeps them and sends them in one write with the next request that it waits for;
+   the worker runs them in order, keeps their log messages and sends those before anything
+   else of that next request. The first of them that returns a status above fmi2Warning
+   stops the worker from running any later request until it has told the client: the next
+   request that waits for a reply is not run and returns fmi2Error (fmi2Fatal if the
+   pipelined call's was), logged as "<call>: not run: the fmi2SetReal (value references
+   ...) before it, sent without waiting for its status, returned fmi2Error (its message
+   above)"; fmi2FreeInstance still frees, and logs the same. A pipelined fmi2Warning makes
+   the next reply's status at least fmi2Warning.
+
+   OP_DO_STEP carries the value references of the Real variables to read after the step
+   (the ones the host read since its previous step); its reply carries, after the status,
+   whether they were read (uint32: 1 only when the step returned fmi2OK or fmi2Warning and
+   the read returned fmi2OK with no log message) and then their values. The client answers
+   the host's fmi2GetReal of those references from them until its next call of any other
+   kind but a get. */
 #ifndef COFLEX_WIRE_H
 #define COFLEX_WIRE_H
 
@@ -26,6 +43,7 @@ enum {
     OP_GET_BOOLEAN_STATUS
 };
 enum { FRAME_LOG = 1, FRAME_REPLY = 2 };
+#define PIPELINED 0x80000000u
 #define NO_STRING UINT32_MAX
 #define MAX_FRAME (1u << 30)
 
@@ -127,18 +145,6 @@ static inline int write_all(int fd, const char *data, size_t size)
     return 0;
 }
 
-static inline int read_all(int fd, char *data, size_t size)
-{
-    while (size > 0) {
-        ssize_t n = recv(fd, data, size, 0);
-        if (n < 0 && errno == EINTR) continue;
-        if (n <= 0) return -1; /* 0: the other end closed */
-        data += n;
-        size -= (size_t)n;
-    }
-    return 0;
-}
-
 /* `body` as one frame */
 static inline int send_frame(int fd, const Buffer *body)
 {
@@ -155,22 +161,59 @@ static inline int send_frame(int fd, const Buffer *body)
     return write_all(fd, body->data, body->size);
 }
 
-/* the next frame's body into `body` (reset first) */
-static inline int receive_frame(int fd, Buffer *body)
+/* what a socket delivered but no frame has taken yet: each recv takes all that is there */
+typedef struct {
+    char *data;
+    size_t start, size, capacity;
+} Inbox;
+
+/* the next frame's body into `body` (reset first); -1 once the other end closed or on a
+   malformed length */
+static inline int receive_frame(int fd, Inbox *in, Buffer *body)
 {
-    uint32_t length;
     buffer_reset(body);
-    if (read_all(fd, (char *)&length, sizeof length) != 0 || length > MAX_FRAME) return -1;
-    put(body, NULL, 0);
-    if (length > body->capacity) {
-        char *grown = realloc(body->data, length);
-        if (grown == NULL) return -1;
-        body->data = grown;
-        body->capacity = length;
+    for (;;) {
+        size_t available = in->size - in->start;
+        uint32_t length = 0;
+        if (available >= sizeof length) {
+            memcpy(&length, in->data + in->start, sizeof length);
+            if (length > MAX_FRAME) return -1;
+            if (available >= sizeof length + length) {
+                put(body, in->data + in->start + sizeof length, length);
+                if (body->failed) return -1;
+                in->start += sizeof length + length;
+                return 0;
+            }
+        }
+        if (in->start > 0) { /* the partial frame to the front */
+            memmove(in->data, in->data + in->start, available);
+            in->size = available;
+            in->start = 0;
+        }
+        size_t wanted = available >= sizeof length ? sizeof length + length : 65536;
+        if (wanted < 65536) wanted = 65536;
+        if (wanted > in->capacity) {
+            char *grown = realloc(in->data, wanted);
+            if (grown == NULL) return -1;
+            in->data = grown;
+            in->capacity = wanted;
+        }
+        ssize_t n = recv(fd, in->data + in->size, in->capacity - in->size, 0);
+        if (n < 0 && errno == EINTR) continue;
+        if (n <= 0) return -1; /* 0: the other end closed */
+        in->size += (size_t)n;
     }
-    if (read_all(fd, body->data, length) != 0) return -1;
-    body->size = length;
-    return 0;
+}
+
+/* `body` as a frame at the end of `out` (a batch written later with write_all) */
+static inline void append_frame(Buffer *out, const Buffer *body)
+{
+    if (body->failed) {
+        out->failed = 1;
+        return;
+    }
+    put_u32(out, (uint32_t)body->size);
+    put(out, body->data, body->size);
 }
 
 #endif

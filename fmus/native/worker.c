@@ -9,7 +9,8 @@
    until fmi2FreeInstance or until the host is gone (the socket's end of file: a host that
    dies, even by SIGKILL, closes it), then exits. Its log messages go to the host as LOG
    frames; its stdout and stderr to the file the host gave it, whose end the host reports
-   if this process dies. */
+   if this process dies. Pipelined requests (the host's fmi2Set* calls, sent without waiting)
+   and the values read after each step are as wire.h describes. */
 
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -56,7 +57,38 @@ static struct {
 } api;
 
 static Buffer out_frame, in_frame;
+static Inbox inbox;
 static int host_gone;
+
+/* While a pipelined request runs, its log messages wait in `queued` (the host is not reading
+   then: it may still be writing the rest of its batch); they go out first with the next
+   request the host waits for. While the values after a step are read for the host, a log
+   message is only counted: such values are not handed out (the host's own fmi2GetReal then
+   runs the read again and gets its messages). */
+static Buffer queued;
+static int deferring, prefetching, prefetch_logged;
+
+/* The first pipelined request since the last reply that returned above fmi2Warning: what it
+   was, and its status; later requests are not run until the host has been told. */
+static struct {
+    fmi2Status status;
+    char *call;
+    unsigned skipped;
+    int warned; /* a pipelined request returned fmi2Warning */
+} pipeline;
+
+static void emit_frame(Buffer *frame)
+{
+    if (prefetching) {
+        prefetch_logged++;
+        return;
+    }
+    if (deferring) {
+        append_frame(&queued, frame);
+        return;
+    }
+    if (send_frame(SOCKET_FD, frame) != 0) host_gone = 1;
+}
 
 /* The runtime's logger: the message as a LOG frame to the host, right away (the runtime
    hands a printf format with '%' doubled). */
@@ -74,7 +106,7 @@ static void forward_log(fmi2ComponentEnvironment environment, fmi2String instanc
     put_i32(&frame, (int32_t)status);
     put_string(&frame, category);
     put_string(&frame, text ? text : message);
-    if (send_frame(SOCKET_FD, &frame) != 0) host_gone = 1;
+    emit_frame(&frame);
     free(frame.data);
     free(text);
 }
@@ -107,7 +139,7 @@ static void log_error(fmi2Status status, const char *format, ...)
     put_i32(&frame, (int32_t)status);
     put_string(&frame, status == fmi2Fatal ? "logStatusFatal" : "logStatusError");
     put_string(&frame, text);
-    if (send_frame(SOCKET_FD, &frame) != 0) host_gone = 1;
+    emit_frame(&frame);
     free(frame.data);
 }
 
@@ -237,44 +269,52 @@ static fmi2ValueReference *references(Buffer *in, size_t *n)
 
 static fmi2Component component;
 
-/* One request; 0 to go on, 1 after fmi2FreeInstance. */
-static int serve(Buffer *in)
+/* The call a request makes, for the messages: "fmi2SetReal (value references 3, 4)". */
+static char *describe(uint32_t op, Buffer *in)
 {
-    uint32_t op = get_u32(in);
-    start_reply();
-    fmi2Status status = fmi2Error;
-    if (op == OP_INSTANTIATE) {
-        char *name = get_string(in), *guid, *uri;
-        uint32_t type = get_u32(in);
-        guid = get_string(in);
-        uri = get_string(in);
-        uint32_t visible = get_u32(in), logging = get_u32(in);
-        char *resources = uri ? resources_path(uri) : NULL;
-        if (resources == NULL) {
-            log_error(fmi2Fatal, "fmi2Instantiate: no fmuResourceLocation given");
-        } else {
-            char home[PATH_MAX];
-            snprintf(home, sizeof home, "%s/python", resources);
-            if (component == NULL && bring_up(home) == 0) {
-                component = api.instantiate(name, (fmi2Type)type, guid, uri, &callbacks, (fmi2Boolean)visible,
-                                            (fmi2Boolean)logging);
-                status = component != NULL ? fmi2OK : fmi2Error;
-            }
+    static const char *const names[] = {
+        [OP_SET_DEBUG_LOGGING] = "fmi2SetDebugLogging", [OP_SETUP_EXPERIMENT] = "fmi2SetupExperiment",
+        [OP_ENTER_INITIALIZATION] = "fmi2EnterInitializationMode",
+        [OP_EXIT_INITIALIZATION] = "fmi2ExitInitializationMode", [OP_TERMINATE] = "fmi2Terminate",
+        [OP_RESET] = "fmi2Reset", [OP_SET_REAL] = "fmi2SetReal", [OP_SET_INTEGER] = "fmi2SetInteger",
+        [OP_SET_BOOLEAN] = "fmi2SetBoolean", [OP_SET_STRING] = "fmi2SetString", [OP_DO_STEP] = "fmi2DoStep",
+        [OP_GET_REAL] = "fmi2GetReal", [OP_GET_INTEGER] = "fmi2GetInteger", [OP_GET_BOOLEAN] = "fmi2GetBoolean",
+        [OP_GET_STRING] = "fmi2GetString", [OP_GET_STATE] = "fmi2GetFMUstate", [OP_SET_STATE] = "fmi2SetFMUstate",
+        [OP_FREE_STATE] = "fmi2FreeFMUstate", [OP_STATE_SIZE] = "fmi2SerializedFMUstateSize",
+        [OP_SERIALIZE_STATE] = "fmi2SerializeFMUstate", [OP_DESERIALIZE_STATE] = "fmi2DeSerializeFMUstate",
+        [OP_GET_REAL_STATUS] = "fmi2GetRealStatus", [OP_GET_BOOLEAN_STATUS] = "fmi2GetBooleanStatus"};
+    const char *name = op < sizeof names / sizeof *names && names[op] ? names[op] : "a call";
+    Buffer text = {0};
+    put(&text, name, strlen(name));
+    if (op >= OP_SET_REAL && op <= OP_SET_STRING) {
+        Buffer copy = *in;
+        copy.read = sizeof(uint32_t); /* after the operation */
+        uint32_t n = get_u32(&copy);
+        char item[32];
+        for (uint32_t k = 0; k < n && k < 8 && !copy.failed; k++) {
+            snprintf(item, sizeof item, "%s%u", k == 0 ? (n == 1 ? " (value reference " : " (value references ")
+                     : ", ", get_u32(&copy));
+            put(&text, item, strlen(item));
         }
-        free(name), free(guid), free(uri), free(resources);
-        reply(status);
-        return 0;
+        if (n > 8) put(&text, ", ...", 5);
+        if (n > 0) put(&text, ")", 1);
     }
-    if (op == OP_FREE) {
-        if (component != NULL) api.free_instance(component);
-        component = NULL;
-        reply(fmi2OK);
-        return 1;
-    }
-    if (component == NULL) {
-        reply(fmi2Error);
-        return 0;
-    }
+    put(&text, "", 1);
+    return text.failed ? NULL : text.data;
+}
+
+static const char *status_name(fmi2Status status)
+{
+    static const char *const names[] = {"fmi2OK", "fmi2Warning", "fmi2Discard", "fmi2Error", "fmi2Fatal",
+                                        "fmi2Pending"};
+    return (unsigned)status < 6 ? names[status] : "an unknown status";
+}
+
+/* One request's call; its returned values after the header in out_frame. */
+static fmi2Status run(Buffer *in, uint32_t op)
+{
+    fmi2Status status = fmi2Error;
+    if (component == NULL) return fmi2Error;
     switch (op) {
     case OP_SET_DEBUG_LOGGING: {
         uint32_t on = get_u32(in), n = get_u32(in);
@@ -342,7 +382,24 @@ static int serve(Buffer *in)
     case OP_DO_STEP: {
         double t = get_f64(in), h = get_f64(in);
         uint32_t no_prior = get_u32(in);
+        size_t n;
+        fmi2ValueReference *vr = references(in, &n); /* to read after the step */
+        if (vr == NULL) break;
         status = api.do_step(component, t, h, (fmi2Boolean)no_prior);
+        if (status <= fmi2Warning) {
+            fmi2Real *values = n ? calloc(n, sizeof *values) : NULL;
+            int read = 0;
+            if (values != NULL) {
+                prefetching = 1;
+                prefetch_logged = 0;
+                read = api.get_real(component, vr, n, values) == fmi2OK && prefetch_logged == 0;
+                prefetching = 0;
+            }
+            put_u32(&out_frame, (uint32_t)read);
+            if (read) put(&out_frame, values, n * sizeof *values);
+            free(values);
+        }
+        free(vr);
         break;
     }
     case OP_GET_STATE: {
@@ -403,6 +460,96 @@ static int serve(Buffer *in)
         log_error(fmi2Error, "the worker got a malformed request %u", op);
         status = fmi2Error;
     }
+    return status;
+}
+
+/* A pipelined request: run unless one before it failed; no reply. */
+static void serve_pipelined(Buffer *in, uint32_t op)
+{
+    if (pipeline.call != NULL) {
+        pipeline.skipped++;
+        return;
+    }
+    start_reply(); /* whatever it returns is not sent */
+    deferring = 1;
+    fmi2Status status = run(in, op);
+    deferring = 0;
+    if (status == fmi2Warning) pipeline.warned = 1;
+    if (status > fmi2Warning) {
+        pipeline.status = status;
+        pipeline.call = describe(op, in);
+        if (pipeline.call == NULL) pipeline.call = strdup("a set call");
+    }
+}
+
+/* The report of a pipelined request that failed, by the request `op` that the host waits for. */
+static void report_pipelined(uint32_t op, Buffer *in)
+{
+    char *call = describe(op, in), later[96] = "";
+    if (pipeline.skipped > 0)
+        snprintf(later, sizeof later, "; %u later pipelined call%s not run either", pipeline.skipped,
+                 pipeline.skipped == 1 ? " was" : "s were");
+    log_error(pipeline.status == fmi2Fatal ? fmi2Fatal : fmi2Error,
+              "%s: %s: the %s before it, sent without waiting for its status, returned %s (its message above)%s",
+              op == OP_FREE ? "fmi2FreeInstance" : call ? call : "a call",
+              op == OP_FREE ? "freed anyway" : "not run", pipeline.call, status_name(pipeline.status), later);
+    free(call);
+}
+
+/* One request; 0 to go on, 1 after fmi2FreeInstance. */
+static int serve(Buffer *in)
+{
+    uint32_t word = get_u32(in), op = word & ~PIPELINED;
+    if (word & PIPELINED) {
+        serve_pipelined(in, op);
+        return 0;
+    }
+    if (queued.size > 0) { /* the pipelined requests' messages first */
+        if (write_all(SOCKET_FD, queued.data, queued.size) != 0) host_gone = 1;
+        buffer_reset(&queued);
+        queued.failed = 0;
+    }
+    fmi2Status failed = pipeline.call != NULL ? (pipeline.status == fmi2Fatal ? fmi2Fatal : fmi2Error) : fmi2OK;
+    if (failed != fmi2OK) report_pipelined(op, in);
+    int warned = pipeline.warned;
+    free(pipeline.call);
+    memset(&pipeline, 0, sizeof pipeline);
+    start_reply();
+    if (op == OP_INSTANTIATE) {
+        fmi2Status status = fmi2Error;
+        char *name = get_string(in), *guid, *uri;
+        uint32_t type = get_u32(in);
+        guid = get_string(in);
+        uri = get_string(in);
+        uint32_t visible = get_u32(in), logging = get_u32(in);
+        char *resources = uri ? resources_path(uri) : NULL;
+        if (resources == NULL) {
+            log_error(fmi2Fatal, "fmi2Instantiate: no fmuResourceLocation given");
+        } else {
+            char home[PATH_MAX];
+            snprintf(home, sizeof home, "%s/python", resources);
+            if (component == NULL && bring_up(home) == 0) {
+                component = api.instantiate(name, (fmi2Type)type, guid, uri, &callbacks, (fmi2Boolean)visible,
+                                            (fmi2Boolean)logging);
+                status = component != NULL ? fmi2OK : fmi2Error;
+            }
+        }
+        free(name), free(guid), free(uri), free(resources);
+        reply(status);
+        return 0;
+    }
+    if (op == OP_FREE) {
+        if (component != NULL) api.free_instance(component);
+        component = NULL;
+        reply(fmi2OK);
+        return 1;
+    }
+    if (failed != fmi2OK) {
+        reply(failed);
+        return 0;
+    }
+    fmi2Status status = run(in, op);
+    if (warned && status < fmi2Warning) status = fmi2Warning;
     reply(status);
     return 0;
 }
@@ -418,7 +565,7 @@ int main(int argc, char **argv)
     /* the host's end of file (it freed the instance without asking, or it died) ends this
        process; the instance's Python objects go with it, as at any process end, and the
        interpreter is never finalized (no exit-time work for a model in between two steps) */
-    while (!host_gone && receive_frame(SOCKET_FD, &in_frame) == 0) {
+    while (!host_gone && receive_frame(SOCKET_FD, &inbox, &in_frame) == 0) {
         if (serve(&in_frame)) break;
     }
     fflush(stdout);
