@@ -299,3 +299,164 @@ def test_the_build_environment_runs_in_process_and_forcing_the_worker_gives_the_
     assert found["auto"][0] == 0 and found["out"][0] == 2
     for mode in ("auto", "out"):
         np.testing.assert_allclose(found[mode][1], jacobi["Plant.payload_x"], rtol=0, atol=1e-12, err_msg=mode)
+
+
+# A host of Plant.fmu alone through fmi2's C functions (ctypes): it records every value it
+# reads, in a pattern that a loader answering fmi2GetReal from the last step's values must
+# get right: the outputs and an input after each step, then a subset of them in another order,
+# an input right after setting it, the values after fmi2SetFMUstate back to an earlier state,
+# and the outputs after the host stopped reading the input.
+_PLANT_HOST = r"""
+import ctypes, json, sys
+import numpy as np
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+folder, out = sys.argv[1], sys.argv[2]
+description = read_model_description(folder)
+variables = {v.name: v for v in description.modelVariables}
+slave = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                  modelIdentifier=description.coSimulation.modelIdentifier, instanceName="Plant")
+slave.instantiate()
+c, dll = ctypes.c_void_p(slave.component), slave.dll
+for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep", "fmi2GetFMUstate", "fmi2SetFMUstate"):
+    getattr(dll, name).restype = ctypes.c_int
+dll.fmi2DoStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+
+def refs(names):
+    return (ctypes.c_uint * len(names))(*[variables[n].valueReference for n in names])
+
+outputs = [v.name for v in description.modelVariables if v.causality == "output" and v.type == "Real"]
+torques = [f"tau_{k}" for k in range(1, 7)]
+read = []
+
+def get(names):
+    values = (ctypes.c_double * len(names))()
+    assert dll.fmi2GetReal(c, refs(names), len(names), values) == 0
+    read.extend(values)
+
+def set_torques(t):
+    values = (ctypes.c_double * 6)(*[0.4 * np.sin(5 * t + k) for k in range(6)])
+    assert dll.fmi2SetReal(c, refs(torques), 6, values) == 0
+
+slave.setupExperiment(startTime=0.0)
+slave.enterInitializationMode()
+slave.exitInitializationMode()
+state = ctypes.c_void_p()
+for n in range(120):
+    t = n * 0.002
+    set_torques(t)
+    if n == 60:
+        assert dll.fmi2GetFMUstate(c, ctypes.byref(state)) == 0
+    assert dll.fmi2DoStep(c, t, 0.002, 0) == 0
+    if n < 100:
+        get(outputs + ["tau_1"])                   # the outputs and an input
+        get(list(reversed(outputs[:7])))            # a subset, in another order
+        one = (ctypes.c_double * 1)(7.25 + n)
+        assert dll.fmi2SetReal(c, refs(["tau_1"]), 1, one) == 0
+        get(["tau_1"] + outputs[:3])                # an input right after setting it
+    else:
+        get(outputs)                                # the input no longer read
+    if n == 80:                                     # back to the state before step 60
+        assert dll.fmi2SetFMUstate(c, state) == 0
+        get(outputs + ["tau_1"])
+slave.terminate()
+slave.freeInstance()
+np.save(out, np.array(read))
+"""
+
+
+def _plant_host(standalone, tmp_path, environment: dict) -> np.ndarray:
+    out = tmp_path / f"read_{'_'.join(environment.values())}.npy"
+    completed = subprocess.run([sys.executable, "-c", _PLANT_HOST, str(standalone["Plant"]), str(out)], cwd=ROOT,
+                               env={**os.environ, **environment}, capture_output=True, text=True, timeout=900)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    return np.load(out)
+
+
+def test_values_read_after_a_step_out_of_process_are_bitwise_those_of_the_in_process_path(standalone, tmp_path):
+    """The worker's loader answers fmi2GetReal from the values fmi2DoStep's reply carried;
+    whatever the host reads, in whichever order, after setting an input or an FMU state, it
+    gets exactly what the in-process path gives (and what every call waiting for the worker
+    gives)."""
+    inside = _plant_host(standalone, tmp_path, {"COFLEX_FMU_PROCESS": "in"})
+    pipelined = _plant_host(standalone, tmp_path, {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "on"})
+    waiting = _plant_host(standalone, tmp_path, {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "off"})
+    assert inside.shape == pipelined.shape == waiting.shape
+    assert np.array_equal(pipelined, inside) and np.array_equal(waiting, inside)
+    assert np.ptp(inside) > 1.0  # the plant moved, and 7.25 + n came back as set
+
+
+_BAD_SET_HOST = r"""
+import ctypes, json, sys
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, defaultCallbacks
+
+folder = sys.argv[1]
+description = read_model_description(folder)
+tau_1 = next(v.valueReference for v in description.modelVariables if v.name == "tau_1")
+log = []
+
+def logger(environment, instance, status, category, message):
+    log.append([status, message.decode()])
+
+callbacks = fmi2CallbackFunctions()
+callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+callbacks.allocateMemory = defaultCallbacks.allocateMemory
+callbacks.freeMemory = defaultCallbacks.freeMemory
+slave = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                  modelIdentifier=description.coSimulation.modelIdentifier, instanceName="Plant")
+slave.instantiate(callbacks=callbacks)
+c, dll = ctypes.c_void_p(slave.component), slave.dll
+for name in ("fmi2SetReal", "fmi2DoStep", "fmi2Reset", "fmi2SetupExperiment", "fmi2EnterInitializationMode",
+             "fmi2ExitInitializationMode"):
+    getattr(dll, name).restype = ctypes.c_int
+dll.fmi2DoStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+dll.fmi2SetupExperiment.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_int,
+                                    ctypes.c_double]
+
+def start():
+    return [dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0), dll.fmi2EnterInitializationMode(c),
+            dll.fmi2ExitInitializationMode(c)]
+
+statuses = {"tau_1": tau_1, "start": start(), "first step": dll.fmi2DoStep(c, 0.0, 0.002, 0)}
+statuses["bad set"] = dll.fmi2SetReal(c, (ctypes.c_uint * 2)(tau_1, 999999), 2, (ctypes.c_double * 2)(0.1, 0.2))
+statuses["good set"] = dll.fmi2SetReal(c, (ctypes.c_uint * 1)(tau_1), 1, (ctypes.c_double * 1)(0.1))
+before = len(log)
+statuses["step"] = dll.fmi2DoStep(c, 0.002, 0.002, 0)
+statuses["step logged"] = log[before:]
+statuses["reset"] = dll.fmi2Reset(c)
+statuses["restart"] = start()
+statuses["after"] = dll.fmi2DoStep(c, 0.0, 0.002, 0)
+slave.terminate()
+slave.freeInstance()
+print(json.dumps(statuses))
+"""
+
+
+def _bad_set(standalone, mode: str) -> dict:
+    completed = subprocess.run([sys.executable, "-c", _BAD_SET_HOST, str(standalone["Plant"])], cwd=ROOT,
+                               env={**os.environ, "COFLEX_FMU_PROCESS": mode}, capture_output=True, text=True,
+                               timeout=900)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    return json.loads(completed.stdout.strip().splitlines()[-1])
+
+
+def test_a_failed_set_call_out_of_process_surfaces_at_the_next_call_as_an_error_naming_it(standalone):
+    """In process a bad fmi2SetReal (an unknown value reference) returns fmi2Error itself. Out of
+    process the set calls are not waited for: it returns fmi2OK, and the next call that waits
+    (the step) is not run and returns fmi2Error, its messages the set call's own (the
+    exception) and one naming that call; the error is told once: after fmi2Reset the
+    instance runs again."""
+    inside, outside = _bad_set(standalone, "in"), _bad_set(standalone, "out")
+    assert inside["bad set"] == 3  # fmi2Error
+    assert outside["start"] == [0, 0, 0] and outside["first step"] == 0
+    assert outside["bad set"] == 0 and outside["good set"] == 0
+    assert outside["step"] == 3
+    messages = [message for status, message in outside["step logged"] if status == 3]
+    assert messages[0].startswith("fmi2SetReal: KeyError: 999999"), messages
+    assert messages[-1] == (f"fmi2DoStep: not run: the fmi2SetReal (value references {outside['tau_1']}, 999999) "
+                            "before it, sent "
+                            "without waiting for its status, returned fmi2Error (its message above); 1 later "
+                            "pipelined call was not run either"), messages
+    assert outside["reset"] == 0 and outside["restart"] == [0, 0, 0] and outside["after"] == 0
