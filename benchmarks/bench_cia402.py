@@ -144,12 +144,14 @@ def emulator_costs(repeats: int, cycles: int) -> dict[str, float]:
     """The emulator's side of a lockstep cycle, brought up by the master over virtual buses and
     then fed directly: a SYNC per bus (the plant's step, the sample, 14 TPDOs out), 6 RPDOs in."""
     from coflex.hil.cia402.emulator import Cia402Emulator
-    from coflex.plant import Plant, default_parameters
+    from coflex.plant import ActuatorModel, Plant, default_parameters
 
     description = BusDescription.load()
     channels = {name: f"bench-emulator-{name}" for name in description.buses}
     pairs = [{n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()} for _ in range(2)]
-    emulator = Cia402Emulator(pairs[0], description, plant=Plant(default_parameters(modes_per_beam=2)))
+    # the drives latch each torque at the next SYNC: the one period of delay is all the plant has
+    emulator = Cia402Emulator(pairs[0], description,
+                              plant=Plant(default_parameters(modes_per_beam=2), ActuatorModel(delay=0.002)))
     master = Cia402Master(pairs[1], description)
     emulator.start()
     master.connect()

@@ -72,6 +72,10 @@ class DbcLink(DriveLink):
         self._fresh: dict[int, dict] = {}
         self._running = False
         self._enabled = True
+        self._summary = HilSummary()  # the run's, from start(); a shutdown before it counts into this one
+        self._states: dict[str, int] = {}
+        self._next_heartbeat = 0.0
+        self._cycle = -1
 
     # -- start and stop ----------------------------------------------------------------
     def start(self, summary: HilSummary, enable: bool = True) -> None:

@@ -96,6 +96,7 @@ class DriveEmulator:
         self._stop: threading.Event | None = None  # serve()'s, while it runs
         self._thread: threading.Thread | None = None  # start()'s serving thread
         self._stopping_event = threading.Event()
+        self.error: BaseException | None = None  # what ended start()'s serving thread, if it failed
         owner = {}
         for message in protocol.sensor_messages:
             for signal in message.signals:
@@ -147,18 +148,33 @@ class DriveEmulator:
         if self._thread is not None:
             raise RuntimeError("the emulator is already serving: stop() it first")
         self._stopping_event = threading.Event()
-        self._thread = threading.Thread(target=self.serve, kwargs={"stop": self._stopping_event}, daemon=True,
-                                        name="dbc-drive-emulator")
+        self.error = None
+        self._thread = threading.Thread(target=self._serve_in_thread, daemon=True, name="dbc-drive-emulator")
         self._thread.start()
 
+    def _serve_in_thread(self) -> None:
+        try:
+            self.serve(stop=self._stopping_event)
+        except BaseException as error:  # noqa: BLE001 - kept for stop(), which raises it in its caller
+            self.error = error
+            log.error("the drive emulator stopped serving: %r", error)
+
+    @property
+    def running(self) -> bool:
+        """Whether :meth:`start`'s thread still serves the bus (False once it failed: see ``error``)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def stop(self, timeout: float = 10.0) -> None:
-        """End what :meth:`start` began; returns once the serving thread has finished."""
+        """End what :meth:`start` began; returns once the serving thread has finished, raising
+        what ended it if it failed."""
         thread = self._thread
         if thread is None:
             return
         self._stopping_event.set()
         thread.join(timeout=timeout)
         self._thread = None
+        if self.error is not None:
+            raise self.error
 
     # -- the serving loop ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, max_cycles: int | None = None,

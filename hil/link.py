@@ -87,12 +87,15 @@ class DriveLink(ABC):
 @runtime_checkable
 class Emulator(Protocol):
     """Either drive emulator as a test or ``coflex emulate`` drives it: ``start`` serves the
-    bus in the background, ``stop`` ends that, ``served`` counts the cycles served and
-    ``plant`` is the plant behind the drives."""
+    bus in the background, ``stop`` ends that (raising what ended it, if serving failed),
+    ``running`` says whether it still serves and ``served`` counts the cycles served."""
 
     def start(self) -> None: ...
 
     def stop(self) -> None: ...
+
+    @property
+    def running(self) -> bool: ...
 
     @property
     def served(self) -> int: ...
@@ -100,12 +103,13 @@ class Emulator(Protocol):
 
 def serve_until(emulator: Emulator, stop: threading.Event, max_cycles: int | None = None,
                 idle_timeout: float | None = None, poll: float = 0.05) -> None:
-    """Run ``emulator`` until ``stop`` is set, it has served ``max_cycles`` cycles, or, once it
-    has served one, ``idle_timeout`` seconds pass without another; then stop it."""
+    """Run ``emulator`` until ``stop`` is set, it has served ``max_cycles`` cycles, it stopped
+    serving by itself (failed: :meth:`Emulator.stop` raises why), or, once it has served one,
+    ``idle_timeout`` seconds pass without another; then stop it."""
     emulator.start()
     try:
         last, seen = time.monotonic(), emulator.served
-        while not stop.is_set() and (max_cycles is None or emulator.served < max_cycles):
+        while not stop.is_set() and emulator.running and (max_cycles is None or emulator.served < max_cycles):
             stop.wait(poll)
             if emulator.served != seen:
                 last, seen = time.monotonic(), emulator.served

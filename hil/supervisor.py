@@ -113,41 +113,50 @@ class Supervisor:
         self.envelope = Envelope() if envelope is None else envelope
         self.initial_angles = np.asarray(initial_angles, dtype=float)
         self._saturated = np.zeros(6, dtype=int)
+        self._range = math.radians(self.envelope.joint_range_deg)
+        self._saturation = self.envelope.torque_limit * (1.0 - 1e-9)  # a torque at the limit, as clamped
 
     def check(self, cycle: int, time: float, theta, omega, strain, estimated_pose, desired_pose, tau,
               a_hat=None) -> Breach | None:
+        """The first limit the cycle's signals leave, in the order of :class:`Envelope`'s
+        fields (None while inside). It runs every cycle after the torques are out, so it
+        does the few array operations the common case needs and names a breach only then."""
         e = self.envelope
         theta, omega, strain, tau = (np.asarray(v, dtype=float) for v in (theta, omega, strain, tau))
 
         def breach(limit, channel, value, allowed):
             return Breach(limit, channel, float(value), allowed, cycle, time)
 
-        offset = np.degrees(np.angle(np.exp(1j * (theta - self.initial_angles))))
-        if np.any(np.abs(offset) > e.joint_range_deg):
-            j = int(np.argmax(np.abs(offset)))
-            return breach("joint_range", f"theta_{j + 1} - its initial angle", offset[j],
-                          f"+-{e.joint_range_deg:g} deg")
-        if np.any(np.abs(omega) > e.joint_rate_limit):
-            j = int(np.argmax(np.abs(omega)))
+        offset = np.abs((theta - self.initial_angles + math.pi) % (2.0 * math.pi) - math.pi)
+        if offset.max() > self._range:
+            j = int(np.argmax(offset))
+            signed = math.degrees(math.remainder(theta[j] - self.initial_angles[j], 2.0 * math.pi))
+            return breach("joint_range", f"theta_{j + 1} - its initial angle", signed, f"+-{e.joint_range_deg:g} deg")
+        rates = np.abs(omega)
+        if rates.max() > e.joint_rate_limit:
+            j = int(np.argmax(rates))
             return breach("joint_rate", f"omega_{j + 1}", omega[j], f"+-{e.joint_rate_limit:g} rad/s")
-        distance = math.hypot(*(np.asarray(estimated_pose, dtype=float)[:2] - np.asarray(desired_pose, dtype=float)[:2]))
+        distance = math.hypot(float(estimated_pose[0]) - float(desired_pose[0]),
+                              float(estimated_pose[1]) - float(desired_pose[1]))
         if distance > e.tracking_error_limit:
             return breach("tracking_error", "the payload's distance from its desired position", distance,
                           f"{e.tracking_error_limit:g} m")
-        if np.any(np.abs(strain) > e.strain_limit):
-            g = int(np.argmax(np.abs(strain)))
+        strains = np.abs(strain)
+        if strains.max() > e.strain_limit:
+            g = int(np.argmax(strains))
             return breach("strain", f"strain_{g + 1}", strain[g], f"+-{e.strain_limit:g}")
         if a_hat is not None:
             low, high = e.mass_estimate_range
-            m_hat = float(np.asarray(a_hat)[0])
+            m_hat = float(a_hat[0])
             if not low <= m_hat <= high:
                 return breach("mass_estimate", "m_hat", m_hat, f"[{low:g}, {high:g}] kg")
-        at_limit = np.abs(tau) >= e.torque_limit * (1.0 - 1e-9)
-        self._saturated = np.where(at_limit, self._saturated + 1, 0)
-        if np.any(self._saturated >= e.saturation_cycles):
-            j = int(np.argmax(self._saturated))
-            return breach("torque_saturation", f"tau_{j + 1} at its {e.torque_limit:g} N m limit, cycles",
-                          self._saturated[j], f"{e.saturation_cycles - 1} cycles")
+        at_limit = np.abs(tau) >= self._saturation
+        if at_limit.any() or self._saturated.any():
+            self._saturated = np.where(at_limit, self._saturated + 1, 0)
+            if self._saturated.max() >= e.saturation_cycles:
+                j = int(np.argmax(self._saturated))
+                return breach("torque_saturation", f"tau_{j + 1} at its {e.torque_limit:g} N m limit, cycles",
+                              self._saturated[j], f"{e.saturation_cycles - 1} cycles")
         return None
 
 

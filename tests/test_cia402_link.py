@@ -1,7 +1,8 @@
 """The CiA 402 link, master and emulated nodes, over python-can's in-process virtual buses
 (one per arm), in lockstep: the drives come up from their factory PDO mapping by SDO alone,
 the state machine walks to operation enabled, and the closed loop through Controller.fmu
-equals the direct loop with the bus description's rounding, written from its scalings."""
+equals the direct loop with the bus description's rounding, written from its scalings, and
+the standard's one period of actuation delay (synchronous RPDOs act at the next SYNC)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from coflex.hil.cia402.description import DEFAULT, BusDescription
 from coflex.hil.cia402.emulator import Cia402Emulator
 from coflex.hil.cia402.master import Cia402Master
 from coflex.hil.controller_link import ControllerLink
-from coflex.plant import Plant, default_parameters
+from coflex.plant import ActuatorModel, Plant, default_parameters
 
 from tests.reference.bus_rounding import cia402_loop
 from tests.reference.hil_references import CIA402_GUEST_RUNS
@@ -36,13 +37,16 @@ def _virtual_buses(description: BusDescription) -> tuple[dict, dict]:
 
 
 @contextlib.contextmanager
-def link_of(description: BusDescription, buses=_virtual_buses, period: float = PERIOD):
-    """An emulator (of the testbed's plant, sampled every ``period`` s) and a master of
-    ``description`` on the two sides' buses that ``buses(description)`` opens (default: fresh
-    virtual ones); both stopped and the buses shut down afterwards."""
+def link_of(description: BusDescription, buses=_virtual_buses, period: float = PERIOD, rpdo_timing: str = "sync"):
+    """An emulator (of the testbed's plant, sampled every ``period`` s, its drives applying
+    RPDOs as ``rpdo_timing`` says: with ``sync``, the standard's, one period from sample to
+    torque, which is all the plant's actuator model has) and a master of ``description`` on
+    the two sides' buses that ``buses(description)`` opens (default: fresh virtual ones); both
+    stopped and the buses shut down afterwards."""
     emulator_buses, master_buses = buses(description)
-    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(modes_per_beam=2)),
-                              period=period)
+    actuators = ActuatorModel(delay=period) if rpdo_timing == "sync" else ActuatorModel.ideal()
+    emulator = Cia402Emulator(emulator_buses, description, plant=Plant(default_parameters(modes_per_beam=2), actuators),
+                              period=period, rpdo_timing=rpdo_timing)
     master = Cia402Master(master_buses, description)
     emulator.start()
     master.connect()
@@ -185,7 +189,8 @@ def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: 
                                     period: float = PERIOD, direct: np.ndarray | None = None) -> None:
     """Configure, enable, run ``steps`` cycles of ``scenario`` through Controller.fmu and shut
     down; the payload's path equals ``direct``, the direct loop's with the description's
-    rounding (computed here by default)."""
+    rounding and, where the drives latch at the next SYNC, one period of actuation delay
+    (computed here by default)."""
     assert emulator.period == period
     master.configure(period)
     master.enable()
@@ -206,7 +211,8 @@ def lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario: 
         assert drive.state is p.State.SWITCH_ON_DISABLED and drive.torque_units == 0 and not drive.applying
     _await(lambda: all(emulator.node_of(d).nmt.state == "PRE-OPERATIONAL" for d in master.description.drives))
     if direct is None:  # the direct loop with the description's rounding alone (its scalings, no noise)
-        direct = cia402_loop(scenario, steps + 1, period, master.description)
+        delay = ActuatorModel(delay=period) if emulator.rpdo_timing == "sync" else None
+        direct = cia402_loop(scenario, steps + 1, period, master.description, actuators=delay)
     np.testing.assert_allclose(np.array(poses), direct, rtol=0, atol=1e-9)
     assert np.ptp(direct[:, 0]) > 1e-4  # the payload moved
 

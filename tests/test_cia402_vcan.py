@@ -73,7 +73,10 @@ def _socketcan_buses(channels: dict):
 def _scenario_over_socketcan(description: BusDescription, channels: dict, controller_fmu, scenario: str) -> None:
     period, samples = CIA402_GUEST_RUNS[scenario]
     steps = samples - 1 if WHOLE else round(SHORT_TIME / period)
-    with one_cpu(), link_of(description, _socketcan_buses(channels), period) as (master, emulator):
+    # the guest's references (tests/reference/hil_references.py) are the direct loop without a
+    # delay: the drives apply each RPDO on arrival here
+    with one_cpu(), link_of(description, _socketcan_buses(channels), period, rpdo_timing="arrival") as (master,
+                                                                                                      emulator):
         lockstep_equals_the_direct_loop(master, emulator, controller_fmu, scenario, steps, period,
                                         direct=reference(f"cia402_{scenario}_guest")[:steps + 1])
 

@@ -189,3 +189,49 @@ def test_cia402_lockstep_run_through_the_commands(controller_fmu, tmp_path):
     # one SYNC per cycle and one for the shutdown; the plant advanced on each but the first
     assert snapshot["cycles"] == 102 and snapshot["plant_time"] == pytest.approx(101 * 0.002)
     assert set(snapshot["states"].values()) == {"switch on disabled"}
+
+
+
+def test_a_dry_run_through_the_command_writes_a_sensor_model_the_emulator_takes(tmp_path):
+    """`coflex hil --dry-run` as the command line runs it (in this process, on python-can's
+    virtual bus: udp_multicast sockets hear every group on the host, so a concurrent run's
+    SYNCs would count here) against the DBC emulator given seeded gauge offsets from a file
+    as `coflex emulate --sensors FILE` reads it: no controller, the drives never enabled, the
+    offsets back within four standard errors in the sensor model written, which the emulator
+    command takes in turn."""
+    from coflex.cli import build_parser
+    from coflex.hil import DriveEmulator, Protocol, open_bus
+    from coflex.hil.protocol import DRIVE_STATES
+    from coflex.plant import SensorModel
+
+    from coflex import hil_commands
+
+    given = SensorModel.testbed(strain_offset=tuple(np.linspace(-4e-5, 3e-5, 8)), strain_noise_rms=2e-6)
+    given.write(tmp_path / "given.toml")
+    channel = f"dry-run-{random.randint(0, 1 << 30)}"
+    parser = build_parser()
+    emulate = parser.parse_args(["emulate", "--interface", "virtual", "--channel", channel, "--sensors",
+                                 str(tmp_path / "given.toml"), "--sensor-seed", "3"])
+    bus = open_bus("virtual", channel)
+    emulator = DriveEmulator(bus, Protocol.load("classic"), clock="lockstep", sensors=hil_commands._sensor_model(emulate))
+    emulator.start()
+    try:
+        code = hil_commands._hil(parser.parse_args(
+            ["hil", "--interface", "virtual", "--channel", channel, "--clock", "lockstep", "--dry-run",
+             "--dry-run-time", "0.5", "--sensors-out", str(tmp_path / "measured.toml"), "--out", str(tmp_path / "hil"),
+             "--no-pm-qos", "--quiet"]))
+    finally:
+        emulator.stop()
+        bus.shutdown()
+    assert code == 0
+    summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
+    assert summary["stop_reason"] == "completed" and summary["dry_run"]["passed"], summary
+    assert summary["cycles"] == 251 and summary["controller_guid"] == ""
+    measured = SensorModel.load(tmp_path / "measured.toml")
+    np.testing.assert_allclose(measured.strain_offset, given.strain_offset, rtol=0, atol=4 * 2e-6 / np.sqrt(251))
+    assert all(unit.state == DRIVE_STATES["ready"] for unit in emulator.units.values())  # never enabled
+    again = parser.parse_args(["emulate", "--interface", "virtual", "--channel", channel, "--sensors",
+                               str(tmp_path / "measured.toml")])
+    assert hil_commands._sensor_model(again).strain_offset == measured.strain_offset
+    with pytest.raises(ValueError, match="--sensors 'nonsense': expected testbed, exact or a sensor-model file"):
+        hil_commands._sensor_model(parser.parse_args(["emulate", "--interface", "virtual", "--sensors", "nonsense"]))

@@ -15,12 +15,14 @@ The parts it shares with the DBC emulator (:mod:`hil.emulator`): the drive model
 error_frame, each on ``joint1`` .. ``joint6`` or ``amplifier``; invert, a drive that applies
 its torque with the wrong sign while reporting the torque it was told).
 
-RPDO timing (``rpdo_timing``): ``sync``, CiA 301's for a synchronous RPDO, latches each
+RPDO timing (``rpdo_timing``): ``sync`` (the default), CiA 301's for a synchronous RPDO, latches each
 drive's target torque at the next SYNC, so the torque computed from the sample of SYNC k acts
 from SYNC k+1: one period of transport delay, as on every real CiA 402 drive; ``arrival``
 applies it as it arrives (an idealized drive, for comparison). The plant's actuator model
 (:class:`plant.ActuatorModel`) gives the total delay from sample to torque: with ``sync`` the
-latching is one period of it (the plant is given the rest), never added on top.
+latching is one period of it (the plant is given the rest), never added on top: a plant whose
+actuator model has less than a period of delay is refused with ``sync`` (the default plant is
+the testbed's with ideal actuators behind the latching).
 
 Lockstep: the plant advances one control period when every bus has seen the next SYNC (on one
 bus, frames keep their order, so each bus's RPDOs of the cycle before have arrived by then),
@@ -139,7 +141,7 @@ class Cia402Emulator:
 
     def __init__(self, buses: dict[str, can.BusABC], description: BusDescription | None = None,
                  plant: Plant | None = None, sensor_model: SensorModel | None = None, period: float = CONTROL_PERIOD,
-                 faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep", rpdo_timing: str = "arrival"):
+                 faults: tuple[Fault, ...] = (), clock: str | Clock = "lockstep", rpdo_timing: str = "sync"):
         if rpdo_timing not in RPDO_TIMINGS:
             raise ValueError(f"rpdo_timing = {rpdo_timing!r}: expected one of {RPDO_TIMINGS}")
         self.rpdo_timing = rpdo_timing
@@ -209,6 +211,11 @@ class Cia402Emulator:
     def served(self) -> int:
         """The cycles served (the SYNCs every bus has seen)."""
         return self.cycle
+
+    @property
+    def running(self) -> bool:
+        """Whether :meth:`start` has it serving (its drives' watchdog thread alive)."""
+        return self._watching is not None and not self._watching.is_set() and self._watchdog.is_alive()
 
     # -- lifetime (hil.link.Emulator) ---------------------------------------------------------------
     def start(self) -> None:
