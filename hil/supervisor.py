@@ -190,4 +190,4 @@ class BrakingStop:
 STOP_STYLES = ("brake", "torque_off")
 
 
-__all__ = ["STOP_STYLES", "Breach", "BrakingStop", "Envelope", "Supervisor"]
+__all__ = ["STOP_STYLES", "BrakingStop", "Breach", "Envelope", "Supervisor"]

@@ -1,6 +1,7 @@
 """``coflex emulate`` and ``coflex hil`` as a user runs them: two processes on one bus
 (python-can's ``udp_multicast`` interface on this host's loopback, so no CAN kernel support is
-needed), lockstep and real time, a SIGTERM to the adapter, and ``coflex can-budget``."""
+needed), lockstep and real time, a SIGTERM to the adapter, and ``coflex can-budget``; and a
+dry run as the command runs it, in this process on python-can's virtual bus."""
 
 from __future__ import annotations
 
@@ -199,12 +200,12 @@ def test_a_dry_run_through_the_command_writes_a_sensor_model_the_emulator_takes(
     as `coflex emulate --sensors FILE` reads it: no controller, the drives never enabled, the
     offsets back within four standard errors in the sensor model written, which the emulator
     command takes in turn."""
-    from coflex.cli import build_parser
     from coflex.hil import DriveEmulator, Protocol, open_bus
     from coflex.hil.protocol import DRIVE_STATES
     from coflex.plant import SensorModel
 
     from coflex import hil_commands
+    from coflex.cli import build_parser
 
     given = SensorModel.testbed(strain_offset=tuple(np.linspace(-4e-5, 3e-5, 8)), strain_noise_rms=2e-6)
     given.write(tmp_path / "given.toml")
