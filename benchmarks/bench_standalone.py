@@ -1,9 +1,14 @@
 """Standalone FMUs on both paths: in process (the build environment) and out of process (a
-worker per instance, COFLEX_FMU_PROCESS=out): FMU sizes, the first and a later
-fmi2Instantiate in one process, and the 22 s adaptive co-simulation through both FMUs
-(per-step cost and real-time factor, medians of the repeats).
+worker per instance, COFLEX_FMU_PROCESS=out), the latter both as built (set calls pipelined,
+fmi2DoStep's reply carrying the outputs: one round trip per step and FMU) and with
+COFLEX_FMU_PIPELINE=off (every fmi2 call waits for its reply: how the worker path began, six
+round trips per step). Printed: FMU sizes; the round trip of the socket pair itself (a C
+echo over wire.h's frames, no FMU); one fmi2GetReal of one variable; the first and a later
+fmi2Instantiate; the 22 s adaptive co-simulation through both FMUs (per-step cost, real-time
+factor). Medians of the repeats; the paths' runs interleave in each repeat, so that a shared
+machine's load falls on all of them alike (their ratios matter more than the figures).
 
-    python benchmarks/bench_standalone.py [--repeats 3] [--stop-time 22]
+    python benchmarks/bench_standalone.py [--repeats 3] [--stop-time 22] [--fmus DIR]
 """
 
 from __future__ import annotations
@@ -19,9 +24,59 @@ from pathlib import Path
 
 from coflex.fmus.build import build_fmus
 from coflex.fmus.master import extracted
+from coflex.fmus.native import compiler
+
+ROOT = Path(__file__).resolve().parent.parent
+PATHS = {  # name: the host's environment
+    "in process": {"COFLEX_FMU_PROCESS": "in"},
+    "out, every call waits": {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "off"},
+    "out, pipelined": {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "on"},
+}
+
+# one process, one end of a socket pair each: the parent sends a request frame of a step's
+# size, the child answers with a reply frame, as loader.c and worker.c do
+_ECHO = r"""
+#define _GNU_SOURCE
+#include <stdio.h>
+#include <stdlib.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+#include "wire.h"
+
+static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
+
+int main(int argc, char **argv)
+{
+    int trips = atoi(argv[1]), pair[2];
+    if (socketpair(AF_UNIX, SOCK_STREAM, 0, pair) != 0) return 1;
+    Buffer request = {0}, reply = {0}, body = {0};
+    Inbox inbox = {0};
+    pid_t child = fork();
+    if (child == 0) {
+        close(pair[0]);
+        put_u32(&reply, FRAME_REPLY);
+        put_i32(&reply, 0);
+        for (int k = 0; k < 24; k++) put_f64(&reply, k); /* a step's outputs */
+        while (receive_frame(pair[1], &inbox, &body) == 0) send_frame(pair[1], &reply);
+        _exit(0);
+    }
+    close(pair[1]);
+    put_u32(&request, OP_DO_STEP);
+    for (int k = 0; k < 8; k++) put_f64(&request, k);
+    double start = now();
+    for (int k = 0; k < trips; k++) {
+        if (send_frame(pair[0], &request) != 0 || receive_frame(pair[0], &inbox, &body) != 0) return 1;
+    }
+    printf("%.9f\n", (now() - start) / trips);
+    close(pair[0]);
+    waitpid(child, NULL, 0);
+    return 0;
+}
+"""
 
 _RUN = r"""
-import json, sys, time
+import ctypes, json, sys, time
 from pathlib import Path
 from fmpy import read_model_description
 from fmpy.fmi2 import FMU2Slave
@@ -31,48 +86,88 @@ fmus = {n: Path(p) for n, p in json.loads(sys.argv[1]).items()}
 folder = sys.argv[2]
 description = read_model_description(folder)
 times = []
-for _ in range(2):  # the first instantiate in this process, then a later one
+for attempt in range(2):  # the first instantiate in this process, then a later one
     start = time.perf_counter()
     slave = FMU2Slave(guid=description.guid, unzipDirectory=folder,
                       modelIdentifier=description.coSimulation.modelIdentifier, instanceName="bench")
     slave.instantiate()
     times.append(time.perf_counter() - start)
+    if attempt == 1:  # one fmi2GetReal of one variable: nothing stepped, so never kept by the loader
+        get = slave.dll.fmi2GetReal
+        get.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
+        ref = (ctypes.c_uint * 1)(next(v.valueReference for v in description.modelVariables
+                                       if v.causality == "output"))
+        value = (ctypes.c_double * 1)()
+        calls = int(sys.argv[5])
+        start = time.perf_counter()
+        for _ in range(calls):
+            get(slave.component, ref, 1, value)
+        times.append((time.perf_counter() - start) / calls)
     slave.freeInstance()
 simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, cache=Path(sys.argv[3]))
 start = time.perf_counter()
 simulation.run(float(sys.argv[4]))
 elapsed = time.perf_counter() - start
+steps = simulation.n
 simulation.terminate()
-print(json.dumps({"first": times[0], "later": times[1], "run": elapsed}))
+print(json.dumps({"first": times[0], "later": times[1], "call": times[2], "run": elapsed, "steps": steps}))
 """
+
+
+def socket_round_trip(trips: int, repeats: int) -> float:
+    """The median over ``repeats`` of the mean round trip of ``trips`` frames (s)."""
+    out = Path(tempfile.mkdtemp(prefix="bench_wire_"))
+    (out / "echo.c").write_text(_ECHO)
+    subprocess.run([compiler(), "-O2", "-std=gnu11", f"-I{ROOT / 'fmus' / 'native'}", str(out / "echo.c"), "-o",
+                    str(out / "echo")], check=True, capture_output=True)
+    return statistics.median(float(subprocess.run([str(out / "echo"), str(trips)], check=True, capture_output=True,
+                                                  text=True).stdout) for _ in range(repeats))
+
+
+def run(fmus: dict[str, Path], plant_folder: Path, cache: Path, stop_time: float, calls: int, environment: dict):
+    done = subprocess.run([sys.executable, "-c", _RUN, json.dumps({k: str(v) for k, v in fmus.items()}),
+                           str(plant_folder), str(cache), str(stop_time), str(calls)], cwd=ROOT,
+                          env={**os.environ, **environment}, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"the benchmark's run failed ({environment}):\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--stop-time", type=float, default=22.0)
+    parser.add_argument("--calls", type=int, default=5000, help="fmi2GetReal calls timed per run")
+    parser.add_argument("--fmus", type=Path, help="a folder with standalone Plant.fmu and Controller.fmu "
+                                                  "(default: built now)")
     args = parser.parse_args()
-    out = Path(tempfile.mkdtemp(prefix="bench_standalone_"))
-    fmus = build_fmus(out, standalone=True)
+    if args.fmus is not None:
+        fmus = {name: args.fmus / f"{name}.fmu" for name in ("Plant", "Controller")}
+    else:
+        fmus = build_fmus(Path(tempfile.mkdtemp(prefix="bench_standalone_")), standalone=True)
     cache = Path.home() / ".cache" / "coflex" / "fmus"
     folders = {name: extracted(path, cache) for name, path in fmus.items()}
     for name, path in fmus.items():
         print(f"{name}.fmu: {path.stat().st_size / 1e6:.1f} MB "
               f"({sum(p.stat().st_size for p in folders[name].rglob('*') if p.is_file()) / 1e6:.0f} MB unpacked)")
-    steps = round(args.stop_time / 0.002)
-    root = Path(__file__).resolve().parent.parent
-    for path_name, mode in (("in process", "in"), ("out of process", "out")):
-        found = []
-        for _ in range(args.repeats):
-            done = subprocess.run([sys.executable, "-c", _RUN, json.dumps({k: str(v) for k, v in fmus.items()}),
-                                   str(folders["Plant"]), str(cache), str(args.stop_time)], cwd=root,
-                                  env={**os.environ, "COFLEX_FMU_PROCESS": mode}, capture_output=True, text=True,
-                                  check=True)
-            found.append(json.loads(done.stdout.strip().splitlines()[-1]))
-        run = statistics.median(f["run"] for f in found)
-        print(f"{path_name}: Plant fmi2Instantiate first {statistics.median(f['first'] for f in found) * 1e3:.0f} ms, "
-              f"later {statistics.median(f['later'] for f in found) * 1e3:.0f} ms; the {args.stop_time:g} s adaptive "
-              f"co-simulation {run:.2f} s: {run / steps * 1e6:.1f} us per step, {args.stop_time / run:.1f}x real time")
+    print(f"the socket pair alone (wire.h frames of a step's size, one process each end): "
+          f"{socket_round_trip(20000, max(args.repeats, 3)) * 1e6:.1f} us per round trip")
+    for environment in PATHS.values():  # untimed: numba's kernels compiled and cached in the unpack folder
+        run(fmus, folders["Plant"], cache, 0.02, 10, environment)
+    found: dict[str, list[dict]] = {name: [] for name in PATHS}
+    for _ in range(args.repeats):
+        for name, environment in PATHS.items():
+            found[name].append(run(fmus, folders["Plant"], cache, args.stop_time, args.calls, environment))
+    print(f"\nmedians of {args.repeats} repeats, the {args.stop_time:g} s adaptive co-simulation through both FMUs "
+          f"(fmpy master, Gauss-Seidel, 2 ms steps); load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")
+    print(f"{'':24}{'per step':>12}{'real time':>11}{'fmi2GetReal':>13}{'1st instantiate':>17}{'later':>9}")
+    for name, runs in found.items():
+        per_step = statistics.median(r["run"] / r["steps"] for r in runs)
+        print(f"{name:24}{per_step * 1e6:9.1f} us{0.002 / per_step:9.1f}x"
+              f"{statistics.median(r['call'] for r in runs) * 1e6:10.1f} us"
+              f"{statistics.median(r['first'] for r in runs) * 1e3:14.0f} ms"
+              f"{statistics.median(r['later'] for r in runs) * 1e3:6.0f} ms")
 
 
 if __name__ == "__main__":
