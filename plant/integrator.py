@@ -1,4 +1,11 @@
-"""The plant's integrator: the Rosenbrock-W method ROS34PW2 with step-size control (compiled).
+"""The plant's integrator: each held-torque interval tried as one exponential step
+(:mod:`plant.exponential`), else the Rosenbrock-W method ROS34PW2 with step-size control
+(compiled).
+
+The exponential step solves the stiff linear part (the beams' modes, the friction's slope near
+rest) exactly and meets the tolerances over a whole 2 ms control period with three evaluations
+of the equations of motion; where its error estimate refuses (a joint's friction crossing its
+steep band near rest, tight tolerances, long intervals) the interval is integrated as before:
 
 ROS34PW2 (Rang and Angermann 2005) has order 3 with an embedded order-2 solution, is
 L-stable and stiffly accurate. Being a W-method it keeps its order with an approximate
@@ -28,6 +35,7 @@ import math
 import numpy as np
 from numba import njit
 
+from . import exponential as ex
 from .arm_terms import friction_torque
 from .chain import arm_and_index, next_chart, unpack
 from .kernel import (
@@ -75,8 +83,9 @@ ROS_M = B @ _GAMMA_INV
 ROS_E = (B - B_HAT) @ _GAMMA_INV
 ORDER_EMBEDDED = 2
 
-# counters: right-hand sides, accepted steps, rejected steps, W factorizations, chart changes
-RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES = range(5)
+# counters: right-hand sides, accepted steps, rejected steps, W factorizations, chart changes,
+# exponential steps (of the accepted ones), rebuilds of the exponential step's linear part
+RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES, EXPONENTIAL, LINEAR_BUILDS = range(7)
 
 
 @njit(cache=True)
@@ -129,9 +138,134 @@ def joint_rates_of(ws, out):
         out[joint] = ws.theta_rate[arm, index]
 
 
+@njit(cache=True)
+def stuck_joints(chain, omega):
+    """The joints (bit mask, joints 1..6) whose friction slope at the rates ``omega`` exceeds
+    :data:`plant.exponential.STUCK_FRACTION` of its Coulomb part's slope at rest."""
+    mask = 0
+    for joint in range(6):
+        arm, index = arm_and_index(joint)
+        friction = chain.arms[arm].friction
+        coulomb = friction.coulomb[index]
+        if coulomb != 0.0:
+            t = math.tanh(omega[joint] / friction.velocity)
+            if 1.0 - t * t > ex.STUCK_FRACTION:
+                mask += 1 << joint
+    return float(mask)
+
+
+@njit(cache=True)
+def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
+    """The integrator's error norm: the RMS of the estimate's entries over their scales."""
+    ndof = z0.shape[0]
+    err = 0.0
+    for r in range(ndof):
+        sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
+        sv = atol_velocity + rtol * max(abs(v0[r]), abs(v1[r]))
+        err += (ez[r] / sz) ** 2 + (ev[r] / sv) ** 2
+    return math.sqrt(err / (2 * ndof))
+
+
+@njit(cache=True)
+def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffness, tau, h, rtol, atol_position,
+                     atol_velocity, linear, cache, ws, counters):
+    """One step of :mod:`plant.exponential`'s ETD3RK over the whole interval ``h`` from (z0, z0', z0'' = a0).
+
+    Rebuilds the linear part from (M, D with the friction's slope) at the start where it is
+    missing, old, or the friction's stuck joints changed, and its phi-functions where the cache
+    does not hold them for h. Returns (accepted, z1, z1', z1'', chart at the end); accepted, ``ws``
+    holds the evaluation at the end, in that chart. Refused, the linear part is marked for a
+    rebuild and later calls back off (:data:`plant.exponential.BACKOFF_LIMIT`)."""
+    ndof = z0.shape[0]
+    z1 = np.empty(ndof)
+    v1 = np.empty(ndof)
+    a1 = np.empty(ndof)
+    stuck = stuck_joints(chain, omega0)
+    if linear[ex.VALID] != 1.0 or linear[ex.AGE] >= ex.REFRESH_AFTER or linear[ex.STUCK] != stuck:
+        mass_l, damping_l = ex.linear_parts(linear, ndof)
+        mass_l[:, :] = mass0
+        damping_l[:, :] = damping0
+        linear[ex.VALID] = 1.0
+        linear[ex.AGE] = 0.0
+        linear[ex.STUCK] = stuck
+        cache[0] = 0.0
+        counters[LINEAR_BUILDS] += 1
+    accepted = False
+    chart_end = chart
+    if cache[0] == h or ex.build_cache(stiffness, linear, h, cache):
+        accepted, chart_end = _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_position,
+                                                  atol_velocity, linear, cache, ws, counters, z1, v1, a1)
+    if accepted:
+        linear[ex.AGE] += 1.0
+        linear[ex.BACKOFF] = 1.0
+        counters[ACCEPTED] += 1
+        counters[EXPONENTIAL] += 1
+        if chart_end != chart:
+            linear[ex.VALID] = 0.0
+    else:
+        counters[REJECTED] += 1
+        linear[ex.VALID] = 0.0
+        backoff = max(1.0, linear[ex.BACKOFF])
+        linear[ex.SKIP] = backoff - 1.0
+        linear[ex.BACKOFF] = min(2.0 * backoff, float(ex.BACKOFF_LIMIT))
+    return accepted, z1, v1, a1, chart_end
+
+
+@njit(cache=True)
+def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_position, atol_velocity, linear,
+                        cache, ws, counters, z1, v1, a1):
+    """The stages of :func:`exponential_step` (plant.exponential's equations) into z1, v1, a1."""
+    ndof = z0.shape[0]
+    _, damping_l = ex.linear_parts(linear, ndof)
+    minv, e_half, e_full, p1_half, p1, p2, p_err = ex.cache_parts(cache, ndof)
+    r0 = np.empty(ndof)
+    r2 = np.empty(ndof)
+    r3 = np.empty(ndof)
+    zs = np.empty(ndof)
+    vs = np.empty(ndof)
+    a_s = np.empty(ndof)
+    ex.remainder(minv, stiffness, damping_l, z0, v0, a0, r0)
+    ex.propagate(e_half, (p1_half,), (r0,), z0, v0, 0.5 * h, zs, vs)
+    status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
+    counters[RHS] += 1
+    if status != OK:
+        return False, chart
+    ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, r2)
+    w3 = 2.0 * r2 - r0
+    ex.propagate(e_full, (p1,), (w3,), z0, v0, h, zs, vs)
+    status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
+    counters[RHS] += 1
+    if status != OK:
+        return False, chart
+    ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, r3)
+    w_mid = 2.0 * (r2 - r0)
+    w_err = r0 - 2.0 * r2 + r3
+    ex.propagate(e_full, (p1, p2, p_err), (r0, w_mid, w_err), z0, v0, h, z1, v1)
+    ez = np.zeros(ndof)
+    ev = np.zeros(ndof)
+    for r in range(2 * ndof):
+        acc = 0.0
+        for c in range(ndof):
+            acc += h * p_err[r, c] * w_err[c]
+        if r < ndof:
+            ez[r] = acc
+        else:
+            ev[r - ndof] = acc
+    err = error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+    if not err <= 1.0:  # NaN too
+        return False, chart
+    status = acceleration(chain, chart[0], chart[1], chart[2], z1, v1, tau, ws, a1)
+    counters[RHS] += 1
+    chart_end = chart
+    if status == OK:
+        status, p, b, b2 = follow_chart(chain, chart[0], chart[1], chart[2], z1, v1, tau, ws, a1, counters)
+        chart_end = (p, b, b2)
+    return status == OK, chart_end
+
+
 @njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
 def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, rtol, atol_position,
-            atol_velocity, max_steps, counters, memo):
+            atol_velocity, max_steps, counters, memo, linear, cache):
     """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch,
     second_branch); ``model``: the chain model packed by :func:`plant.chain.pack`.
 
@@ -139,8 +273,12 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     right-hand-side evaluations, accepted and rejected steps, W factorizations and chart
     changes. ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at
     (z, z') to start from; on success it holds the evaluation at the result. On failure the
-    inputs come back unchanged and the memo is marked invalid. The workspace is allocated
-    here: unboxing one passed from Python costs more than that.
+    inputs come back unchanged and the memo is marked invalid. ``linear``
+    (:func:`plant.exponential.linear_size`, or empty: W-method only) and ``cache``
+    (:func:`plant.exponential.cache_size`): the exponential step's linear part, updated in
+    place, and its phi-functions; the whole interval is first tried as one exponential step,
+    then, if that is refused, integrated by ROS34PW2. The workspace is allocated here: unboxing
+    one passed from Python costs more than that.
     """
     chain = unpack(model, True)
     ndof = z.shape[0]
@@ -174,8 +312,9 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     if memo[0] == 1.0:
         mass_m, force_m, jacobian_m, outputs_m = memo_parts(memo, ndof)
         mass0[:, :] = mass_m
+        omega0[:] = outputs_m[OMEGA:OMEGA + 6]
         if frictional:
-            friction_damping(chain, df, jacobian_m, outputs_m[OMEGA:OMEGA + 6], damping0)
+            friction_damping(chain, df, jacobian_m, omega0, damping0)
         status = solve_acceleration(mass_m, force_m, jacobian_m, tau, ws.lower, ws.applied, a0)
     else:
         status = acceleration(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0)
@@ -184,12 +323,24 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             status, p, b, b2 = follow_chart(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0, counters)
             chart_now = (p, b, b2)
         mass0[:, :] = ws.mass
-        if frictional and status == OK:
+        if status == OK:
             joint_rates_of(ws, omega0)
-            friction_damping(chain, df, ws.jacobian, omega0, damping0)
+            if frictional:
+                friction_damping(chain, df, ws.jacobian, omega0, damping0)
     memo[0] = 0.0
     if status != OK:
         return z, v, chart, status, h_start
+    chart_start = chart_now
+    if linear.shape[0] > 0:
+        if linear[ex.SKIP] > 0.0:
+            linear[ex.SKIP] -= 1.0
+        else:
+            accepted, z1, v1, a1, chart_end = exponential_step(
+                chain, chart_now, z0, v0, a0, mass0, damping0, omega0, kf, tau, duration, rtol, atol_position,
+                atol_velocity, linear, cache, ws, counters)
+            if accepted:
+                remember(chain, ws, z1, v1, memo)
+                return z1, v1, chart_end, OK, h_start
     h_next = h_start
     steps = 0
     while t < duration:
@@ -313,4 +464,6 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             if h < h_min:
                 return z, v, chart, STEP_UNDERFLOW, h_start
     remember(chain, ws, z0, v0, memo)  # ws holds the evaluation at (z0, v0): the last one
+    if linear.shape[0] > 0 and chart_now != chart_start:
+        linear[ex.VALID] = 0.0  # its M_0 and D_0 were in the chart before
     return z0, v0, chart_now, OK, h_next

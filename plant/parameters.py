@@ -137,7 +137,9 @@ class PlantParameters:
     ``bodies`` maps "B1", "B2", "B4", "B5" to their Table 1 data; ``rotor_inertia`` holds
     Table 2 for joints 1..6. ``modes_per_beam`` = 0 gives the rigid model. Integration
     tolerances ``rtol`` / ``atol_position`` / ``atol_velocity`` control the plant's
-    error-controlled integrator (absolute tolerances in m or rad, m/s or rad/s).
+    error-controlled integrator (absolute tolerances in m or rad, m/s or rad/s);
+    ``exponential_step`` lets it try each held-torque interval as one exponential step first
+    (:mod:`plant.exponential`; off: the Rosenbrock-W method alone, as before).
     ``joint_limits`` (off by default): six (lower, upper) pairs of joint angles in rad (joints
     1..6, within [-pi, pi]) where stiff spring-damper end stops (``joint_stop_stiffness``
     N m/rad, ``joint_stop_damping`` N m s/rad) push back.
@@ -157,6 +159,7 @@ class PlantParameters:
     rtol: float = 1e-6
     atol_position: float = 1e-8
     atol_velocity: float = 1e-6
+    exponential_step: bool = True
     joint_limits: tuple[tuple[float, float], ...] | None = None
     joint_stop_stiffness: float = 1e4
     joint_stop_damping: float = 20.0

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import chain, integrator, kernel
+from . import chain, exponential, integrator, kernel
 from .actuators import ActuatorModel
 from .chain import Chart
 from .errors import ConfigurationError, MechanismSingularityError, ParameterError, StepError
@@ -28,7 +28,8 @@ from .testbed import ARM_BODIES, default_parameters
 # the first internal step; later ones come from the error control
 INITIAL_STEP = 2.5e-4
 MAX_INTERNAL_STEPS = 200_000
-COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "chart_changes")
+COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "chart_changes", "exponential_steps",
+            "linear_builds")
 # a delayed torque due within this of a step's end acts from there (the delay is a sum of floats)
 DUE_TOLERANCE = 1e-9  # s
 
@@ -59,7 +60,9 @@ class PlantState:
     """Everything needed to continue a run exactly: time, the coordinates z, z' in ``chart``
     (:class:`plant.chain.Chart`), the step size, the counters, and the actuators' torques:
     ``applied`` (N m, joints 1..6, acting now) and ``pending`` (rows of the time a torque
-    will act and its six values: given, not yet acting).
+    will act and its six values: given, not yet acting); ``linear``: the integrator's
+    exponential step's linear part (:mod:`plant.exponential`; empty: none yet, built at the
+    next step).
 
     A state built with ``chart=None`` is in the chart the plant is in when it is set
     (for perturbing z of a state taken with :meth:`Plant.get_state`).
@@ -73,10 +76,11 @@ class PlantState:
     chart: Chart | None = None
     applied: np.ndarray = field(default_factory=lambda: np.zeros(6))
     pending: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    linear: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def copy(self) -> PlantState:
         return PlantState(self.time, self.z.copy(), self.z_rate.copy(), self.step_size, self.counters.copy(),
-                          self.chart, self.applied.copy(), self.pending.copy())
+                          self.chart, self.applied.copy(), self.pending.copy(), self.linear.copy())
 
     def to_array(self) -> np.ndarray:
         """A flat float64 array (for FMU state serialization); the chart must be known."""
@@ -85,22 +89,26 @@ class PlantState:
                                  "Plant.get_state()")
         chart_ = self.chart
         pending = np.asarray(self.pending, dtype=np.float64).reshape(-1, 7)
+        linear = np.asarray(self.linear, dtype=np.float64).ravel()
         return np.concatenate(([self.time, self.step_size, chart_.pivot, chart_.branch, chart_.second_branch],
                                self.z, self.z_rate, self.counters.astype(np.float64), self.applied,
-                               [len(pending)], pending.ravel()))
+                               [len(pending)], pending.ravel(), [len(linear)], linear))
 
     @classmethod
     def from_array(cls, data: np.ndarray, dof: int) -> PlantState:
         data = np.asarray(data, dtype=np.float64)
         fixed = 5 + 2 * dof + len(COUNTERS)
         count = int(data[fixed + 6]) if data.ndim == 1 and data.size > fixed + 6 else -1
-        size = fixed + 7 + 7 * count
-        if count < 0 or data.shape != (size,):
-            raise ParameterError(f"plant state of shape {data.shape}: expected ({fixed + 7} + 7 x the torques in "
-                                 f"transit,) for {dof} degrees of freedom")
+        end = fixed + 7 + 7 * count
+        size = int(data[end]) if count >= 0 and data.size > end else -1
+        if count < 0 or size not in (0, exponential.linear_size(dof)) or data.shape != (end + 1 + size,):
+            raise ParameterError(f"plant state of shape {data.shape}: expected ({fixed + 8} + 7 x the torques in "
+                                 f"transit + the linear part's 0 or {exponential.linear_size(dof)},) for {dof} "
+                                 "degrees of freedom")
         return cls(float(data[0]), data[5:5 + dof].copy(), data[5 + dof:5 + 2 * dof].copy(), float(data[1]),
                    data[5 + 2 * dof:fixed].astype(np.int64), Chart(int(data[2]), int(data[3]), int(data[4])),
-                   data[fixed:fixed + 6].copy(), data[fixed + 7:].reshape(count, 7).copy())
+                   data[fixed:fixed + 6].copy(), data[fixed + 7:end].reshape(count, 7).copy(),
+                   data[end + 1:].copy())
 
 
 class Plant:
@@ -132,9 +140,12 @@ class Plant:
         self._strain_matrix = np.ascontiguousarray(self.model.strain_matrix)
         self._zero_torque = np.zeros(6)
         self._zero_rate = np.zeros(self.dof)
+        self._linear_size = exponential.linear_size(self.dof) if self.parameters.exponential_step else 0
         # the integrator's last evaluation, valid for the state it produced (see plant.integrator)
         self._memo = np.zeros(kernel.memo_size(self.dof))
         self._memo_state: PlantState | None = None
+        # the exponential step's phi-functions, for the linear part of the state they were built from
+        self._phi_cache = np.zeros(exponential.cache_size(self.dof))
         self._state: PlantState
         self.reset()
 
@@ -192,6 +203,7 @@ class Plant:
         state = PlantState(float(time), z, v, INITIAL_STEP, chart=_chart(pivot, branch, second_branch))
         self._snapshot(state.z, state.z_rate, state.chart)  # raises ConfigurationError if it cannot close
         self._memo_state = None
+        self._phi_cache[0] = 0.0
         self._state = state
 
     def set_chart(self, pivot: int) -> None:
@@ -218,7 +230,7 @@ class Plant:
             v[0:3] = values[kernel.OMEGA:kernel.OMEGA + 6][joints]
         self._snapshot(z, v, chart_)
         self._state = PlantState(s.time, z, v, s.step_size, s.counters.copy(), chart_, s.applied.copy(),
-                                 s.pending.copy())
+                                 s.pending.copy())  # the linear part was in the chart before: rebuilt
 
     def get_state(self) -> PlantState:
         return self._state.copy()
@@ -236,8 +248,15 @@ class Plant:
         counters[:min(len(COUNTERS), state.counters.size)] = state.counters[:len(COUNTERS)]
         applied = _vector(state.applied, 6, "applied")
         pending = np.array(state.pending, dtype=float).reshape(-1, 7)
+        linear = np.array(state.linear, dtype=float).reshape(-1)
+        if linear.size not in (0, exponential.linear_size(self.dof)):
+            raise ParameterError(f"state with a linear part of {linear.size} values: expected 0 or "
+                                 f"{exponential.linear_size(self.dof)}")
+        if state.chart is None or chart_ != state.chart:
+            linear = np.zeros(0)  # z perturbed in another chart's terms: the linear part is rebuilt
         self._state = PlantState(float(state.time), np.array(state.z, dtype=float), np.array(state.z_rate, dtype=float),
-                                 float(state.step_size), counters, chart_, applied.copy(), pending)
+                                 float(state.step_size), counters, chart_, applied.copy(), pending, linear)
+        self._phi_cache[0] = 0.0
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self, dt: float, tau) -> None:
@@ -277,6 +296,7 @@ class Plant:
         except StepError:
             self._state = s
             self._memo_state = None
+            self._phi_cache[0] = 0.0
             raise
         while due < len(pending) and pending[due, 0] <= end + DUE_TOLERANCE:
             applied = np.ascontiguousarray(pending[due, 1:])
@@ -292,15 +312,17 @@ class Plant:
         counters = s.counters.copy()
         if self._memo_state is not s:
             self._memo[0] = 0.0
+        linear = s.linear.copy() if s.linear.size else np.zeros(self._linear_size)
         z, v, (pivot, branch, second_branch), status, h_next = integrator.advance(
             self._packed, s.chart.pivot - 1, float(s.chart.branch), float(s.chart.second_branch), s.z, s.z_rate,
             float(dt), s.step_size,
             tau, p.rtol, p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters,
-            self._memo)
+            self._memo, linear, self._phi_cache)
         if status != kernel.OK:
+            self._phi_cache[0] = 0.0  # it may hold a linear part the state does not
             raise self._step_error(status, dt)
         chart_ = s.chart if (pivot + 1, branch, second_branch) == s.chart else _chart(pivot, branch, second_branch)
-        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, s.applied, s.pending)
+        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, s.applied, s.pending, linear)
         self._memo_state = self._state
 
     # -- outputs ----------------------------------------------------------------------------

@@ -81,16 +81,23 @@ def test_rosenbrock_coefficients_satisfy_the_order_conditions():
             assert b @ beta @ beta_sums == pytest.approx(1.0 / 6.0 - gamma + gamma**2, abs=1e-14)
 
 
-def test_error_falls_with_the_tolerance():
-    def final_strain(rtol):
+@pytest.mark.parametrize("exponential", [False, True])
+def test_error_falls_with_the_tolerance(exponential):
+    """The Rosenbrock-W method's error falls with its tolerance (its steps are tolerance-limited
+    here). The exponential step takes each 2 ms interval whole (it cannot take longer: the
+    torques change) and is then already below the looser tolerances: there its error must be
+    no larger than the Rosenbrock-W method's at the same tolerance; both below 1e-9 at 1e-9."""
+    def final_pose(rtol, exponential_step):
         plant = Plant(default_parameters(modes_per_beam=2, rtol=rtol, atol_position=rtol * 1e-2,
-                                         atol_velocity=rtol))
-        return _run(plant, 500)
+                                         atol_velocity=rtol, exponential_step=exponential_step))
+        return _run(plant, 500).payload_pose
 
-    reference = final_strain(1e-11)
-    errors = []
-    for rtol in (1e-5, 1e-7, 1e-9):
-        out = final_strain(rtol)
-        errors.append(np.max(np.abs(out.payload_pose - reference.payload_pose)))
-    assert errors[0] > errors[1] > errors[2]
-    assert errors[2] < 1e-9
+    reference = final_pose(1e-11, False)
+    errors = {}
+    for method in {False, exponential}:
+        errors[method] = [np.max(np.abs(final_pose(rtol, method) - reference)) for rtol in (1e-5, 1e-7, 1e-9)]
+    if not exponential:
+        assert errors[False][0] > errors[False][1] > errors[False][2]
+    else:
+        assert errors[True][0] <= errors[False][0] and errors[True][1] <= errors[False][1]
+    assert errors[exponential][2] < 1e-9
