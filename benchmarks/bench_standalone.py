@@ -5,7 +5,8 @@ COFLEX_FMU_PIPELINE=off (every fmi2 call waits for its reply: how the worker pat
 round trips per step). Printed: FMU sizes; the round trip of the socket pair itself (a C
 echo over wire.h's frames, no FMU); one fmi2GetReal of one variable; the first and a later
 fmi2Instantiate; the 22 s adaptive co-simulation through both FMUs (per-step cost, real-time
-factor). Medians of the repeats; the paths' runs interleave in each repeat, so that a shared
+factor, and the CPU time per step of the host and its workers together, which a loaded
+machine's waiting for a core does not inflate). Medians of the repeats; the paths' runs interleave in each repeat, so that a shared
 machine's load falls on all of them alike (their ratios matter more than the figures).
 
     python benchmarks/bench_standalone.py [--repeats 3] [--stop-time 22] [--fmus DIR]
@@ -76,7 +77,7 @@ int main(int argc, char **argv)
 """
 
 _RUN = r"""
-import ctypes, json, sys, time
+import ctypes, json, os, sys, time
 from pathlib import Path
 from fmpy import read_model_description
 from fmpy.fmi2 import FMU2Slave
@@ -92,7 +93,10 @@ for attempt in range(2):  # the first instantiate in this process, then a later 
                       modelIdentifier=description.coSimulation.modelIdentifier, instanceName="bench")
     slave.instantiate()
     times.append(time.perf_counter() - start)
-    if attempt == 1:  # one fmi2GetReal of one variable: nothing stepped, so never kept by the loader
+    if attempt == 1:  # one fmi2GetReal of one output, initialized but never stepped: never kept by the loader
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
         get = slave.dll.fmi2GetReal
         get.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
         ref = (ctypes.c_uint * 1)(next(v.valueReference for v in description.modelVariables
@@ -103,14 +107,27 @@ for attempt in range(2):  # the first instantiate in this process, then a later 
         for _ in range(calls):
             get(slave.component, ref, 1, value)
         times.append((time.perf_counter() - start) / calls)
+        slave.terminate()
     slave.freeInstance()
+
+def cpu_seconds():  # of this process and its workers (the master's instances)
+    tick = os.sysconf("SC_CLK_TCK")
+    total = time.process_time()
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            fields = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
 simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, cache=Path(sys.argv[3]))
-start = time.perf_counter()
-simulation.run(float(sys.argv[4]))
-elapsed = time.perf_counter() - start
-steps = simulation.n
+simulation.run(0.0)  # instantiated and initialized
+steps = round(float(sys.argv[4]) / simulation.step)
+cpu, start = cpu_seconds(), time.perf_counter()
+simulation.advance(steps)
+elapsed, cpu = time.perf_counter() - start, cpu_seconds() - cpu
 simulation.terminate()
-print(json.dumps({"first": times[0], "later": times[1], "call": times[2], "run": elapsed, "steps": steps}))
+print(json.dumps({"first": times[0], "later": times[1], "call": times[2], "run": elapsed, "cpu": cpu,
+                  "steps": steps}))
 """
 
 
@@ -161,10 +178,12 @@ def main() -> None:
     print(f"\nmedians of {args.repeats} repeats, the {args.stop_time:g} s adaptive co-simulation through both FMUs "
           f"(fmpy master, Gauss-Seidel, 2 ms steps); load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores")
-    print(f"{'':24}{'per step':>12}{'real time':>11}{'fmi2GetReal':>13}{'1st instantiate':>17}{'later':>9}")
+    print(f"{'':24}{'per step':>12}{'real time':>11}{'CPU per step':>14}{'fmi2GetReal':>13}"
+          f"{'1st instantiate':>17}{'later':>9}")
     for name, runs in found.items():
         per_step = statistics.median(r["run"] / r["steps"] for r in runs)
-        print(f"{name:24}{per_step * 1e6:9.1f} us{0.002 / per_step:9.1f}x"
+        cpu = statistics.median(r["cpu"] / r["steps"] for r in runs)
+        print(f"{name:24}{per_step * 1e6:9.1f} us{0.002 / per_step:9.1f}x{cpu * 1e6:11.1f} us"
               f"{statistics.median(r['call'] for r in runs) * 1e6:10.1f} us"
               f"{statistics.median(r['first'] for r in runs) * 1e3:14.0f} ms"
               f"{statistics.median(r['later'] for r in runs) * 1e3:6.0f} ms")
