@@ -38,8 +38,9 @@ def _run(engine: str, fmus, tmp_path) -> np.ndarray:
         arguments = [engine, str(ssp), str(STEPS), str(out)]
     else:
         arguments = [engine, str(fmus["Plant"]), str(fmus["Controller"]), "adaptive", str(STEPS), str(out)]
+    # the timeout only guards against a hang: each run compiles the kernels in its own unpack folder
     completed = subprocess.run([sys.executable, "-m", "tests.reference.other_importers", *arguments],
-                               capture_output=True, text=True, timeout=600)
+                               capture_output=True, text=True, timeout=3600)
     assert completed.returncode == 0, completed.stderr[-2000:]
     return np.load(out)
 
