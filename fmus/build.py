@@ -15,6 +15,14 @@ Native binaries: pythonfmu's own binary is replaced by coflex's (``fmus/native``
 :mod:`fmus.native` for the interpreter given): it loads in hosts without Python and runs
 pythonfmu's slave class without the life-cycle faults of pythonfmu 0.7's binary.
 
+Compiled kernels (standalone FMUs): numba compiles the plant's and the controller's kernels at
+the first step and caches them next to their sources (``__pycache__/*.nbi``, ``*.nbc``), keyed
+by the source file's content (numba >= 0.58 hashes it; no path, no time stamp), the function's
+bytecode, numba's version and the CPU (name and features). The build compiles them once per
+content (a first step in a scratch copy of the FMU, kept under ``~/.cache/coflex/kernels``) and
+ships them, so an FMU unpacked anywhere on a machine with the build machine's CPU runs its
+first step without compiling; on another CPU numba compiles as before and adds its kernels.
+
 Complete model structure: pythonfmu writes neither units, InitialUnknowns nor output
 dependencies. The modelDescription.xml is completed here: units for every signal, outputs
 with ``dependencies=""`` (no direct feedthrough: the plant integrates, the controller holds
@@ -27,6 +35,7 @@ import hashlib
 import os
 import re
 import shutil
+import subprocess
 import sys
 import tempfile
 import zipfile
@@ -37,8 +46,8 @@ from pythonfmu.builder import FmuBuilder
 
 from ..plant.signals import PLANT_OUTPUTS, TORQUES
 from ..plant.signals import Signal as _Signal
-from .native import PLATFORM, RUNTIME_NAME, WORKER_NAME, StandaloneBundle, TargetPython, _elf_facts, \
-    _version_key, build_binaries, build_standalone
+from .native import PLATFORM, RUNTIME_NAME, WORKER_NAME, NativeBuildError, StandaloneBundle, TargetPython, \
+    _elf_facts, _version_key, build_binaries, build_standalone
 
 ROOT = Path(__file__).resolve().parent.parent
 FMUS = {
@@ -190,6 +199,71 @@ def _add(archive: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
     archive.writestr(entry, data)
 
 
+# one slave of the FMU's class (found as the runtime finds it), initialized and stepped once:
+# what compiles the kernels a run uses
+_FIRST_STEP = r"""
+import importlib, sys
+resources = sys.argv[1]
+sys.path.insert(0, resources)
+from pythonfmu import Fmi2Slave
+with open(resources + "/slavemodule.txt") as f:
+    module = importlib.import_module(f.read().strip())
+found = [v for v in vars(module).values() if isinstance(v, type) and issubclass(v, Fmi2Slave)
+         and v.__module__ == module.__name__]
+slave = max(found, key=lambda c: len(c.__mro__))(instance_name="kernels", resources=resources, visible=False)
+slave.setup_experiment(0.0, None, None)
+slave.enter_initialization_mode()
+slave.exit_initialization_mode()
+if not slave.do_step(0.0, 0.002):
+    sys.exit("the first step failed: " + "; ".join(str(m) for m in slave._get_log_queue()))
+slave.terminate()
+"""
+
+
+def _cpu() -> str:
+    """What numba's kernel cache keys on of this machine's CPU: its model and features."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return ""
+    return "\n".join(sorted({line for line in lines if line.startswith(("model name", "flags", "Features"))}))
+
+
+def _kernel_cache_root() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "coflex" / "kernels"
+
+
+def compiled_kernels(fmu_path: Path, target: TargetPython) -> dict[str, bytes]:
+    """numba's cache files of the FMU's kernels (names under ``resources/``), from a first step
+    of the FMU in ``target``'s environment, once per sources, interpreter and CPU."""
+    fmu = fmu_path.stem
+    digest = hashlib.sha256(repr((vendored_name(fmu), target, _cpu())).encode()).hexdigest()[:16]
+    kept = _kernel_cache_root() / f"{fmu}_{digest}"
+    if not (kept / "complete").is_file():
+        with tempfile.TemporaryDirectory(prefix="coflex_kernels_") as scratch:
+            with zipfile.ZipFile(fmu_path) as archive:
+                archive.extractall(scratch, [n for n in archive.namelist() if n.startswith("resources/")
+                                             and not n.startswith("resources/python/")])
+            resources = Path(scratch) / "resources"
+            environment = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "PYTHON"))}
+            done = subprocess.run([target.executable, "-c", _FIRST_STEP, str(resources)], capture_output=True,
+                                  text=True, env=environment, check=False)
+            if done.returncode != 0:
+                raise NativeBuildError(f"{fmu}.fmu: compiling its kernels (a first step) failed:\n"
+                                       f"{done.stderr.strip()[-3000:]}")
+            staging = kept.with_name(f"{kept.name}.{os.getpid()}")
+            shutil.rmtree(staging, ignore_errors=True)
+            for path in sorted(resources.rglob("__pycache__/*.nb[ic]")):
+                copy = staging / path.relative_to(resources)
+                copy.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(path, copy)
+            (staging / "complete").parent.mkdir(parents=True, exist_ok=True)
+            (staging / "complete").write_text("")
+            shutil.rmtree(kept, ignore_errors=True)
+            staging.replace(kept)
+    return {path.relative_to(kept).as_posix(): path.read_bytes() for path in sorted(kept.rglob("*.nb[ic]"))}
+
+
 def _forget_staged_modules(stage: Path) -> None:
     """Drop the modules pythonfmu's builder imported from the staging folder.
 
@@ -230,6 +304,11 @@ def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetP
     if Path(built) != target:
         shutil.move(built, target)
     _finish(target, binaries, bundle)
+    if standalone:
+        kernels = compiled_kernels(target, interpreter)
+        with zipfile.ZipFile(target, "a") as archive:
+            for name, data in kernels.items():
+                _add(archive, f"resources/{name}", data, 0o644)
     return target
 
 

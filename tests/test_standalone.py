@@ -460,3 +460,47 @@ def test_a_failed_set_call_out_of_process_surfaces_at_the_next_call_as_an_error_
                             "without waiting for its status, returned fmi2Error (its message above); 1 later "
                             "pipelined call was not run either"), messages
     assert outside["reset"] == 0 and outside["restart"] == [0, 0, 0] and outside["after"] == 0
+
+
+_FIRST_STEP_HOST = r"""
+import sys
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+folder = sys.argv[1]
+description = read_model_description(folder)
+slave = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                  modelIdentifier=description.coSimulation.modelIdentifier, instanceName="Plant")
+slave.instantiate()
+slave.setupExperiment(startTime=0.0)
+slave.enterInitializationMode()
+slave.exitInitializationMode()
+slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.002)
+slave.terminate()
+slave.freeInstance()
+"""
+
+
+def test_a_standalone_fmu_unpacked_into_a_new_folder_runs_on_the_kernels_it_carries(standalone, tmp_path):
+    """The FMU carries numba's cache of its compiled kernels (keyed by the sources' content, not
+    their path or time): unpacked by zipfile into a new folder (new paths, new file times), its
+    worker's first step loads them and compiles nothing (numba would rewrite an index and add
+    data files for each kernel it compiled)."""
+    import hashlib
+    import zipfile
+
+    folder = tmp_path / "Plant"
+    zipfile.ZipFile(standalone["fmus"]["Plant"]).extractall(folder)
+
+    def kernels() -> dict[str, str]:
+        return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in (folder / "resources").rglob("__pycache__/*.nb[ic]") if "python" not in p.parts}
+
+    carried = kernels()
+    assert any(name.endswith(".nbi") for name in carried) and any(name.endswith(".nbc") for name in carried)
+    completed = subprocess.run([sys.executable, "-c", _FIRST_STEP_HOST, str(folder)], cwd=ROOT,
+                               env={**os.environ, "COFLEX_FMU_PROCESS": "out"}, capture_output=True, text=True,
+                               timeout=900)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    after = kernels()
+    assert after == carried, sorted(set(after.items()) ^ set(carried.items()))[:5]
