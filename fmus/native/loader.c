@@ -409,6 +409,21 @@ static int interpreter_of(const char *path, char *interpreter, size_t size)
     return found;
 }
 
+/* The worker's environment: the host's, with BLAS single-threaded unless the host says
+   otherwise (each worker's OpenBLAS would keep a thread per core spinning between the small
+   solves of one instance; a worker per instance multiplies them). NULL when out of memory. */
+static char **worker_environment(void)
+{
+    size_t n = 0;
+    while (environ[n] != NULL) n++;
+    char **result = malloc((n + 2) * sizeof *result);
+    if (result == NULL) return NULL;
+    memcpy(result, environ, n * sizeof *result);
+    if (getenv("OPENBLAS_NUM_THREADS") == NULL) result[n++] = "OPENBLAS_NUM_THREADS=1";
+    result[n] = NULL;
+    return result;
+}
+
 /* A new worker for `i`, serving on one end of a socket pair; 0, or -1 with the reason told. */
 static int start_worker(Instance *i)
 {
@@ -456,9 +471,12 @@ static int start_worker(Instance *i)
     posix_spawnattr_setsigdefault(&attributes, &all); /* nor its ignored ones */
     posix_spawnattr_setflags(&attributes, POSIX_SPAWN_SETSIGMASK | POSIX_SPAWN_SETSIGDEF);
     char *through[] = {interpreter, worker, directory, NULL}, *direct[] = {worker, directory, NULL};
-    int failed = run_through_interpreter
-                     ? posix_spawn(&i->pid, interpreter, &actions, &attributes, through, environ)
-                     : posix_spawn(&i->pid, worker, &actions, &attributes, direct, environ);
+    char **environment = worker_environment();
+    int failed = environment == NULL ? ENOMEM
+                 : run_through_interpreter
+                     ? posix_spawn(&i->pid, interpreter, &actions, &attributes, through, environment)
+                     : posix_spawn(&i->pid, worker, &actions, &attributes, direct, environment);
+    free(environment);
     posix_spawn_file_actions_destroy(&actions);
     posix_spawnattr_destroy(&attributes);
     close(child);
