@@ -3,18 +3,55 @@
 Tests marked ``vcan`` need a vcan interface. Where the host has one (or can create one) they
 run here as they are. Otherwise each is replaced by an item of the same id that reports the
 result of that very test run inside a qemu guest with Debian's kernel (tests/vcan_guest.py):
-one guest boot per session runs all the selected ones, beside the host's own tests.
-Registered by tests/conftest.py.
+one guest boot per session runs all the selected ones, beside the host's own tests. With
+pytest-xdist the controller runs the guest and the workers hold its items (they meet in a
+folder of the run's own). Registered by tests/conftest.py.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import sys
+import tempfile
+import time
+from pathlib import Path
 
 import pytest
 
 _GUEST_ENV = "COFLEX_IN_GUEST"
+# the run's folder shared by the process that runs the guest (the session's, or xdist's
+# controller) and the processes that hold its items (the same one, or xdist's workers):
+# ids.json (the tests to run, written at collection), boot (a test that is not a wall-clock
+# one has begun: the guest may boot) and outcomes.json (the guest's results, or why none)
+_DIR_KEY = "coflex_guest_dir"
+_WAIT_SECONDS = 3600.0
+
+
+def _guest_dir(config) -> Path | None:
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None:
+        return Path(workerinput[_DIR_KEY]) if _DIR_KEY in workerinput else None
+    return getattr(config, "_coflex_guest_dir", None)
+
+
+def _write_json(path: Path, data) -> None:
+    """Whole or not at all: the readers poll for the file."""
+    partial = path.with_suffix(".partial")
+    partial.write_text(json.dumps(data))
+    os.replace(partial, path)
+
+
+def pytest_configure(config):
+    if not hasattr(config, "workerinput") and not os.environ.get(_GUEST_ENV):
+        config._coflex_guest_dir = Path(tempfile.mkdtemp(prefix="coflex-guest-run-"))
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):
+    """xdist's controller tells each worker where the run's guest folder is."""
+    node.workerinput[_DIR_KEY] = str(node.config._coflex_guest_dir)
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -24,18 +61,26 @@ def pytest_unconfigure(config):
     if thread is not None and thread.is_alive():
         config._coflex_guest_cancel.set()
         thread.join(timeout=30)
+    folder = getattr(config, "_coflex_guest_dir", None)
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(session, config, items):
     wanted = [item for item in items if item.get_closest_marker("vcan")]
-    if not wanted or os.environ.get(_GUEST_ENV) or os.environ.get("COFLEX_TEST_CAN_INTERFACE") == "virtual":
+    folder = _guest_dir(config)
+    if not wanted or folder is None or os.environ.get("COFLEX_TEST_CAN_INTERFACE") == "virtual":
+        if folder is not None and not (folder / "ids.json").exists():
+            _write_json(folder / "ids.json", [])
         return
     from tests.vcan_guest import ensure_native_vcan, native_vcan_available
 
     if native_vcan_available():
         ensure_native_vcan("vcan0")
+        _write_json(folder / "ids.json", [])
         return
-    config._coflex_guest_ids = [item.nodeid for item in wanted]
+    if not (folder / "ids.json").exists():  # every xdist worker collects the same items
+        _write_json(folder / "ids.json", [item.nodeid for item in wanted])
     for index, item in enumerate(items):
         if item.get_closest_marker("vcan"):
             items[index] = GuestItem.from_parent(item.parent, name=item.name, original=item)
@@ -48,14 +93,14 @@ def pytest_collection_modifyitems(session, config, items):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtestloop(session):
-    """Prepare the guest (build, compile, reference paths: on the host, at low priority) from
-    the start; it boots once the first test that is not a wall-clock one begins."""
+    """The session's process (xdist's controller, if any) runs the guest: it prepares it (build,
+    compile, reference paths: on the host, at low priority) once the items are known, and
+    boots it once the first test that is not a wall-clock one begins."""
     config = session.config
-    if getattr(config, "_coflex_guest_ids", None) and not config.option.collectonly:
+    if getattr(config, "_coflex_guest_dir", None) is not None and not config.option.collectonly:
         import threading
 
         config._coflex_guest_cancel = threading.Event()
-        config._coflex_guest_boot = threading.Event()
         config._coflex_guest_thread = threading.Thread(target=_run_guest, args=(config,), daemon=True,
                                                        name="vcan-guest")
         config._coflex_guest_thread.start()
@@ -70,9 +115,9 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
 
 
 def pytest_runtest_setup(item):
-    boot = getattr(item.config, "_coflex_guest_boot", None)
-    if boot is not None and not item.get_closest_marker("realtime"):
-        boot.set()
+    folder = _guest_dir(item.config)
+    if folder is not None and not item.get_closest_marker("realtime") and not (folder / "boot").exists():
+        (folder / "boot").touch()
 
 
 class GuestFailure(Exception):
@@ -88,11 +133,12 @@ class GuestItem(pytest.Item):
         self.own_markers = list(original.own_markers)
 
     def runtest(self):
-        status, text = _guest_outcomes(self.config).get(self.original_id, ("missing", None))
+        outcomes, tail = _guest_outcomes(self.config)
+        status, text = outcomes.get(self.original_id, ("missing", None))
         if status == "passed":
             return
         if text is None:
-            text = f"{self.original_id} did not run in the guest; console tail:\n{self.config._coflex_guest_tail}"
+            text = f"{self.original_id} did not run in the guest; console tail:\n{tail}"
         raise GuestFailure(f"[in the vcan guest] {status}:\n{text}")
 
     def repr_failure(self, excinfo, style=None):
@@ -104,27 +150,48 @@ class GuestItem(pytest.Item):
         return self.path, None, f"{self.name} (in the vcan guest)"
 
 
-def _guest_outcomes(config) -> dict:
-    """The outcome of every vcan test run in the guest, by test id (waits for the guest)."""
-    config._coflex_guest_thread.join()
-    return config._coflex_guest_outcomes
+def _guest_outcomes(config) -> tuple[dict, str]:
+    """The outcome of every vcan test run in the guest, by test id, and the console's tail
+    (waits for the guest, whichever process runs it)."""
+    path = _guest_dir(config) / "outcomes.json"
+    deadline = time.monotonic() + _WAIT_SECONDS
+    while not path.exists():
+        if time.monotonic() > deadline:
+            return {}, f"no outcome from the guest's runner after {_WAIT_SECONDS:g} s"
+        time.sleep(0.5)
+    data = json.loads(path.read_text())
+    return {k: tuple(v) for k, v in data["outcomes"].items()}, data["tail"]
+
+
+def _wait_for(path: Path, cancel) -> bool:
+    while not path.exists():
+        if cancel.wait(0.5):
+            return False
+    return True
 
 
 def _run_guest(config) -> None:
-    """Run every selected vcan test in one guest boot; keeps the outcomes and the console's tail."""
-    config._coflex_guest_outcomes, config._coflex_guest_tail = {}, ""
+    """Run every selected vcan test in one guest boot; the outcomes and the console's tail go
+    to outcomes.json whatever happens."""
+    folder = config._coflex_guest_dir
+    outcomes: dict = {}
+    config._coflex_guest_tail = ""
     try:
-        _run_guest_tests(config)
+        if not _wait_for(folder / "ids.json", config._coflex_guest_cancel):
+            return
+        ids = json.loads((folder / "ids.json").read_text())
+        if ids:
+            outcomes = _run_guest_tests(config, ids)
     except Exception as error:  # noqa: BLE001 - reported by every guest item
         import traceback
 
         config._coflex_guest_tail = "".join(traceback.format_exception(error))[-6000:]
+    finally:
+        _write_json(folder / "outcomes.json", {"outcomes": outcomes, "tail": config._coflex_guest_tail})
 
 
-def _run_guest_tests(config) -> None:
+def _run_guest_tests(config, ids: list[str]) -> dict:
     import subprocess
-    import tempfile
-    from pathlib import Path
     from xml.etree import ElementTree
 
     from tests.vcan_guest import GuestError, run_in_guest
@@ -147,11 +214,11 @@ def _run_guest_tests(config) -> None:
                             preexec_fn=lambda: os.nice(19))  # beside the host's tests: what they leave
     if warmup.returncode != 0:
         raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
-    while not (config._coflex_guest_boot.wait(0.5) or config._coflex_guest_cancel.is_set()):
-        pass
+    if not _wait_for(config._coflex_guest_dir / "boot", config._coflex_guest_cancel):
+        return {}
     junit = share / "junit.xml"
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=-ra",
-               "--durations=8", f"--junitxml={junit}", *config._coflex_guest_ids]
+               "--durations=8", f"--junitxml={junit}", *ids]
     outcomes: dict = {}
     config._coflex_guest_tail = ""
     try:
@@ -174,4 +241,4 @@ def _run_guest_tests(config) -> None:
             else:
                 outcomes[nodeid] = ({"failure": "failed", "error": "error", "skipped": "skipped"}[problem.tag],
                                     (problem.get("message") or "") + "\n" + (problem.text or ""))
-    config._coflex_guest_outcomes = outcomes
+    return outcomes
