@@ -1,18 +1,21 @@
-"""The FMU path against the physics, side by side in one run.
+"""The FMU path against the physics, side by side in one run, before and after issue 26.
 
 1. The plant alone: ``Plant.step`` plus ``Plant.signals`` (what its FMU computes per step),
    20 s of 2 ms steps of bench_plant.py's cos torque profile.
 2. Plant.fmu stepped from fmpy's ``FMU2Slave`` as a master steps it: set the six torques,
-   doStep, read every Real output (goal: at least 25x real time).
+   doStep, read every Real output.
 3. The 22 s adaptive scenario through Plant.fmu and Controller.fmu with the fmpy master
-   (Gauss-Seidel, 2 ms; goal: at least 20x real time on a quiet machine), in the paper's
-   setting (exact signals) and the testbed's (sensor model on), with where the paper
-   setting's time goes: the plant alone on the run's recorded torques, the controller alone
-   (its default, compiled law) on the run's recorded inputs, and the rest (master, FMI calls,
-   the FMUs' runtime and facades).
+   (Gauss-Seidel, 2 ms) in both of ``coflex run``'s settings, with its parameters
+   (:func:`coflex.run.component_parameters`): the paper's (exact signals, ideal actuators)
+   and the testbed's (the sensed loop, the sensor imperfections, the actuators' delay and
+   friction, the delay-predicting controller); goals 50x and 40x real time, the testbed
+   within 20 % of the paper's time. Where the paper setting's time goes: the plant alone on
+   the run's recorded torques, the controller alone (its compiled law) on the run's recorded
+   inputs, and the rest (master, FMI calls, the FMUs' runtime and facades).
 
-Repeats alternate between the measurements, so that all see the same machine load; the
-figures are medians (ranges beside them).
+"before" is the same plant with ``exponential_step`` off (Plant.fmu's parameter): the
+Rosenbrock-W method alone, the integrator before issue 26. Repeats alternate between all
+measurements, so that all see the same machine load; the figures are medians (ranges beside).
 
 Run: python benchmarks/bench_fmus.py [--repeats 5]
 """
@@ -32,11 +35,11 @@ SCENARIO = 22.0  # s: the trajectory's 20 s and the hold
 STEP = 0.002
 
 
-def plant_alone(torques: np.ndarray) -> float:
+def plant_alone(torques: np.ndarray, exponential: bool = True, actuators=None) -> float:
     """Wall time of stepping the plant on ``torques`` (one row per 2 ms step), outputs each step."""
-    from coflex.plant import Plant
+    from coflex.plant import Plant, default_parameters
 
-    plant = Plant()
+    plant = Plant(default_parameters(exponential_step=exponential), actuators)
     signals = np.empty(28)
     start = time.perf_counter()
     for tau in torques:
@@ -45,7 +48,7 @@ def plant_alone(torques: np.ndarray) -> float:
     return time.perf_counter() - start
 
 
-def plant_fmu(unzipdir: Path, torques: np.ndarray) -> float:
+def plant_fmu(unzipdir: Path, torques: np.ndarray, exponential: bool = True) -> float:
     """Wall time of Plant.fmu from fmpy's FMU2Slave on ``torques``: set, doStep, get every output."""
     from fmpy import read_model_description
     from fmpy.fmi2 import FMU2Slave
@@ -56,6 +59,7 @@ def plant_fmu(unzipdir: Path, torques: np.ndarray) -> float:
                       modelIdentifier=description.coSimulation.modelIdentifier, instanceName="plant")
     slave.instantiate()
     slave.setupExperiment(startTime=0.0)
+    slave.setBoolean([variables["exponential_step"].valueReference], [exponential])
     slave.enterInitializationMode()
     slave.exitInitializationMode()
     refs = [variables[f"tau_{n}"].valueReference for n in range(1, 7)]
@@ -71,11 +75,14 @@ def plant_fmu(unzipdir: Path, torques: np.ndarray) -> float:
     return wall
 
 
-def cosimulation(fmus, cache: Path, testbed: bool) -> tuple[float, np.ndarray]:
-    """Wall time of the adaptive scenario through both FMUs (initialization included), and its table."""
+def cosimulation(fmus, cache: Path, setting: str, exponential: bool = True) -> tuple[float, np.ndarray]:
+    """Wall time of the adaptive scenario through both FMUs in ``setting`` with ``coflex run``'s
+    parameters (initialization included), and its table."""
     from coflex.fmus.master import CoSimulation
+    from coflex.run import RunSettings, component_parameters
 
-    parameters = {"Controller": {"mode": "adaptive"}, **({"Plant": {"sensor_model": True}} if testbed else {})}
+    parameters = component_parameters("adaptive", RunSettings(), setting)
+    parameters["Plant"]["exponential_step"] = exponential
     simulation = CoSimulation(fmus, parameters=parameters, cache=cache)
     start = time.perf_counter()
     table = simulation.run(SCENARIO).table
@@ -115,40 +122,54 @@ def main() -> None:
     unzipdir = extracted(fmus["Plant"], cache)
     profile = AMPLITUDE * np.cos(2 * np.pi * FREQUENCY * (np.arange(round(DURATION / DT)) * DT)[:, None])
     plant_fmu(unzipdir, profile[:10])  # unpack, load the bundled kernels (compiled once)
-    cosimulation(fmus, cache, testbed=False)
+    for setting in ("paper", "testbed"):
+        cosimulation(fmus, cache, setting)
     print(f"build, first load and compilation: {time.perf_counter() - start:.1f} s")
 
-    walls: dict[str, list[float]] = {name: [] for name in ("plant", "plant_fmu", "paper", "testbed", "plant_recorded",
-                                                          "controller")}
+    versions = {"after": True, "before": False}
+    walls: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        walls["plant"].append(plant_alone(profile))
-        walls["plant_fmu"].append(plant_fmu(unzipdir, profile))
-        wall, table = cosimulation(fmus, cache, testbed=False)
-        walls["paper"].append(wall)
-        walls["testbed"].append(cosimulation(fmus, cache, testbed=True)[0])
-        torques = np.column_stack([table[f"Controller.tau_{n}"] for n in range(1, 7)])[1:]
+        for version, exponential in versions.items():
+            walls.setdefault(f"plant {version}", []).append(plant_alone(profile, exponential))
+            walls.setdefault(f"plant_fmu {version}", []).append(plant_fmu(unzipdir, profile, exponential))
+            for setting in ("paper", "testbed"):
+                wall, table = cosimulation(fmus, cache, setting, exponential)
+                walls.setdefault(f"{setting} {version}", []).append(wall)
+                if setting == "paper" and exponential:
+                    paper_table = table
+        torques = np.column_stack([paper_table[f"Controller.tau_{n}"] for n in range(1, 7)])[1:]
         names = ([f"Plant.{s}_{n}" for s in ("theta", "omega") for n in range(1, 7)]
                  + [f"Plant.strain_{k}" for k in range(1, 9)]
                  + [f"Plant.payload_{k}" for k in ("x", "y", "phi", "vx", "vy", "omega")])
-        inputs = np.ascontiguousarray(np.column_stack([table[n] for n in names])[:-1])
-        walls["plant_recorded"].append(plant_alone(torques))
-        walls["controller"].append(controller_alone(inputs))
+        inputs = np.ascontiguousarray(np.column_stack([paper_table[n] for n in names])[:-1])
+        walls.setdefault("plant_recorded", []).append(plant_alone(torques))
+        walls.setdefault("controller", []).append(controller_alone(inputs))
 
     steps = round(DURATION / DT)
     scenario_steps = round(SCENARIO / STEP)
-    print(f"\nmedians of {args.repeats} repeats, 2 ms steps")
+    median = {name: statistics.median(values) for name, values in walls.items()}
+    print(f"\nmedians of {args.repeats} repeats, 2 ms steps; before = Rosenbrock-W alone (exponential_step off)")
     print(f"Plant.fmu ({DURATION:g} s of the cos torque profile):")
-    print(_line("the plant alone (step + signals)", walls["plant"], DURATION, steps))
-    print(_line("Plant.fmu from fmpy (set, doStep, get all)", walls["plant_fmu"], DURATION, steps)
-          + "   goal >= 25x")
-    print(f"the {SCENARIO:g} s adaptive scenario, both FMUs, fmpy master (Gauss-Seidel):")
-    print(_line("paper setting (exact signals)", walls["paper"], SCENARIO, scenario_steps) + "   goal >= 20x")
-    print(_line("testbed setting (sensor model on)", walls["testbed"], SCENARIO, scenario_steps))
-    paper = statistics.median(walls["paper"])
-    parts = {"the plant alone on the run's torques": statistics.median(walls["plant_recorded"]),
-             "the compiled law alone on the run's inputs": statistics.median(walls["controller"])}
+    for version in versions:
+        print(_line(f"the plant alone (step + signals), {version}", walls[f"plant {version}"], DURATION, steps))
+    for version in versions:
+        print(_line(f"Plant.fmu from fmpy (set, doStep, get all), {version}", walls[f"plant_fmu {version}"],
+                    DURATION, steps))
+    print(f"  Plant.fmu after / before: x{median['plant_fmu before'] / median['plant_fmu after']:.2f}")
+    print(f"the {SCENARIO:g} s adaptive scenario, both FMUs, fmpy master (Gauss-Seidel), coflex run's parameters:")
+    for setting, goal in (("paper", 50), ("testbed", 40)):
+        for version in versions:
+            print(_line(f"{setting} setting, {version}", walls[f"{setting} {version}"], SCENARIO, scenario_steps)
+                  + (f"   goal >= {goal}x" if version == "after" else ""))
+        print(f"  {setting} after / before: x{median[f'{setting} before'] / median[f'{setting} after']:.2f}")
+    for version in versions:
+        ratio = median[f"testbed {version}"] / median[f"paper {version}"]
+        print(f"  testbed / paper time, {version}: {ratio:.2f}" + ("   goal <= 1.20" if version == "after" else ""))
+    paper = median["paper after"]
+    parts = {"the plant alone on the run's torques": median["plant_recorded"],
+             "the compiled law alone on the run's inputs": median["controller"]}
     parts["master, FMI calls, runtime and facades"] = paper - sum(parts.values())
-    print("  where the paper setting's time goes:")
+    print("  where the paper setting's time goes (after):")
     for label, wall in parts.items():
         print(f"    {label:<42} {wall / scenario_steps * 1e6:6.1f} us per step  {wall / paper:5.0%}")
 

@@ -1,23 +1,28 @@
-"""Plant benchmark: this plant against the payload-pose formulation it replaced, side by side.
+"""Plant benchmark: this plant against an earlier one read from git, side by side.
 
-2 modes per beam, 2 ms steps, 20 s of the sinusoidal torque profile of issue 2:
+2 modes per beam, 2 ms steps. Profiles: 20 s of the sinusoidal torque profile of issue 2,
 tau_n = A_n sin(2 pi f_n t) (or cos), A = (0.5, -0.4, 0.2, -0.2, 0.4, -0.5) N m,
-f = (0.5, ..., 1.5) Hz. Sin-phase torques have a non-zero mean impulse, so the payload drifts
-upwards and arm 1 comes within a few degrees of full stretch at about t = 4 s (the old
-formulation's coordinates are ill-conditioned there); the cos phase stays well inside the
-workspace. Each formulation runs at its default tolerances on the same profile, alternating
-repeat by repeat so that both see the same machine load; the figures are medians.
+f = (0.5, ..., 1.5) Hz, ideal actuators (sin-phase torques drift the payload upwards until
+arm 1 comes within a few degrees of full stretch at about t = 4 s; the cos phase stays well
+inside the workspace); and the torques of the 22 s adaptive scenario in closed loop
+(``paper``: the paper's setting; ``testbed``: the sensed loop, whose torques jump by tenths of
+a newton metre every period with the sensor noise), recorded once from the direct loop and
+replayed through each plant with that setting's actuators (the testbed's: one period of
+delay, joint friction). Each plant runs at its default tolerances, alternating repeat by
+repeat so that both see the same machine load; the figures are medians.
 
-Measured per formulation: wall time of ``step`` alone and of ``step`` plus ``outputs`` (the
-closed loop's and the FMU's pattern), real-time factor, right-hand sides and internal steps
-per 2 ms step, and the accuracy that buys: the largest error of theta, omega, the payload
-pose and the strains every 0.2 s against this plant at tolerances 1e-5 times tighter.
+Measured per plant: wall time of ``step`` alone and of ``step`` plus ``outputs`` (the closed
+loop's and the FMU's pattern), real-time factor, right-hand sides, internal steps, exponential
+steps and rejected steps per 2 ms step, and the accuracy that buys: the largest error of
+theta, omega, the payload pose and the strains every 0.2 s against this plant at tolerances
+1e-5 times tighter (Rosenbrock-W alone).
 
-The old formulation is read from git (``--baseline``, default: the landed main before issue
-14), exported to ~/.cache/coflex/bench_plant/<commit>/ and imported as ``plant_baseline``
-(its numba kernel is compiled there once).
+The earlier plant is read from git (``--baseline``, default: the landed main before issue 26,
+the Rosenbrock-W method alone), exported to ~/.cache/coflex/bench_plant/<commit>/ and
+imported as ``plant_baseline`` (its numba kernel is compiled there once).
 
 Run: python benchmarks/bench_plant.py [--repeats 3] [--modes-per-beam 2] [--baseline COMMIT]
+     [--profiles sin,cos,paper,testbed]
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ AMPLITUDE = np.array([0.5, -0.4, 0.2, -0.2, 0.4, -0.5])
 FREQUENCY = np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5])
 DT = 0.002
 DURATION = 20.0
-BASELINE = "d88fb3ceaa2c83318edc196d4c50e325f04a0695"  # payload-pose coordinates (main before issue 14)
+BASELINE = "02444290f2d5c26336ad18563a54d8e89c67451f"  # the plant before issue 26 (Rosenbrock-W alone)
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE_EVERY = 100  # steps: accuracy every 0.2 s
 OUTPUTS = ("theta", "omega", "payload_pose", "strain")
@@ -67,9 +72,35 @@ def torques(phase: str) -> np.ndarray:
     return AMPLITUDE * wave(2 * np.pi * FREQUENCY * (np.arange(round(DURATION / DT)) * DT)[:, None])
 
 
-def run(package, modes: int, profile: np.ndarray, with_outputs: bool, **tolerances):
-    """One 20 s run; returns (wall time, plant, failure or None)."""
-    plant = package.Plant(package.default_parameters(modes_per_beam=modes, **tolerances))
+def closed_loop_torques(setting: str) -> np.ndarray:
+    """The torques the direct loop gives its plant in the 22 s adaptive scenario in ``setting``."""
+    from coflex.closed_loop import run_scenario
+    from coflex.plant import Plant
+
+    given = []
+    original = Plant.step
+
+    def step(self, dt, tau):
+        given.append(np.array(tau, dtype=float))
+        return original(self, dt, tau)
+
+    Plant.step = step
+    try:
+        run_scenario("adaptive", setting, seed=0)
+    finally:
+        Plant.step = original
+    return np.array(given)
+
+
+def actuators(package, profile_name: str):
+    """The setting's actuator model in ``package`` (ideal for the sinusoidal profiles)."""
+    return package.ActuatorModel.testbed() if profile_name == "testbed" else package.ActuatorModel.ideal()
+
+
+def run(package, modes: int, profile: np.ndarray, with_outputs: bool, profile_name: str = "cos", **tolerances):
+    """One run of the profile; returns (wall time, plant, failure or None)."""
+    plant = package.Plant(package.default_parameters(modes_per_beam=modes, **tolerances),
+                          actuators(package, profile_name))
     failure = None
     start = time.perf_counter()
     for tau in profile:
@@ -84,8 +115,9 @@ def run(package, modes: int, profile: np.ndarray, with_outputs: bool, **toleranc
     return wall, plant, failure
 
 
-def sampled(package, modes: int, profile: np.ndarray, **tolerances) -> list:
-    plant = package.Plant(package.default_parameters(modes_per_beam=modes, **tolerances))
+def sampled(package, modes: int, profile: np.ndarray, profile_name: str, **tolerances) -> list:
+    plant = package.Plant(package.default_parameters(modes_per_beam=modes, **tolerances),
+                          actuators(package, profile_name))
     samples = []
     for k, tau in enumerate(profile):
         plant.step(DT, tau)
@@ -109,7 +141,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes-per-beam", type=int, default=2)
-    parser.add_argument("--baseline", default=BASELINE, help="git commit of the formulation to compare with")
+    parser.add_argument("--baseline", default=BASELINE, help="git commit of the plant to compare with")
+    parser.add_argument("--profiles", default="sin,cos,paper,testbed",
+                        help="comma-separated: sin, cos (20 s, ideal actuators), paper, testbed (22 s closed loop)")
     args = parser.parse_args()
     modes = args.modes_per_beam
 
@@ -121,33 +155,38 @@ def main() -> None:
         p.step(DT, np.zeros(6))
         p.outputs()
     print(f"import + first steps (kernel compile or cache load): {time.perf_counter() - start:.1f} s")
-    print(f"old = plant at {args.baseline[:10]} (payload-pose coordinates), new = this plant (coordinate charts)")
+    print(f"old = plant at {args.baseline[:10]}, new = this plant")
 
-    for phase in ("sin", "cos"):
-        profile = torques(phase)
-        tight = {"rtol": 1e-11, "atol_position": 1e-13, "atol_velocity": 1e-11}
-        reference = sampled(plant, modes, profile, **tight)
-        print(f"\nprofile {phase}(2 pi f t), {modes} modes per beam, dt = {DT * 1e3:g} ms, {DURATION:g} s")
+    for phase in args.profiles.split(","):
+        profile = torques(phase) if phase in ("sin", "cos") else closed_loop_torques(phase)
+        duration = len(profile) * DT
+        tight = {"rtol": 1e-11, "atol_position": 1e-13, "atol_velocity": 1e-11, "exponential_step": False}
+        reference = sampled(plant, modes, profile, phase, **tight)
+        label = (f"{phase}(2 pi f t), ideal actuators" if phase in ("sin", "cos") else
+                 f"the adaptive scenario's torques in the {phase} setting, its actuators")
+        print(f"\nprofile {label}, {modes} modes per beam, dt = {DT * 1e3:g} ms, {duration:g} s")
         walls = {(name, mode): [] for name in packages for mode in ("step", "step+outputs")}
         result = {}
         for _ in range(args.repeats):
             for mode in ("step", "step+outputs"):
                 for name, package in packages.items():
-                    wall, p, failure = run(package, modes, profile, mode == "step+outputs")
+                    wall, p, failure = run(package, modes, profile, mode == "step+outputs", phase)
                     walls[name, mode].append(wall)
                     result[name] = (p, failure)
-        accuracy = {name: errors(sampled(package, modes, profile), reference) for name, package in packages.items()}
+        accuracy = {name: errors(sampled(package, modes, profile, phase), reference)
+                    for name, package in packages.items()}
         print(f"  {'':22s} {'old':>12s} {'new':>12s}   new/old")
         for mode in ("step", "step+outputs"):
             old, new = (statistics.median(walls[name, mode]) for name in packages)
             print(f"  wall, {mode:15s} {old:10.3f} s {new:10.3f} s   speed x{old / new:.2f}   "
                   f"(runs old {', '.join(f'{w:.3f}' for w in walls['old', mode])}; "
                   f"new {', '.join(f'{w:.3f}' for w in walls['new', mode])})")
-            print(f"  real-time factor      {DURATION / old:10.1f}   {DURATION / new:10.1f}")
+            print(f"  real-time factor      {duration / old:10.1f}   {duration / new:10.1f}   "
+                  f"us per step {old / len(profile) * 1e6:.1f} -> {new / len(profile) * 1e6:.1f}")
         steps = len(profile)
         for label, key in (("rhs / step", "rhs_evaluations"), ("internal steps / step", "steps"),
-                           ("rejected steps", "rejected_steps")):
-            old, new = (result[name][0].counters[key] / (steps if "/" in label else 1) for name in packages)
+                           ("exponential / step", "exponential_steps"), ("rejected / step", "rejected_steps")):
+            old, new = (result[name][0].counters.get(key, 0) / steps for name in packages)
             print(f"  {label:22s}{old:10.2f}   {new:10.2f}")
         print(f"  chart changes         {'-':>10s}   {result['new'][0].counters['chart_changes']:10d}")
         for name in OUTPUTS:
