@@ -27,6 +27,8 @@ PARAMETERS = {
     "bending_stiffness_scale": (Real, 1.0, "factor on every beam's EI (39.3 N m^2)"),
     "payload_mass_scale": (Real, 1.0, "factor on the payload's m, c and J"),
     "rtol": (Real, 1e-6, "relative tolerance of the plant's integrator"),
+    "exponential_step": (Boolean, PlantParameters.exponential_step,
+                         "the integrator tries each step as one exponential step first (false: Rosenbrock-W alone)"),
     "initial_payload_x": (Real, -0.3, "initial payload pose x (m)"),
     "initial_payload_y": (Real, 0.9, "initial payload pose y (m)"),
     "initial_payload_phi": (Real, 0.0, "initial payload pose phi (rad)"),
@@ -116,7 +118,7 @@ class Plant(SlaveRules, Fmi2Slave):
     # -- parameters and lazy construction -----------------------------------------------
     def parameters(self):
         params = default_parameters(modes_per_beam=int(self.modes_per_beam), damping_ratio=float(self.damping_ratio),
-                                    rtol=float(self.rtol),
+                                    rtol=float(self.rtol), exponential_step=bool(self.exponential_step),
                                     initial_payload_pose=(float(self.initial_payload_x), float(self.initial_payload_y),
                                                           float(self.initial_payload_phi)))
         return params.scaled(payload_mass=float(self.payload_mass_scale),
