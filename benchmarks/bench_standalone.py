@@ -143,7 +143,7 @@ def socket_round_trip(trips: int, repeats: int) -> float:
 
 def run(fmus: dict[str, Path], plant_folder: Path, cache: Path, stop_time: float, calls: int, environment: dict):
     done = subprocess.run([sys.executable, "-c", _RUN, json.dumps({k: str(v) for k, v in fmus.items()}),
-                           str(plant_folder), str(cache), str(stop_time), str(calls)], cwd=ROOT,
+                           str(plant_folder), str(cache), str(stop_time), str(calls)], check=False, cwd=ROOT,
                           env={**os.environ, **environment}, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the benchmark's run failed ({environment}):\n{done.stderr[-3000:]}")

@@ -368,7 +368,7 @@ np.save(out, np.array(read))
 
 def _plant_host(standalone, tmp_path, environment: dict) -> np.ndarray:
     out = tmp_path / f"read_{'_'.join(environment.values())}.npy"
-    completed = subprocess.run([sys.executable, "-c", _PLANT_HOST, str(standalone["Plant"]), str(out)], cwd=ROOT,
+    completed = subprocess.run([sys.executable, "-c", _PLANT_HOST, str(standalone["Plant"]), str(out)], check=False, cwd=ROOT,
                                env={**os.environ, **environment}, capture_output=True, text=True, timeout=900)
     assert completed.returncode == 0, completed.stderr[-3000:]
     return np.load(out)
@@ -435,7 +435,7 @@ print(json.dumps(statuses))
 
 
 def _bad_set(standalone, mode: str) -> dict:
-    completed = subprocess.run([sys.executable, "-c", _BAD_SET_HOST, str(standalone["Plant"])], cwd=ROOT,
+    completed = subprocess.run([sys.executable, "-c", _BAD_SET_HOST, str(standalone["Plant"])], check=False, cwd=ROOT,
                                env={**os.environ, "COFLEX_FMU_PROCESS": mode}, capture_output=True, text=True,
                                timeout=900)
     assert completed.returncode == 0, completed.stderr[-3000:]
@@ -498,7 +498,7 @@ def test_a_standalone_fmu_unpacked_into_a_new_folder_runs_on_the_kernels_it_carr
 
     carried = kernels()
     assert any(name.endswith(".nbi") for name in carried) and any(name.endswith(".nbc") for name in carried)
-    completed = subprocess.run([sys.executable, "-c", _FIRST_STEP_HOST, str(folder)], cwd=ROOT,
+    completed = subprocess.run([sys.executable, "-c", _FIRST_STEP_HOST, str(folder)], check=False, cwd=ROOT,
                                env={**os.environ, "COFLEX_FMU_PROCESS": "out"}, capture_output=True, text=True,
                                timeout=900)
     assert completed.returncode == 0, completed.stderr[-3000:]
