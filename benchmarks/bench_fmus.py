@@ -79,6 +79,7 @@ def cosimulation(fmus, cache: Path, setting: str, exponential: bool = True) -> t
     """Wall time of the adaptive scenario through both FMUs in ``setting`` with ``coflex run``'s
     parameters (initialization included), and its table."""
     from coflex.fmus.master import CoSimulation
+
     from coflex.run import RunSettings, component_parameters
 
     parameters = component_parameters("adaptive", RunSettings(), setting)

@@ -74,8 +74,9 @@ def torques(phase: str) -> np.ndarray:
 
 def closed_loop_torques(setting: str) -> np.ndarray:
     """The torques the direct loop gives its plant in the 22 s adaptive scenario in ``setting``."""
-    from coflex.closed_loop import run_scenario
     from coflex.plant import Plant
+
+    from coflex.closed_loop import run_scenario
 
     given = []
     original = Plant.step

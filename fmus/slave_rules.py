@@ -7,12 +7,19 @@ still sees each facade as a direct ``Fmi2Slave`` class. Bundled into both FMUs.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 from pythonfmu import Fmi2Causality, Real
 from pythonfmu.enums import Fmi2Status
 
+if TYPE_CHECKING:  # the facades' other base, which the mixin's methods call
+    from pythonfmu import Fmi2Slave as _Slave
+else:
+    _Slave = object
 
-class SlaveRules:
+
+class SlaveRules(_Slave):
     """``_build()`` makes the model from the parameters; ``build_errors`` are the model's
     errors for bad parameters.
 
@@ -27,7 +34,7 @@ class SlaveRules:
     build_errors: tuple[type[Exception], ...] = ()
 
     def _init_rules(self) -> None:
-        self._model = None
+        self._model: Any = None  # each facade's own model, built by _build
         self._initialized = False
         self._refused: str | None = None
         self._input_values = np.zeros(0)
