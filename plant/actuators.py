@@ -98,16 +98,16 @@ class ActuatorModel:
     @property
     def coulomb(self) -> np.ndarray:
         """Coulomb friction of joints 1..6 (N m)."""
-        return np.broadcast_to(_per_joint(self.coulomb_friction), (6,)).copy()
+        return _six(self.coulomb_friction)
 
     @property
     def viscous(self) -> np.ndarray:
         """Viscous friction of joints 1..6 (N m s/rad)."""
-        return np.broadcast_to(_per_joint(self.viscous_friction), (6,)).copy()
+        return _six(self.viscous_friction)
 
     @property
     def torque_constant_errors(self) -> np.ndarray:
-        return np.broadcast_to(_per_joint(self.torque_constant_error), (6,)).copy()
+        return _six(self.torque_constant_error)
 
     @property
     def torque_gains(self) -> np.ndarray:
@@ -139,6 +139,13 @@ def _per_joint(value) -> np.ndarray | None:
     except (TypeError, ValueError):
         return None
     return array if array.shape in ((1,), (6,)) else None
+
+
+def _six(value: PerJoint) -> np.ndarray:
+    """The six values of a per-joint field that __post_init__ has validated."""
+    values = _per_joint(value)
+    assert values is not None, "validated by ActuatorModel.__post_init__"
+    return np.broadcast_to(values, (6,)).copy()
 
 
 __all__ = ["ActuatorModel"]

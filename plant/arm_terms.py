@@ -121,8 +121,11 @@ def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 
     far_moment = g[:, M_FAR] * g[:, X_FAR]
     end_centroid = np.array(end_centroid, dtype=np.float64)
 
-    def pair(values):
+    def pair(values) -> tuple[float, float]:
         return (float(values[0]), float(values[1]))
+
+    def triple(values) -> tuple[float, float, float]:
+        return (float(values[0]), float(values[1]), float(values[2]))
 
     def array(values):
         return np.ascontiguousarray(values, dtype=np.float64)
@@ -140,13 +143,13 @@ def arm_model(model: Model, arm: int, end_mass: float = 0.0, end_centroid=(0.0, 
         end_mass=float(end_mass),
         end_moment=pair(end_mass * end_centroid),
         end_second_moment=float(end_mass * end_centroid @ end_centroid + end_inertia),
-        rotor=tuple(float(r) for r in model.rotor[arm]),
+        rotor=triple(model.rotor[arm]),
         stiffness=array(model.stiffness[bodies]).reshape(2, n, n),
         damping=array(model.damping[bodies]).reshape(2, n, n),
     )
     if stops is None:
         stops = JointStops((-np.inf,) * 3, (np.inf,) * 3, 0.0, 0.0)
-    return Arm(arm_geometry(model, arm), inertia, stops, tuple(float(a) for a in angle_reference), friction)
+    return Arm(arm_geometry(model, arm), inertia, stops, triple(angle_reference), friction)
 
 
 @njit(cache=True)

@@ -109,7 +109,8 @@ class Chart(NamedTuple):
         """What z[0:3] are: payload_x, payload_y, payload_phi (m, m, rad) or theta_j (rad)."""
         if self.pivot == 0:
             return ("payload_x", "payload_y", "payload_phi")
-        return tuple(f"theta_{j}" for j in self.independent_joints)
+        first, second, third = self.independent_joints
+        return (f"theta_{first}", f"theta_{second}", f"theta_{third}")
 
 
 def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
@@ -121,7 +122,7 @@ def chain_model(model: Model, joint_limits=None, stop_stiffness: float = 0.0,
     p = model.payload  # m, c_x / m, c_y / m, J about the mass centre, half length
     # the payload's frame has its x axis from j4 to j3; arm 1's wrist frame sits at j3 with its
     # x axis towards j4, so the mass centre (c_x, c_y) / m lies at (half - c_x / m, -c_y / m) there
-    stops = [None, None]
+    stops: list[JointStops | None] = [None, None]
     if joint_limits is not None:
         limits = np.asarray(joint_limits, dtype=np.float64).reshape(6, 2)
         for arm, joints in enumerate(((1, 2, 3), (6, 5, 4))):

@@ -40,10 +40,10 @@ from .arm_terms import friction_torque
 from .chain import arm_and_index, next_chart, unpack
 from .kernel import (
     MECHANISM_SINGULAR,
-    OMEGA,
     NOT_FINITE,
     NOT_POSITIVE_DEFINITE,
     OK,
+    OMEGA,
     STEP_UNDERFLOW,
     TOO_MANY_STEPS,
     acceleration,

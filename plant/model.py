@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .parameters import PlantParameters, RigidPart
+from .parameters import BeamPart, PlantParameters, RigidPart
 from .shapes import BeamModes, beam_modes, quadrature_points
 from .testbed import ARM_BODIES
 
@@ -74,7 +74,7 @@ class Model:
         return slice(3 + body * self.n, 3 + (body + 1) * self.n)
 
 
-def _layouts(params: PlantParameters) -> list[tuple[str, RigidPart, RigidPart, object]]:
+def _layouts(params: PlantParameters) -> list[tuple[str, RigidPart, RigidPart, BeamPart]]:
     out = []
     for arm, names in enumerate(ARM_BODIES):
         for name in names:
@@ -99,7 +99,7 @@ def build_model(params: PlantParameters) -> Model:
     stiffness = np.zeros((4, n, n))
     damping = np.zeros((4, n, n))
     gauge_curvature = np.zeros((4, 2, n))
-    layouts = []
+    layouts: list[BodyLayout] = []
     for b, (name, base_side, far_side, beam) in enumerate(_layouts(params)):
         modes = beam_modes(beam.length, beam.mass, beam.bending_stiffness, n, params.damping_ratio)
         layouts.append(BodyLayout(name, base_side, far_side, modes))
@@ -122,12 +122,12 @@ def build_model(params: PlantParameters) -> Model:
         gauges = np.asarray(params.gauge_fractions) * beam.length
         gauge_curvature[b] = modes.evaluate(gauges, 2)
     p = params.payload
-    m, c_x, c_y, _ = p.body_frame_parameters()
+    mass, c_x, c_y, _ = p.body_frame_parameters()
     j_centroid = p.second_moment - (p.first_moment**2 + p.normal_first_moment**2) / p.mass
     inertia = params.rotor_inertia
     return Model(
         parameters=params,
-        bodies=tuple(layouts),
+        bodies=(layouts[0], layouts[1], layouts[2], layouts[3]),
         n=n,
         geometry=geometry,
         gauss_s=gauss_s,
@@ -141,7 +141,7 @@ def build_model(params: PlantParameters) -> Model:
         rotor=np.array([[inertia[0], inertia[1], inertia[2]], [inertia[5], inertia[4], inertia[3]]]),
         base=np.array([params.base_joint_1, params.base_joint_6], dtype=float),
         elbow=np.array(params.elbow_signs, dtype=float),
-        payload=np.array([m, c_x / m, c_y / m, j_centroid, 0.5 * p.length]),
+        payload=np.array([mass, c_x / mass, c_y / mass, j_centroid, 0.5 * p.length]),
         # phi is the angle of j4 -> j3; from wrist 3 the payload axis points to j4 (phi + pi)
         wrist_offset=np.array([math.pi, 0.0]),
     )

@@ -161,7 +161,9 @@ class Plant:
     @property
     def chart(self) -> Chart:
         """The coordinate chart z is expressed in."""
-        return self._state.chart
+        chart_ = self._state.chart
+        assert chart_ is not None, "the plant's own state always has its chart: set_state fills it in"
+        return chart_
 
     @property
     def counters(self) -> dict[str, int]:
@@ -200,8 +202,9 @@ class Plant:
                                      f"payload rate {pose_rate.tolist()} does not determine its joint rates")
         if status == 3:
             raise ConfigurationError(f"{where}: {_mechanism_text(_joint_order(theta), sines)}")
-        state = PlantState(float(time), z, v, INITIAL_STEP, chart=_chart(pivot, branch, second_branch))
-        self._snapshot(state.z, state.z_rate, state.chart)  # raises ConfigurationError if it cannot close
+        chart_ = _chart(pivot, branch, second_branch)
+        state = PlantState(float(time), z, v, INITIAL_STEP, chart=chart_)
+        self._snapshot(state.z, state.z_rate, chart_)  # raises ConfigurationError if it cannot close
         self._memo_state = None
         self._phi_cache[0] = 0.0
         self._state = state
@@ -213,7 +216,7 @@ class Plant:
         if pivot not in range(7):
             raise ParameterError(f"pivot = {pivot!r}: expected 0 (the payload chart) or a joint number 1..6")
         s = self._state
-        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, self.chart)
         code = chain.PAYLOAD if pivot == 0 else pivot - 1
         if chain.chart_measure(code, sines) < chain.MECHANISM_SINGULAR_BELOW:
             raise ConfigurationError(f"the chart {pivot} is singular here: turning sines at joints 1..6 "
@@ -308,20 +311,22 @@ class Plant:
     def _advance(self, dt: float, tau: np.ndarray) -> None:
         """Integrate ``dt`` seconds with ``tau`` acting (the actuator model applied)."""
         s = self._state
+        chart_ = self.chart
         p = self.parameters
         counters = s.counters.copy()
         if self._memo_state is not s:
             self._memo[0] = 0.0
         linear = s.linear.copy() if s.linear.size else np.zeros(self._linear_size)
         z, v, (pivot, branch, second_branch), status, h_next = integrator.advance(
-            self._packed, s.chart.pivot - 1, float(s.chart.branch), float(s.chart.second_branch), s.z, s.z_rate,
+            self._packed, chart_.pivot - 1, float(chart_.branch), float(chart_.second_branch), s.z, s.z_rate,
             float(dt), s.step_size,
             tau, p.rtol, p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters,
             self._memo, linear, self._phi_cache)
         if status != kernel.OK:
             self._phi_cache[0] = 0.0  # it may hold a linear part the state does not
             raise self._step_error(status, dt)
-        chart_ = s.chart if (pivot + 1, branch, second_branch) == s.chart else _chart(pivot, branch, second_branch)
+        unchanged = (pivot + 1, branch, second_branch) == chart_
+        chart_ = chart_ if unchanged else _chart(pivot, branch, second_branch)
         self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, s.applied, s.pending, linear)
         self._memo_state = self._state
 
@@ -352,7 +357,7 @@ class Plant:
         s = self._state
         if self._memo_state is s and self._memo[0] == 1.0:
             return self._memo[-kernel.OUTPUTS:]
-        return self._snapshot(s.z, s.z_rate, s.chart)[2]
+        return self._snapshot(s.z, s.z_rate, self.chart)[2]
 
     def mass_matrix(self, z=None) -> np.ndarray:
         """M(z) in the current chart, symmetric positive definite (default: the current z)."""
@@ -376,7 +381,7 @@ class Plant:
         s = self._state
         z = s.z if z is None else _vector(z, self.dof, "z")
         v = s.z_rate if z_rate is None else _vector(z_rate, self.dof, "z_rate")
-        mass, force, *_ = self._snapshot(z, v, s.chart, _vector(tau, 6, "tau"))
+        mass, force, *_ = self._snapshot(z, v, self.chart, _vector(tau, 6, "tau"))
         return np.linalg.solve(mass, force)
 
     def energy(self) -> float:
@@ -408,7 +413,7 @@ class Plant:
 
     def _step_error(self, status: int, dt: float) -> StepError:
         s = self._state
-        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, s.chart)
+        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, self.chart)
         theta = values[kernel.THETA:kernel.THETA + 6]
         if status == kernel.MECHANISM_SINGULAR:
             return MechanismSingularityError(f"plant step of {dt} s stopped: {_mechanism_text(theta, sines)}; "

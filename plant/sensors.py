@@ -18,6 +18,7 @@ import math
 import tomllib
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -110,7 +111,7 @@ class SensorModel:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ParameterError(f"sensor model file {path}: unknown field(s) {unknown}: expected any of {sorted(known)}")
-        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         try:
             return cls(**values)
         except ParameterError as error:

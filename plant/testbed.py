@@ -121,7 +121,8 @@ def default_parameters(**changes) -> PlantParameters:
     params = PlantParameters(
         bodies=flexible_bodies(),
         payload=payload(),
-        rotor_inertia=tuple(ROTOR_INERTIA[j] for j in (1, 2, 3, 4, 5, 6)),
+        rotor_inertia=(ROTOR_INERTIA[1], ROTOR_INERTIA[2], ROTOR_INERTIA[3], ROTOR_INERTIA[4], ROTOR_INERTIA[5],
+                       ROTOR_INERTIA[6]),
         base_joint_1=BASE_JOINT_1,
         base_joint_6=BASE_JOINT_6,
         initial_payload_pose=INITIAL_PAYLOAD_POSE,
