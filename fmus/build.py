@@ -46,8 +46,18 @@ from pythonfmu.builder import FmuBuilder
 
 from ..plant.signals import PLANT_OUTPUTS, TORQUES
 from ..plant.signals import Signal as _Signal
-from .native import PLATFORM, RUNTIME_NAME, WORKER_NAME, NativeBuildError, StandaloneBundle, TargetPython, \
-    _elf_facts, _version_key, build_binaries, build_standalone
+from .native import (
+    PLATFORM,
+    RUNTIME_NAME,
+    WORKER_NAME,
+    NativeBuildError,
+    StandaloneBundle,
+    TargetPython,
+    _elf_facts,
+    _version_key,
+    build_binaries,
+    build_standalone,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 FMUS = {
@@ -116,9 +126,17 @@ def _stage(fmu: str, stage: Path) -> tuple[Path, Path]:
     return script, root
 
 
+def _child(element: ElementTree.Element, tag: str) -> ElementTree.Element:
+    """The child ``tag`` that pythonfmu's model description always has."""
+    found = element.find(tag)
+    if found is None:
+        raise NativeBuildError(f"pythonfmu wrote a modelDescription.xml without {tag}")
+    return found
+
+
 def _complete_model_description(xml: bytes) -> bytes:
     root = ElementTree.fromstring(xml)
-    variables = root.find("ModelVariables")
+    variables = _child(root, "ModelVariables")
     units = _units()
     used = set()
     outputs, parameters = [], []
@@ -136,8 +154,8 @@ def _complete_model_description(xml: bytes) -> bytes:
         definitions = ElementTree.Element("UnitDefinitions")
         for unit in sorted(used):
             ElementTree.SubElement(definitions, "Unit", name=unit)
-        root.insert(list(root).index(root.find("CoSimulation")) + 1, definitions)
-    structure = root.find("ModelStructure")
+        root.insert(list(root).index(_child(root, "CoSimulation")) + 1, definitions)
+    structure = _child(root, "ModelStructure")
     for child in list(structure):
         structure.remove(child)
     node = ElementTree.SubElement(structure, "Outputs")
@@ -169,7 +187,7 @@ def _finish(fmu_path: Path, binaries: tuple[Path, Path, Path], bundle: Standalon
     temporary = fmu_path.with_suffix(".tmp")
     loader, runtime, worker = binaries
     with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as target:
-        identifier = ElementTree.fromstring(source.read("modelDescription.xml")).find("CoSimulation").get(
+        identifier = _child(ElementTree.fromstring(source.read("modelDescription.xml")), "CoSimulation").get(
             "modelIdentifier")
         for item in source.infolist():
             if item.filename.startswith("binaries/"):
@@ -312,7 +330,7 @@ def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetP
     return target
 
 
-def build_fmus(out_dir: Path | str = "build/fmus", python: str | os.PathLike | None = None,
+def build_fmus(out_dir: Path | str = "build/fmus", python: str | os.PathLike | TargetPython | None = None,
                standalone: bool = False) -> dict[str, Path]:
     """Build Plant.fmu and Controller.fmu for the interpreter ``python`` (default: this one);
     ``standalone``: each carries its Python and packages (docs/fmus.md, "What a machine needs")."""

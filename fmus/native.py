@@ -87,8 +87,9 @@ class TargetPython:
 def compiler() -> str:
     """The C compiler: ``$CC``, else cc, gcc or clang on the PATH."""
     for candidate in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if candidate and shutil.which(candidate):
-            return shutil.which(candidate)
+        found = shutil.which(candidate) if candidate else None
+        if found:
+            return found
     raise NativeBuildError("no C compiler found ($CC, cc, gcc, clang): coflex compiles each FMU's binary for its "
                            "Python interpreter; install one (Debian: apt-get install gcc)")
 
@@ -140,13 +141,23 @@ def build_binaries(target: TargetPython | None = None) -> tuple[Path, Path, Path
         return loader, runtime, worker
     staging = out.with_name(f"{out.name}.{os.getpid()}")
     staging.mkdir(parents=True, exist_ok=True)
-    for source, command in _commands(target, cc, staging).items():
+    for name, command in _commands(target, cc, staging).items():
         done = subprocess.run(command, check=False, capture_output=True, text=True)
         if done.returncode != 0:
-            raise NativeBuildError(f"compiling fmus/native/{source} failed ({' '.join(command)}):\n"
+            raise NativeBuildError(f"compiling fmus/native/{name} failed ({' '.join(command)}):\n"
                                    f"{done.stderr.strip()}")
-    shutil.rmtree(out, ignore_errors=True)
-    staging.replace(out)
+    # another process (a second pytest-xdist worker, say) may have put its own complete copy
+    # there meanwhile: keep it, never remove a complete folder that someone may be reading
+    complete = loader.is_file() and runtime.is_file() and worker.is_file()
+    if out.exists() and not complete:  # a leftover of an interrupted build
+        shutil.rmtree(out, ignore_errors=True)
+    if not complete:
+        try:
+            staging.replace(out)
+        except OSError:
+            if not (loader.is_file() and runtime.is_file() and worker.is_file()):
+                raise
+    shutil.rmtree(staging, ignore_errors=True)
     return loader, runtime, worker
 
 
@@ -335,10 +346,8 @@ def _assemble(found: dict, scipy_parts: list[str], target: TargetPython, home: P
         top = relative.parts[0]
         if top in _STDLIB_EXCLUDED or top.startswith("config-") or "__pycache__" in relative.parts:
             return True
-        if path.is_relative_to(dynload) or {"test", "tests"} & set(relative.parts[:-1]) or \
-                relative.suffix in (".pyc", ".exe"):
-            return True
-        return False
+        return (path.is_relative_to(dynload) or bool({"test", "tests"} & set(relative.parts[:-1]))
+                or relative.suffix in (".pyc", ".exe"))
 
     _copy_tree(source, stdlib, skip_stdlib)
     for module in sorted(dynload.glob("*.so")):
