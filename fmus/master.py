@@ -25,14 +25,17 @@ import re
 import shutil
 import tempfile
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 from xml.etree import ElementTree
 
 import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave, fmi2Fatal, fmi2Warning
+from fmpy.model_description import ModelDescription
 
 from ..plant.testbed import CONTROL_PERIOD
 
@@ -68,12 +71,12 @@ class SystemDescription:
     @classmethod
     def read(cls, path: Path | str = DEFAULT_SSD) -> SystemDescription:
         root = ElementTree.parse(path).getroot()
-        system = root.find("ssd:System", SSD)
-        components = {c.get("name"): c.get("source") for c in system.find("ssd:Elements", SSD)}
-        connections = tuple(Connection(c.get("startElement"), c.get("startConnector"), c.get("endElement"),
-                                       c.get("endConnector"))
-                            for c in system.find("ssd:Connections", SSD))
-        return cls(system.get("name"), components, connections)
+        system = _child(root, "ssd:System")
+        components = {_attribute(c, "name"): _attribute(c, "source") for c in _child(system, "ssd:Elements")}
+        connections = tuple(Connection(_attribute(c, "startElement"), _attribute(c, "startConnector"),
+                                       _attribute(c, "endElement"), _attribute(c, "endConnector"))
+                            for c in _child(system, "ssd:Connections"))
+        return cls(_attribute(system, "name"), components, connections)
 
     def export_ssp(self, path: Path | str, fmus: dict[str, Path], ssd: Path | str = DEFAULT_SSD) -> Path:
         """An .ssp archive (SystemStructure.ssd plus the FMUs in resources/) for other SSP tools."""
@@ -83,6 +86,17 @@ class SystemDescription:
             for name, source in self.components.items():
                 archive.write(fmus[name], source)
         return path
+
+
+def _child(element: ElementTree.Element, path: str) -> ElementTree.Element:
+    """The child an SSD file has there (a system, its elements and connections)."""
+    return cast(ElementTree.Element, element.find(path, SSD))
+
+
+def _attribute(element: ElementTree.Element, name: str) -> str:
+    """An attribute the SSD file has (the schema requires names, sources and connectors; coflex's
+    connections name the elements at both ends)."""
+    return cast(str, element.get(name))
 
 
 def _cache_root() -> Path:
@@ -137,7 +151,7 @@ class Component:
     name: str
     fmu_path: Path
     unzipdir: Path
-    description: object = None
+    description: ModelDescription
     slave: FMU2Slave | None = None
     variables: dict = field(default_factory=dict)
     time: float = 0.0
@@ -218,6 +232,7 @@ class Component:
         self._fmi2_set_real = self._function("fmi2SetReal", address, address, ctypes.c_size_t, address)
 
     def _function(self, name: str, *argtypes):
+        assert self.slave is not None, "bound after instantiate"
         function = self.slave.dll[name]  # a new function object: fmpy's own keeps its argtypes
         function.argtypes = argtypes
         function.restype = ctypes.c_int
@@ -225,18 +240,21 @@ class Component:
 
     def do_step(self, time: float, step: float, no_set_state_prior: bool) -> None:
         self.time = time
+        assert self.slave is not None, "stepped between instantiate and free"
         status = self._fmi2_do_step(self.slave.component, time, step, no_set_state_prior)
         if status > fmi2Warning:
             raise self._failure("doStep", FMICallException("fmi2DoStep", status))
 
     def get_real(self, refs: ValueReferences, values_address: int) -> None:
         """fmi2GetReal of ``refs`` into the float64 values at ``values_address``."""
+        assert self.slave is not None, "read between instantiate and free"
         status = self._fmi2_get_real(self.slave.component, refs.address, refs.count, values_address)
         if status > fmi2Warning:
             raise self._failure("getReal", FMICallException("fmi2GetReal", status))
 
     def set_real(self, refs: ValueReferences, values_address: int) -> None:
         """fmi2SetReal of ``refs`` from the float64 values at ``values_address``."""
+        assert self.slave is not None, "set between instantiate and free"
         status = self._fmi2_set_real(self.slave.component, refs.address, refs.count, values_address)
         if status > fmi2Warning:
             raise self._failure("setReal", FMICallException("fmi2SetReal", status))
@@ -268,7 +286,7 @@ class Route:
 class CoSimulation:
     """Two or more FMUs coupled by a system description, stepped with a fixed step."""
 
-    def __init__(self, fmus: dict[str, Path | str], system: SystemDescription | None = None,
+    def __init__(self, fmus: Mapping[str, Path | str], system: SystemDescription | None = None,
                  parameters: dict[str, dict] | None = None, step: float = CONTROL_PERIOD,
                  ordering: str = "gauss-seidel", start_time: float = 0.0, cache: Path | None = None):
         if ordering not in ORDERINGS:
@@ -372,11 +390,15 @@ class CoSimulation:
                 refs.append(target.variables[connection.end_connector].valueReference)
             routes = []
             for end, (positions, refs) in grouped.items():
-                positions = np.array(positions, dtype=np.intp)
-                consecutive = bool(np.all(np.diff(positions) == 1))
-                buffer = None if consecutive else np.zeros(len(positions))
-                address = base + int(positions[0]) * itemsize if consecutive else buffer.ctypes.data
-                routes.append(Route(self.components[end], ValueReferences(refs), positions, buffer, address))
+                index = np.array(positions, dtype=np.intp)
+                buffer: np.ndarray | None
+                if np.all(np.diff(index) == 1):  # consecutive: setReal from the row itself
+                    buffer = None
+                    address = base + int(index[0]) * itemsize
+                else:
+                    buffer = np.zeros(len(index))
+                    address = buffer.ctypes.data
+                routes.append(Route(self.components[end], ValueReferences(refs), index, buffer, address))
             self._routes[name] = routes
             start += len(names)
 
@@ -502,6 +524,8 @@ class CoSimulation:
 def write_table_csv(path: Path, table: np.ndarray) -> Path:
     """A structured array as CSV: a header of its field names, every value to 17 digits."""
     names = table.dtype.names
+    if names is None:
+        raise TypeError(f"a structured array expected, not one of dtype {table.dtype}")
     values = np.column_stack([table[n] for n in names]) if len(table) else np.zeros((0, len(names)))
     np.savetxt(path, values, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
     return path

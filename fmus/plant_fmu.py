@@ -7,15 +7,31 @@ The FMU state captures the plant's whole state (not only the registered variable
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from coflex.fmus.slave_rules import SlaveRules
-from coflex.plant import ActuatorModel, ParameterError, PlantError, PlantState, SensorModel, Sensors, default_parameters
+from coflex.plant import (
+    ActuatorModel,
+    ParameterError,
+    PlantError,
+    PlantState,
+    SensorModel,
+    Sensors,
+    default_parameters,
+    testbed,
+)
 from coflex.plant import Plant as PlantModel
-from coflex.plant import testbed
 from coflex.plant.parameters import PlantParameters
 from coflex.plant.signals import PLANT_OUTPUTS, TORQUES
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
+
+
+def _channels(value: float | tuple[float, ...], count: int) -> list[float]:
+    """A per-channel field of the sensor model (one value or ``count``) as ``count`` floats."""
+    return [float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (count,))]
+
 
 SENSOR_DEFAULTS = SensorModel.testbed()
 ACTUATOR_DEFAULTS = ActuatorModel.testbed()
@@ -39,10 +55,10 @@ PARAMETERS = {
     "encoder_counts_per_rev": (Integer, SENSOR_DEFAULTS.encoder_counts_per_rev,
                                "encoder counts per revolution (0: exact angles)"),
     "rate_resolution": (Real, SENSOR_DEFAULTS.rate_resolution, "joint-rate resolution, rad/s (0: exact)"),
-    **{f"rate_noise_rms_{j}": (Real, float(SENSOR_DEFAULTS.rate_noise_rms),
-                               f"white noise on omega_{j} per sample, rad/s RMS") for j in range(1, 7)},
-    **{f"strain_noise_rms_{g}": (Real, float(SENSOR_DEFAULTS.strain_noise_rms), f"white noise on strain_{g} per sample, RMS")
-       for g in range(1, 9)},
+    **{f"rate_noise_rms_{j}": (Real, rms, f"white noise on omega_{j} per sample, rad/s RMS")
+       for j, rms in enumerate(_channels(SENSOR_DEFAULTS.rate_noise_rms, 6), start=1)},
+    **{f"strain_noise_rms_{g}": (Real, rms, f"white noise on strain_{g} per sample, RMS")
+       for g, rms in enumerate(_channels(SENSOR_DEFAULTS.strain_noise_rms, 8), start=1)},
     **{f"strain_offset_{g}": (Real, 0.0, f"offset added to strain_{g}") for g in range(1, 9)},
     "strain_resolution": (Real, SENSOR_DEFAULTS.strain_resolution, "gauge resolution (0: exact)"),
     "torque_resolution": (Real, SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
@@ -76,11 +92,10 @@ SENSOR_CHANNELS = {"rate_noise_rms": 6, "strain_noise_rms": 8, "strain_offset": 
 
 def sensor_parameters(model: SensorModel) -> dict:
     """Plant.fmu's parameters that select ``model`` (the inverse of selected_sensor_model)."""
-    values = {"sensor_model": not model.is_exact, "sensor_seed": int(model.seed)}
+    values: dict[str, bool | int | float] = {"sensor_model": not model.is_exact, "sensor_seed": int(model.seed)}
     values.update({name: getattr(model, name) for name in SENSOR_PARAMETERS})
     for name, count in SENSOR_CHANNELS.items():
-        channels = np.broadcast_to(np.asarray(getattr(model, name), dtype=float), (count,))
-        values.update({f"{name}_{k}": float(v) for k, v in enumerate(channels, start=1)})
+        values.update({f"{name}_{k}": v for k, v in enumerate(_channels(getattr(model, name), count), start=1)})
     return values
 # outputs after the signal table's: (name, description)
 EXTRA_OUTPUTS = (("closure_error", "loop closure error, position norm (m)"), ("energy", "mechanical energy (J)"))
@@ -96,7 +111,7 @@ class Plant(SlaveRules, Fmi2Slave):
 
     build_errors = (PlantError,)
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.modelName = "Plant"
         self._init_rules()
@@ -128,7 +143,7 @@ class Plant(SlaveRules, Fmi2Slave):
         """The sensor model the parameters select (exact signals when ``sensor_model`` is off)."""
         if not self.sensor_model_on:
             return SensorModel.exact()
-        values = {name: float(getattr(self, name)) for name in SENSOR_PARAMETERS}
+        values: dict[str, Any] = {name: float(getattr(self, name)) for name in SENSOR_PARAMETERS}
         values["encoder_counts_per_rev"] = int(self.encoder_counts_per_rev)
         for name, count in SENSOR_CHANNELS.items():
             values[name] = tuple(float(getattr(self, f"{name}_{k}")) for k in range(1, count + 1))
@@ -162,6 +177,7 @@ class Plant(SlaveRules, Fmi2Slave):
         values = self._model.signals(self._output_values)
         if self._exact_sensing:
             return
+        assert self._sensors is not None, "_build makes the sensors with the model"
         sample = round(self._model.time / float(self.sensor_sample_period))
         sensed = self._sensors.measure(sample, values[0:6], values[6:12], values[12:20])
         np.concatenate(sensed, out=values[0:20])
@@ -180,6 +196,7 @@ class Plant(SlaveRules, Fmi2Slave):
             return False
         try:
             plant = self._build()
+            assert self._sensors is not None, "_build makes the sensors with the model"
             plant.step(step_size, self._sensors.actuate(self._input_values))  # tau_1..tau_6
         except PlantError as error:
             self._failed = True
