@@ -117,8 +117,8 @@ def _hil(args: argparse.Namespace) -> int:
             print(f"waiting up to {args.ready_timeout:g} s for the nodes of {description.path.name} on "
                   f"{', '.join(f'{n} = {args.interface}:{c}' for n, c in channels.items())}", flush=True)
         try:
-            adapter = Cia402Adapter(buses, description, fmu, parameters, settings, reset_faults=args.reset_faults,
-                                    dry_run=args.dry_run)
+            adapter: Cia402Adapter | HilAdapter = Cia402Adapter(
+                buses, description, fmu, parameters, settings, reset_faults=args.reset_faults, dry_run=args.dry_run)
             run = adapter.run(stop_time=stop_time)
         finally:
             for bus in buses.values():
@@ -128,6 +128,7 @@ def _hil(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"waiting up to {args.ready_timeout:g} s for every node on {args.interface}:{channel} to report "
                   "ready", flush=True)
+        assert channel is not None  # checked above with the protocol
         bus = open_bus(args.interface, channel, args.bitrate, protocol.fd, args.data_bitrate)
         try:
             adapter = HilAdapter(bus, protocol, fmu, parameters, settings,
@@ -211,19 +212,19 @@ def _emulate(args: argparse.Namespace) -> int:
         description, buses, channels = _cia402_buses(args)
         where = ", ".join(f"{n} = {args.interface}:{c}" for n, c in channels.items())
         try:
-            emulator = Cia402Emulator(buses, description, plant, sensors, period=1.0 / args.rate, faults=tuple(faults),
-                                      clock=args.clock, rpdo_timing=args.rpdo_timing)
+            nodes = Cia402Emulator(buses, description, plant, sensors, period=1.0 / args.rate,
+                                   faults=tuple(faults), clock=args.clock, rpdo_timing=args.rpdo_timing)
             if not args.quiet:
                 print(f"emulating the nodes of {description.path.name} on {where} ({args.clock}, {args.rate:g} Hz, "
                       f"RPDOs acting {'at the next SYNC' if args.rpdo_timing == 'sync' else 'on arrival'})",
                       flush=True)
-            serve_until(emulator, stop, args.max_cycles, args.idle_timeout)
+            serve_until(nodes, stop, args.max_cycles, args.idle_timeout)
         finally:
             for bus in buses.values():
                 bus.shutdown()
         if not args.quiet:
-            print(json.dumps({"cycles": emulator.cycle, "plant_time": emulator.plant.time,
-                              "states": {f"joint{d.spec.joint}": d.state.value for d in emulator.drives}}, indent=1))
+            states = {f"joint{d.spec.joint}": d.state.value for d in nodes.drives}
+            print(json.dumps({"cycles": nodes.cycle, "plant_time": nodes.plant.time, "states": states}, indent=1))
         return 0
     if args.rpdo_timing != RPDO_TIMING_DEFAULT:
         raise ValueError("--rpdo-timing is CiA 402's (--protocol cia402): the DBC drives apply a torque as it arrives")

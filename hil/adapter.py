@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import can
+from can.io.generic import MessageWriter
 
 from .controller_link import INPUT_NAMES
 from .errors import Stop
@@ -67,7 +68,7 @@ class DbcLink(DriveLink):
         self._fault_ids = frozenset(m.frame_id for m in protocol.fault_messages)
         self._heartbeat_period = (protocol.heartbeat.cycle_time or 100) / 1000.0
         self._heartbeat_cycles = max(1, round(self._heartbeat_period / self.settings.period))  # in lockstep
-        self._writer = None
+        self._writer: MessageWriter | None = None
         self._pending_log: list[can.Message] = []
         self._fresh: dict[int, dict] = {}
         self._running = False
@@ -88,7 +89,7 @@ class DbcLink(DriveLink):
             self.traffic_log.parent.mkdir(parents=True, exist_ok=True)
             self._writer = can.Logger(str(self.traffic_log))
         self._pending_log = []
-        self._states: dict[str, int] = {}
+        self._states = {}
         self._last_counter: dict[str, int] = {}
         self._frozen_count: dict[str, int] = {}
         self._next_heartbeat = 0.0
@@ -162,7 +163,7 @@ class DbcLink(DriveLink):
         return True
 
     def _state_names(self) -> dict:
-        names = {v: k for k, v in DRIVE_STATES.items()}
+        names: dict[int | None, str] = {v: k for k, v in DRIVE_STATES.items()}
         return {n: names.get(self._states.get(n), "silent") for n in self.protocol.nodes}
 
     # -- the cycle -----------------------------------------------------------------------

@@ -34,6 +34,7 @@ class ControllerLink:
         unzipdir = extracted(fmu_path, cache)
         description = read_model_description(str(unzipdir))
         self.component = c = Component("Controller", fmu_path, unzipdir, description)
+        self._description = description  # Component.description is typed object
         names = {v.name for v in description.modelVariables}
         missing = [n for n in INPUT_NAMES + OUTPUT_NAMES if n not in names]
         if missing:
@@ -82,7 +83,7 @@ class ControllerLink:
 
     @property
     def guid(self) -> str:
-        return self.component.description.guid
+        return self._description.guid
 
     def step(self, sensors: np.ndarray) -> np.ndarray:
         """Outputs after one sample on ``sensors`` (theta 1-6, omega 1-6, strain 1-8)."""

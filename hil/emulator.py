@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from ..plant import Plant, SensorModel
+from ..plant import Plant, PlantState, SensorModel
 from ..plant.testbed import CONTROL_PERIOD
-from .clock import Clock, clock_of, slip_note
+from .clock import Clock, RealTime, clock_of, slip_note
 from .faults import FAULT_KINDS, Fault, FaultInjector, bus_off_frame
 from .protocol import CONTROLLER_NODE, DRIVE_COMMANDS, DRIVE_STATES, FAULT_CODES, Protocol
 from .twin import Measurement, PlantTwin
@@ -80,7 +80,7 @@ class DriveEmulator:
         self.faults = FaultInjector(faults, kinds=DBC_FAULT_KINDS, codes=FAULT_CODES, protocol=protocol.path.name,
                                     targets={m.name for m in protocol.database.messages} | set(protocol.nodes))
         for fault in self.faults.faults:
-            if fault.kind == "out_of_range":
+            if fault.kind == "out_of_range" and fault.target is not None:  # a targeted kind: always named
                 _signal_with_headroom(protocol.message(fault.target))
         self.watchdog_cycles = watchdog_cycles
         # the wall-clock watchdog: by default watchdog_cycles periods in real time, off in
@@ -118,7 +118,7 @@ class DriveEmulator:
         self.off_schedule_syncs = 0  # real time: SYNCs too early or late for the frames sampled ahead
         self._next_status = 0.0
         self._prepared: tuple | None = None  # (cycle, unit states, plant time), frames, history row
-        self._ahead: object | None = None  # realtime: the plant's state before it was integrated ahead
+        self._ahead: PlantState | None = None  # realtime: the plant's state before it was integrated ahead
 
     @property
     def plant(self) -> Plant:
@@ -226,7 +226,7 @@ class DriveEmulator:
         if now >= self._next_status and not self._serving_lockstep(now):
             self._send_status_all()
         if self.watchdog_timeout is not None:
-            self._wall_watchdog(now)
+            self._wall_watchdog(now, self.watchdog_timeout)
         timeout = min(self._next_status - now, 0.05, self.clock.wait_bound(self.period))
         due = self.faults.next_due()
         return timeout if due is None else min(timeout, due - now)
@@ -327,7 +327,9 @@ class DriveEmulator:
     def _on_realtime_sync(self, sync_time: float, prepared: bool) -> None:
         """Take the sample of a SYNC at ``sync_time``: the one made ahead where the clock's
         schedule expected this SYNC (:meth:`hil.clock.RealTime.follow`), else one at its own time."""
-        if not self.clock.follow(sync_time, prepared, self.plant.time, self.period):
+        clock = self.clock
+        assert isinstance(clock, RealTime)  # the paced clock
+        if not clock.follow(sync_time, prepared, self.plant.time, self.period):
             self.off_schedule_syncs += prepared
             self._back_to(sync_time)
             self._advance_to(sync_time)
@@ -366,9 +368,11 @@ class DriveEmulator:
                 self._advance_lockstep()
             else:  # this cycle's commands are in: on to the next sampling time
                 self.pending = None
-                if self.clock.next_sample is not None:  # None after a clock slip: the next SYNC sets it
+                clock = self.clock
+                assert isinstance(clock, RealTime)  # the paced clock
+                if clock.next_sample is not None:  # None after a clock slip: the next SYNC sets it
                     self._ahead = self.plant.get_state()
-                    self._advance_to(self.clock.next_sample)
+                    self._advance_to(clock.next_sample)
                     self._prepare()
 
     def _advance_lockstep(self) -> None:
@@ -423,9 +427,9 @@ class DriveEmulator:
         if unit.missed >= self.watchdog_cycles:
             self._fault(unit, unit.last_reject if unit.last_reject in FAULT_CODES else "watchdog")
 
-    def _wall_watchdog(self, now: float) -> None:
+    def _wall_watchdog(self, now: float, timeout: float) -> None:
         def expired(unit: DriveUnit) -> bool:
-            return unit.enabled and unit.armed and now - unit.last_valid > self.watchdog_timeout
+            return unit.enabled and unit.armed and now - unit.last_valid > timeout
 
         if not any(map(expired, self.units.values())):
             return

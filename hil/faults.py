@@ -89,7 +89,7 @@ class FaultInjector:
 
     def targets(self, kind: str, cycle: int) -> set[str]:
         """What the active faults of ``kind`` hit in ``cycle``."""
-        return {f.target for f in self.faults if f.kind == kind and f.active(cycle)}
+        return {f.target for f in self.faults if f.kind == kind and f.active(cycle) and f.target is not None}
 
     def silent(self, cycle: int) -> bool:
         return any(f.kind == "silent" and f.active(cycle) for f in self.faults)
@@ -104,7 +104,7 @@ class FaultInjector:
 
     def initially(self, kind: str) -> set[str]:
         """Targets of the faults of ``kind`` in force from the start (``not_ready``)."""
-        return {f.target for f in self.faults if f.kind == kind}
+        return {f.target for f in self.faults if f.kind == kind and f.target is not None}
 
     def delay(self, target: str, cycle: int) -> float:
         return next((f.delay for f in self.faults if f.kind == "delay" and f.target == target

@@ -18,22 +18,24 @@ from __future__ import annotations
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 
+def _no_signal() -> str | None:
+    """The name of a signal that asks the run to end, if one came (the loop sets this to
+    its own; a link that waits long, for nodes to come up, asks it)."""
+    return None
+
+
 class DriveLink(ABC):
-    """One protocol's side of the loop. ``label`` names the protocol in ``hil.json``."""
+    """One protocol's side of the loop. ``label`` names the protocol in ``hil.json``;
+    ``interrupted()`` the signal that asks the run to end, if one came (see :func:`_no_signal`)."""
 
     label: str = ""
-
-    @staticmethod
-    def interrupted() -> str | None:
-        """The name of a signal that asks the run to end, if one came (the loop sets this to
-        its own; a link that waits long, for nodes to come up, asks it)."""
-        return None
+    interrupted: Callable[[], str | None] = staticmethod(_no_signal)
 
     @abstractmethod
     def start(self, summary, enable: bool = True) -> None:

@@ -42,7 +42,7 @@ from ..plant.signals import TORQUES
 from ..plant.testbed import CONTROL_PERIOD, TORQUE_LIMIT
 from . import clock
 from .controller_link import INPUT_NAMES, OUTPUT_NAMES, ControllerLink
-from .dry_run import analyse
+from .dry_run import DryRunReport, analyse
 from .errors import Stop
 from .link import DriveLink
 from .realtime import LatencySettings, LatencyTuning
@@ -91,7 +91,7 @@ class AdapterSettings:
     torque_limit: float = TORQUE_LIMIT
     ready_timeout: float = 30.0  # a drive emulator started just before may take its time (numba's compile)
     stop_timeout: float = 0.5
-    latency: LatencySettings = LatencySettings()
+    latency: LatencySettings = field(default_factory=LatencySettings)
     envelope: Envelope | None = field(default_factory=Envelope)
     stop: str = "brake"
     braking: BrakingStop = field(default_factory=BrakingStop)
@@ -234,12 +234,12 @@ LATENCY_BINS_US = tuple(range(0, 1001, 50))  # the histogram's edges; the last b
 
 def cycle_count(stop_time: float | None, cycles: int | None, period: float) -> int:
     """The cycles a run takes: ``cycles``, or those up to ``stop_time`` seconds (exactly one given)."""
-    if (stop_time is None) == (cycles is None):
-        raise ValueError("give exactly one of stop_time (s) or cycles")
-    if cycles is None:
+    if stop_time is not None and cycles is None:
         if not (math.isfinite(stop_time) and stop_time > 0):
             raise ValueError(f"stop_time = {stop_time!r} s: must be a finite number > 0")
         cycles = round(stop_time / period) + 1
+    elif stop_time is not None or cycles is None:
+        raise ValueError("give exactly one of stop_time (s) or cycles")
     if cycles < 1:
         raise ValueError(f"cycles = {cycles}: must be >= 1")
     return cycles
@@ -301,7 +301,7 @@ class HilLoop:
         self.supervisor = supervisor if supervisor is not None else \
             (Supervisor(envelope) if envelope is not None and not dry_run else None)
         self._interrupted: int | None = None
-        self.report = None  # a dry run's hil.dry_run.DryRunReport, after run()
+        self.report: DryRunReport | None = None  # a dry run's, after run()
 
     def run(self, stop_time: float | None = None, cycles: int | None = None) -> HilRun:
         """Run ``cycles`` control cycles (or up to ``stop_time`` seconds); always ends with
@@ -325,6 +325,7 @@ class HilLoop:
             tuning.__enter__()
             summary.latency_tuning = dict(tuning.applied)
             if not self.dry_run:
+                assert self.controller_fmu is not None  # __init__ requires one unless it is a dry run
                 controller = ControllerLink(self.controller_fmu, s.period, self.controller_parameters,
                                             cache=self.cache)
                 summary.controller_guid = controller.guid
@@ -333,7 +334,7 @@ class HilLoop:
             self._loop(controller, cycles)
             if self._breach is not None:
                 reason, detail = StopReason.envelope, self._breach.text()
-                self._safe_stop()
+                self._safe_stop(self._breach)
         except (Exception, KeyboardInterrupt) as error:  # noqa: BLE001 - any doubt ends in zero torque
             reason, detail = stop_of(error)
             if self._breach is not None:  # a fault during the safe stop: it ends at once, the breach stays the reason
@@ -452,7 +453,7 @@ class HilLoop:
                                 outputs[estimated:estimated + 3], outputs[desired:desired + 3], tau,
                                 outputs[a_hat:a_hat + 4])
 
-    def _safe_stop(self) -> None:
+    def _safe_stop(self, breach: Breach) -> None:
         """After a breach: the braking stop (damping torques from each drive's own joint rate,
         within the torque limit) from the next cycle until every joint is at rest for the
         stop's ``rest_cycles`` or its timeout; torque-off at once where the style says so,
@@ -463,7 +464,7 @@ class HilLoop:
         link, summary = self.link, self._summary
         first = self._cycle + 1
         report = {"style": s.stop, "start_cycle": first, "cycles": 0, "seconds": 0.0, "ended": ""}
-        summary.breach = asdict(self._breach)
+        summary.breach = asdict(breach)
         summary.braking = report
         if s.stop == "torque_off":
             report["ended"] = "torque off at once"

@@ -78,7 +78,10 @@ class Protocol:
 
     def __init__(self, path: Path | str):
         self.path = Path(path)
-        self.database = cantools.database.load_file(str(self.path))
+        database = cantools.database.load_file(str(self.path))
+        if not isinstance(database, cantools.database.can.Database):
+            raise ProtocolError(f"{self.path}: not a CAN database (a DBC)")
+        self.database = database
         self._by_id = {m.frame_id: m for m in self.database.messages}
         self.fd = any(m.is_fd for m in self.database.messages)
         names = {m.name: m for m in self.database.messages}
@@ -141,7 +144,7 @@ class Protocol:
     def send_type(message: Message) -> str:
         """``per_cycle`` (once per control cycle), ``periodic`` (its own cycle time) or ``event``."""
         attribute = message.dbc.attributes.get("CoflexSendType") if message.dbc else None
-        return attribute.value if attribute is not None else "event"
+        return str(attribute.value) if attribute is not None else "event"
 
     @staticmethod
     def counter_modulus(message: Message) -> int:
@@ -152,7 +155,7 @@ class Protocol:
                clamped: list[Clamped] | None = None) -> bytes:
         """The frame's data: every value clamped to its signal's range (cantools' encoder
         would raise instead), the counter wrapped to the counter's width, the CRC filled in."""
-        data = {}
+        data: dict[str, float] = {}
         for signal in message.signals:
             name = signal.name
             if name == "checksum":
@@ -169,7 +172,8 @@ class Protocol:
                 raise ProtocolError(f"{message.name}: no value for signal {name!r}") from None
             if not math.isfinite(value):
                 raise ProtocolError(f"{message.name}.{name} = {value!r}: only finite values can be sent")
-            low, high = signal.minimum, signal.maximum
+            low = -math.inf if signal.minimum is None else signal.minimum  # None: no limit on that side
+            high = math.inf if signal.maximum is None else signal.maximum
             if value < low or value > high:
                 sent = min(max(value, low), high)
                 if clamped is not None:
@@ -205,7 +209,7 @@ class Protocol:
             return None
         if len(frame.data) != message.length:
             raise ProtocolError(f"{message.name}: {len(frame.data)} data bytes, expected {message.length}")
-        return message, message.decode(bytes(frame.data), decode_choices=False)
+        return message, message.decode_simple(bytes(frame.data), decode_choices=False)
 
     def out_of_range(self, message: Message, values: Mapping[str, float]) -> list[str]:
         """``signal = value (allowed [min, max])`` for each decoded value outside its range."""

@@ -17,6 +17,7 @@ import logging
 import os
 import struct
 from dataclasses import dataclass
+from typing import Self
 
 log = logging.getLogger(__name__)
 
@@ -54,11 +55,11 @@ class LatencyTuning:
         self.settings = settings or LatencySettings()
         self.applied: dict[str, str] = {}
         self._qos_fd: int | None = None
-        self._scheduler = None
-        self._affinity = None
-        self._libc = None
+        self._scheduler: tuple[int, os.sched_param] | None = None
+        self._affinity: set[int] | None = None
+        self._libc: ctypes.CDLL | None = None
 
-    def __enter__(self) -> LatencyTuning:
+    def __enter__(self) -> Self:
         s = self.settings
         if s.pm_qos:
             try:

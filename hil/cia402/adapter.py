@@ -39,7 +39,7 @@ from ..link import DriveLink
 from ..loop import AdapterSettings, HilLoop, HilRun, HilSummary, StopReason
 from . import profile as p
 from .description import BusDescription
-from .master import Cia402Master, ConfigurationError, LinkError
+from .master import Cia402Master, ConfigurationError, LinkError, Sample
 
 log = logging.getLogger(__name__)
 CAN_ERR_BUSOFF = 0x040  # linux/can/error.h
@@ -64,7 +64,7 @@ class Cia402Link(DriveLink):
         self._units = [d.newton_metres_per_unit for d in self.description.drives]
         self._connected = False
         self._enabled = True
-        self._sample = None
+        self._sample: Sample | None = None
 
     def start(self, summary: HilSummary, enable: bool = True) -> None:
         """Connect, wait for every node, configure from the EDS files, enable (unless a dry

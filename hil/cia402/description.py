@@ -15,6 +15,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -124,13 +125,18 @@ class BusDescription:
             problems.append(f"heartbeat.timeout_ms = {heartbeat.timeout_ms}: must exceed the heartbeat periods")
         defaults = data.get("drive_defaults") or {}
         drives: dict[int, Drive] = {}
-        amplifier = None
-        seen: dict[tuple[str, int], str] = {}
+        claimed: set[int] = set()  # the joints of the drive entries, with or without problems
+        amplifier: Amplifier | None = None
+        amplifiers = 0
+        seen: dict[tuple[Any, Any], str] = {}
         for position, node in enumerate(data.get("nodes") or [], start=1):
             where = f"nodes[{position}]"
             role = node.get("role")
             entry = {**defaults, **node} if role in JOINT_ROLES else dict(node)
-            node_id, bus, eds = entry.get("id"), entry.get("bus"), entry.get("eds")
+            # as the file has them (any type): every problem is reported below, then raised at once
+            node_id: Any = entry.get("id")
+            bus: Any = entry.get("bus")
+            eds = entry.get("eds")
             if not isinstance(node_id, int) or not 1 <= node_id <= 127:
                 problems.append(f"{where}.id = {node_id!r}: a CANopen node id, 1 to 127")
             if bus not in buses:
@@ -143,8 +149,9 @@ class BusDescription:
             if eds_path is None or not eds_path.is_file():
                 problems.append(f"{where}.eds = {eds!r}: no such file next to {path.name}")
             if role in JOINT_ROLES:
-                counts, rated, velocity = (entry.get("encoder_counts_per_rev"), entry.get("rated_torque_mNm"),
-                                           entry.get("velocity_unit_rad_s"))
+                counts: Any = entry.get("encoder_counts_per_rev")
+                rated: Any = entry.get("rated_torque_mNm")
+                velocity: Any = entry.get("velocity_unit_rad_s")
                 if not isinstance(counts, int) or counts < 4:
                     problems.append(f"{where}.encoder_counts_per_rev = {counts!r}: a whole number >= 4")
                 if not isinstance(rated, int) or rated < 1:
@@ -152,24 +159,28 @@ class BusDescription:
                 if not isinstance(velocity, (int, float)) or not velocity > 0:
                     problems.append(f"{where}.velocity_unit_rad_s = {velocity!r}: rad/s per velocity unit, > 0")
                 joint = JOINT_ROLES.index(role) + 1
-                if joint in drives:
+                if joint in claimed:
                     problems.append(f"{where}.role = {role!r}: joint {joint} has a drive already")
-                drives[joint] = Drive(node_id, joint, bus, eds_path, counts, rated, velocity)
+                claimed.add(joint)
+                if eds_path is not None:
+                    drives[joint] = Drive(node_id, joint, bus, eds_path, counts, rated, velocity)
             elif role == AMPLIFIER_ROLE:
-                scale = entry.get("strain_per_count")
+                scale: Any = entry.get("strain_per_count")
                 if not isinstance(scale, (int, float)) or not scale > 0:
                     problems.append(f"{where}.strain_per_count = {scale!r}: strain per count of 0x6401, > 0")
-                if amplifier is not None:
+                if amplifiers:
                     problems.append(f"{where}: a second strain amplifier")
-                amplifier = Amplifier(node_id, bus, eds_path, scale)
+                amplifiers += 1
+                if eds_path is not None:
+                    amplifier = Amplifier(node_id, bus, eds_path, scale)
             else:
                 problems.append(f"{where}.role = {role!r}: one of {list(JOINT_ROLES) + [AMPLIFIER_ROLE]}")
-        missing = [n for n in range(1, 7) if n not in drives]
+        missing = [n for n in range(1, 7) if n not in claimed]
         if missing:
             problems.append(f"no drive for joints {missing}: every joint 1-6 needs one")
-        if amplifier is None:
+        if not amplifiers:
             problems.append(f"no node with role {AMPLIFIER_ROLE!r}")
-        if problems:
+        if problems or amplifier is None:  # no problem: every node's entry is complete
             raise BusDescriptionError(f"{path}: " + "; ".join(problems))
         return cls(path, buses, tuple(drives[n] for n in range(1, 7)), amplifier, heartbeat)
 

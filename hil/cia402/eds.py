@@ -15,6 +15,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import canopen
+from canopen.objectdictionary import ODVariable
+
 from . import profile as p
 
 # CiA 301 data types
@@ -200,21 +203,22 @@ class NodeOffer:
     """What one node's object dictionary (its EDS) offers the link: its receive and transmit
     PDOs and its objects, looked up by index and sub-index."""
 
-    od: object  # canopen.ObjectDictionary
+    od: canopen.ObjectDictionary
     rpdos: tuple[PdoOffer, ...]
     tpdos: tuple[PdoOffer, ...]
 
     def has(self, index: int, subindex: int | None = None) -> bool:
         if index not in self.od:
             return False
-        return subindex is None or not hasattr(self.od[index], "subindices") or subindex in self.od[index].subindices
+        entry = self.od[index]
+        return subindex is None or isinstance(entry, ODVariable) or subindex in entry.subindices
 
     def variable(self, index: int, subindex: int = 0):
         """The object's ODVariable (None if the EDS has no such object)."""
         if not self.has(index, subindex):
             return None
         entry = self.od[index]
-        return entry[subindex] if hasattr(entry, "subindices") else entry
+        return entry if isinstance(entry, ODVariable) else entry[subindex]
 
     def unmappable(self, index: int, subindex: int, receive: bool) -> str | None:
         """Why the object cannot go into a PDO of that direction (None: it can)."""
@@ -232,7 +236,7 @@ class NodeOffer:
         return None
 
 
-def read_offer(od) -> NodeOffer:
+def read_offer(od: canopen.ObjectDictionary) -> NodeOffer:
     """The PDOs (1 to 512 per direction) and objects that a node's object dictionary, read from
     its EDS by the canopen library, offers."""
     return NodeOffer(od, _pdo_offers(od, p.RPDO_COMMUNICATION, p.RPDO_MAPPING),

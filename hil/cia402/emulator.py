@@ -40,6 +40,7 @@ import math
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -188,7 +189,7 @@ class Cia402Emulator:
                     node.add_write_callback(lambda index, subindex, od, data, d=drive: self._on_write(d, index, data))
                     self.drives.append(drive)
                     self._publish_status(drive)
-            network.subscribe(p.SYNC_COB_ID, lambda can_id, data, timestamp, s=side: self._on_sync(s))
+            network.subscribe(p.SYNC_COB_ID, self._sync_callback(side))
             for producer in range(1, 128):  # whichever node the drives are told to consume
                 if producer not in {n.node_id for n in side.nodes}:
                     network.subscribe(p.HEARTBEAT_BASE + producer,
@@ -223,7 +224,8 @@ class Cia402Emulator:
         for side in self.sides.values():
             side.network.connect()
         self._watching = threading.Event()
-        self._watchdog = threading.Thread(target=self._watch, daemon=True, name="cia402-drive-watchdogs")
+        self._watchdog = threading.Thread(target=self._watch, args=(self._watching,), daemon=True,
+                                          name="cia402-drive-watchdogs")
         self._watchdog.start()
 
     def stop(self) -> None:
@@ -245,14 +247,14 @@ class Cia402Emulator:
     def _on_master_heartbeat(self, can_id: int) -> None:
         self._heartbeats[can_id & 0x7F] = time.monotonic()
 
-    def _watch(self) -> None:
+    def _watch(self, watching: threading.Event) -> None:
         """Both watchdogs in wall time: the heartbeat consumer (0x1016 sub 1: producer id and
         time; once a producer has been heard, silence beyond the time (in lockstep at least
         the clock's floor) while the drive is powered is a fault; a drive the master already
         disabled stays as it is when the master's process ends), and in real time the RPDO
         deadline. Checked four times per shortest limit, whatever the SYNCs do."""
         interval = 0.05
-        while not self._watching.wait(interval):
+        while not watching.wait(interval):
             now = time.monotonic()
             shortest = 1.0
             with self._lock:
@@ -387,11 +389,14 @@ class Cia402Emulator:
                 if self._rpdo_subscriptions.get(key) != pdo.entries:
                     if key in self._rpdo_subscriptions:
                         side.network.unsubscribe(pdo.cob_id)
-                    side.network.subscribe(pdo.cob_id, lambda can_id, data, timestamp, d=drive, q=pdo:
-                                           self._on_rpdo(d, q, data))
+                    side.network.subscribe(pdo.cob_id, self._rpdo_callback(drive, pdo))
                     self._rpdo_subscriptions[key] = pdo.entries
 
-    def _on_rpdo(self, drive: DriveNode, pdo: _Pdo, data: bytes) -> None:
+    def _rpdo_callback(self, drive: DriveNode, pdo: _Pdo) -> Callable[[int, bytearray, float], None]:
+        """canopen's callback for the RPDO ``pdo`` of ``drive``."""
+        return lambda can_id, data, timestamp: self._on_rpdo(drive, pdo, data)
+
+    def _on_rpdo(self, drive: DriveNode, pdo: _Pdo, data: bytes | bytearray) -> None:
         """An RPDO's objects written as its mapping places them (into the node's store, through
         the drive's own write handling; not through the library's per-write lookups)."""
         if drive.node.nmt.state != "OPERATIONAL" or len(data) != pdo.size:
@@ -407,6 +412,10 @@ class Cia402Emulator:
                 store.setdefault(index, {})[subindex] = chunk
 
     # -- the clock -----------------------------------------------------------------------------------
+    def _sync_callback(self, side: _BusSide) -> Callable[[int, bytearray, float], None]:
+        """canopen's callback for the SYNCs on ``side``."""
+        return lambda can_id, data, timestamp: self._on_sync(side)
+
     def _on_sync(self, side: _BusSide) -> None:
         with self._lock:
             now = time.monotonic()
@@ -437,6 +446,7 @@ class Cia402Emulator:
     def _begin_cycle(self) -> None:
         """The cycle's faults that start now; then the cycle is served."""
         for fault in self.faults.starting("drive_fault", self.cycle):
+            assert fault.target is not None  # a drive fault names its drive (Fault checks it)
             self._fault(self.drives[int(fault.target[-1]) - 1], fault.code)
         self.cycle += 1
         if self.faults.silent(self.cycle - 1):
@@ -483,9 +493,9 @@ class Cia402Emulator:
             applied = drive.latched_units if self._latching else drive.torque_units
             store.setdefault(p.TORQUE_ACTUAL, {})[0] = _INT16.pack(applied if drive.applying else 0)
         amplifier = self.description.amplifier
-        store = self.node_of(amplifier).data_store.setdefault(p.ANALOG_INPUT_16, {})
+        inputs = self.node_of(amplifier).data_store.setdefault(p.ANALOG_INPUT_16, {})
         for k, count in enumerate(_saturated(sample.strain[:8] / amplifier.strain_per_count, 16)):
-            store[k + 1] = _INT16.pack(count)
+            inputs[k + 1] = _INT16.pack(count)
 
     def _transmit(self, side: _BusSide) -> None:
         """Every synchronous TPDO of the operational nodes on ``side``, from their mapping, as
@@ -494,8 +504,9 @@ class Cia402Emulator:
         faults = self.faults
         if faults.silent(cycle):
             return
-        if faults.bus_off(cycle):
-            side.network.bus.send(bus_off_frame())
+        bus = side.network.bus  # the network's from the start
+        if faults.bus_off(cycle) and bus is not None:
+            bus.send(bus_off_frame())
         for late in [late for late in self._late if late[0] <= cycle and late[1] == side.name]:
             self._late.remove(late)
             self._send_late(side, late[2], late[3])
@@ -507,9 +518,10 @@ class Cia402Emulator:
             for pdo in self._pdos(node, p.TPDO_COMMUNICATION, p.TPDO_MAPPING):
                 data = b"".join([_stored(node, i, s)[:end - first] for i, s, first, end in pdo.slices])
                 if faults:
-                    data = self._faulted(name, pdo, data, cycle, side)
-                    if data is None:
+                    faulted = self._faulted(name, pdo, data, cycle, side)
+                    if faulted is None:
                         continue
+                    data = faulted
                 side.network.send_message(pdo.cob_id, data)
 
     def _faulted(self, name: str, pdo: _Pdo, data: bytes, cycle: int, side: _BusSide) -> bytes | None:

@@ -35,11 +35,15 @@ import queue
 import struct
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 import canopen
 import numpy as np
+from canopen.network import PeriodicMessageTask
+from canopen.objectdictionary import ODVariable
 from canopen.objectdictionary import datatypes as dt
 
 from ...plant.testbed import CONTROL_PERIOD
@@ -87,7 +91,8 @@ _TYPES = {p.POSITION_ACTUAL: (dt.INTEGER32, "i"), p.VELOCITY_ACTUAL: (dt.INTEGER
 _TYPE_NAMES = {dt.INTEGER8: "INTEGER8", dt.INTEGER16: "INTEGER16", dt.INTEGER32: "INTEGER32",
                dt.UNSIGNED8: "UNSIGNED8", dt.UNSIGNED16: "UNSIGNED16", dt.UNSIGNED32: "UNSIGNED32"}
 _ARRAYS = {"position": 0, "velocity": 6, "status": 12, "torque": 18, "gauge": 24}  # where a TPDO value goes
-_BLANK = [0] * 18 + [None] * 6 + [0] * 8  # a cycle's values before its TPDOs: see Cia402Master._decode
+# a cycle's values before its TPDOs (ints; None: a torque actual not carried): see Cia402Master._decode
+_BLANK: list[Any] = [0] * 18 + [None] * 6 + [0] * 8
 _COMMAND_VALUES = ("controlword", "target", "mode")  # what an RPDO entry carries (mode: always 10)
 _USUAL_COMMAND = (0, 1)
 _INVALID, _NO_RTR = 0x80000000, 0x40000000  # COB-ID bits 31 and 30
@@ -223,23 +228,14 @@ def _placeable(plan: NodePlan, item, receive: bool, kind: str) -> bool:
 def _fixed(plan: NodePlan, offers: list[PdoOffer], wanted: list, receive: bool):
     """The fixed mappings that carry any of ``wanted``, used as they are (in an RPDO every entry
     must be one the loop has a value for: its objects, a dummy, the mode); and what they place."""
-    planned, placed = [], set()
+    planned: list[PlannedPdo] = []
+    placed: set[tuple[int, int]] = set()
     for o in offers:
         known = {(index, sub): (what, slot) for what, index, sub, _, slot in wanted if (index, sub) not in placed}
-        fields: list | None = []
-        for index, sub, bits in o.fixed:
-            if (index, sub) in known and bits == len(plan.offer.variable(index, sub)):
-                fields.append(known[(index, sub)])
-            elif receive and 1 <= index <= 7 and sub == 0 and bits % 8 == 0:
-                fields.append(("dummy", 0))  # sent as zeros
-            elif receive and index == p.MODES_OF_OPERATION and plan.offer.variable(index, sub) is not None:
-                fields.append(("mode", 0))  # sent as cyclic synchronous torque
-            elif receive or bits % 8:
-                fields = None  # an object the loop has no value for, or not whole bytes
-                break
-            else:
-                fields.append(None)
-        carried = [(index, sub) for (index, sub, _), f in zip(o.fixed, fields or ())
+        fields = _fixed_fields(plan, o, known, receive)
+        if fields is None:
+            continue
+        carried = [(index, sub) for (index, sub, _), f in zip(o.fixed, fields)
                    if f is not None and f[0] not in ("dummy", "mode")]
         if carried:
             planned.append(PlannedPdo(plan.spec.node_id, plan.spec.bus, receive, o, o.fixed, tuple(fields)))
@@ -247,10 +243,29 @@ def _fixed(plan: NodePlan, offers: list[PdoOffer], wanted: list, receive: bool):
     return planned, placed
 
 
+def _fixed_fields(plan: NodePlan, o: PdoOffer, known: dict[tuple[int, int], tuple[str, int]],
+                  receive: bool) -> list[tuple[str, int] | None] | None:
+    """What each entry of the fixed mapping ``o`` carries (``known``: the wanted objects not
+    placed yet); None if the loop cannot use it as it is."""
+    fields: list[tuple[str, int] | None] = []
+    for index, sub, bits in o.fixed:
+        if (index, sub) in known and bits == len(plan.offer.variable(index, sub)):
+            fields.append(known[(index, sub)])
+        elif receive and 1 <= index <= 7 and sub == 0 and bits % 8 == 0:
+            fields.append(("dummy", 0))  # sent as zeros
+        elif receive and index == p.MODES_OF_OPERATION and plan.offer.variable(index, sub) is not None:
+            fields.append(("mode", 0))  # sent as cyclic synchronous torque
+        elif receive or bits % 8:
+            return None  # an object the loop has no value for, or not whole bytes
+        else:
+            fields.append(None)
+    return fields
+
+
 class _ErrorFrames(can.Listener):
     """Error frames on one bus (canopen's listener drops them), for the adapter's bus checks."""
 
-    def __init__(self, bus: str, frames: list):
+    def __init__(self, bus: str, frames: list[tuple[str, int]]):
         self.bus, self.frames = bus, frames
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -283,7 +298,7 @@ class Cia402Master:
         self._cycle_frames: dict[tuple[str, int], bytes] = {}
         self._mixed: set[tuple[str, int]] = set()
         self._complete = threading.Event()
-        self._heartbeat_task = None
+        self._heartbeat_task: list[PeriodicMessageTask] | None = None
         self._beat_due: float | None = None  # the loop's next heartbeat (monotonic), when the loop sends it
         self._operational = False
         self._consumer_sub: dict[int, int] = {}  # drive -> the 0x1016 entry that watches the master
@@ -349,10 +364,15 @@ class Cia402Master:
                 network.subscribe(p.EMCY_BASE + spec.node_id, self._on_emcy)
             for bus, cob_id in self._expected:
                 if bus == name:
-                    network.subscribe(cob_id, lambda can_id, data, timestamp, b=name: self._on_tpdo(b, can_id, data))
-            network.notifier.add_listener(_ErrorFrames(name, self.error_frames))
+                    network.subscribe(cob_id, self._tpdo_callback(name))
+            if network.notifier is not None:  # connect() started it
+                network.notifier.add_listener(_ErrorFrames(name, self.error_frames))
 
-    def _on_emcy(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _tpdo_callback(self, bus: str) -> Callable[[int, bytearray, float], None]:
+        """canopen's callback for the TPDOs on ``bus``."""
+        return lambda can_id, data, timestamp: self._on_tpdo(bus, can_id, data)
+
+    def _on_emcy(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
         """An EMCY (canopen's notifier thread); error code 0x0000 (error reset, no error) is no fault."""
         record = (can_id & 0x7F, bytes(data).ljust(8, b"\x00"))
         with self._emcy_lock:
@@ -360,7 +380,7 @@ class Cia402Master:
             if struct.unpack_from("<H", record[1])[0] != 0:
                 self.emergencies.append(record)
 
-    def _on_tpdo(self, bus: str, cob_id: int, data: bytes) -> None:
+    def _on_tpdo(self, bus: str, cob_id: int, data: bytes | bytearray) -> None:
         """A TPDO of the cycle (canopen's notifier thread): the loop wakes once, when the set is
         complete. A frame of another length than its mapping is not the cycle's."""
         key = (bus, cob_id)
@@ -394,7 +414,7 @@ class Cia402Master:
         from_loop = self.heartbeat_from_loop if periodic is None else not periodic
         if not from_loop:
             period = self.description.heartbeat.master_ms / 1000.0
-            self._heartbeat_task = [network.send_periodic(p.HEARTBEAT_BASE + self.master_id, [0x05], period)
+            self._heartbeat_task = [network.send_periodic(p.HEARTBEAT_BASE + self.master_id, b"\x05", period)
                                     for network in self.networks.values()]
             return
         self._beat_due = 0.0
@@ -574,19 +594,23 @@ class Cia402Master:
                         log.warning("node %d: %s cannot be turned off (its COB-ID is read-only)", n, name)
                     continue
                 comm = o.communication
-                current = self._sdo(n, lambda d: d.sdo[comm][1].raw, f"{name} COB-ID (0x{comm:04X} sub 1)")
+                current = self._sdo(n, lambda d, c=comm: d.sdo[c][1].raw,
+                                    f"{name} COB-ID (0x{comm:04X} sub 1)")
                 if not current & _INVALID:
-                    self._sdo(n, lambda d: setattr(d.sdo[comm][1], "raw", current | _INVALID), f"{name} off")
+                    self._sdo(n, lambda d, c=comm, v=current | _INVALID: setattr(d.sdo[c][1], "raw", v),
+                              f"{name} off")
                 if q is None:
                     continue
-                self._sdo(n, lambda d: setattr(d.sdo[comm][2], "raw", p.SYNCHRONOUS), f"{name} transmission type 1")
+                self._sdo(n, lambda d, c=comm: setattr(d.sdo[c][2], "raw", p.SYNCHRONOUS),
+                          f"{name} transmission type 1")
                 if receive and o.has_event_timer:
-                    self._sdo(n, lambda d: setattr(d.sdo[comm][5], "raw", deadline_ms),
+                    self._sdo(n, lambda d, c=comm: setattr(d.sdo[c][5], "raw", deadline_ms),
                               f"{name} event timer (0x{comm:04X} sub 5) = {deadline_ms} ms")
                     timers.append(comm)
                 if o.dynamic:
                     self._map(n, name, o, q.entries)
-                self._sdo(n, lambda d: setattr(d.sdo[comm][1], "raw", q.cob_id | (current & _NO_RTR)),
+                cob_id = q.cob_id | (current & _NO_RTR)
+                self._sdo(n, lambda d, c=comm, v=cob_id: setattr(d.sdo[c][1], "raw", v),
                           f"{name} on, COB-ID 0x{q.cob_id:03X}")
         return timers
 
@@ -594,7 +618,8 @@ class Cia402Master:
         mapping = o.mapping
         self._sdo(n, lambda d: setattr(d.sdo[mapping][0], "raw", 0), f"{name} mapping (0x{mapping:04X}) cleared")
         for sub, (index, subindex, bits) in enumerate(entries, start=1):
-            self._sdo(n, lambda d: setattr(d.sdo[mapping][sub], "raw", index << 16 | subindex << 8 | bits),
+            entry = index << 16 | subindex << 8 | bits
+            self._sdo(n, lambda d, s=sub, v=entry: setattr(d.sdo[mapping][s], "raw", v),
                       f"{name} mapping entry {sub}: {_object_name(index, subindex)}, {bits} bits")
         self._sdo(n, lambda d: setattr(d.sdo[mapping][0], "raw", len(entries)),
                   f"{name} mapping of {len(entries)} entries")
@@ -613,7 +638,10 @@ class Cia402Master:
         if not offer.has(p.CONSUMER_HEARTBEAT_TIME):
             log.warning("node %d: no heartbeat consumer (0x1016) in its EDS: it does not watch the master", n)
             return False
-        subs = sorted(s for s in offer.od[p.CONSUMER_HEARTBEAT_TIME].subindices if s)
+        consumer = offer.od[p.CONSUMER_HEARTBEAT_TIME]
+        if isinstance(consumer, ODVariable):
+            raise ConfigurationError(n, "heartbeat consumer (0x1016) in its EDS: a variable, not an array")
+        subs = sorted(s for s in consumer.subindices if s)
         entries = {s: self._sdo(n, lambda d, s=s: d.sdo[p.CONSUMER_HEARTBEAT_TIME][s].raw,
                                 f"consumer heartbeat time (0x1016 sub {s})") for s in subs}
         mine = [s for s, v in entries.items() if (v >> 16) & 0xFF == self.master_id]
@@ -634,16 +662,17 @@ class Cia402Master:
         first cycle finds the drives ready and the plant where it started. A drive found in
         fault is reported with its error code (0x603F) and, only with ``reset_faults``, reset by
         the 0 -> 1 edge of controlword bit 7 and checked; else LinkError naming each."""
-        faulted = {}
+        faulted: dict[int, int | None] = {}
+        joints = {drive.node_id: drive.joint for drive in self.description.drives}
         for drive in self.description.drives:
             state = self._settled_state(drive.node_id)
             if state in (p.State.FAULT, p.State.FAULT_REACTION_ACTIVE):
                 faulted[drive.node_id] = self._error_code(drive.node_id)
-        self.faults_at_start = [{"node": n, "joint": self.plans[n].spec.joint,
+        self.faults_at_start = [{"node": n, "joint": joints[n],
                                  "error_code": None if code is None else f"0x{code:04X}", "reset": False}
                                 for n, code in faulted.items()]
         if faulted:
-            text = "; ".join(f"node {n} (joint {self.plans[n].spec.joint}) in fault, " + _code_text(code)
+            text = "; ".join(f"node {n} (joint {joints[n]}) in fault, " + _code_text(code)
                              for n, code in faulted.items())
             if not reset_faults:
                 raise LinkError(next(iter(faulted)), f"{text}: clear the cause, then reset with reset_faults=True "
@@ -773,11 +802,12 @@ class Cia402Master:
             now = time.monotonic()
             if now >= end:
                 return self._complete.is_set()
-            if self._complete.wait(min(end, max(self._beat_due, now)) - now):
+            due = end if self._beat_due is None else self._beat_due  # None: no heartbeat to send
+            if self._complete.wait(min(end, max(due, now)) - now):
                 return True
             self.beat()
 
-    def command(self, tau_units: list[int], controlwords: list[int]) -> None:
+    def command(self, tau_units: Sequence[int], controlwords: Sequence[int]) -> None:
         """Each drive's controlword and target torque (per mille of its rated torque, held to
         INTEGER16), acted on at the next SYNC."""
         networks = self.networks
@@ -798,7 +828,7 @@ class Cia402Master:
                 values[i] = value
         positions, velocities, words, torques, gauges = (values[0:6], values[6:12], values[12:18], values[18:24],
                                                          values[24:32])
-        rails = ()
+        rails: tuple[str, ...] = ()
         if any(c in _RAIL32 for c in positions + velocities) or any(g in _RAIL16 for g in gauges):
             rails = tuple(f"joint {j + 1} {what}" for what, row in (("position", positions), ("velocity", velocities))
                           for j, c in enumerate(row) if c in _RAIL32) + \
@@ -850,7 +880,7 @@ class Cia402Master:
         problems = []
         for n, sub in sorted(self._consumer_sub.items()):
             try:
-                self._sdo(n, lambda d: setattr(d.sdo[p.CONSUMER_HEARTBEAT_TIME][sub], "raw", 0),
+                self._sdo(n, lambda d, s=sub: setattr(d.sdo[p.CONSUMER_HEARTBEAT_TIME][s], "raw", 0),
                           f"consumer heartbeat time (0x1016 sub {sub}) = 0", abort=LinkError)
                 del self._consumer_sub[n]
             except LinkError as error:
@@ -858,7 +888,7 @@ class Cia402Master:
         for n, records in sorted(self._deadlines_set.items()):
             for comm in list(records):
                 try:
-                    self._sdo(n, lambda d: setattr(d.sdo[comm][5], "raw", 0),
+                    self._sdo(n, lambda d, c=comm: setattr(d.sdo[c][5], "raw", 0),
                               f"event timer (0x{comm:04X} sub 5) = 0", abort=LinkError)
                     records.remove(comm)
                 except LinkError as error:

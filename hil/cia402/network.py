@@ -18,7 +18,7 @@ class _Schedule:
     thread, each on its own bus in its own period. A frame more than a period late (a stalled
     process) is sent once and its schedule restarts, rather than in a burst."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._tasks: list[tuple[float, int, _ScheduledTask]] = []  # (due, order, task): a heap
         self._order = itertools.count()
         self._changed = threading.Condition()

@@ -156,7 +156,8 @@ def next_state(state: State, controlword: int) -> State:
     return _TRANSITIONS.get((state, command), state)
 
 
-_TRANSITIONS = {  # the other commands' transitions (CiA 402's numbers 2-7)
+# the other commands' transitions (CiA 402's numbers 2-7)
+_TRANSITIONS: dict[tuple[State, Command | None], State] = {
     (State.SWITCH_ON_DISABLED, Command.SHUTDOWN): State.READY_TO_SWITCH_ON,
     (State.READY_TO_SWITCH_ON, Command.SWITCH_ON): State.SWITCHED_ON,
     (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION): State.OPERATION_ENABLED,  # 3 and 4 at once
