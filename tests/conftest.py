@@ -8,7 +8,8 @@ from coflex.plant import Plant, default_parameters
 
 
 def pytest_configure(config):
-    _drop_stale_numba_caches()
+    if not hasattr(config, "workerinput"):  # once per run: xdist's controller, before its workers
+        _drop_stale_numba_caches()
     from tests import guest_plugin
 
     config.pluginmanager.register(guest_plugin, "coflex-vcan-guest")
@@ -24,8 +25,14 @@ def _drop_stale_numba_caches() -> None:
     root = Path(__file__).resolve().parent.parent
     packages = [root / name for name in ("plant", "controller", "coflex", "hil", "fmus")]
     caches = [f for package in packages for f in (package / "__pycache__").glob("*.nb[ic]")]
-    if caches and max(source.stat().st_mtime for package in packages for source in package.glob("*.py")) > \
-            min(f.stat().st_mtime for f in caches):
+    stamps = []
+    for f in caches:
+        try:
+            stamps.append(f.stat().st_mtime)
+        except FileNotFoundError:  # another test run (a second pytest beside this one) dropped it
+            pass
+    if stamps and max(source.stat().st_mtime for package in packages for source in package.glob("*.py")) > \
+            min(stamps):
         for f in caches:
             f.unlink(missing_ok=True)
 
