@@ -242,26 +242,7 @@ static char *copy(const char *text)
     return result;
 }
 
-static char *resources_path(const char *uri) /* file:///p, file:/p or a plain path; %XX decoded */
-{
-    const char *path = uri;
-    if (strncmp(path, "file://localhost/", 17) == 0) path += 16;
-    else if (strncmp(path, "file:///", 8) == 0) path += 7;
-    else if (strncmp(path, "file:/", 6) == 0) path += 5;
-    char *result = malloc(strlen(path) + 1), *out = result;
-    if (result == NULL) return NULL;
-    for (const char *p = path; *p; p++) {
-        unsigned value;
-        if (p[0] == '%' && sscanf(p + 1, "%2x", &value) == 1) {
-            *out++ = (char)value;
-            p += 2;
-        } else {
-            *out++ = *p;
-        }
-    }
-    *out = '\0';
-    return result;
-}
+
 
 /* The glibc the standalone FMU needs, from its resources/python/standalone.txt ("glibc 2.28",
    and "glibc-why <text>"); 0 if the FMU carries no Python. */

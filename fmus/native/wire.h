@@ -33,6 +33,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <stdio.h>
 #include <sys/types.h>
 
 enum {
@@ -214,6 +215,30 @@ static inline void append_frame(Buffer *out, const Buffer *body)
     }
     put_u32(out, (uint32_t)body->size);
     put(out, body->data, body->size);
+}
+
+/* The folder an fmi2Instantiate resource URI names (file:///p, file://localhost/p, file:/p
+   or a plain path, %XX decoded), malloc'ed; NULL when out of memory. The loader and the worker
+   both read it. */
+static inline char *resources_path(const char *uri)
+{
+    const char *path = uri;
+    if (strncmp(path, "file://localhost/", 17) == 0) path += 16;
+    else if (strncmp(path, "file:///", 8) == 0) path += 7;
+    else if (strncmp(path, "file:/", 6) == 0) path += 5;
+    char *result = malloc(strlen(path) + 1), *out = result;
+    if (result == NULL) return NULL;
+    for (const char *p = path; *p; p++) {
+        unsigned value;
+        if (p[0] == '%' && sscanf(p + 1, "%2x", &value) == 1) {
+            *out++ = (char)value;
+            p += 2;
+        } else {
+            *out++ = *p;
+        }
+    }
+    *out = '\0';
+    return result;
 }
 
 #endif

@@ -234,26 +234,7 @@ static int bring_up(const char *home)
     return 0;
 }
 
-static char *resources_path(const char *uri) /* file:///p, file:/p or a plain path */
-{
-    const char *path = uri;
-    if (strncmp(path, "file://localhost/", 17) == 0) path += 16;
-    else if (strncmp(path, "file:///", 8) == 0) path += 7;
-    else if (strncmp(path, "file:/", 6) == 0) path += 5;
-    char *result = malloc(strlen(path) + 1), *out = result;
-    if (result == NULL) return NULL;
-    for (const char *p = path; *p; p++) {
-        unsigned value;
-        if (p[0] == '%' && sscanf(p + 1, "%2x", &value) == 1) {
-            *out++ = (char)value;
-            p += 2;
-        } else {
-            *out++ = *p;
-        }
-    }
-    *out = '\0';
-    return result;
-}
+
 
 static fmi2ValueReference *references(Buffer *in, size_t *n)
 {
