@@ -45,6 +45,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .linalg import cholesky, cholesky_solve
+
 # the linear part's serialized state: a valid flag, exponential steps since it was built, calls
 # to leave to the W-method, the next back-off, the friction's stuck joints (a bit mask); then
 # M_0 and D_0 (dof x dof each)
@@ -99,39 +101,21 @@ def cache_parts(cache, ndof):
 
 @njit(cache=True)
 def _inverse_spd(a):
-    """a^-1 for a symmetric positive definite ``a`` (Cholesky); None-free: NaN where it is not."""
+    """a^-1 for a symmetric positive definite ``a`` (Cholesky, a column at a time); None-free:
+    NaN where it is not."""
     n = a.shape[0]
-    lower = np.zeros((n, n))
-    for j in range(n):
-        s = a[j, j]
-        for k in range(j):
-            s -= lower[j, k] * lower[j, k]
-        if not (s > 0.0):
-            out = np.empty((n, n))
-            out[:, :] = np.nan
-            return out
-        d = math.sqrt(s)
-        lower[j, j] = d
-        for r in range(j + 1, n):
-            t = a[r, j]
-            for k in range(j):
-                t -= lower[r, k] * lower[j, k]
-            lower[r, j] = t / d
-    inverse = np.zeros((n, n))
+    lower = np.empty((n, n))
+    inverse = np.empty((n, n))
+    if not cholesky(a, lower):
+        inverse[:, :] = np.nan
+        return inverse
+    unit = np.zeros(n)
     column = np.empty(n)
     for c in range(n):
-        for r in range(n):  # forward: L w = e_c
-            s = 1.0 if r == c else 0.0
-            for k in range(r):
-                s -= lower[r, k] * column[k]
-            column[r] = s / lower[r, r]
-        for r in range(n - 1, -1, -1):  # back: L^T x = w
-            s = column[r]
-            for k in range(r + 1, n):
-                s -= lower[k, r] * column[k]
-            column[r] = s / lower[r, r]
-        for r in range(n):
-            inverse[r, c] = column[r]
+        unit[c] = 1.0
+        cholesky_solve(lower, unit, column)
+        unit[c] = 0.0
+        inverse[:, c] = column
     return inverse
 
 

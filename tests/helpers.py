@@ -1,10 +1,13 @@
 """Helpers the test modules share: the paper's operators and testbed.md's trajectory, written
-here independently of the code under test; and a CPU for the qemu guest's lockstep runs."""
+here independently of the code under test; a CPU for the qemu guest's lockstep runs; waiting
+for a condition with a deadline."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -99,3 +102,14 @@ def closed_loop_outputs(config, actuators=None, samples: int = 1000, deformed: b
         plant.step(config.sample_period, outputs[-1].tau)
     return outputs
 
+
+
+def wait_until(condition: Callable[[], bool], seconds: float, poll: float = 0.05) -> bool:
+    """Poll ``condition`` until it holds (True) or ``seconds`` of wall time have passed (False,
+    after one last look): a deadline, never a count of sleeps, so a slow machine only waits longer."""
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > deadline:
+            return condition()
+        time.sleep(poll)
+    return True

@@ -19,7 +19,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ from coflex.fmus.build import build_fmus
 from coflex.fmus.master import CoSimulation, SystemDescription, extracted
 from fmpy import read_model_description
 
+from tests.helpers import wait_until
 from tests.test_native_host import PARAMETERS, STEP, STEPS, _plan, host  # noqa: F401 (host: a fixture)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -222,13 +222,16 @@ def _start_long_run(host, standalone, tmp_path):  # noqa: F811
     process = subprocess.Popen([str(host), str(tmp_path / "plan.txt"), str(tmp_path / "run")], env={},
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     workers: list[int] = []
-    for _ in range(6000):  # the run has started once both workers run and rows come out
+    table = tmp_path / "run.0.csv"
+
+    def started() -> bool:  # both workers run and rows come out, or the host has ended
+        nonlocal workers
         if process.poll() is not None:
-            break
+            return True
         workers = _workers_of(process.pid)
-        if len(workers) == 2 and (tmp_path / "run.0.csv").exists() and (tmp_path / "run.0.csv").stat().st_size > 10000:
-            break
-        time.sleep(0.05)
+        return len(workers) == 2 and table.exists() and table.stat().st_size > 10000
+
+    wait_until(started, 300.0)
     assert process.poll() is None and len(workers) == 2, process.communicate()[1][-3000:]
     return process, workers
 
@@ -237,13 +240,12 @@ def test_a_host_killed_by_sigkill_leaves_no_worker_behind(host, standalone, jaco
     process, workers = _start_long_run(host, standalone, tmp_path)
     process.send_signal(signal.SIGKILL)
     process.communicate()
-    for _ in range(1200):  # each worker sees its socket's end of file and exits
-        if not any(Path(f"/proc/{w}").exists() and "zombie" not in Path(f"/proc/{w}/status").read_text()
-                   for w in workers):
-            break
-        time.sleep(0.05)
-    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "zombie" not in Path(f"/proc/{w}/status").read_text()]
-    assert alive == []
+    def alive() -> list[int]:
+        return [w for w in workers if Path(f"/proc/{w}").exists()
+                and "zombie" not in Path(f"/proc/{w}/status").read_text()]
+
+    wait_until(lambda: not alive(), 60.0)  # each worker sees its socket's end of file and exits
+    assert alive() == []
 
 
 def test_an_instance_whose_worker_dies_is_an_error_that_names_it(host, standalone, jacobi, tmp_path):  # noqa: F811
