@@ -15,7 +15,7 @@ Native binaries: pythonfmu's own binary is replaced by coflex's (``fmus/native``
 :mod:`fmus.native` for the interpreter given): it loads in hosts without Python and runs
 pythonfmu's slave class without the life-cycle faults of pythonfmu 0.7's binary.
 
-Compiled kernels (standalone FMUs): numba compiles the plant's and the controller's kernels at
+Compiled kernels (every FMU): numba compiles the plant's and the controller's kernels at
 the first step and caches them next to their sources (``__pycache__/*.nbi``, ``*.nbc``), keyed
 by the source file's content (numba >= 0.58 hashes it; no path, no time stamp), the function's
 bytecode, numba's version and the CPU (name and features). The build compiles them once per
@@ -322,11 +322,10 @@ def build_fmu(fmu: str, out_dir: Path | str, python: str | os.PathLike | TargetP
     if Path(built) != target:
         shutil.move(built, target)
     _finish(target, binaries, bundle)
-    if standalone:
-        kernels = compiled_kernels(target, interpreter)
-        with zipfile.ZipFile(target, "a") as archive:
-            for name, data in kernels.items():
-                _add(archive, f"resources/{name}", data, 0o644)
+    kernels = compiled_kernels(target, interpreter)
+    with zipfile.ZipFile(target, "a") as archive:
+        for name, data in kernels.items():
+            _add(archive, f"resources/{name}", data, 0o644)
     return target
 
 
