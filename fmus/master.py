@@ -106,11 +106,14 @@ def _cache_root() -> Path:
 
 def content_key(fmu_path: Path | str) -> str:
     """A hash of what an FMU does: every archived file, with the model description's
-    per-build GUID and generation date left out, so rebuilding identical sources hits the
-    same cache entry."""
+    per-build GUID and generation date and the compiled kernels (numba's cache of the sources,
+    not byte-for-byte reproducible) left out, so rebuilding identical sources hits the same
+    cache entry."""
     digest = hashlib.sha256()
     with zipfile.ZipFile(fmu_path) as archive:
         for name in sorted(archive.namelist()):
+            if "/__pycache__/" in name and name.endswith((".nbi", ".nbc")):
+                continue
             data = archive.read(name)
             if name == "modelDescription.xml":
                 data = re.sub(rb'(guid|generationDateAndTime)="[^"]*"', b"", data)

@@ -198,22 +198,23 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
 
     root = Path(__file__).resolve().parent.parent
     share = Path(tempfile.mkdtemp(prefix="coflex-vcan-"))
+    references = {"COFLEX_REFERENCE_DIR": str(share / "references")}
+    # on the host, at low priority beside the host's tests: the FMUs, the kernels for this
+    # host's CPU (shared with the host's tests) and the reference paths (tests/vcan_warmup.py)
+    warmup = subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share)], cwd=root,
+                            env={**os.environ, **references}, capture_output=True, text=True, check=False,
+                            preexec_fn=lambda: os.nice(19))
+    if warmup.returncode != 0:
+        raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
     env = {
         _GUEST_ENV: "1",
         "COFLEX_FMU_DIR": str(share / "fmus"),
         "XDG_CACHE_HOME": str(share / "cache"),
-        # numba caches built here for a generic x86-64, so that the guest's emulated CPU can
-        # load them instead of compiling the kernels again (minutes under emulation)
-        "NUMBA_CACHE_DIR": str(share / "numba"),
-        "NUMBA_CPU_NAME": "generic",
         "PYTHONDONTWRITEBYTECODE": "1",
-        "COFLEX_REFERENCE_DIR": str(share / "references"),
+        **references,
+        # the host's CPU key, so that the guest's numba loads the kernels compiled here
+        **json.loads((share / "cpu.json").read_text()),
     }
-    warmup = subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share / "fmus")], cwd=root,
-                            env={**os.environ, **env}, capture_output=True, text=True, check=False,
-                            preexec_fn=lambda: os.nice(19))  # beside the host's tests: what they leave
-    if warmup.returncode != 0:
-        raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
     if not _wait_for(config._coflex_guest_dir / "boot", config._coflex_guest_cancel):
         return {}
     junit = share / "junit.xml"
@@ -221,6 +222,7 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
                "--durations=8", f"--junitxml={junit}", *ids]
     outcomes: dict = {}
     config._coflex_guest_tail = ""
+    started = time.time()
     try:
         run = run_in_guest(command, cwd=root, env={**{k: v for k, v in os.environ.items()
                                                       if k in ("PATH", "VIRTUAL_ENV", "LANG")}, **env},
@@ -228,8 +230,10 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
                            cancel=config._coflex_guest_cancel)
         config._coflex_guest_tail = run.output[-6000:]
         durations = run.output[run.output.find("slowest"):] if "slowest" in run.output else ""
+        compiled = [p.name for p in share.rglob("*.nbi") if p.stat().st_mtime > started]
         config._coflex_guest_report = (f"vcan guest: exit status {run.returncode}, {run.wall_seconds:.0f} s "
-                                       f"(boot {run.boot_seconds or float('nan'):.0f} s)\n{durations[:3000]}")
+                                       f"(boot {run.boot_seconds or float('nan'):.0f} s), kernels compiled in "
+                                       f"the guest: {len(compiled)} {sorted(compiled)[:8]}\n{durations[:3000]}")
     except GuestError as error:
         config._coflex_guest_tail = str(error)[-6000:]
     if junit.exists():

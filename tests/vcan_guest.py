@@ -18,8 +18,9 @@ the Debian packages needed; ``prepare()`` fetches and caches the kernel and init
 
 Expect the guest to boot in 6-10 s, Python code to run ~18x slower than on the host and imports
 ~30x (TCG emulation; ``-cpu max`` because numpy needs instructions the default model lacks).
-numba compiles there ~20x slower too: build the cache on the host with NUMBA_CPU_NAME=generic
-and a NUMBA_CACHE_DIR in the share, and pass both variables into the guest.
+numba compiles there ~20x slower too: compile on the host and let the guest claim the host's
+CPU key (``NUMBA_CPU_NAME``, ``NUMBA_CPU_FEATURES``; ``-cpu max`` emulates the instructions),
+as tests/vcan_warmup.py does.
 """
 
 from __future__ import annotations
