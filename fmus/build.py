@@ -31,7 +31,9 @@ its sample), and InitialUnknowns.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import json
 import os
 import re
 import shutil
@@ -217,10 +219,10 @@ def _add(archive: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
     archive.writestr(entry, data)
 
 
-# one slave of the FMU's class (found as the runtime finds it), initialized and stepped once:
-# what compiles the kernels a run uses
+# one slave of the FMU's class (found as the runtime finds it) per variant of its parameters,
+# initialized and stepped a few times: what compiles the kernels a run uses
 _FIRST_STEP = r"""
-import importlib, sys
+import importlib, json, sys
 resources = sys.argv[1]
 sys.path.insert(0, resources)
 from pythonfmu import Fmi2Slave
@@ -228,14 +230,32 @@ with open(resources + "/slavemodule.txt") as f:
     module = importlib.import_module(f.read().strip())
 found = [v for v in vars(module).values() if isinstance(v, type) and issubclass(v, Fmi2Slave)
          and v.__module__ == module.__name__]
-slave = max(found, key=lambda c: len(c.__mro__))(instance_name="kernels", resources=resources, visible=False)
-slave.setup_experiment(0.0, None, None)
-slave.enter_initialization_mode()
-slave.exit_initialization_mode()
-if not slave.do_step(0.0, 0.002):
-    sys.exit("the first step failed: " + "; ".join(str(m) for m in slave._get_log_queue()))
-slave.terminate()
+for index, variant in enumerate(json.loads(sys.argv[2])):
+    slave = max(found, key=lambda c: len(c.__mro__))(instance_name="kernels", resources=resources, visible=False)
+    names = {v.name for v in slave.vars.values()}
+    for name, value in variant.items():
+        if name not in names:
+            sys.exit(f"no parameter {name!r} in {sorted(names)}")
+        setattr(slave, name, value)
+    slave.setup_experiment(0.0, None, None)
+    slave.enter_initialization_mode()
+    slave.exit_initialization_mode()
+    try:
+        for k in range(3):
+            if not slave.do_step(0.002 * k, 0.002):
+                sys.exit(f"step {k} of {variant} failed: " + "; ".join(str(m) for m in slave._get_log_queue()))
+    except ZeroDivisionError:  # zero inputs are no state of the testbed: the other variants' kernels
+        if index == 0:         # may fail on them, once compiled
+            raise
+    slave.terminate()
 """
+# the parameters of each first step: the defaults, and what reaches kernels they do not (the
+# testbed setting's estimators and friction, the plant's integrator without the exponential step)
+_KERNEL_VARIANTS = {
+    "Plant": ({}, {"exponential_step": False, "sensor_model": True, "actuator_model": True}),
+    "Controller": ({}, {"ideal_payload_sensor": False, "actuation_delay": 0.002, "adapt_friction": True},
+                   {"ideal_payload_sensor": False, "estimator": "derivative"}),
+}
 
 
 def _cpu() -> str:
@@ -255,31 +275,42 @@ def compiled_kernels(fmu_path: Path, target: TargetPython) -> dict[str, bytes]:
     """numba's cache files of the FMU's kernels (names under ``resources/``), from a first step
     of the FMU in ``target``'s environment, once per sources, interpreter and CPU."""
     fmu = fmu_path.stem
-    digest = hashlib.sha256(repr((vendored_name(fmu), target, _cpu())).encode()).hexdigest()[:16]
+    digest = hashlib.sha256(repr((vendored_name(fmu), target, _cpu(), _KERNEL_VARIANTS[fmu])).encode()).hexdigest()[:16]
     kept = _kernel_cache_root() / f"{fmu}_{digest}"
-    if not (kept / "complete").is_file():
-        with tempfile.TemporaryDirectory(prefix="coflex_kernels_") as scratch:
-            with zipfile.ZipFile(fmu_path) as archive:
-                archive.extractall(scratch, [n for n in archive.namelist() if n.startswith("resources/")
-                                             and not n.startswith("resources/python/")])
-            resources = Path(scratch) / "resources"
-            environment = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "PYTHON"))}
-            done = subprocess.run([target.executable, "-c", _FIRST_STEP, str(resources)], capture_output=True,
-                                  text=True, env=environment, check=False)
-            if done.returncode != 0:
-                raise NativeBuildError(f"{fmu}.fmu: compiling its kernels (a first step) failed:\n"
-                                       f"{done.stderr.strip()[-3000:]}")
-            staging = kept.with_name(f"{kept.name}.{os.getpid()}")
-            shutil.rmtree(staging, ignore_errors=True)
-            for path in sorted(resources.rglob("__pycache__/*.nb[ic]")):
-                copy = staging / path.relative_to(resources)
-                copy.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(path, copy)
-            (staging / "complete").parent.mkdir(parents=True, exist_ok=True)
-            (staging / "complete").write_text("")
-            shutil.rmtree(kept, ignore_errors=True)
-            staging.replace(kept)
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    with open(kept.with_name(f"{kept.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per content: a second build waits for it
+        if not (kept / "complete").is_file():
+            _compile_kernels(fmu_path, target, kept)
     return {path.relative_to(kept).as_posix(): path.read_bytes() for path in sorted(kept.rglob("*.nb[ic]"))}
+
+
+def _compile_kernels(fmu_path: Path, target: TargetPython, kept: Path) -> None:
+    """A first step of the FMU in a scratch copy, in ``target``'s environment; numba's cache
+    files it wrote kept in ``kept``."""
+    fmu = fmu_path.stem
+    with tempfile.TemporaryDirectory(prefix="coflex_kernels_") as scratch:
+        with zipfile.ZipFile(fmu_path) as archive:
+            archive.extractall(scratch, [n for n in archive.namelist() if n.startswith("resources/")
+                                         and not n.startswith("resources/python/")])
+        resources = Path(scratch) / "resources"
+        environment = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "PYTHON"))}
+        done = subprocess.run([target.executable, "-c", _FIRST_STEP, str(resources),
+                               json.dumps(_KERNEL_VARIANTS[fmu])], capture_output=True, text=True, env=environment,
+                              check=False)
+        if done.returncode != 0:
+            raise NativeBuildError(f"{fmu}.fmu: compiling its kernels (a first step) failed:\n"
+                                   f"{done.stderr.strip()[-3000:]}")
+        staging = kept.with_name(f"{kept.name}.{os.getpid()}")
+        shutil.rmtree(staging, ignore_errors=True)
+        for path in sorted(resources.rglob("__pycache__/*.nb[ic]")):
+            copy = staging / path.relative_to(resources)
+            copy.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, copy)
+        (staging / "complete").parent.mkdir(parents=True, exist_ok=True)
+        (staging / "complete").write_text("")
+        shutil.rmtree(kept, ignore_errors=True)
+        staging.replace(kept)
 
 
 def _forget_staged_modules(stage: Path) -> None:

@@ -1,5 +1,6 @@
-"""Shared fixtures (the testbed parameters and a plant), numba's stale caches dropped, and the
-qemu-guest plugin (tests/guest_plugin.py) registered. Helpers for test modules: tests/helpers.py."""
+"""Shared fixtures (the testbed parameters and a plant), numba's stale caches dropped, its
+kernels compiled once before xdist's workers start (tests/warm.py), and the qemu-guest plugin
+(tests/guest_plugin.py) registered. Helpers for test modules: tests/helpers.py."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from coflex.plant import Plant, default_parameters
 def pytest_configure(config):
     if not hasattr(config, "workerinput"):  # once per run: xdist's controller, before its workers
         _drop_stale_numba_caches()
+        if (config.getoption("numprocesses", None) or 0) > 1 and not config.option.collectonly:
+            _warm_kernels(config)
     from tests import guest_plugin
 
     config.pluginmanager.register(guest_plugin, "coflex-vcan-guest")
@@ -35,6 +38,32 @@ def _drop_stale_numba_caches() -> None:
             min(stamps):
         for f in caches:
             f.unlink(missing_ok=True)
+
+
+def _warm_kernels(config) -> None:
+    """numba's kernels compiled once, two processes side by side (tests/warm.py), before the
+    workers start; a failure here is left for the tests themselves to report."""
+    import subprocess
+    import sys
+    import tempfile
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    started = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="coflex-warm-") as folder:
+        jobs = [subprocess.Popen([sys.executable, "-m", "tests.warm", *job], cwd=root, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True) for job in (["repository"], ["fmus", folder])]
+        errors = {job.args[3]: job.communicate()[1] for job in jobs}
+        failed = [f"{name} ({errors[name].strip().splitlines()[-1:]})" for name, job in zip(errors, jobs)
+                  if job.returncode != 0]
+    config._coflex_warm = f"numba's kernels warmed in {time.monotonic() - started:.0f} s" + (
+        f"; failed: {', '.join(failed)}: the tests compile their own" if failed else "")
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if getattr(config, "_coflex_warm", None):
+        terminalreporter.write_line(config._coflex_warm)
 
 
 @pytest.fixture(scope="session")

@@ -190,6 +190,18 @@ def _run_guest(config) -> None:
         _write_json(folder / "outcomes.json", {"outcomes": outcomes, "tail": config._coflex_guest_tail})
 
 
+def _kernel_files(share: Path) -> set[tuple[str, bytes]]:
+    """numba's cache indexes the guest gets: the share's and those the FMUs carry (unpacked
+    in the guest); one the guest's run leaves that is none of them is a kernel it compiled."""
+    import zipfile
+
+    found = {(p.name, p.read_bytes()) for p in share.rglob("*.nbi")}
+    for fmu in (share / "fmus").glob("*.fmu"):
+        with zipfile.ZipFile(fmu) as archive:
+            found |= {(Path(n).name, archive.read(n)) for n in archive.namelist() if n.endswith(".nbi")}
+    return found
+
+
 def _run_guest_tests(config, ids: list[str]) -> dict:
     import subprocess
     from xml.etree import ElementTree
@@ -222,7 +234,7 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
                "--durations=8", f"--junitxml={junit}", *ids]
     outcomes: dict = {}
     config._coflex_guest_tail = ""
-    started = time.time()
+    kernels = _kernel_files(share)
     try:
         run = run_in_guest(command, cwd=root, env={**{k: v for k, v in os.environ.items()
                                                       if k in ("PATH", "VIRTUAL_ENV", "LANG")}, **env},
@@ -230,10 +242,10 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
                            cancel=config._coflex_guest_cancel)
         config._coflex_guest_tail = run.output[-6000:]
         durations = run.output[run.output.find("slowest"):] if "slowest" in run.output else ""
-        compiled = [p.name for p in share.rglob("*.nbi") if p.stat().st_mtime > started]
+        compiled = sorted(p.name for p in share.rglob("*.nbi") if (p.name, p.read_bytes()) not in kernels)
         config._coflex_guest_report = (f"vcan guest: exit status {run.returncode}, {run.wall_seconds:.0f} s "
                                        f"(boot {run.boot_seconds or float('nan'):.0f} s), kernels compiled in "
-                                       f"the guest: {len(compiled)} {sorted(compiled)[:8]}\n{durations[:3000]}")
+                                       f"the guest: {len(compiled)} {compiled[:8]}\n{durations[:3000]}")
     except GuestError as error:
         config._coflex_guest_tail = str(error)[-6000:]
     if junit.exists():

@@ -401,9 +401,12 @@ def test_metric_names_cover_coflex_runs_metrics():
 
 def test_a_worker_that_cannot_read_the_clients_fmus_builds_its_own_of_the_same_content(fmus, tmp_path,
                                                                                         monkeypatch):
+    from coflex.fmus import build
     from coflex.sweep import tasks as sweep  # the module whose _warm_up and _PREPARED prepared_fmus uses
 
+    kernels = build._kernel_cache_root()  # the machine's compiled kernels stay where they are
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(build, "_kernel_cache_root", lambda: kernels)
     monkeypatch.setattr(sweep, "_warm_up", lambda paths: None)  # no FMU loaded in this process
     monkeypatch.setattr(sweep, "_PREPARED", {})
     source = sweep.FmuSource.of(fmus)

@@ -1,0 +1,33 @@
+"""Compile numba's kernels once, before pytest-xdist's workers start (tests/conftest.py), so
+that two workers (and the vcan guest's preparation) never compile the same kernels side by
+side: ``repository`` runs a few steps of each setting's direct loop (the plant's and the
+controller's kernels of this checkout, cached next to their sources), ``fmus`` builds the
+FMUs (their kernels are compiled once per content and kept: fmus/build.py). Each is a few
+seconds once cached.
+
+Run: python -m tests.warm repository | python -m tests.warm fmus FOLDER
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def repository() -> None:
+    from coflex.closed_loop import run_scenario
+
+    for setting in ("paper", "testbed"):
+        for implementation in ("compiled", "python"):
+            result = run_scenario("adaptive", setting, stop_time=0.02, implementation=implementation)
+            assert result.error is None, result.error
+
+
+def fmus(folder: str) -> None:
+    from coflex.fmus.build import build_fmus
+
+    build_fmus(Path(folder))
+
+
+if __name__ == "__main__":
+    {"repository": lambda: repository(), "fmus": lambda: fmus(sys.argv[2])}[sys.argv[1]]()
