@@ -41,7 +41,7 @@ def _drop_stale_numba_caches() -> None:
 
 
 def _warm_kernels(config) -> None:
-    """numba's kernels compiled once, two processes side by side (tests/warm.py), before the
+    """numba's kernels compiled once, in processes side by side (tests/warm.py), before the
     workers start; a failure here is left for the tests themselves to report."""
     import subprocess
     import sys
@@ -52,9 +52,11 @@ def _warm_kernels(config) -> None:
     root = Path(__file__).resolve().parent.parent
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="coflex-warm-") as folder:
-        jobs = [subprocess.Popen([sys.executable, "-m", "tests.warm", *job], cwd=root, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.PIPE, text=True) for job in (["repository"], ["fmus", folder])]
-        errors = {job.args[3]: job.communicate()[1] for job in jobs}
+        from tests.warm import JOBS
+
+        jobs = [subprocess.Popen([sys.executable, "-m", "tests.warm", *job, folder], cwd=root,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for job in JOBS]
+        errors = {" ".join(job.args[3:-1]): job.communicate()[1] for job in jobs}
         failed = [f"{name} ({errors[name].strip().splitlines()[-1:]})" for name, job in zip(errors, jobs)
                   if job.returncode != 0]
     config._coflex_warm = f"numba's kernels warmed in {time.monotonic() - started:.0f} s" + (

@@ -211,11 +211,10 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
     root = Path(__file__).resolve().parent.parent
     share = Path(tempfile.mkdtemp(prefix="coflex-vcan-"))
     references = {"COFLEX_REFERENCE_DIR": str(share / "references")}
-    # on the host, at low priority beside the host's tests: the FMUs, the kernels for this
-    # host's CPU (shared with the host's tests) and the reference paths (tests/vcan_warmup.py)
+    # on the host, beside the host's tests: the FMUs, the kernels for this host's CPU (compiled
+    # by then: tests/warm.py) and the reference paths (tests/vcan_warmup.py)
     warmup = subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share)], cwd=root,
-                            env={**os.environ, **references}, capture_output=True, text=True, check=False,
-                            preexec_fn=lambda: os.nice(19))
+                            env={**os.environ, **references}, capture_output=True, text=True, check=False)
     if warmup.returncode != 0:
         raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
     env = {

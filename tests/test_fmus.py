@@ -406,3 +406,41 @@ def test_fifty_loads_runs_and_frees_in_one_process_with_the_collector_on(fmus, c
     assert completed.returncode == 0, completed.stderr[-2000:]
     runs, spread, smallest = completed.stdout.split()
     assert int(runs) == 50 and float(spread) == 0.0 and float(smallest) > 0.0, completed.stdout
+
+
+_FIRST_RUN = r"""
+import sys
+from pathlib import Path
+from coflex.fmus.master import CoSimulation
+from coflex.run import RunSettings, component_parameters
+
+fmus, cache = {"Plant": sys.argv[1], "Controller": sys.argv[2]}, Path(sys.argv[3])
+for setting in ("paper", "testbed"):
+    simulation = CoSimulation(fmus, parameters=component_parameters("adaptive", RunSettings(), setting), cache=cache)
+    try:
+        simulation.run(0.01)
+    finally:
+        simulation.terminate()
+"""
+
+
+def test_an_fmu_unpacked_into_a_new_folder_runs_both_settings_on_the_kernels_it_carries(fmus, tmp_path):
+    """Each FMU carries numba's cache of its compiled kernels (fmus/build.py): unpacked into a
+    new folder, a first run of each setting in a fresh process loads them and compiles nothing
+    (numba would rewrite an index and add a data file for each kernel it compiled)."""
+    import hashlib
+    import subprocess
+
+    def kernels() -> dict[str, str]:
+        return {str(p.relative_to(tmp_path)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in tmp_path.rglob("__pycache__/*.nb[ic]")}
+
+    for fmu in fmus.values():
+        extracted(fmu, tmp_path)
+    carried = kernels()
+    assert sum(name.endswith(".nbi") for name in carried) > 100
+    done = subprocess.run([sys.executable, "-c", _FIRST_RUN, str(fmus["Plant"]), str(fmus["Controller"]),
+                           str(tmp_path)], capture_output=True, text=True, timeout=900, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    after = kernels()
+    assert after == carried, sorted(set(after.items()) ^ set(carried.items()))[:5]

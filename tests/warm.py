@@ -23,11 +23,16 @@ def repository() -> None:
             assert result.error is None, result.error
 
 
-def fmus(folder: str) -> None:
-    from coflex.fmus.build import build_fmus
+def fmu(name: str, folder: str) -> None:
+    from coflex.fmus.build import build_fmu
 
-    build_fmus(Path(folder))
+    build_fmu(name, Path(folder))
 
+
+JOBS = (("repository",), ("fmu", "Plant"), ("fmu", "Controller"))
 
 if __name__ == "__main__":
-    {"repository": lambda: repository(), "fmus": lambda: fmus(sys.argv[2])}[sys.argv[1]]()
+    if sys.argv[1] == "repository":
+        repository()
+    else:
+        fmu(sys.argv[2], sys.argv[3])
