@@ -244,9 +244,9 @@ for index, variant in enumerate(json.loads(sys.argv[2])):
         for k in range(3):
             if not slave.do_step(0.002 * k, 0.002):
                 sys.exit(f"step {k} of {variant} failed: " + "; ".join(str(m) for m in slave._get_log_queue()))
-    except ZeroDivisionError:  # zero inputs are no state of the testbed: the other variants' kernels
-        if index == 0:         # may fail on them, once compiled
-            raise
+    except ZeroDivisionError:
+        if index == 0:  # zero inputs are no state of the testbed: a later variant's kernels,
+            raise       # compiled by then, may divide by them
     slave.terminate()
 """
 # the parameters of each first step: the defaults, and what reaches kernels they do not (the
@@ -272,8 +272,8 @@ def _kernel_cache_root() -> Path:
 
 
 def compiled_kernels(fmu_path: Path, target: TargetPython) -> dict[str, bytes]:
-    """numba's cache files of the FMU's kernels (names under ``resources/``), from a first step
-    of the FMU in ``target``'s environment, once per sources, interpreter and CPU."""
+    """numba's cache files of the FMU's kernels (names under ``resources/``), from its first
+    steps in ``target``'s environment, once per sources, interpreter, CPU and variants."""
     fmu = fmu_path.stem
     digest = hashlib.sha256(repr((vendored_name(fmu), target, _cpu(), _KERNEL_VARIANTS[fmu])).encode()).hexdigest()[:16]
     kept = _kernel_cache_root() / f"{fmu}_{digest}"
@@ -286,8 +286,8 @@ def compiled_kernels(fmu_path: Path, target: TargetPython) -> dict[str, bytes]:
 
 
 def _compile_kernels(fmu_path: Path, target: TargetPython, kept: Path) -> None:
-    """A first step of the FMU in a scratch copy, in ``target``'s environment; numba's cache
-    files it wrote kept in ``kept``."""
+    """A few steps of each of the FMU's variants (``_KERNEL_VARIANTS``) in a scratch copy, in
+    ``target``'s environment; numba's cache files they wrote kept in ``kept``."""
     fmu = fmu_path.stem
     with tempfile.TemporaryDirectory(prefix="coflex_kernels_") as scratch:
         with zipfile.ZipFile(fmu_path) as archive:

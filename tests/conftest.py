@@ -57,8 +57,8 @@ def _warm_kernels(config) -> None:
         jobs = [subprocess.Popen([sys.executable, "-m", "tests.warm", *job, folder], cwd=root,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for job in JOBS]
         errors = {" ".join(job.args[3:-1]): job.communicate()[1] for job in jobs}
-        failed = [f"{name} ({errors[name].strip().splitlines()[-1:]})" for name, job in zip(errors, jobs)
-                  if job.returncode != 0]
+        failed = [f"{name} ({(errors[name].strip().splitlines() or ['no message'])[-1]})"
+                  for name, job in zip(errors, jobs) if job.returncode != 0]
     config._coflex_warm = f"numba's kernels warmed in {time.monotonic() - started:.0f} s" + (
         f"; failed: {', '.join(failed)}: the tests compile their own" if failed else "")
 

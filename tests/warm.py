@@ -1,11 +1,11 @@
 """Compile numba's kernels once, before pytest-xdist's workers start (tests/conftest.py), so
 that two workers (and the vcan guest's preparation) never compile the same kernels side by
 side: ``repository`` runs a few steps of each setting's direct loop (the plant's and the
-controller's kernels of this checkout, cached next to their sources), ``fmus`` builds the
-FMUs (their kernels are compiled once per content and kept: fmus/build.py). Each is a few
-seconds once cached.
+controller's kernels of this checkout, cached next to their sources), ``fmu NAME`` builds one
+FMU (its kernels are compiled once per content and kept: fmus/build.py). Cold, on this 2-core
+machine: about 130 s for the repository and 175 s for both FMUs; a few seconds once cached.
 
-Run: python -m tests.warm repository | python -m tests.warm fmus FOLDER
+Run: python -m tests.warm repository | python -m tests.warm fmu NAME FOLDER
 """
 
 from __future__ import annotations
