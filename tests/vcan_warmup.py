@@ -8,6 +8,9 @@ The guest runs under TCG with ``-cpu max``, which emulates every instruction num
 this host uses (AVX2, FMA, BMI), so kernels compiled here run there unchanged; numba keys its
 cache on the CPU's name and features, so the guest claims this host's (``NUMBA_CPU_NAME``,
 ``NUMBA_CPU_FEATURES``, from ``cpu.json``) and loads them instead of compiling for minutes.
+On a host with instructions TCG lacks (AVX-512: tests/guest_plugin.py) the plugin runs this
+with ``NUMBA_CPU_NAME=generic`` and a ``NUMBA_CACHE_DIR`` of the guest's own instead, so the
+kernels compiled here are generic x86-64 ones where the guest looks for them.
 The FMUs carry their own kernels (fmus/build.py), unpacked into the writable share. The
 repository is read-only in the guest, so numba skips its in-tree cache there and looks in its
 user-wide one under ``$XDG_CACHE_HOME/numba``: the repository's cache files are copied there.
@@ -61,6 +64,7 @@ def main(share: str) -> None:
 
     share_path = Path(share)
     fmus = build_fmus(share_path / "fmus")
+    unpacked = share_path / "cache" / "coflex" / "fmus"  # where the guest's XDG_CACHE_HOME has them
     protocol = Protocol.load("classic")
     for implementation in ("python", "compiled"):  # the rig's and `coflex hil`'s (compiled by default)
         buses = [open_bus("virtual", f"warmup-{implementation}") for _ in range(2)]
@@ -69,7 +73,7 @@ def main(share: str) -> None:
         thread = threading.Thread(target=emulator.serve, kwargs={"stop": stop}, daemon=True)
         thread.start()
         run = HilAdapter(buses[1], protocol, fmus["Controller"], {"mode": "adaptive", "implementation": implementation},
-                         AdapterSettings(clock="lockstep")).run(cycles=3)
+                         AdapterSettings(clock="lockstep"), cache=unpacked).run(cycles=3)
         stop.set()
         thread.join()
         for bus in buses:
