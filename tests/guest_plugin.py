@@ -17,7 +17,6 @@ import os
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
@@ -155,12 +154,11 @@ class GuestItem(pytest.Item):
 def _guest_outcomes(config) -> tuple[dict, str]:
     """The outcome of every vcan test run in the guest, by test id, and the console's tail
     (waits for the guest, whichever process runs it)."""
+    from tests.helpers import wait_until
+
     path = _guest_dir(config) / "outcomes.json"
-    deadline = time.monotonic() + _WAIT_SECONDS
-    while not path.exists():
-        if time.monotonic() > deadline:
-            return {}, f"no outcome from the guest's runner after {_WAIT_SECONDS:g} s"
-        time.sleep(0.5)
+    if not wait_until(path.exists, _WAIT_SECONDS, poll=0.5):
+        return {}, f"no outcome from the guest's runner after {_WAIT_SECONDS:g} s"
     data = json.loads(path.read_text())
     return {k: tuple(v) for k, v in data["outcomes"].items()}, data["tail"]
 
