@@ -1,41 +1,40 @@
-"""Run a command in a small qemu guest that has SocketCAN ``vcan0``, for hosts without CAN.
+"""Run a command in a small user-mode Linux guest that has SocketCAN ``vcan0``, for hosts without CAN.
 
 The CAN integration tests need a real SocketCAN interface. Where the host kernel has no CAN
 support (no ``vcan`` module, as on this project's machines and CI), this module boots Debian's
-own kernel under qemu (TCG, no KVM: nested guests hang), with a busybox initramfs that loads
-the virtio/9p/CAN modules, mounts the host's root filesystem read-only over 9p, puts tmpfs on
-the writable places, creates ``vcan0`` and runs the command in a chroot of the host's root, so
-the host's own Python environment runs unchanged. The command's exit status comes back through
-a writable 9p control share; a second writable share (``share``) is mounted at the same absolute
-path inside the guest for the command's results.
+user-mode Linux kernel (package ``user-mode-linux``: Linux 6.1 as a host process, with its
+``can``, ``can-raw`` and ``vcan`` modules), whose root file system is the host's own root,
+read-only through ``hostfs``, with tmpfs on the writable places, so the host's own Python
+environment runs unchanged. It creates ``vcan0`` and runs the command there. The command's exit
+status comes back through a writable control folder; a second writable folder (``share``) is
+mounted at the same absolute path inside the guest for the command's results.
 
 Usage::
 
     python -m tests.vcan_guest -- /work/venv/bin/python -m pytest -q tests/test_hil_vcan.py
 
-or from Python: ``run_in_guest([...], cwd=Path.cwd())``. ``.ci/install-vcan-guest`` installs
-the Debian packages needed; ``prepare()`` fetches and caches the kernel and initramfs.
+or from Python: ``run_in_guest([...], cwd=Path.cwd())``. ``prepare()`` fetches Debian's package
+with ``apt-get download`` and unpacks it into a cache (nothing is installed);
+``.ci/install-vcan-guest`` makes sure apt knows it.
 
-Expect the guest to boot in 6-10 s, Python code to run ~18x slower than on the host and imports
-~30x (TCG emulation; ``-cpu max`` because numpy needs instructions the default model lacks).
-numba compiles there ~20x slower too: compile on the host and let the guest claim the host's
-CPU key (``NUMBA_CPU_NAME``, ``NUMBA_CPU_FEATURES``; ``-cpu max`` emulates the instructions),
-as tests/vcan_warmup.py does.
+Why user-mode Linux and not a full virtual machine: without KVM (nested guests hang here),
+qemu's TCG emulated every instruction, and Python ran 16-20x slower than on the host. In
+user-mode Linux the guest's processes are host processes whose system calls the guest kernel
+takes over (ptrace): their own code runs at the host's speed, and only a system call costs more
+(about 18 us instead of under 1 us; a clock read is one, as the guest has no vDSO). Boot takes
+1-2 s. The guest is one CPU; what it measures of timing says nothing of the host's.
 """
 
 from __future__ import annotations
 
 import argparse
 import codecs
-import gzip
 import hashlib
-import lzma
 import os
 import re
 import shlex
 import shutil
 import socket
-import stat
 import subprocess
 import sys
 import tempfile
@@ -59,87 +58,83 @@ __all__ = [
 ]
 
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "coflex" / "vcan-guest"
-#: Debian packages this module uses, by the program it needs from each.
-REQUIRED_PACKAGES = {"qemu-system-x86": "qemu-system-x86_64", "busybox-static": "busybox", "kmod": "depmod"}
+#: Debian's package of the guest kernel (fetched and unpacked, not installed).
+KERNEL_PACKAGE = "user-mode-linux"
+#: Host programs the guest's init runs (the guest's root is the host's): Debian's packages.
+REQUIRED_PACKAGES = {"kmod": "insmod", "iproute2": "ip", "mount": "mount"}
 #: Kernel modules the guest needs (their dependencies are added from modules.dep).
-GUEST_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "can_raw", "vcan")
+GUEST_MODULES = ("can_raw", "vcan")
 #: Where the guest mounts fresh tmpfs over the host's contents; host paths under them that the
-#: command needs (its cwd, its virtualenv) are bound back in read-only.
+#: command needs (its cwd, its virtualenv) are mounted back in read-only.
 TMPFS_PATHS = ("/tmp", "/run", "/var/tmp")
 #: Where the guest mounts its own kernel file systems: nothing of the host's is visible there.
 KERNEL_PATHS = ("/dev", "/proc", "/sys")
 GUEST_HOME = "/tmp/home"
+GUEST_MEMORY = "3G"
 DEFAULT_PATH = "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
 #: Host variables the CLI passes on: exact names and name prefixes.
 PASSED_VARIABLES = ("PATH", "VIRTUAL_ENV", "LANG", "LANGUAGE", "TZ", "TERM", "CI")
 PASSED_PREFIXES = ("PYTHON", "NUMBA", "COFLEX", "LC_")
 
 READY_MARKER = "vcan-guest: ready"
-_BUILD_FORMAT = "1"  # bump when the initramfs layout changes in a way the init hash misses
+_BUILD_FORMAT = "2"  # bump when the image layout changes in a way the init hash misses
 
-# The guest's /init. Everything it needs from the host comes through the control share "ctl":
-# share-path (where to mount the "share" tag inside the chroot), expose (host paths under the
-# tmpfs mounts to bind back in) and command.sh (the command, its environment and cwd); it
-# leaves the command's exit status in ctl/status. The host's root is mounted at /host and bound
-# to the chroot's root, so that /host still shows what the tmpfs mounts hide in the chroot.
-INIT_SCRIPT = r"""#!/bin/busybox sh
-# /init of the vcan guest (tests/vcan_guest.py): load the modules, mount the host's root
-# read-only over 9p with tmpfs on the writable places, create vcan0, run ctl/command.sh in a
-# chroot of the host's root, leave its exit status in ctl/status and power off.
-/bin/busybox --install -s /bin
-export PATH=/bin
-R=/newroot
-P9=trans=virtio,version=9p2000.L,msize=262144
+# The guest's init, run by the host's /bin/sh (the guest's root is the host's, read-only).
+# Everything it needs comes through the control folder, whose host path the kernel's command
+# line gives (vcan_guest_ctl=..., in init's environment): modules (the module files to load, in
+# order), share-path (the writable folder, mounted at its own path), expose (host paths under
+# the tmpfs mounts to mount back in read-only) and command.sh (the command, its environment
+# and cwd); it leaves the command's exit status in status.
+INIT_SCRIPT = r"""#!/bin/sh
+# init of the vcan guest (tests/vcan_guest.py): load the CAN modules, put tmpfs on the writable
+# places of the host's read-only root, mount the control folder and the share from the host,
+# create vcan0, run command.sh, leave its exit status in the control folder and power off.
+export PATH=/usr/sbin:/usr/bin:/sbin:/bin
+C=/run/vcan-guest-ctl
 
 say() { echo "vcan-guest: $*"; }
 halt_guest() {
     sync
-    poweroff -f
     echo o > /proc/sysrq-trigger
+    halt -f
     while :; do sleep 60; done
 }
 fail() {
     say "setup failed: $*"
-    [ -f /ctl/share-path ] && echo "$*" > /ctl/setup-error
+    [ -f "$C/command.sh" ] && echo "$*" > "$C/setup-error"
     halt_guest
 }
 
-mount -t proc proc /proc
-mount -t sysfs sysfs /sys
-mount -t devtmpfs devtmpfs /dev
+mount -t proc proc /proc || fail "mounting /proc"
+mount -t sysfs sysfs /sys || fail "mounting /sys"
+mountpoint -q /dev || mount -t devtmpfs devtmpfs /dev || fail "mounting /dev"
+mkdir -p /dev/shm /dev/pts
+mount -t tmpfs -o mode=1777 tmpfs /dev/shm || fail "mounting /dev/shm"
+mount -t devpts devpts /dev/pts || fail "mounting /dev/pts"
+[ -n "$vcan_guest_ctl" ] || fail "no vcan_guest_ctl on the kernel's command line"
 while read -r module; do
-    insmod "/modules/$module" || fail "insmod $module"
-done < /modules/order
-
-mount -t 9p -o "$P9" ctl /ctl || fail "mounting the control share"
-mount -t 9p -o "$P9,ro,cache=loose" hostroot /host || fail "mounting the host's root"
-mount --bind /host "$R" || fail "binding the host's root"
-mount -t proc proc "$R/proc" || fail "mounting /proc"
-mount -t sysfs sysfs "$R/sys" || fail "mounting /sys"
-mount -t devtmpfs devtmpfs "$R/dev" || fail "mounting /dev"
-mkdir -p "$R/dev/shm" "$R/dev/pts"
-mount -t tmpfs -o mode=1777 tmpfs "$R/dev/shm" || fail "mounting /dev/shm"
-mount -t devpts devpts "$R/dev/pts" || fail "mounting /dev/pts"
-mount -t tmpfs -o mode=0755 tmpfs "$R/run" || fail "mounting /run"
+    insmod "$module" || fail "insmod $module"
+done < "$vcan_guest_ctl/modules"
+mount -t tmpfs -o mode=0755 tmpfs /run || fail "mounting /run"
+mkdir -p "$C" && mount -t hostfs -o "$vcan_guest_ctl" none "$C" || fail "mounting the control folder"
 for d in /tmp /var/tmp; do
-    mount -t tmpfs -o mode=1777 tmpfs "$R$d" || fail "mounting $d"
+    mount -t tmpfs -o mode=1777 tmpfs "$d" || fail "mounting $d"
 done
-mkdir -p "$R/tmp/home"
+mkdir -p /tmp/home
 while read -r path; do
-    mkdir -p "$R$path" && mount --bind "/host$path" "$R$path" || fail "exposing $path"
-done < /ctl/expose
-read -r share < /ctl/share-path
-mkdir -p "$R$share" 2>/dev/null
-mount -t 9p -o "$P9" share "$R$share" || fail "mounting the share at $share"
-cp /ctl/command.sh "$R/run/vcan-guest-command.sh" || fail "copying the command"
+    mkdir -p "$path" && mount -t hostfs -o "ro,$path" none "$path" || fail "exposing $path"
+done < "$C/expose"
+read -r share < "$C/share-path"
+mkdir -p "$share" 2>/dev/null
+mount -t hostfs -o "$share" none "$share" || fail "mounting the share at $share"
 
 ip link set lo up
-chroot "$R" /usr/sbin/ip link add dev vcan0 type vcan || fail "creating vcan0"
-chroot "$R" /usr/sbin/ip link set up dev vcan0 || fail "bringing up vcan0"
+ip link add dev vcan0 type vcan || fail "creating vcan0"
+ip link set up dev vcan0 || fail "bringing up vcan0"
 
 say ready
-env -i chroot "$R" /bin/sh /run/vcan-guest-command.sh < /dev/null
-echo "$?" > /ctl/status
+env -i /bin/sh "$C/command.sh" < /dev/null
+echo "$?" > "$C/status"
 halt_guest
 """
 
@@ -149,16 +144,17 @@ class GuestError(RuntimeError):
 
 
 class GuestTimeout(GuestError):
-    """The guest did not finish in time; qemu was killed."""
+    """The guest did not finish in time; its kernel and processes were killed."""
 
 
 @dataclass(frozen=True)
 class GuestImage:
-    """A bootable guest: Debian's kernel and the initramfs built for it."""
+    """A bootable guest: Debian's user-mode Linux kernel, its init and the modules it loads."""
 
     kernel: Path
-    initramfs: Path
-    kernel_version: str
+    init: Path
+    modules: tuple[Path, ...]  # in load order, dependencies first
+    kernel_version: str  # the package's version, e.g. 6.1um4+b13
 
 
 @dataclass(frozen=True)
@@ -168,7 +164,7 @@ class GuestRun:
     returncode: int
     console: str
     wall_seconds: float
-    boot_seconds: float | None  # qemu start until the guest was ready to run the command
+    boot_seconds: float | None  # kernel start until the guest was ready to run the command
     share: Path
 
     @property
@@ -176,7 +172,7 @@ class GuestRun:
         """The console from the command's start on (boot and power-off messages left out)."""
         _, found, after = self.console.partition(READY_MARKER + "\n")
         text = after if found else self.console
-        return re.sub(r"\[ *\d+\.\d+\] reboot: Power down\n?$", "", text)
+        return re.sub(r"(sysrq: Power Off\n)?reboot: Power down\n?$", "", text)
 
 
 # --- native vcan -------------------------------------------------------------------------
@@ -225,14 +221,9 @@ def ensure_native_vcan(channel: str = "vcan0") -> None:
 
 
 def _missing_packages() -> list[str]:
-    """The Debian packages of REQUIRED_PACKAGES that are not installed."""
-    missing = []
-    for package, program in REQUIRED_PACKAGES.items():
-        status = subprocess.run(["dpkg-query", "-W", "-f=${Status}", package],
-                                check=False, capture_output=True, text=True)
-        if not status.stdout.endswith("install ok installed") and not shutil.which(program):
-            missing.append(package)
-    return missing
+    """The Debian packages of REQUIRED_PACKAGES whose programs are not on this host."""
+    return [package for package, program in REQUIRED_PACKAGES.items()
+            if not (shutil.which(program) or Path("/usr/sbin", program).exists() or Path("/sbin", program).exists())]
 
 
 def _check_packages() -> None:
@@ -242,106 +233,105 @@ def _check_packages() -> None:
                          f"(run .ci/install-vcan-guest, or apt-get install {' '.join(missing)})")
 
 
-def _busybox() -> Path:
-    """busybox-static's binary (the guest has no libc of its own before the chroot)."""
-    for candidate in (Path("/bin/busybox"), Path("/usr/bin/busybox")):
-        if candidate.exists() and not _has_interpreter(candidate):
-            return candidate
-    raise GuestError("no static busybox found: apt-get install busybox-static")
-
-
-def _has_interpreter(path: Path) -> bool:
-    """Whether the ELF64 file at ``path`` is dynamically linked (has a PT_INTERP header)."""
-    data = path.read_bytes()
-    if data[:4] != b"\x7fELF" or data[4] != 2:
-        return True
-    phoff = int.from_bytes(data[0x20:0x28], "little")
-    phentsize = int.from_bytes(data[0x36:0x38], "little")
-    phnum = int.from_bytes(data[0x38:0x3A], "little")
-    return any(int.from_bytes(data[phoff + i * phentsize:phoff + i * phentsize + 4], "little") == 3
-               for i in range(phnum))
-
-
 def _newest_kernel_version() -> str | None:
-    """The kernel version that Debian's ``linux-image-amd64`` depends on, e.g. 6.1.0-58-amd64."""
+    """The version of Debian's ``user-mode-linux`` that apt would fetch, e.g. 6.1um4+b13."""
     try:
-        out = subprocess.run(["apt-cache", "depends", "linux-image-amd64"],
+        out = subprocess.run(["apt-cache", "policy", KERNEL_PACKAGE],
                              check=False, capture_output=True, text=True, timeout=60).stdout
     except (OSError, subprocess.TimeoutExpired):
         return None
-    found = re.findall(r"^\s*Depends:\s*linux-image-(\S+-amd64)\s*$", out, re.MULTILINE)
-    return found[0] if found else None
+    found = re.findall(r"^\s*Candidate:\s*(\S+)\s*$", out, re.MULTILINE)
+    return found[0] if found and found[0] != "(none)" else None
 
 
 def _cached_kernel_versions(cache: Path) -> list[str]:
     """Kernel versions with an image already built in ``cache``, newest build first."""
-    images = sorted((p for p in (cache / "images").glob("*/vmlinuz")),
+    images = sorted((p for p in (cache / "images").glob("*/kernel-version")),
                     key=lambda p: p.stat().st_mtime, reverse=True)
-    return [(p.parent / "kernel-version").read_text().strip() for p in images
-            if (p.parent / "kernel-version").exists()]
+    return [p.read_text().strip() for p in images]
 
 
 def _image_key(version: str) -> str:
     digest = hashlib.sha256("\0".join((_BUILD_FORMAT, INIT_SCRIPT, *GUEST_MODULES)).encode())
-    return f"{version}-{digest.hexdigest()[:12]}"
+    return f"{version.replace('+', '_')}-{digest.hexdigest()[:12]}"
+
+
+def _load_image(image_dir: Path) -> GuestImage | None:
+    """The image built in ``image_dir``, or None if it is not (completely) there."""
+    try:
+        version = (image_dir / "kernel-version").read_text().strip()
+        modules = tuple(Path(line) for line in (image_dir / "modules").read_text().splitlines() if line)
+    except OSError:
+        return None
+    image = GuestImage(image_dir / "root" / "usr" / "bin" / "linux.uml", image_dir / "init", modules, version)
+    if all(path.exists() for path in (image.kernel, image.init, *image.modules)):
+        return image
+    return None
 
 
 def prepare(cache_dir: Path | None = None, *, kernel_version: str | None = None) -> GuestImage:
     """Return the guest image, building it into ``cache_dir`` first if needed.
 
-    Picks the kernel that ``linux-image-amd64`` depends on (or ``kernel_version``), fetches
-    its package with ``apt-get download`` (unpacked, never installed), runs depmod on it and
-    builds an initramfs of busybox-static, the modules and ``INIT_SCRIPT``. Images are kept
+    Fetches Debian's ``user-mode-linux`` package (the version apt would install, or
+    ``kernel_version``) with ``apt-get download`` and unpacks it (never installs it), orders
+    the CAN modules from its modules.dep and writes ``INIT_SCRIPT`` beside it. Images are kept
     under ``<cache>/images/<version>-<hash>`` keyed by the init script and module list, so a
-    change to either rebuilds, and reused otherwise (offline too, when apt knows no kernel).
+    change to either rebuilds, and reused otherwise (offline too, when apt knows no package).
     """
     cache = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE_DIR
+    if "," in str(cache.absolute()):
+        raise GuestError(f"cache {cache}: the guest cannot mount a path with a comma")
     version = kernel_version or _newest_kernel_version()
     if version is None:
         cached = [v for v in _cached_kernel_versions(cache)
-                  if (cache / "images" / _image_key(v) / "vmlinuz").exists()]
+                  if _load_image(cache / "images" / _image_key(v)) is not None]
         if not cached:
-            raise GuestError("apt-cache knows no linux-image-amd64 (run apt-get update, or "
+            raise GuestError(f"apt-cache knows no {KERNEL_PACKAGE} (run apt-get update, or "
                              ".ci/install-vcan-guest) and no guest image is cached in " + str(cache))
         version = cached[0]
-    image_dir = cache / "images" / _image_key(version)
-    image = GuestImage(image_dir / "vmlinuz", image_dir / "initramfs.cpio", version)
-    if image.kernel.exists() and image.initramfs.exists():
+    image_dir = (cache / "images" / _image_key(version)).absolute()
+    image = _load_image(image_dir)
+    if image is not None:
         return image
 
     _check_packages()
     debs = cache / "debs"
     debs.mkdir(parents=True, exist_ok=True)
-    deb = _download_kernel(version, debs)
-    with tempfile.TemporaryDirectory(prefix="build-", dir=cache) as tmp:
-        root = Path(tmp) / "root"
-        _run(["dpkg-deb", "-x", str(deb), str(root)], f"unpacking {deb.name}")
-        _run(["depmod", "-b", str(root), version], f"depmod for {version}")
+    deb = _download_package(version, debs)
+    image_dir.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="build-", dir=image_dir.parent) as tmp:
         staging = Path(tmp) / "image"
         staging.mkdir()
-        moddir = root / "lib" / "modules" / version
+        _run(["dpkg-deb", "-x", str(deb), str(staging / "root")], f"unpacking {deb.name}")
+        moddirs = sorted((staging / "root" / "usr" / "lib" / "uml" / "modules").glob("*/modules.dep"))
+        if not moddirs:
+            raise GuestError(f"{deb.name} has no usr/lib/uml/modules/<version>/modules.dep")
+        moddir = moddirs[-1].parent
         order = module_load_order(moddir, GUEST_MODULES)
-        _write_initramfs(staging / "initramfs.cpio", moddir, order)
-        shutil.copyfile(root / "boot" / f"vmlinuz-{version}", staging / "vmlinuz")
+        final_moddir = image_dir / moddir.relative_to(staging)
+        (staging / "modules").write_text("".join(f"{final_moddir / m}\n" for m in order))
+        (staging / "init").write_text(INIT_SCRIPT)
+        (staging / "init").chmod(0o755)
         (staging / "kernel-version").write_text(version + "\n")
-        (staging / "modules").write_text("".join(f"{m}\n" for m in order))
-        image_dir.parent.mkdir(parents=True, exist_ok=True)
         try:
             staging.rename(image_dir)
         except OSError:
-            if not image.kernel.exists():  # not a concurrent build that finished first
+            if _load_image(image_dir) is None:  # not a concurrent build that finished first
                 raise
     _prune(cache, version)
+    image = _load_image(image_dir)
+    if image is None:
+        raise GuestError(f"the guest image in {image_dir} is incomplete")
     return image
 
 
 def _prune(cache: Path, version: str) -> None:
-    """Remove the images and packages of other kernel versions (left by a kernel update)."""
-    for old in (cache / "images").glob("*"):
-        if old.is_dir() and not old.name.startswith(version + "-"):
+    """Remove the images and packages of other versions (left by a package update)."""
+    for old in (cache / "images").glob("*"):  # other builds' staging folders are left alone
+        if old.is_dir() and not old.name.startswith((version.replace("+", "_") + "-", "build-")):
             shutil.rmtree(old, ignore_errors=True)
-    for old in (cache / "debs").glob("linux-image-*.deb"):
-        if not old.name.startswith(f"linux-image-{version}_"):
+    for old in (cache / "debs").glob("*.deb"):
+        if not old.name.startswith(f"{KERNEL_PACKAGE}_{version}_"):
             old.unlink(missing_ok=True)
 
 
@@ -352,17 +342,16 @@ def _run(cmd: Sequence[str], what: str, cwd: str | None = None) -> None:
         raise GuestError(f"{what} failed ({shlex.join(cmd)}):\n{result.stderr.strip()}")
 
 
-def _download_kernel(version: str, debs: Path) -> Path:
-    """The package of ``linux-image-<version>`` in ``debs``, downloaded if not there yet."""
-    package = f"linux-image-{version}"
-    found = sorted(debs.glob(f"{package}_*.deb"))
+def _download_package(version: str, debs: Path) -> Path:
+    """Debian's package of the guest kernel at ``version`` in ``debs``, downloaded if not there yet."""
+    found = sorted(debs.glob(f"{KERNEL_PACKAGE}_{version}_*.deb"))
     if found:
         return found[-1]
     with tempfile.TemporaryDirectory(prefix="download-", dir=debs) as tmp:
-        _run(["apt-get", "download", "-q", package], f"downloading {package}", cwd=tmp)
-        got = list(Path(tmp).glob(f"{package}_*.deb"))
+        _run(["apt-get", "download", "-q", f"{KERNEL_PACKAGE}={version}"], f"downloading {KERNEL_PACKAGE}", cwd=tmp)
+        got = list(Path(tmp).glob(f"{KERNEL_PACKAGE}_*.deb"))
         if not got:
-            raise GuestError(f"apt-get download {package} left no package file")
+            raise GuestError(f"apt-get download {KERNEL_PACKAGE} left no package file")
         target = debs / got[0].name
         os.replace(got[0], target)
     return target
@@ -426,52 +415,6 @@ def module_load_order(moddir: Path, wanted: Iterable[str]) -> list[str]:
     return order
 
 
-def _module_bytes(path: Path) -> bytes:
-    """A module file's contents, decompressed (busybox insmod may not read compressed ones)."""
-    data = path.read_bytes()
-    if path.suffix == ".xz":
-        return lzma.decompress(data)
-    if path.suffix == ".gz":
-        return gzip.decompress(data)
-    if path.suffix == ".zst":
-        if not shutil.which("zstd"):
-            raise GuestError(f"{path.name} is zstd-compressed: apt-get install zstd")
-        return subprocess.run(["zstd", "-dc", str(path)], capture_output=True, check=True).stdout
-    return data
-
-
-def _write_initramfs(target: Path, moddir: Path, order: Sequence[str]) -> None:
-    """Write the initramfs as an uncompressed newc cpio archive.
-
-    Written here rather than with cpio(1) so that /dev/console can be a device node without
-    root and the archive is reproducible; uncompressed because the guest unpacks it faster.
-    """
-    modules = [(f"{i:02d}-{Path(p).name.split('.ko')[0]}.ko", _module_bytes(moddir / p))
-               for i, p in enumerate(order)]
-    entries: list[tuple[str, int, bytes, int, int]] = []  # name, mode, data, rdev major/minor
-    for directory in ("bin", "dev", "proc", "sys", "ctl", "host", "newroot", "modules"):
-        entries.append((directory, stat.S_IFDIR | 0o755, b"", 0, 0))
-    entries.append(("dev/console", stat.S_IFCHR | 0o600, b"", 5, 1))
-    entries.append(("bin/busybox", stat.S_IFREG | 0o755, _busybox().read_bytes(), 0, 0))
-    entries.append(("init", stat.S_IFREG | 0o755, INIT_SCRIPT.encode(), 0, 0))
-    for file_name, data in modules:
-        entries.append((f"modules/{file_name}", stat.S_IFREG | 0o644, data, 0, 0))
-    order_text = "".join(f"{file_name}\n" for file_name, _ in modules).encode()
-    entries.append(("modules/order", stat.S_IFREG | 0o644, order_text, 0, 0))
-
-    def pad(n: int) -> bytes:
-        return b"\0" * (-n % 4)
-
-    tmp = target.with_suffix(".tmp")
-    with tmp.open("wb") as out:
-        for ino, (entry, mode, data, major, minor) in enumerate([*entries, ("TRAILER!!!", 0, b"", 0, 0)], 1):
-            fields = (ino, mode, 0, 0, 1 if not stat.S_ISDIR(mode) else 2, 0, len(data),
-                      0, 0, major, minor, len(entry) + 1, 0)
-            header = b"070701" + b"".join(b"%08X" % f for f in fields) + entry.encode() + b"\0"
-            out.write(header + pad(len(header)) + data + pad(len(data)))
-    tmp.replace(target)
-
-
 # --- running -----------------------------------------------------------------------------
 
 
@@ -497,14 +440,6 @@ def _command_script(command: Sequence[str], cwd: Path, env: Mapping[str, str]) -
     return "\n".join(lines) + "\n"
 
 
-_VIRTFS = "security_model=none,multidevs=remap"
-
-
-def _qemu_escape(path: Path) -> str:
-    """A path as a value in a qemu option list (commas doubled)."""
-    return str(path).replace(",", ",,")
-
-
 def _is_within(path: Path, parent: Path | str) -> bool:
     return path == Path(parent) or Path(parent) in path.parents
 
@@ -521,8 +456,8 @@ def _exposed_paths(command: Sequence[str], cwd: Path, env: Mapping[str, str], sh
              if any(_is_within(path, tmpfs) and path != Path(tmpfs) for tmpfs in TMPFS_PATHS)
              and not _is_within(path, share) and path.is_dir()}
     for path in paths | {str(share)}:
-        if "\n" in path:
-            raise ValueError(f"path {path!r} with a newline cannot be passed into the guest")
+        if "\n" in path or "," in path:
+            raise ValueError(f"path {path!r}: the guest cannot mount a path with a newline or a comma")
     return sorted(paths, key=len)
 
 
@@ -555,30 +490,26 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
     script = _command_script(command, cwd, full_env)
     expose = _exposed_paths(command, cwd, full_env, share)
     image = image or prepare()
-    qemu = shutil.which("qemu-system-x86_64")
-    if qemu is None:
-        raise GuestError("qemu-system-x86_64 not found: run .ci/install-vcan-guest "
-                         "(apt-get install qemu-system-x86)")
 
     echo: TextIO | None = sys.stderr if echo_console is True else (echo_console or None)
     with tempfile.TemporaryDirectory(prefix="vcan-guest-ctl-") as ctl_dir:
-        ctl = Path(ctl_dir)
+        ctl = Path(ctl_dir).absolute()
+        if "," in str(ctl) or any(c.isspace() for c in str(ctl)):
+            raise GuestError(f"control folder {ctl}: the guest cannot mount a path with a comma or a space")
+        (ctl / "modules").write_text("".join(f"{path}\n" for path in image.modules))
         (ctl / "share-path").write_text(f"{share}\n")
         (ctl / "expose").write_text("".join(f"{path}\n" for path in expose))
         (ctl / "command.sh").write_text(script)
         argv = [
-            qemu, "-accel", "tcg", "-cpu", "max", "-m", "2G", "-smp", "2",
-            "-nodefaults", "-no-user-config", "-display", "none", "-serial", "stdio", "-no-reboot",
-            "-kernel", str(image.kernel), "-initrd", str(image.initramfs),
-            "-append", "console=ttyS0 quiet panic=-1 mitigations=off tsc=reliable",
-            "-virtfs", f"local,path=/,mount_tag=hostroot,{_VIRTFS},readonly=on",
-            "-virtfs", f"local,path={_qemu_escape(ctl)},mount_tag=ctl,{_VIRTFS}",
-            "-virtfs", f"local,path={_qemu_escape(share)},mount_tag=share,{_VIRTFS}",
+            str(image.kernel), f"mem={GUEST_MEMORY}", "rootfstype=hostfs", "rootflags=/", "ro",
+            f"init={image.init}", f"vcan_guest_ctl={ctl}", "quiet", "con=null", "ssl=null",
+            "con0=null,fd:1", f"uml_dir={ctl}", f"umid=vcan-guest-{os.getpid()}",
         ]
         console = _Console(echo)
         start = time.monotonic()
+        # a session of its own: the guest's processes are host processes, killed together
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT)
+                                stderr=subprocess.STDOUT, start_new_session=True)
         reader = threading.Thread(target=console.pump, args=(proc, start), daemon=True)
         reader.start()
         try:
@@ -590,15 +521,12 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
                     proc.wait(timeout=max(0.0, min(0.5, deadline - time.monotonic())))
                 except subprocess.TimeoutExpired:
                     if time.monotonic() >= deadline:
-                        proc.kill()
-                        proc.wait()
+                        _kill(proc)
                         reader.join(timeout=5)
                         raise GuestTimeout(f"vcan guest timed out after {timeout:g} s running "
                                            f"{shlex.join(command)}; console tail:\n{console.tail()}") from None
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            _kill(proc)
         reader.join(timeout=10)
         wall = time.monotonic() - start
         status_file, error_file = ctl / "status", ctl / "setup-error"
@@ -606,14 +534,23 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
             raise GuestError(f"vcan guest setup failed: {error_file.read_text().strip()}; "
                              f"console tail:\n{console.tail()}")
         if not status_file.exists():
-            raise GuestError(f"vcan guest ended (qemu exit status {proc.returncode}) without the "
+            raise GuestError(f"vcan guest ended (kernel exit status {proc.returncode}) without the "
                              f"command's exit status; console tail:\n{console.tail()}")
         returncode = int(status_file.read_text().strip())
     return GuestRun(returncode, console.text(), wall, console.ready_at, share)
 
 
+def _kill(proc: subprocess.Popen[bytes]) -> None:
+    """The guest's kernel and every process of its session (its guest processes), killed."""
+    try:
+        os.killpg(proc.pid, 9)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
 class _Console:
-    """Collects qemu's serial console output (optionally echoing it) and notes when the guest
+    """Collects the guest's console output (optionally echoing it) and notes when the guest
     reports that it is ready."""
 
     def __init__(self, echo: TextIO | None) -> None:
@@ -650,12 +587,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m tests.vcan_guest [--prepare-only] [--timeout S] [--share DIR] -- CMD ...``"""
     parser = argparse.ArgumentParser(
         prog="python -m tests.vcan_guest",
-        description="Run CMD in a qemu guest with SocketCAN vcan0 up, from the current directory "
+        description="Run CMD in a user-mode Linux guest with SocketCAN vcan0 up, from the current directory "
                     "with the current PATH, VIRTUAL_ENV, PYTHON*, NUMBA*, COFLEX* variables; "
                     "exit with its status.")
     parser.add_argument("--prepare-only", action="store_true",
-                        help="only fetch the kernel and build the initramfs (cached)")
-    parser.add_argument("--timeout", type=float, default=900, help="seconds before qemu is killed")
+                        help="only fetch and unpack the kernel (cached)")
+    parser.add_argument("--timeout", type=float, default=900, help="seconds before the guest is killed")
     parser.add_argument("--share", type=Path,
                         help="host folder the command may write to (same path in the guest)")
     parser.add_argument("--cache-dir", type=Path, help=f"image cache (default {DEFAULT_CACHE_DIR})")
@@ -666,7 +603,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         image = prepare(args.cache_dir)
         if args.prepare_only:
-            print(f"vcan guest image: kernel {image.kernel_version}\n  {image.kernel}\n  {image.initramfs}")
+            print(f"vcan guest image: {KERNEL_PACKAGE} {image.kernel_version}\n  {image.kernel}\n  {image.init}")
             return 0
         if not command:
             parser.error("no command given (after --)")
