@@ -1,13 +1,12 @@
-"""The pytest plugin that runs SocketCAN tests in a qemu guest on hosts without CAN.
+"""The pytest plugin that runs SocketCAN tests in a user-mode Linux guest on hosts without CAN.
 
 Tests marked ``vcan`` need a vcan interface. Where the host has one (or can create one) they
 run here as they are. Otherwise each is replaced by an item of the same id that reports the
-result of that very test run inside a qemu guest with Debian's kernel (tests/vcan_guest.py):
-one guest boot per session runs all the selected ones, beside the host's own tests. With
-pytest-xdist the controller runs the guest and the workers hold its items (they meet in a
-folder of the run's own). The guest runs the kernels compiled for this host's CPU, or generic
-ones compiled for it where the host's CPU is beyond qemu's emulation (or with
-``COFLEX_GUEST_NUMBA=generic``): tests/vcan_warmup.py. Registered by tests/conftest.py.
+result of that very test run inside a guest with Debian's user-mode Linux kernel
+(tests/vcan_guest.py): one guest boot per session runs all the selected ones, beside the host's
+own tests. With pytest-xdist the controller runs the guest and the workers hold its items (they
+meet in a folder of the run's own). The guest runs the kernels compiled on the host
+(tests/vcan_warmup.py). Registered by tests/conftest.py.
 """
 
 from __future__ import annotations
@@ -190,16 +189,6 @@ def _run_guest(config) -> None:
         _write_json(folder / "outcomes.json", {"outcomes": outcomes, "tail": config._coflex_guest_tail})
 
 
-def _beyond_tcg() -> bool:
-    """Whether this host's CPU has instructions that qemu 7's TCG (``-cpu max``) does not
-    emulate and numba's code for it may use (AVX-512, AMX, AVX10)."""
-    try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
-    except (OSError, StopIteration):
-        return True
-    return any(flag.startswith(("avx512", "amx", "avx10")) for flag in flags.split(":", 1)[1].split())
-
-
 def _kernel_files(share: Path) -> set[tuple[str, bytes]]:
     """numba's cache indexes the guest gets: the share's and those the FMUs carry (unpacked
     in the guest); one the guest's run leaves that is none of them is a kernel it compiled."""
@@ -221,14 +210,10 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
     root = Path(__file__).resolve().parent.parent
     share = Path(tempfile.mkdtemp(prefix="coflex-vcan-"))
     references = {"COFLEX_REFERENCE_DIR": str(share / "references")}
-    # the guest loads the kernels compiled for this host's CPU (by then: tests/warm.py), unless
-    # they may use instructions qemu's TCG does not emulate: then the guest's own, compiled
-    # here for a generic x86-64 into a cache of its own, as the guest will find them
-    generic = os.environ.get("COFLEX_GUEST_NUMBA") == "generic" or _beyond_tcg()
-    numba = {"NUMBA_CACHE_DIR": str(share / "numba"), "NUMBA_CPU_NAME": "generic"} if generic else {}
-    # on the host, beside the host's tests: the FMUs, the kernels and the reference paths
+    # on the host, beside the host's tests: the FMUs, the kernels (by then compiled:
+    # tests/warm.py; the guest runs on the host's CPU, so they are its own) and the reference paths
     warmup = subprocess.run([sys.executable, "-m", "tests.vcan_warmup", str(share)], cwd=root,
-                            env={**os.environ, **references, **numba}, capture_output=True, text=True, check=False)
+                            env={**os.environ, **references}, capture_output=True, text=True, check=False)
     if warmup.returncode != 0:
         raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
     env = {
@@ -237,9 +222,6 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
         "XDG_CACHE_HOME": str(share / "cache"),
         "PYTHONDONTWRITEBYTECODE": "1",
         **references,
-        **numba,
-        # the host's CPU key, so that the guest's numba loads the kernels compiled here
-        **json.loads((share / "cpu.json").read_text()),
     }
     if not _wait_for(config._coflex_guest_dir / "boot", config._coflex_guest_cancel):
         return {}

@@ -1,14 +1,16 @@
-"""Tests of the vcan guest runner (tests/vcan_guest.py) that really boot the qemu guest.
+"""Tests of the vcan guest runner (tests/vcan_guest.py) that really boot the user-mode Linux guest.
 
-Each boot costs several seconds to half a minute under TCG, so one boot checks the API (exit
-status 0, environment, a cwd under /tmp, the share, python-can over SocketCAN vcan0) and one
-checks the CLI (a non-zero exit status, the console output, the project as cwd); the timeout
-check kills qemu during boot.
+One boot checks the API (exit status 0, environment, a cwd under /tmp, the share, the host's
+root read-only, python-can over SocketCAN vcan0) and one checks the CLI (a non-zero exit
+status, the console output, the project as cwd); the timeout check kills the guest, every
+process of it included, while its command sleeps.
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -23,6 +25,7 @@ from tests.vcan_guest import GuestImage, GuestRun, GuestTimeout, module_load_ord
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
+ROOT_PROBE = ".vcan-guest-probe"  # a file the guest must not be able to write in the checkout
 
 pytestmark = pytest.mark.slow
 
@@ -43,6 +46,12 @@ GUEST_CHECKS = textwrap.dedent("""
     frame = lambda m: None if m is None else [m.arbitration_id, list(m.data)]
     result["received"], result["own"] = frame(received), frame(own)
     result["beside"] = Path("beside.txt").read_text()
+    result["read_only"] = []
+    for probe in (Path("probe.txt"), Path(sys.argv[2])):  # in the exposed cwd, in the host's root
+        try:
+            probe.write_text("written in the guest")
+        except OSError as error:
+            result["read_only"].append(error.errno)
     Path(sys.argv[1]).write_text(json.dumps(result))
 """)
 
@@ -65,7 +74,8 @@ def api_run(image: GuestImage, tmp_path_factory: pytest.TempPathFactory) -> Gues
     share, cwd = tmp_path_factory.mktemp("share"), tmp_path_factory.mktemp("cwd")
     (cwd / "checks.py").write_text(GUEST_CHECKS)
     (cwd / "beside.txt").write_text("read from the cwd")
-    return run_in_guest([PYTHON, "checks.py", str(share / "result.json")], cwd=cwd,
+    (ROOT / ROOT_PROBE).unlink(missing_ok=True)
+    return run_in_guest([PYTHON, "checks.py", str(share / "result.json"), str(ROOT / ROOT_PROBE)], cwd=cwd,
                         env={"COFLEX_VCAN_GUEST_TEST": "it's a \"$test\" `x`"}, share=share,
                         image=image, timeout=600)
 
@@ -81,6 +91,12 @@ def test_share_environment_and_cwd(api_run: GuestRun) -> None:
     assert result["variable"] == "it's a \"$test\" `x`"
     assert result["share_variable"] == str(api_run.share)
     assert result["home"] == vcan_guest.GUEST_HOME and result["home_writable"]
+
+
+def test_the_hosts_files_are_read_only_in_the_guest(api_run: GuestRun) -> None:
+    result = json.loads((api_run.share / "result.json").read_text())
+    assert result["read_only"] == [errno.EROFS, errno.EROFS]
+    assert not (ROOT / ROOT_PROBE).exists()
 
 
 def test_socketcan_frame_between_two_buses(api_run: GuestRun) -> None:
@@ -100,10 +116,21 @@ def test_cli_passes_non_zero_status_and_output(image: GuestImage) -> None:
 
 
 def test_timeout_kills_the_guest(image: GuestImage, tmp_path: Path) -> None:
+    """A command that outlasts the timeout: the guest's kernel and every process of it (host
+    processes that carry the kernel's command line, with this process's umid) are gone."""
     start = time.monotonic()
-    with pytest.raises(GuestTimeout, match="timed out after 2 s"):
-        run_in_guest(["true"], cwd=ROOT, share=tmp_path, image=image, timeout=2)
-    assert time.monotonic() - start < 30
+    with pytest.raises(GuestTimeout, match="timed out after 5 s"):
+        run_in_guest(["sleep", "600"], cwd=ROOT, share=tmp_path, image=image, timeout=5)
+    assert time.monotonic() - start < 60
+    umid = f"umid=vcan-guest-{os.getpid()}".encode()
+    left = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if umid in cmdline.read_bytes().split(b"\0"):
+                left.append(cmdline.parent.name)
+        except OSError:
+            pass  # a process that ended meanwhile
+    assert left == []
 
 
 def test_cwd_under_the_guests_own_dev_is_refused(tmp_path: Path) -> None:

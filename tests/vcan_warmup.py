@@ -1,26 +1,19 @@
 """Prepare a vcan guest run on the host: build the FMUs into the shared folder, compile every
-numba kernel the guest's processes call (for this host's CPU, as the host's own tests do), make
-the repository's compiled kernels visible where the guest's numba looks for them, write the CPU
-key the guest must claim to load them, and compute the tests' reference paths, which need no
-bus (tests/reference/hil_references.py).
+numba kernel the guest's processes call (as the host's own tests do), make the repository's
+compiled kernels visible where the guest's numba looks for them, and compute the tests' reference
+paths, which need no bus (tests/reference/hil_references.py).
 
-The guest runs under TCG with ``-cpu max``, which emulates every instruction numba's code for
-this host uses (AVX2, FMA, BMI), so kernels compiled here run there unchanged; numba keys its
-cache on the CPU's name and features, so the guest claims this host's (``NUMBA_CPU_NAME``,
-``NUMBA_CPU_FEATURES``, from ``cpu.json``) and loads them instead of compiling for minutes.
-On a host with instructions TCG lacks (AVX-512: tests/guest_plugin.py) the plugin runs this
-with ``NUMBA_CPU_NAME=generic`` and a ``NUMBA_CACHE_DIR`` of the guest's own instead, so the
-kernels compiled here are generic x86-64 ones where the guest looks for them.
-The FMUs carry their own kernels (fmus/build.py), unpacked into the writable share. The
-repository is read-only in the guest, so numba skips its in-tree cache there and looks in its
-user-wide one under ``$XDG_CACHE_HOME/numba``: the repository's cache files are copied there.
+The guest (user-mode Linux) runs its processes on this host's CPU, so numba there keys its cache
+on the same CPU name and features and loads the kernels compiled here. The FMUs carry their own
+kernels (fmus/build.py), unpacked into the writable share. The repository is read-only in the
+guest, so numba skips its in-tree cache there and looks in its user-wide one under
+``$XDG_CACHE_HOME/numba``: the repository's cache files are copied there.
 
 Run: python -m tests.vcan_warmup SHARE (with the host's own environment).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -28,14 +21,6 @@ import threading
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def numba_cpu_key() -> dict[str, str]:
-    """The CPU name and features numba compiles for here, as its cache keys on them."""
-    from numba.core.registry import cpu_target
-
-    _, name, features = cpu_target.target_context.codegen().magic_tuple()
-    return {"NUMBA_CPU_NAME": name, "NUMBA_CPU_FEATURES": features}
 
 
 def copy_repository_kernels(user_cache: Path) -> int:
@@ -83,7 +68,6 @@ def main(share: str) -> None:
     Controller(scenario_config("adaptive")).step(Measurements(out.theta, out.omega, out.strain, out.payload_pose,
                                                               out.payload_rate))
     copy_repository_kernels(share_path / "cache" / "numba")
-    (share_path / "cpu.json").write_text(json.dumps(numba_cpu_key()))
     if os.environ.get("COFLEX_REFERENCE_DIR"):
         write_all(Path(os.environ["COFLEX_REFERENCE_DIR"]))
 
