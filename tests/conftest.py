@@ -1,5 +1,5 @@
 """Shared fixtures (the testbed parameters and a plant), numba's stale caches dropped, its
-kernels compiled once before xdist's workers start (tests/warm.py), and the qemu-guest plugin
+kernels compiled once before xdist's workers start (tests/warm.py), and the vcan-guest plugin
 (tests/guest_plugin.py) registered. Helpers for test modules: tests/helpers.py."""
 
 from __future__ import annotations

@@ -50,10 +50,10 @@ def spatial_cross(nu6) -> np.ndarray:
 @contextlib.contextmanager
 def one_cpu():
     """The calling thread, and the threads it starts meanwhile, on one CPU (the last it may
-    use), as before afterwards. In the qemu guest (TCG)
-    a wake-up across its two vCPUs costs ~0.5 ms: two threads answering each other over
-    SocketCAN take 530 us a round on two vCPUs, 84 us on one; a CiA 402 lockstep cycle hands
-    22 frames between threads, and takes 33 ms there on one vCPU against 89 ms on two."""
+    use), as before afterwards. Where threads answer each other over SocketCAN (a CiA 402
+    lockstep cycle hands 22 frames between them), a wake-up across CPUs is the costliest
+    part: in the qemu guest the tests once ran in, 530 us a round on two vCPUs against 84 us
+    on one. The user-mode Linux guest has one CPU anyway."""
     before = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {max(before)})
     try:

@@ -3,8 +3,8 @@
 variant, and every safety case driven by the emulator's fault injection.
 
 These tests need a vcan interface. Where the kernel has none, ``tests/conftest.py`` runs this
-module inside a qemu guest with Debian's kernel (tests/vcan_guest.py) and reports each test's
-result from there.
+module inside a user-mode Linux guest with Debian's kernel (tests/vcan_guest.py) and reports
+each test's result from there.
 """
 
 from __future__ import annotations

@@ -25,7 +25,9 @@ from tests.vcan_guest import GuestImage, GuestRun, GuestTimeout, module_load_ord
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
-ROOT_PROBE = ".vcan-guest-probe"  # a file the guest must not be able to write in the checkout
+# a file the guest must not be able to write in the host's root: under /usr, which no tmpfs of
+# the guest covers (a checkout may lie under /tmp, which one does)
+ROOT_PROBE = Path("/usr/.coflex-vcan-guest-probe")
 
 pytestmark = pytest.mark.slow
 
@@ -74,8 +76,8 @@ def api_run(image: GuestImage, tmp_path_factory: pytest.TempPathFactory) -> Gues
     share, cwd = tmp_path_factory.mktemp("share"), tmp_path_factory.mktemp("cwd")
     (cwd / "checks.py").write_text(GUEST_CHECKS)
     (cwd / "beside.txt").write_text("read from the cwd")
-    (ROOT / ROOT_PROBE).unlink(missing_ok=True)
-    return run_in_guest([PYTHON, "checks.py", str(share / "result.json"), str(ROOT / ROOT_PROBE)], cwd=cwd,
+    ROOT_PROBE.unlink(missing_ok=True)
+    return run_in_guest([PYTHON, "checks.py", str(share / "result.json"), str(ROOT_PROBE)], cwd=cwd,
                         env={"COFLEX_VCAN_GUEST_TEST": "it's a \"$test\" `x`"}, share=share,
                         image=image, timeout=600)
 
@@ -96,7 +98,7 @@ def test_share_environment_and_cwd(api_run: GuestRun) -> None:
 def test_the_hosts_files_are_read_only_in_the_guest(api_run: GuestRun) -> None:
     result = json.loads((api_run.share / "result.json").read_text())
     assert result["read_only"] == [errno.EROFS, errno.EROFS]
-    assert not (ROOT / ROOT_PROBE).exists()
+    assert not ROOT_PROBE.exists()
 
 
 def test_socketcan_frame_between_two_buses(api_run: GuestRun) -> None:

@@ -1,5 +1,5 @@
 """The HIL tests' reference paths, which need no bus: the bus-rounded direct loops and the
-exact co-simulation. The qemu guest runs the CAN side 20-40x slower than the host, so
+exact co-simulation. The vcan guest is busy with the CAN side beside the host's tests, so
 ``tests.vcan_warmup`` computes these on the host first (``write_all``) and the tests in the
 guest load them from ``$COFLEX_REFERENCE_DIR``; anywhere else :func:`reference` computes them."""
 
