@@ -122,15 +122,21 @@ def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet
                 result, error = failure.result, str(failure)
             finally:
                 simulation.terminate()
-            wall = time.perf_counter() - start
-            result.metadata.update({"scenario": name, "setting": setting, "wall_time_s": wall, "error": error})
+            # the whole run, and its parts: the FMUs' cold start apart from the stepping, which
+            # is what a real-time factor is of
+            times = {"wall_time_s": time.perf_counter() - start,
+                     "initialization_time_s": simulation.times["initialize"],
+                     "cosim_time_s": simulation.times["advance"]}
+            result.metadata.update({"scenario": name, "setting": setting, **times, "error": error})
             result.write(out / setting / name)
             if len(result.table):
                 tables[setting, name] = result.table
                 entry = table_metrics(result.table, settings, completed=error is None)
             else:  # failed before the first communication point (bad parameters)
                 entry = {"completed": False, "simulated_time": 0.0}
-            entry.update({"wall_time_s": wall, "error": error})
+            simulated = float(result.table["time"][-1] - result.table["time"][0]) if len(result.table) else 0.0
+            entry.update({**times, "real_time_factor": simulated / times["cosim_time_s"] if simulated else None,
+                          "error": error})
             summary[setting][name] = entry
             if not quiet and error:
                 print(f"{setting} {name}: {error}")
@@ -143,7 +149,7 @@ def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet
 def summary_table(summary: dict) -> str:
     """Both settings' metrics, one line per scenario."""
     lines = [(f"{'setting':8s} {'scenario':18s} {'RMS pos mm':>10s} {'max pos mm':>10s} {'RMS ori mrad':>12s} "
-              f"{'peak tau':>8s} {'resid. strain':>13s} {'m_hat':>8s}  status")]
+              f"{'peak tau':>8s} {'resid. strain':>13s} {'m_hat':>8s} {'x real time':>11s}  status")]
     for setting, scenarios in summary.items():
         for name, m in scenarios.items():
             if "rms_position_error_mm" not in m:
@@ -155,7 +161,8 @@ def summary_table(summary: dict) -> str:
                       else f"stopped at {m['simulated_time']:.2f} s")
             lines.append(f"{setting:8s} {name:18s} {m['rms_position_error_mm']:10.2f} "
                          f"{m['max_position_error_mm']:10.2f} {m['rms_orientation_error_mrad']:12.2f} "
-                         f"{m['peak_torque_nm']:8.2f} {strain:13.2e} {m['final_a_hat'][0]:8.2f}  {status}")
+                         f"{m['peak_torque_nm']:8.2f} {strain:13.2e} {m['final_a_hat'][0]:8.2f} "
+                         f"{m.get('real_time_factor') or float('nan'):11.1f}  {status}")
     return "\n".join(lines)
 
 

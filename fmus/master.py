@@ -24,6 +24,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -330,6 +331,9 @@ class CoSimulation:
         self._count = 0
         self._instantiated = False
         self._checkpointed = False
+        #: seconds of the last :meth:`run`: ``initialize`` (instantiation, parameters,
+        #: initialization mode: the FMUs' cold start) and ``advance`` (the stepping alone)
+        self.times: dict[str, float] = {"initialize": 0.0, "advance": 0.0}
 
     @property
     def rows(self) -> list[tuple]:
@@ -460,24 +464,31 @@ class CoSimulation:
                 progress.update(1)
 
     def run(self, stop_time: float, progress: bool = False) -> Result:
-        """Initialize (if needed) and run to ``stop_time``; partial results stay on failure."""
+        """Initialize (if needed) and run to ``stop_time``; partial results stay on failure.
+        How long each part took: :attr:`times`."""
+        self.times = {"initialize": 0.0, "advance": 0.0}
+        started = time.perf_counter()
         try:
             if not self._instantiated:
                 self.initialize()
         except CoSimulationError as error:
             error.result = self.result()
             raise
+        finally:
+            self.times["initialize"] = time.perf_counter() - started
         steps = round((stop_time - self.time) / self.step)
         bar = None
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=steps, unit="step", desc="co-simulation", leave=False)
+        started = time.perf_counter()
         try:
             self.advance(steps, bar)
         except CoSimulationError as error:
             error.result = self.result()
             raise
         finally:
+            self.times["advance"] = time.perf_counter() - started
             if bar is not None:
                 bar.close()
         return self.result()

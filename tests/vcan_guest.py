@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import codecs
+import fcntl
 import hashlib
 import os
 import re
@@ -295,10 +296,24 @@ def prepare(cache_dir: Path | None = None, *, kernel_version: str | None = None)
         return image
 
     _check_packages()
+    image_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(image_dir.parent / ".lock", "w") as lock:  # one build at a time (xdist's processes)
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        image = _load_image(image_dir)  # built by the process that held the lock before
+        if image is None:
+            _build(cache, version, image_dir)
+            _prune(cache, version)
+            image = _load_image(image_dir)
+    if image is None:
+        raise GuestError(f"the guest image in {image_dir} is incomplete")
+    return image
+
+
+def _build(cache: Path, version: str, image_dir: Path) -> None:
+    """Fetch, unpack and order the package of ``version`` into ``image_dir``."""
     debs = cache / "debs"
     debs.mkdir(parents=True, exist_ok=True)
     deb = _download_package(version, debs)
-    image_dir.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="build-", dir=image_dir.parent) as tmp:
         staging = Path(tmp) / "image"
         staging.mkdir()
@@ -313,22 +328,15 @@ def prepare(cache_dir: Path | None = None, *, kernel_version: str | None = None)
         (staging / "init").write_text(INIT_SCRIPT)
         (staging / "init").chmod(0o755)
         (staging / "kernel-version").write_text(version + "\n")
-        try:
-            staging.rename(image_dir)
-        except OSError:
-            if _load_image(image_dir) is None:  # not a concurrent build that finished first
-                raise
-    _prune(cache, version)
-    image = _load_image(image_dir)
-    if image is None:
-        raise GuestError(f"the guest image in {image_dir} is incomplete")
-    return image
+        if image_dir.exists():  # an incomplete image (a build that was killed)
+            shutil.rmtree(image_dir)
+        staging.rename(image_dir)
 
 
 def _prune(cache: Path, version: str) -> None:
     """Remove the images and packages of other versions (left by a package update)."""
-    for old in (cache / "images").glob("*"):  # other builds' staging folders are left alone
-        if old.is_dir() and not old.name.startswith((version.replace("+", "_") + "-", "build-")):
+    for old in (cache / "images").glob("*"):
+        if old.is_dir() and not old.name.startswith(version.replace("+", "_") + "-"):
             shutil.rmtree(old, ignore_errors=True)
     for old in (cache / "debs").glob("*.deb"):
         if not old.name.startswith(f"{KERNEL_PACKAGE}_{version}_"):
