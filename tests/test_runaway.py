@@ -93,6 +93,11 @@ def test_coflex_run_reports_a_run_away_run(fmus, tmp_path):
     assert entry["ran_away"]["reason"].endswith("at its 0.3 N m limit for 0.5 s")
     assert json.loads((tmp_path / "metrics.json").read_text())["scenarios"]["fixed"]["status"] == "ran_away"
     assert f"ran away at {entry['ran_away']['time']:.2f} s" in summary_table(summary)
+    # the recorded times: the cold start and the stepping are parts of the whole, and the
+    # real-time factor is of the stepping alone
+    assert 0 < entry["initialization_time_s"] and 0 < entry["cosim_time_s"]
+    assert entry["initialization_time_s"] + entry["cosim_time_s"] <= entry["wall_time_s"]
+    assert entry["real_time_factor"] == pytest.approx(entry["simulated_time"] / entry["cosim_time_s"])
 
 
 def test_the_hil_summary_reports_a_run_away_run(fmus, tmp_path):
