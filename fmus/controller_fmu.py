@@ -16,7 +16,7 @@ from coflex.controller.law import O_A_HAT, O_DESIRED, O_RHO, O_S_MU, O_TAU
 from coflex.controller.trajectory import CircleTrajectory
 from coflex.fmus.slave_rules import SlaveRules
 from coflex.plant.signals import ANGLES, PAYLOAD_POSE, PAYLOAD_RATE, RATES, STRAINS, TORQUES
-from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu import Fmi2Slave, Fmi2Variability
 from pythonfmu.enums import Fmi2Status
 
 # the projection's bounds: the controller's (see controller.config.DEFAULT_ADAPTATION_BOUNDS)
@@ -25,42 +25,42 @@ _DEFAULTS = ControllerConfig()
 # Every run parameter's one default: the command line, coflex run's settings, the sweeps and
 # coflex hil read them here (default()); they come from the controller's configuration.
 PARAMETERS = {
-    # name: (FMI type, default, description)
-    "mode": (String, _DEFAULTS.mode, "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
-    "mu": (Real, _DEFAULTS.mu, "mu-tip rate weight, in [0, 1)"),
-    "load_share": (Real, _DEFAULTS.load_share, "load sharing C1 of arm 1, in (0, 1); C2 = 1 - C1"),
-    "omega_c": (Real, _DEFAULTS.omega_c, "Omega_c (rad/s): Lambda = Omega_c 1, K_d = Omega_c M"),
-    "trajectory_period": (Real, _DEFAULTS.trajectory.period, "T of the circle (s); the motion lasts 5 T"),
-    "sample_period": (Real, _DEFAULTS.sample_period, "controller sample period (s)"),
-    "torque_limit": (Real, _DEFAULTS.torque_limit, "joint torque saturation (N m)"),
-    "ideal_payload_sensor": (Boolean, _DEFAULTS.ideal_payload_sensor, "use the payload pose inputs instead of the estimate"),
-    "modes_per_beam": (Integer, _DEFAULTS.modes_per_beam, "modes per beam of the controller's own modal model"),
+    # name: (default, description); the FMI type is the default's (slave_rules.fmi_type)
+    "mode": (_DEFAULTS.mode, "pd (a_hat = 0), fixed (a_hat = a) or adaptive"),
+    "mu": (_DEFAULTS.mu, "mu-tip rate weight, in [0, 1)"),
+    "load_share": (_DEFAULTS.load_share, "load sharing C1 of arm 1, in (0, 1); C2 = 1 - C1"),
+    "omega_c": (_DEFAULTS.omega_c, "Omega_c (rad/s): Lambda = Omega_c 1, K_d = Omega_c M"),
+    "trajectory_period": (_DEFAULTS.trajectory.period, "T of the circle (s); the motion lasts 5 T"),
+    "sample_period": (_DEFAULTS.sample_period, "controller sample period (s)"),
+    "torque_limit": (_DEFAULTS.torque_limit, "joint torque saturation (N m)"),
+    "ideal_payload_sensor": (_DEFAULTS.ideal_payload_sensor, "use the payload pose inputs instead of the estimate"),
+    "modes_per_beam": (_DEFAULTS.modes_per_beam, "modes per beam of the controller's own modal model"),
     # the FMU's own choice: the compiled law (the configuration's default is the reference)
-    "implementation": (String, "compiled",
+    "implementation": ("compiled",
                        ("compiled (numba, equal to the reference to rounding in a tenth of the time) or python "
                         "(the reference)")),
-    "estimator": (String, _DEFAULTS.estimator, ("payload rate estimator: observer (the sensed pose's Kalman filter) or "
+    "estimator": (_DEFAULTS.estimator, ("payload rate estimator: observer (the sensed pose's Kalman filter) or "
                                        "derivative (joint rates plus the gauges' filtered derivative)")),
-    "observer_bandwidth_hz": (Real, _DEFAULTS.observer_bandwidth_hz, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
-    "freeze_adaptation_when_saturated": (Boolean, _DEFAULTS.freeze_adaptation_when_saturated, "no adaptation step in a sample whose torques saturate"),
-    "adaptation_projection": (Boolean, True, ("project a_hat onto the bounds below each sample (off: the "
+    "observer_bandwidth_hz": (_DEFAULTS.observer_bandwidth_hz, "bandwidth of the observer, Hz (at most a quarter of the sample rate)"),
+    "freeze_adaptation_when_saturated": (_DEFAULTS.freeze_adaptation_when_saturated, "no adaptation step in a sample whose torques saturate"),
+    "adaptation_projection": (True, ("project a_hat onto the bounds below each sample (off: the "
                                               "paper's law unbounded, which drifts at rest under sensor noise)")),
-    **{f"{name}_{end}": (Real, value, (f"{'lower' if end == 'min' else 'upper'} bound of a_hat's {name} "
+    **{f"{name}_{end}": (value, (f"{'lower' if end == 'min' else 'upper'} bound of a_hat's {name} "
                                        "(with adaptation_projection)"))
        for name, bounds in zip(("m", "c_x", "c_y", "j_zz"), PROJECTION_DEFAULTS)
        for end, value in zip(("min", "max"), bounds)},
-    "actuation_delay": (Real, _DEFAULTS.actuation_delay,
+    "actuation_delay": (_DEFAULTS.actuation_delay,
                         (f"actuators' transport delay (s) the law predicts the state over, at most "
                          f"{MAX_PREDICTED_PERIODS} sample periods; 0: the paper's law unchanged")),
-    "prediction_filter_hz": (Real, _DEFAULTS.prediction_filter_hz,
+    "prediction_filter_hz": (_DEFAULTS.prediction_filter_hz,
                              "corner (Hz) of the prediction's low pass of the joints' free acceleration"),
-    "adapt_friction": (Boolean, _DEFAULTS.adapt_friction,
+    "adapt_friction": (_DEFAULTS.adapt_friction,
                        "adapt each joint's Coulomb and viscous friction and feed it forward"),
-    "friction_regressor": (String, _DEFAULTS.friction_regressor,
+    "friction_regressor": (_DEFAULTS.friction_regressor,
                            f"joint rates of the friction regressor: one of {', '.join(FRICTION_REGRESSORS)}"),
-    "friction_velocity": (Real, _DEFAULTS.friction_velocity,
+    "friction_velocity": (_DEFAULTS.friction_velocity,
                           "v_s (rad/s) of the adapted Coulomb law tanh(omega / v_s)"),
-    "friction_adaptation_rate": (Real, _DEFAULTS.friction_adaptation_rate,
+    "friction_adaptation_rate": (_DEFAULTS.friction_adaptation_rate,
                                  ("the friction gain rule's decay rate, in units of Omega_c (0: no friction "
                                   "adaptation)")),
 }
@@ -68,7 +68,7 @@ PARAMETERS = {
 
 def default(name: str):
     """Controller.fmu's default of parameter ``name``: the one every run takes unless told."""
-    return PARAMETERS[name][1]
+    return PARAMETERS[name][0]
 
 
 INPUTS = ANGLES + RATES + STRAINS + PAYLOAD_POSE + PAYLOAD_RATE  # the law's layout (controller.law.I_THETA ...)
@@ -98,11 +98,7 @@ class Controller(SlaveRules, Fmi2Slave):
         self.modelName = "Controller"
         self._init_rules()
         self._start_time = 0.0
-        for name, (kind, default, text) in PARAMETERS.items():
-            setattr(self, name, default)
-            self.register_variable(kind(name, causality=Fmi2Causality.parameter,
-                                        variability=Fmi2Variability.fixed, description=text,
-                                        setter=lambda v, n=name: self._set_parameter(n, v)))
+        self._add_parameters(PARAMETERS)
         self._add_inputs([(s.name, s.description) for s in INPUTS], Fmi2Variability.continuous)
         self._add_outputs([(s.name, s.description) for s in TORQUES] + DIAGNOSTICS, Fmi2Variability.discrete)
 

@@ -22,9 +22,8 @@ from coflex.plant import (
     testbed,
 )
 from coflex.plant import Plant as PlantModel
-from coflex.plant.parameters import PlantParameters
 from coflex.plant.signals import PLANT_OUTPUTS, TORQUES
-from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability
 from pythonfmu.enums import Fmi2Status
 
 
@@ -33,54 +32,58 @@ def _channels(value: float | tuple[float, ...], count: int) -> list[float]:
     return [float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (count,))]
 
 
+# the defaults come from the models' dataclasses: the plant's testbed data, the testbed's
+# sensors and actuators (each switched on by sensor_model / actuator_model)
+PLANT_DEFAULTS = default_parameters()
 SENSOR_DEFAULTS = SensorModel.testbed()
 ACTUATOR_DEFAULTS = ActuatorModel.testbed()
 
 PARAMETERS = {
-    # name: (FMI type, default, description)
-    "modes_per_beam": (Integer, PlantParameters.modes_per_beam, "assumed modes per beam (0 = rigid, up to 8)"),
-    "damping_ratio": (Real, 0.01, "modal damping ratio of every beam mode"),
-    "bending_stiffness_scale": (Real, 1.0, "factor on every beam's EI (39.3 N m^2)"),
-    "payload_mass_scale": (Real, 1.0, "factor on the payload's m, c and J"),
-    "rtol": (Real, 1e-6, "relative tolerance of the plant's integrator"),
-    "exponential_step": (Boolean, PlantParameters.exponential_step,
+    # name: (default, description); the FMI type is the default's (slave_rules.fmi_type)
+    "modes_per_beam": (PLANT_DEFAULTS.modes_per_beam, "assumed modes per beam (0 = rigid, up to 8)"),
+    "damping_ratio": (PLANT_DEFAULTS.damping_ratio, "modal damping ratio of every beam mode"),
+    "bending_stiffness_scale": (1.0, "factor on every beam's EI (39.3 N m^2)"),
+    "payload_mass_scale": (1.0, "factor on the payload's m, c and J"),
+    "rtol": (PLANT_DEFAULTS.rtol, "relative tolerance of the plant's integrator"),
+    "exponential_step": (PLANT_DEFAULTS.exponential_step,
                          "the integrator tries each step as one exponential step first (false: Rosenbrock-W alone)"),
-    "initial_payload_x": (Real, -0.3, "initial payload pose x (m)"),
-    "initial_payload_y": (Real, 0.9, "initial payload pose y (m)"),
-    "initial_payload_phi": (Real, 0.0, "initial payload pose phi (rad)"),
+    "initial_payload_x": (PLANT_DEFAULTS.initial_payload_pose[0], "initial payload pose x (m)"),
+    "initial_payload_y": (PLANT_DEFAULTS.initial_payload_pose[1], "initial payload pose y (m)"),
+    "initial_payload_phi": (PLANT_DEFAULTS.initial_payload_pose[2], "initial payload pose phi (rad)"),
     # the sensor model (plant.sensors): off, the paper's exact signals; on, the testbed's
-    "sensor_model": (Boolean, False, ("true: the encoders, joint rates and gauges report as the testbed's (the "
+    "sensor_model": (False, ("true: the encoders, joint rates and gauges report as the testbed's (the "
                                       "sensor parameters below) and torques apply at torque_resolution; false: "
                                       "exact signals")),
-    "encoder_counts_per_rev": (Integer, SENSOR_DEFAULTS.encoder_counts_per_rev,
+    "encoder_counts_per_rev": (SENSOR_DEFAULTS.encoder_counts_per_rev,
                                "encoder counts per revolution (0: exact angles)"),
-    "rate_resolution": (Real, SENSOR_DEFAULTS.rate_resolution, "joint-rate resolution, rad/s (0: exact)"),
-    **{f"rate_noise_rms_{j}": (Real, rms, f"white noise on omega_{j} per sample, rad/s RMS")
+    "rate_resolution": (SENSOR_DEFAULTS.rate_resolution, "joint-rate resolution, rad/s (0: exact)"),
+    **{f"rate_noise_rms_{j}": (rms, f"white noise on omega_{j} per sample, rad/s RMS")
        for j, rms in enumerate(_channels(SENSOR_DEFAULTS.rate_noise_rms, 6), start=1)},
-    **{f"strain_noise_rms_{g}": (Real, rms, f"white noise on strain_{g} per sample, RMS")
+    **{f"strain_noise_rms_{g}": (rms, f"white noise on strain_{g} per sample, RMS")
        for g, rms in enumerate(_channels(SENSOR_DEFAULTS.strain_noise_rms, 8), start=1)},
-    **{f"strain_offset_{g}": (Real, 0.0, f"offset added to strain_{g}") for g in range(1, 9)},
-    "strain_resolution": (Real, SENSOR_DEFAULTS.strain_resolution, "gauge resolution (0: exact)"),
-    "torque_resolution": (Real, SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
-    "sensor_seed": (Integer, SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
-    "sensor_sample_period": (Real, testbed.CONTROL_PERIOD, "the noise's sample: output at time t is sample round(t / this), s"),
+    **{f"strain_offset_{g}": (offset, f"offset added to strain_{g}")
+       for g, offset in enumerate(_channels(SENSOR_DEFAULTS.strain_offset, 8), start=1)},
+    "strain_resolution": (SENSOR_DEFAULTS.strain_resolution, "gauge resolution (0: exact)"),
+    "torque_resolution": (SENSOR_DEFAULTS.torque_resolution, "resolution of the applied torques, N m (0: exact)"),
+    "sensor_seed": (SENSOR_DEFAULTS.seed, "seed of the sensor noise"),
+    "sensor_sample_period": (testbed.CONTROL_PERIOD, "the noise's sample: output at time t is sample round(t / this), s"),
     # the actuator model (plant.actuators): off, the paper's ideal actuators; on, the testbed's
-    "actuator_model": (Boolean, False, ("true: the torques act through the actuator parameters below (delay, "
+    "actuator_model": (False, ("true: the torques act through the actuator parameters below (delay, "
                                         "joint friction, torque-constant errors); false: ideal actuators")),
-    "actuation_delay": (Real, ACTUATOR_DEFAULTS.delay,
+    "actuation_delay": (ACTUATOR_DEFAULTS.delay,
                         "from the torques' sample to the instant they act, s (the inputs at t act from t + this)"),
-    "coulomb_friction": (Real, float(ACTUATOR_DEFAULTS.coulomb[0]), "Coulomb friction of every joint, N m"),
-    "viscous_friction": (Real, float(ACTUATOR_DEFAULTS.viscous[0]), "viscous friction of every joint, N m s/rad"),
-    "friction_velocity": (Real, ACTUATOR_DEFAULTS.friction_velocity,
+    "coulomb_friction": (float(ACTUATOR_DEFAULTS.coulomb[0]), "Coulomb friction of every joint, N m"),
+    "viscous_friction": (float(ACTUATOR_DEFAULTS.viscous[0]), "viscous friction of every joint, N m s/rad"),
+    "friction_velocity": (ACTUATOR_DEFAULTS.friction_velocity,
                           "the Coulomb law's smoothing rate: tanh(omega / this), rad/s"),
-    **{f"torque_constant_error_{j}": (Real, 0.0, f"joint {j}'s drive applies (1 + this) x tau_{j}")
-       for j in range(1, 7)},
+    **{f"torque_constant_error_{j}": (error, f"joint {j}'s drive applies (1 + this) x tau_{j}")
+       for j, error in enumerate(_channels(ACTUATOR_DEFAULTS.torque_constant_error, 6), start=1)},
 }
 
 
 def default(name: str):
     """Plant.fmu's default of parameter ``name``: the one every run takes unless told."""
-    return PARAMETERS[name][1]
+    return PARAMETERS[name][0]
 
 
 ACTUATOR_PARAMETERS = {"actuation_delay": "delay", "coulomb_friction": "coulomb_friction",
@@ -116,11 +119,7 @@ class Plant(SlaveRules, Fmi2Slave):
         self.modelName = "Plant"
         self._init_rules()
         self._failed = False
-        for name, (kind, default, text) in PARAMETERS.items():
-            setattr(self, name, default)
-            self.register_variable(kind(name, causality=Fmi2Causality.parameter,
-                                        variability=Fmi2Variability.fixed, description=text,
-                                        setter=lambda v, n=name: self._set_parameter(n, v)))
+        self._add_parameters(PARAMETERS)
         self._sensors: Sensors | None = None
         self._add_inputs([(s.name, s.description) for s in TORQUES], Fmi2Variability.continuous)
         self._add_outputs([(s.name, s.description) for s in PLANT_OUTPUTS] + list(EXTRA_OUTPUTS),

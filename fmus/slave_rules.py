@@ -7,16 +7,26 @@ still sees each facade as a direct ``Fmi2Slave`` class. Bundled into both FMUs.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Real
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Status
 
 if TYPE_CHECKING:  # the facades' other base, which the mixin's methods call
     from pythonfmu import Fmi2Slave as _Slave
 else:
     _Slave = object
+
+
+def fmi_type(value: Any) -> type:
+    """The FMI 2.0 type of a parameter whose default is ``value``: a parameter's type is its
+    default's, which comes from the model's dataclass field (bool, int, float or str)."""
+    for python, fmi in ((bool, Boolean), (int, Integer), (float, Real), (str, String)):
+        if isinstance(value, python):
+            return fmi
+    raise TypeError(f"default {value!r} ({type(value).__name__}): an FMU parameter is a bool, int, float or str")
 
 
 class SlaveRules(_Slave):
@@ -47,6 +57,16 @@ class SlaveRules(_Slave):
     def _build(self):
         """The model the facade wraps, built from its parameters on first use (each facade's own)."""
         raise NotImplementedError
+
+    # -- parameters ----------------------------------------------------------------------
+    def _add_parameters(self, table: Mapping[str, tuple[Any, str]]) -> None:
+        """Fixed parameters ``name: (default, description)``, each of the FMI type of its
+        default (:func:`fmi_type`), set through :meth:`_set_parameter`."""
+        for name, (default, text) in table.items():
+            setattr(self, name, default)
+            self.register_variable(fmi_type(default)(name, causality=Fmi2Causality.parameter,
+                                                     variability=Fmi2Variability.fixed, description=text,
+                                                     setter=lambda v, n=name: self._set_parameter(n, v)))
 
     # -- Real inputs and outputs --------------------------------------------------------
     def _add_inputs(self, variables, variability) -> None:

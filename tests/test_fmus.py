@@ -48,6 +48,50 @@ def test_fmus_pass_fmpy_validation_with_complete_model_structure(fmus, name):
     assert units.get("tau_1") == "N.m" and units.get("theta_1", "rad") == "rad"
 
 
+def _start_value(variable):
+    """A parameter's start value as fmpy reads it from modelDescription.xml, in Python's type."""
+    return {"Real": float, "Integer": int, "Boolean": lambda s: s == "true", "String": str}[variable.type](variable.start)
+
+
+def test_the_fmus_parameters_start_at_the_models_defaults(fmus):
+    """One registry: every parameter that stands for a field of the models' dataclasses (the
+    plant's testbed data, the testbed's sensors and actuators, the controller's configuration)
+    starts at that field's default, with the FMI type of its Python type, as fmpy reads the
+    built FMUs; a default changed in plant/ or controller/ changes the FMUs with it."""
+    from coflex.controller import ControllerConfig
+    from coflex.plant import SensorModel, default_parameters
+
+    plant, sensors, actuators, config = (default_parameters(), SensorModel.testbed(), ActuatorModel.testbed(),
+                                         ControllerConfig())
+    expected = {
+        "Plant": {
+            **{name: getattr(plant, name) for name in ("modes_per_beam", "damping_ratio", "rtol", "exponential_step")},
+            **dict(zip(("initial_payload_x", "initial_payload_y", "initial_payload_phi"), plant.initial_payload_pose)),
+            **{name: getattr(sensors, name) for name in ("encoder_counts_per_rev", "rate_resolution",
+                                                         "strain_resolution", "torque_resolution")},
+            "sensor_seed": sensors.seed, "actuation_delay": actuators.delay,
+            "coulomb_friction": float(actuators.coulomb[0]), "viscous_friction": float(actuators.viscous[0]),
+            "friction_velocity": actuators.friction_velocity,
+        },
+        "Controller": {
+            **{name: getattr(config, name) for name in (
+                "mode", "mu", "load_share", "omega_c", "sample_period", "torque_limit", "ideal_payload_sensor",
+                "modes_per_beam", "estimator", "observer_bandwidth_hz", "freeze_adaptation_when_saturated",
+                "actuation_delay", "prediction_filter_hz", "adapt_friction", "friction_regressor",
+                "friction_velocity", "friction_adaptation_rate")},
+            "trajectory_period": config.trajectory.period,
+        },
+    }
+    types = ((bool, "Boolean"), (int, "Integer"), (float, "Real"), (str, "String"))
+    for name, defaults in expected.items():
+        variables = {v.name: v for v in read_model_description(str(fmus[name])).modelVariables}
+        for parameter, value in defaults.items():
+            variable = variables[parameter]
+            kind = next(fmi for python, fmi in types if isinstance(value, python))
+            assert (variable.causality, variable.type) == ("parameter", kind), (name, parameter)
+            assert _start_value(variable) == value, (name, parameter, variable.start, value)
+
+
 def test_bundled_sources_live_under_names_of_their_own(fmus):
     names = {}
     for name, path in fmus.items():
