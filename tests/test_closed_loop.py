@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from coflex.controller import Controller, ControllerConfig, Measurements
 from coflex.controller.trajectory import DesiredState
-from coflex.plant import ActuatorModel, Plant, default_parameters
+from coflex.plant import Plant, default_parameters
 
 from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
 from tests.helpers import spatial_cross, spatial_mass_matrix
@@ -197,29 +197,6 @@ def test_the_sensed_loop_completes_and_tracks_like_the_ideal_sensor(ideal_and_se
     assert ideal.error is None and sensed.error is None, sensed.error
     expected = ideal.metrics()["rms_position_error_mm"]
     assert sensed.metrics()["rms_position_error_mm"] == pytest.approx(expected, rel=0.25 if name != "fixed" else 0.1)
-
-
-def _testbed_run(name_seed):
-    name, seed = name_seed
-    # the sensors' part alone: ideal actuators and the paper's law, which predicts no delay
-    result = run_scenario(name, "testbed", seed=seed, actuators=ActuatorModel.ideal(), actuation_delay=0.0)
-    return result.error, result.metrics()["rms_position_error_mm"]
-
-
-@pytest.mark.slow
-def test_the_testbed_setting_completes_for_ten_noise_seeds(ideal_and_sensed):
-    """With testbed.md's sensor imperfections (encoder counts, rate resolution, 1 microstrain
-    of gauge noise, torque resolution), ten seeds each: every run completes within 25 % of the
-    RMS error without them."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    jobs = [(name, seed) for name in TRACKING for seed in range(10)]
-    with ProcessPoolExecutor(max_workers=2) as pool:
-        outcomes = dict(zip(jobs, pool.map(_testbed_run, jobs)))
-    for (name, seed), (error, rms) in outcomes.items():
-        noiseless = ideal_and_sensed[name]["sensed"].metrics()["rms_position_error_mm"]
-        assert error is None, (name, seed, error)
-        assert rms == pytest.approx(noiseless, rel=0.25), (name, seed)
 
 
 @pytest.mark.slow

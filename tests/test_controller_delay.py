@@ -14,7 +14,7 @@ from coflex.fmus.build import build_fmus
 from coflex.fmus.master import CoSimulation
 from coflex.plant import ActuatorModel, Plant, default_parameters
 
-from coflex.closed_loop import run_closed_loop, run_scenario, scenario_config
+from coflex.closed_loop import run_closed_loop, scenario_config
 from tests.helpers import DEFORMED, both_implementations, closed_loop_outputs
 from tests.test_controller import assert_same_outputs
 
@@ -167,14 +167,3 @@ def test_the_fmus_with_both_options_equal_the_direct_loop_and_restore_their_stat
     assert np.abs(paper.payload_pose - direct.payload_pose).max() > 1e-5  # the options acted
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["adaptive", "adaptive_c1_0.25"])
-def test_two_periods_of_delay_compensated_track_within_a_quarter_of_the_undelayed_run(scenario):
-    """The goal: the plant's torques acting 2 sample periods (4 ms) after their sample, the
-    controller told so; in the testbed setting (sensed loop, testbed.md's sensor imperfections),
-    one noise seed (the RMS error's spread over seeds 0..9 is below 0.01 mm)."""
-    undelayed = run_scenario(scenario, "testbed", seed=0, actuators=ActuatorModel()).metrics()
-    compensated = run_scenario(scenario, "testbed", seed=0, actuators=ActuatorModel(delay=0.004),
-                               actuation_delay=0.004).metrics()
-    assert undelayed["status"] == compensated["status"] == "completed"
-    assert compensated["rms_position_error_mm"] <= 1.25 * undelayed["rms_position_error_mm"]

@@ -127,23 +127,11 @@ def test_controller_fmu_takes_the_friction_parameters_with_the_configurations_de
     assert tuple(getattr(config, name) for name in names) == (True, "reference", 2e-3, 2.0)
 
 
-# The goals, in the testbed setting with one noise seed: over seeds 0..9 the RMS error's spread
-# is 0.01 mm (frictionless), 0.02 mm (0.2 N m) and 0.18 mm (0.5 N m), m_hat's 0.6, 2 and 4 kg,
-# all far inside the bounds asserted.
+# The goals themselves, over ten noise seeds: tests/test_ten_seeds.py. Here, with one seed,
+# that they discriminate.
 @pytest.fixture(scope="module")
 def frictionless():
     return run_scenario("adaptive", "testbed", seed=0, actuators=ActuatorModel()).metrics()
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("coulomb, tolerance", [(0.2, 0.25), (0.5, 0.5)])
-def test_adapted_friction_tracks_and_estimates_m_as_on_frictionless_joints(frictionless, coulomb, tolerance):
-    joints = ActuatorModel(coulomb_friction=coulomb, viscous_friction=0.01)
-    adapted = run_scenario("adaptive", "testbed", seed=0, actuators=joints, adapt_friction=True).metrics()
-    assert frictionless["status"] == adapted["status"] == "completed"
-    assert adapted["rms_position_error_mm"] <= (1 + tolerance) * frictionless["rms_position_error_mm"]
-    m_free, m_adapted = frictionless["final_a_hat"][0], adapted["final_a_hat"][0]
-    assert abs(m_adapted - m_free) <= tolerance * m_free
 
 
 @pytest.mark.slow

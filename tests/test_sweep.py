@@ -123,7 +123,7 @@ def test_defaults_follow_coflex_run_and_the_fmus():
     for name, p in PARAMETERS.items():
         table = {"Plant": plant_fmu.PARAMETERS, "Controller": controller_fmu.PARAMETERS}.get(p.target)
         if table is not None and p.default is not None:
-            default = run_defaults[p.target].get(p.fmu_name, table[p.fmu_name][1])
+            default = run_defaults[p.target].get(p.fmu_name, table[p.fmu_name][0])
             assert p.default == default, name
 
 
@@ -438,7 +438,7 @@ def test_the_command_lines_take_every_default_from_the_fmus_parameter_tables():
         assert value == controller_fmu.default(name), name
     changed = subprocess.run([sys.executable, "-c", """
 from coflex.fmus import controller_fmu as c
-c.PARAMETERS["mu"] = (c.Real, 0.7, "changed")
+c.PARAMETERS["mu"] = (0.7, "changed")
 from coflex.cli import build_parser
 from coflex.run import RunSettings
 from coflex.sweep.parameters import PARAMETERS
