@@ -208,7 +208,7 @@ def test_the_default_bounds_keep_a_long_hold_still_under_the_testbeds_noise():
     (unbounded it is 0.3 m off by then)."""
     from coflex.controller.config import MAX_ADAPTED_MASS
 
-    result = run_scenario("adaptive", "testbed", stop_time=150.0)
+    result = run_scenario("adaptive", "testbed", stop_time=150.0, implementation="compiled")  # its projection too
     assert result.error is None, result.error
     last = result.time >= 145.0
     error = np.hypot(*(result.payload_pose[last, :2] - result.desired_pose[last, :2]).T)
