@@ -1059,7 +1059,8 @@ def delay_figure(path, scenarios=("pd", "fixed", "adaptive", "adaptive_c1_0.25")
                  max_delay: float = 0.012, along_motion: bool = False, progress=None) -> dict:
     """The figure of docs/stability.md: each scenario's loop at rest against the delay in each
     setting (paper: the true payload pose fed back; testbed: the pose estimated; both with
-    exact signals and no friction at rest), the margins at rest marked, and with
+    exact signals and no friction at rest, and the paper's law, which predicts no delay, as
+    ``coflex stability`` analyses it), the margins at rest marked, and with
     ``along_motion`` the margins along the motion too (:func:`delay_margin_along_motion`, in
     the testbed setting with its sensors' noise; a run per delay tried, minutes per scenario).
     Returns the margins, label -> {"at rest": DelayMargin, "along the motion": DelayMargin}."""
@@ -1068,7 +1069,7 @@ def delay_figure(path, scenarios=("pd", "fixed", "adaptive", "adaptive_c1_0.25")
     curves, motion, margins, styles = {}, {}, {}, {}
     for setting in settings:
         for k, name in enumerate(scenarios):
-            config = scenario_config(name, **SETTINGS[setting]["controller"])
+            config = scenario_config(name, ideal_payload_sensor=SETTINGS[setting]["controller"]["ideal_payload_sensor"])
             label = f"{name}, {setting}"
             styles[label] = {"color": f"C{k}", "linestyle": "-" if setting == settings[0] else "--"}
             delays = np.linspace(0.0, max_delay, round(max_delay / (0.125 * config.sample_period)) + 1)
