@@ -437,8 +437,8 @@ _VARIABLE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
 def _command_script(command: Sequence[str], cwd: Path, env: Mapping[str, str]) -> str:
-    """The shell script the guest runs in the chroot: the exact environment, cwd, command."""
-    lines = ["# written by tests/vcan_guest.py: run inside the guest's chroot with an empty env"]
+    """The shell script the guest runs: the exact environment, cwd, command."""
+    lines = ["# written by tests/vcan_guest.py: run inside the guest with an empty env"]
     for key, value in env.items():
         if not _VARIABLE_NAME.fullmatch(key):
             raise ValueError(f"environment variable name {key!r} cannot be passed into the guest")
@@ -475,7 +475,7 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
     """Boot the guest, run ``command`` in ``cwd`` with vcan0 up, and return its exit status.
 
     The command sees the host's root read-only, tmpfs at /tmp, /run, /var/tmp, /dev/shm (and
-    HOME=/tmp/home unless ``env`` sets HOME) with its cwd and virtualenv bound back in where
+    HOME=/tmp/home unless ``env`` sets HOME) with its cwd and virtualenv mounted back in where
     they lie under these, and ``share`` (default: a fresh temp dir, kept and returned as
     ``GuestRun.share``; also in $VCAN_GUEST_SHARE) writable at its own path.
     It gets exactly ``env`` plus PATH, HOME and VCAN_GUEST_SHARE when ``env`` lacks them.
