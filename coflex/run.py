@@ -134,7 +134,7 @@ def run_scenarios(fmus: dict[str, Path], out: Path, settings: RunSettings, quiet
                 entry = table_metrics(result.table, settings, completed=error is None)
             else:  # failed before the first communication point (bad parameters)
                 entry = {"completed": False, "simulated_time": 0.0}
-            simulated = float(result.table["time"][-1] - result.table["time"][0]) if len(result.table) else 0.0
+            simulated = entry["simulated_time"]
             entry.update({**times, "real_time_factor": simulated / times["cosim_time_s"] if simulated else None,
                           "error": error})
             summary[setting][name] = entry

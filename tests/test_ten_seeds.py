@@ -29,8 +29,8 @@ FRICTION_GOALS = {0.2: 0.25, 0.5: 0.5}  # Coulomb friction (N m) per joint: the 
 VISCOUS = 0.01  # N m s/rad, with either
 
 
-def _runs() -> list[tuple]:
-    """Every run the goals need, by key: ``("noiseless", scenario)``, ``("sensors", scenario,
+def _jobs() -> list[tuple]:
+    """Every run the goals need, each named by its key: ``("noiseless", scenario)``, ``("sensors", scenario,
     seed)`` (the sensors alone: ideal actuators, the paper's law), ``("delay", scenario, seed)``
     and ``("friction", coulomb, seed)``."""
     jobs = [("noiseless", name) for name in TRACKING]
@@ -61,7 +61,7 @@ def _run(job: tuple) -> tuple:
 
 @pytest.fixture(scope="module")
 def runs() -> dict[tuple, tuple]:
-    jobs = _runs()
+    jobs = _jobs()
     with ProcessPoolExecutor(max_workers=2) as pool:
         return dict(zip(jobs, pool.map(_run, jobs)))
 

@@ -549,11 +549,14 @@ def run_in_guest(command: Sequence[str], *, cwd: Path, env: Mapping[str, str] | 
 
 
 def _kill(proc: subprocess.Popen[bytes]) -> None:
-    """The guest's kernel and every process of its session (its guest processes), killed."""
-    try:
-        os.killpg(proc.pid, 9)
-    except ProcessLookupError:
-        pass
+    """The guest's kernel and every process of its session (its guest processes), killed while
+    the kernel is not yet reaped (so that its process group's id cannot be anyone else's); a
+    kernel that ended by itself has ended its processes."""
+    if proc.returncode is None:
+        try:
+            os.killpg(proc.pid, 9)
+        except ProcessLookupError:
+            pass
     proc.wait()
 
 
