@@ -4,17 +4,20 @@ kernels compiled once before xdist's workers start (tests/warm.py), and the vcan
 
 from __future__ import annotations
 
+import os
+
 import pytest
 from coflex.plant import Plant, default_parameters
+
+from tests import guest_plugin
 
 
 def pytest_configure(config):
     if not hasattr(config, "workerinput"):  # once per run: xdist's controller, before its workers
-        _drop_stale_numba_caches()
+        if not os.environ.get(guest_plugin.GUEST_ENV):  # the guest sees the host's tree read-only
+            _drop_stale_numba_caches()
         if (config.getoption("numprocesses", None) or 0) > 1 and not config.option.collectonly:
             _warm_kernels(config)
-    from tests import guest_plugin
-
     config.pluginmanager.register(guest_plugin, "coflex-vcan-guest")
 
 

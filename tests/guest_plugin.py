@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-_GUEST_ENV = "COFLEX_IN_GUEST"
+GUEST_ENV = "COFLEX_IN_GUEST"
 # the run's folder shared by the process that runs the guest (the session's, or xdist's
 # controller) and the processes that hold its items (the same one, or xdist's workers):
 # ids.json (the tests to run, written at collection), boot (a test that is not a wall-clock
@@ -44,7 +44,7 @@ def _write_json(path: Path, data) -> None:
 
 
 def pytest_configure(config):
-    if not hasattr(config, "workerinput") and not os.environ.get(_GUEST_ENV):
+    if not hasattr(config, "workerinput") and not os.environ.get(GUEST_ENV):
         config._coflex_guest_dir = Path(tempfile.mkdtemp(prefix="coflex-guest-run-"))
 
 
@@ -217,7 +217,7 @@ def _run_guest_tests(config, ids: list[str]) -> dict:
     if warmup.returncode != 0:
         raise RuntimeError(f"tests.vcan_warmup failed (exit status {warmup.returncode}):\n{warmup.stderr[-4000:]}")
     env = {
-        _GUEST_ENV: "1",
+        GUEST_ENV: "1",
         "COFLEX_FMU_DIR": str(share / "fmus"),
         "XDG_CACHE_HOME": str(share / "cache"),
         "PYTHONDONTWRITEBYTECODE": "1",
