@@ -13,6 +13,13 @@
    the run's recorded torques, the controller alone (its compiled law) on the run's recorded
    inputs, and the rest (master, FMI calls, the FMUs' runtime and facades).
 
+4. Where the ``exudyn`` package is installed (``pip install exudyn``): an independent Exudyn
+   model of the same chain (tests/reference/exudyn_chain.py: geometrically exact beam elements,
+   revolute joints closing the loop, written from testbed.md alone) on the same 2 s of the cos
+   profile beside Plant.fmu, both undamped (their damping laws differ): both real-time factors,
+   their ratio (goal: Plant.fmu >= 10x Exudyn) and the largest distance between their payload
+   positions. Exudyn at 0.4 ms steps (converged to 1e-8 m) and at 2 ms (one per period).
+
 "before" is the same plant with ``exponential_step`` off (Plant.fmu's parameter): the
 Rosenbrock-W method alone, the integrator before issue 26. Repeats alternate between all
 measurements, so that all see the same machine load; the figures are medians (ranges beside).
@@ -24,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -48,7 +56,7 @@ def plant_alone(torques: np.ndarray, exponential: bool = True, actuators=None) -
     return time.perf_counter() - start
 
 
-def plant_fmu(unzipdir: Path, torques: np.ndarray, exponential: bool = True) -> float:
+def plant_fmu(unzipdir: Path, torques: np.ndarray, exponential: bool = True, damping_ratio: float | None = None) -> float:
     """Wall time of Plant.fmu from fmpy's FMU2Slave on ``torques``: set, doStep, get every output."""
     from fmpy import read_model_description
     from fmpy.fmi2 import FMU2Slave
@@ -60,6 +68,8 @@ def plant_fmu(unzipdir: Path, torques: np.ndarray, exponential: bool = True) -> 
     slave.instantiate()
     slave.setupExperiment(startTime=0.0)
     slave.setBoolean([variables["exponential_step"].valueReference], [exponential])
+    if damping_ratio is not None:
+        slave.setReal([variables["damping_ratio"].valueReference], [damping_ratio])
     slave.enterInitializationMode()
     slave.exitInitializationMode()
     refs = [variables[f"tau_{n}"].valueReference for n in range(1, 7)]
@@ -90,6 +100,37 @@ def cosimulation(fmus, cache: Path, setting: str, exponential: bool = True) -> t
     wall = time.perf_counter() - start
     simulation.terminate()
     return wall, table
+
+
+EXUDYN_DURATION = 2.0  # s: the side-by-side run of issue 26
+
+
+def exudyn_model():
+    """tests/reference/exudyn_chain.py where the exudyn package is installed, else None."""
+    try:
+        import exudyn  # noqa: F401
+    except ImportError:
+        return None
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from tests.reference import exudyn_chain
+
+    return exudyn_chain
+
+
+def payload_difference(reference: dict) -> float:
+    """The largest distance (m) between the plant's payload position and the Exudyn model's
+    over the side-by-side run, sampled every period."""
+    from coflex.plant import Plant, default_parameters
+
+    plant = Plant(default_parameters(damping_ratio=0.0))
+    profile = AMPLITUDE * np.cos(2 * np.pi * FREQUENCY * (np.arange(round(EXUDYN_DURATION / STEP)) * STEP)[:, None])
+    poses = [plant.outputs().payload_pose.copy()]
+    for tau in profile:
+        plant.step(STEP, tau)
+        poses.append(plant.outputs().payload_pose.copy())
+    theirs = np.asarray(reference["payload_pose"])
+    count = min(len(poses), len(theirs))
+    return float(np.max(np.hypot(*(np.array(poses[:count])[:, :2] - theirs[:count, :2]).T)))
 
 
 def controller_alone(inputs: np.ndarray) -> float:
@@ -127,6 +168,9 @@ def main() -> None:
         cosimulation(fmus, cache, setting)
     print(f"build, first load and compilation: {time.perf_counter() - start:.1f} s")
 
+    exudyn = exudyn_model()
+    exudyn_steps = round(EXUDYN_DURATION / STEP)
+    references: dict[int, dict] = {}
     versions = {"after": True, "before": False}
     walls: dict[str, list[float]] = {}
     for _ in range(args.repeats):
@@ -145,6 +189,14 @@ def main() -> None:
         inputs = np.ascontiguousarray(np.column_stack([paper_table[n] for n in names])[:-1])
         walls.setdefault("plant_recorded", []).append(plant_alone(torques))
         walls.setdefault("controller", []).append(controller_alone(inputs))
+        if exudyn is not None:
+            walls.setdefault("exudyn plant_fmu", []).append(plant_fmu(unzipdir, profile[:exudyn_steps],
+                                                                      damping_ratio=0.0))
+            for per_period in (5, 1):
+                reference = exudyn.simulate(EXUDYN_DURATION, STEP, phase="cos", damping_ratio=0.0,
+                                            steps_per_period=per_period)
+                walls.setdefault(f"exudyn {per_period}", []).append(reference["wall_time_s"])
+                references[per_period] = reference
 
     steps = round(DURATION / DT)
     scenario_steps = round(SCENARIO / STEP)
@@ -166,6 +218,18 @@ def main() -> None:
     for version in versions:
         ratio = median[f"testbed {version}"] / median[f"paper {version}"]
         print(f"  testbed / paper time, {version}: {ratio:.2f}" + ("   goal <= 1.20" if version == "after" else ""))
+    if exudyn is None:
+        print("Exudyn: not installed (pip install exudyn), the side-by-side with it left out")
+    else:
+        print(f"Plant.fmu beside an independent Exudyn model of the chain ({EXUDYN_DURATION:g} s of the cos profile):")
+        print(_line("Plant.fmu from fmpy (set, doStep, get all)", walls["exudyn plant_fmu"], EXUDYN_DURATION,
+                    exudyn_steps))
+        for per_period, reference in references.items():
+            name = f"exudyn {per_period}"
+            print(_line(f"Exudyn, {STEP / per_period * 1e3:g} ms steps (time integration alone)", walls[name],
+                        EXUDYN_DURATION, exudyn_steps))
+            print(f"    Plant.fmu / Exudyn speed: x{median[name] / median['exudyn plant_fmu']:.1f}   goal >= 10"
+                  f"   largest distance of the payload positions {payload_difference(reference):.1e} m")
     paper = median["paper after"]
     parts = {"the plant alone on the run's torques": median["plant_recorded"],
              "the compiled law alone on the run's inputs": median["controller"]}
