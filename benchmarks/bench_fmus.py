@@ -117,20 +117,17 @@ def exudyn_model():
     return exudyn_chain
 
 
-def payload_difference(reference: dict) -> float:
-    """The largest distance (m) between the plant's payload position and the Exudyn model's
-    over the side-by-side run, sampled every period."""
+def payload_positions(torques: np.ndarray) -> np.ndarray:
+    """The undamped plant's payload position (x, y) at every period of ``torques``, the start
+    included: what the Exudyn model's positions are compared with."""
     from coflex.plant import Plant, default_parameters
 
     plant = Plant(default_parameters(damping_ratio=0.0))
-    profile = AMPLITUDE * np.cos(2 * np.pi * FREQUENCY * (np.arange(round(EXUDYN_DURATION / STEP)) * STEP)[:, None])
-    poses = [plant.outputs().payload_pose.copy()]
-    for tau in profile:
+    positions = [plant.outputs().payload_pose[:2].copy()]
+    for tau in torques:
         plant.step(STEP, tau)
-        poses.append(plant.outputs().payload_pose.copy())
-    theirs = np.asarray(reference["payload_pose"])
-    count = min(len(poses), len(theirs))
-    return float(np.max(np.hypot(*(np.array(poses[:count])[:, :2] - theirs[:count, :2]).T)))
+        positions.append(plant.outputs().payload_pose[:2].copy())
+    return np.array(positions)
 
 
 def controller_alone(inputs: np.ndarray) -> float:
@@ -224,12 +221,14 @@ def main() -> None:
         print(f"Plant.fmu beside an independent Exudyn model of the chain ({EXUDYN_DURATION:g} s of the cos profile):")
         print(_line("Plant.fmu from fmpy (set, doStep, get all)", walls["exudyn plant_fmu"], EXUDYN_DURATION,
                     exudyn_steps))
+        ours = payload_positions(profile[:exudyn_steps])
         for per_period, reference in references.items():
+            distance = np.max(np.hypot(*(ours - np.asarray(reference["payload_pose"])[:, :2]).T))
             name = f"exudyn {per_period}"
             print(_line(f"Exudyn, {STEP / per_period * 1e3:g} ms steps (time integration alone)", walls[name],
                         EXUDYN_DURATION, exudyn_steps))
             print(f"    Plant.fmu / Exudyn speed: x{median[name] / median['exudyn plant_fmu']:.1f}   goal >= 10"
-                  f"   largest distance of the payload positions {payload_difference(reference):.1e} m")
+                  f"   largest distance of the payload positions {distance:.1e} m")
     paper = median["paper after"]
     parts = {"the plant alone on the run's torques": median["plant_recorded"],
              "the compiled law alone on the run's inputs": median["controller"]}

@@ -29,11 +29,9 @@ def reference():
 
 def test_the_payload_follows_an_independent_exudyn_model_over_two_driven_seconds(reference):
     plant = Plant(default_parameters(damping_ratio=0.0))
-    amplitude = np.array(exudyn_chain.TORQUE_AMPLITUDE)
-    frequency = np.array(exudyn_chain.TORQUE_FREQUENCY)
     poses = [plant.outputs().payload_pose.copy()]
     for k in range(round(DURATION / PERIOD)):
-        plant.step(PERIOD, amplitude * np.cos(2 * np.pi * frequency * k * PERIOD))
+        plant.step(PERIOD, exudyn_chain.torque_profile(k * PERIOD))  # the reference's own input
         poses.append(plant.outputs().payload_pose.copy())
     ours = np.array(poses)
     theirs = np.asarray(reference["payload_pose"])
