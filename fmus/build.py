@@ -188,7 +188,10 @@ def _finish(fmu_path: Path, binaries: tuple[Path, Path, Path], bundle: Standalon
     worker and the Python it runs (resources/python)."""
     temporary = fmu_path.with_suffix(".tmp")
     loader, runtime, worker = binaries
-    with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as target:
+    if bundle is not None:  # its Python's entries as compressed once, then the FMU's own appended
+        shutil.copyfile(_bundle_archive(bundle), temporary)
+    with zipfile.ZipFile(fmu_path) as source, \
+            zipfile.ZipFile(temporary, "a" if bundle else "w", zipfile.ZIP_DEFLATED) as target:
         identifier = _child(ElementTree.fromstring(source.read("modelDescription.xml")), "CoSimulation").get(
             "modelIdentifier")
         for item in source.infolist():
@@ -205,11 +208,25 @@ def _finish(fmu_path: Path, binaries: tuple[Path, Path, Path], bundle: Standalon
             _add(target, f"binaries/{PLATFORM}/{name}", path.read_bytes(), 0o755)
         if bundle is not None:
             _add(target, "resources/python/standalone.txt", _manifest(bundle, binaries).encode(), 0o644)
-            for path in sorted(bundle.home.rglob("*")):
-                if path.is_file():
-                    _add(target, f"resources/python/{path.relative_to(bundle.home).as_posix()}", path.read_bytes(),
-                         path.stat().st_mode & 0o777)
     temporary.replace(fmu_path)
+
+
+def _bundle_archive(bundle: StandaloneBundle) -> Path:
+    """A zip of the bundle's files as the entries ``resources/python/...``, kept beside the bundle
+    in its cache: compressing its 360 MB is most of a standalone build's time, so both FMUs and
+    every later build copy the compressed entries instead."""
+    archive = bundle.home.parent / "resources-python.zip"
+    with open(archive.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one compression per bundle: a second build waits for it
+        if not archive.is_file():
+            staging = archive.with_name(f"{archive.name}.{os.getpid()}")
+            with zipfile.ZipFile(staging, "w") as target:
+                for path in sorted(bundle.home.rglob("*")):
+                    if path.is_file():
+                        _add(target, f"resources/python/{path.relative_to(bundle.home).as_posix()}",
+                             path.read_bytes(), path.stat().st_mode & 0o777)
+            staging.replace(archive)
+    return archive
 
 
 def _add(archive: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
