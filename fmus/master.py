@@ -105,20 +105,29 @@ def _cache_root() -> Path:
     return Path(base) / "coflex" / "fmus"
 
 
+_HASHED_WHOLE = 1 << 20  # bytes: larger files count by their size and CRC-32, as the bundled Python's do
+
+
 def content_key(fmu_path: Path | str) -> str:
     """A hash of what an FMU does: every archived file, with the model description's
     per-build GUID and generation date and the compiled kernels (numba's cache of the sources,
     not byte-for-byte reproducible) left out, so rebuilding identical sources hits the same
-    cache entry."""
+    cache entry. The Python a standalone FMU carries (``resources/python``, 2 600 files copied
+    from installed wheels, 360 MB whose decompression took 2.5 s per FMU) and any file over a
+    megabyte enter by their size and the CRC-32 the archive records."""
     digest = hashlib.sha256()
     with zipfile.ZipFile(fmu_path) as archive:
-        for name in sorted(archive.namelist()):
+        for entry in sorted(archive.infolist(), key=lambda e: e.filename):
+            name = entry.filename
             if "/__pycache__/" in name and name.endswith((".nbi", ".nbc")):
+                continue
+            digest.update(name.encode())
+            if entry.file_size > _HASHED_WHOLE or name.startswith("resources/python/"):
+                digest.update(f"{entry.file_size}:{entry.CRC:08x}".encode())
                 continue
             data = archive.read(name)
             if name == "modelDescription.xml":
                 data = re.sub(rb'(guid|generationDateAndTime)="[^"]*"', b"", data)
-            digest.update(name.encode())
             digest.update(data)
     return digest.hexdigest()[:16]
 
