@@ -21,23 +21,6 @@ def pytest_configure(config):
     config.pluginmanager.register(guest_plugin, "coflex-vcan-guest")
 
 
-# The modules that take longest (seconds on two workers, `scripts/test --durations=0`, 2026-12-24):
-# pytest-xdist hands whole modules to its workers in collection order, so these go first and
-# the short ones fill in at the end instead of one long module running alone there (a 581 s
-# schedule of the measured durations against 557 s heaviest first). Others keep their order.
-LONGEST_MODULES = {"test_cia402_link": 143, "test_full_stretch": 122, "test_stability": 120,
-                   "test_closed_loop": 110, "test_strict_drives_master": 107, "test_ten_seeds": 98,
-                   "test_standalone": 40, "test_sweep": 47, "test_pd_completes": 30, "test_fmus": 29}
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(items):
-    """The longest modules first (:data:`LONGEST_MODULES`); a stable sort, so that the guest's
-    plugin, which orders by wall-clock tests and guest items after this, keeps it within."""
-    items.sort(key=lambda item: -LONGEST_MODULES.get(item.module.__name__.rpartition(".")[2], 0)
-               if item.module is not None else 0)
-
-
 def _drop_stale_numba_caches() -> None:
     """numba's cache (``cache=True``) is keyed by each compiled function's own file: one that
     calls a compiled function of another module keeps the old callee after that module is
