@@ -38,6 +38,7 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
+from ..plant.jit import compiled_only
 from ..plant.kinematics import ArmGeometry, arm_geometry, forward, take, unpack_geometry
 from ..plant.model import Model
 from .config import ESTIMATORS
@@ -115,7 +116,7 @@ def estimator_parameters(model: Model, kind: str, sample_period: float, bandwidt
     )
 
 
-@njit(cache=True)
+@compiled_only
 def unpack_estimator(data, o, n):
     """The :class:`EstimatorParameters` (n modes per beam) that ``plant.kinematics.flatten``
     wrote at offset ``o`` (views into ``data``), and the offset after them."""

@@ -40,6 +40,7 @@ import numpy as np
 from numba import njit
 
 from ..plant import testbed
+from ..plant.jit import compiled_only
 from ..plant.kinematics import forward, inverse
 from .config import FRICTION_REGRESSORS
 
@@ -90,7 +91,7 @@ def friction_adaptation_gain(arms, trajectory, omega_c: float, feedback: np.ndar
     return gain
 
 
-@njit(cache=True)
+@compiled_only
 def solve3(a, b, x):
     """x = a^-1 b for a 3 x 3 ``a`` (Cramer's rule)."""
     c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
@@ -108,7 +109,7 @@ def solve3(a, b, x):
     x[2] = x2 / det
 
 
-@njit(cache=True)
+@compiled_only
 def joint_image(jacobians, vector, out):
     """The joint rates 1..6 of both rigid arms that move the payload at ``vector``:
     J_itheta^-1 ``vector`` for each arm (``jacobians`` (2, 3, 3), arm order)."""

@@ -32,6 +32,7 @@ import numpy as np
 from numba import njit
 
 from ..plant import testbed
+from ..plant.jit import compiled_only
 from ..plant.kinematics import flatten, forward, take
 from ..plant.model import build_model
 from . import estimation, friction, payload_model, prediction
@@ -240,7 +241,7 @@ def adapt(p, a_hat, gradient, saturated):
         a_hat[i] = value
 
 
-@njit(cache=True)
+@compiled_only
 def predict(delay, desired_now, desired_pose, desired_rate, pose, rate, predicted_pose, predicted_rate):
     """rho(t + D) = rho + D rho' + [rho_d(t + D) - rho_d(t) - D rho_d'(t)] and rho'(t + D) =
     rho' + rho_d'(t + D) - rho_d'(t): the estimate carried over the delay by the desired
@@ -251,7 +252,7 @@ def predict(delay, desired_now, desired_pose, desired_rate, pose, rate, predicte
         predicted_rate[r] = rate[r] + desired_rate[r] - desired_now[1, r]
 
 
-@njit(cache=True)
+@compiled_only
 def law_step(t, p, state, inputs, ideal_payload_sensor, out):
     """One sample at time ``t``: fills ``out``, advances ``state``. Returns NOT_FINITE, with the
     state untouched, if a measurement is not finite."""

@@ -35,6 +35,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from .jit import compiled_only
 from .kinematics import ArmGeometry, arm_geometry, wrap
 from .model import J_BASE, J_FAR, L_BASE, M_BASE, M_FAR, X_BASE, X_FAR, Model
 
@@ -91,7 +92,7 @@ class FrameScratch(NamedTuple):
     tip_angle: np.ndarray  # (nx,)
 
 
-@njit(cache=True)
+@compiled_only
 def frame_scratch(n):
     nx = 3 + 2 * n
     return FrameScratch(np.zeros((2, nx)), np.zeros(nx), np.zeros((2, nx)), np.zeros(nx))
@@ -175,7 +176,7 @@ def _add_rigid(mass, force, m, cx, cy, second, jo, ja, aox, aoy, w, joints, mode
                            + ja[r] * (jo[0, c] * sx + jo[1, c] * sy) + second * ja[r] * ja[c])
 
 
-@njit(cache=True)
+@compiled_only
 def _add_elastic(mass, force, inertia, k, qc, q, q_rate, jo, ja, ca, sa, aox, aoy, w):
     """The beam's modal terms on body k (modes at x[qc:qc + n]) in its frame at angle (ca, sa):
     axis e = (ca, sa), normal n = (-sa, ca)."""
@@ -212,7 +213,7 @@ def _add_elastic(mass, force, inertia, k, qc, q, q_rate, jo, ja, ca, sa, aox, ao
             mass[c, qc + i] += mq[j, i]
 
 
-@njit(cache=True)
+@compiled_only
 def _translate(jo_out, jo, ja, rx, ry):
     """jo_out = the Jacobian of a point at (rx, ry) (world axes) from a frame (jo, ja)."""
     for c in range(jo.shape[1]):
@@ -220,7 +221,7 @@ def _translate(jo_out, jo, ja, rx, ry):
         jo_out[1, c] = jo[1, c] + rx * ja[c]
 
 
-@njit(cache=True)
+@compiled_only
 def stop_torque(stops, k, angle, rate):
     """The end stop's torque on joint k (arm order) at ``angle`` (rad, taken on (-pi, pi]) and
     ``rate``, and its potential energy: a spring-damper while the angle is beyond a limit,
@@ -246,7 +247,7 @@ def friction_torque(friction, k, rate):
     return -(c * t + b * rate), -(c * (1.0 - t * t) / friction.velocity + b)
 
 
-@njit(cache=True)
+@compiled_only
 def tree_terms(arm, theta, theta_rate, q, q_rate, mass, force, frame_bias, frames):
     """M_tree (nx x nx) into ``mass``, f_tree without the joint torques (nx) into ``force`` and
     the payload frame's velocity-product acceleration (x, y, phi at x'' = 0) into ``frame_bias``.

@@ -45,6 +45,7 @@ import numpy as np
 from numba import njit
 
 from .arm_terms import NO_FRICTION, Arm, ArmInertia, JointFriction, JointStops, arm_model
+from .jit import compiled_only
 from .kinematics import (
     compose,
     flatten,
@@ -151,7 +152,7 @@ def pack(chain: ChainModel) -> np.ndarray:
     return np.array(flatten(chain.arms, [float(chain.n)]), dtype=np.float64)
 
 
-@njit(cache=True)
+@compiled_only
 def _unpack_arm(data, o, n, copy):
     geometry, o = unpack_geometry(data, o, n, copy)
     body_mass = (data[o], data[o + 1])
@@ -192,7 +193,7 @@ def unpack(data, copy):
     return ChainModel((arm1, arm2), n)
 
 
-@njit(cache=True)
+@compiled_only
 def arm_and_index(joint):
     """Arm (0, 1) and position in that arm's angles (arm order) of loop joint ``joint``."""
     if joint < 3:
@@ -200,19 +201,19 @@ def arm_and_index(joint):
     return 1, 5 - joint
 
 
-@njit(cache=True)
+@compiled_only
 def dependent_count(pivot):
     return 6 if pivot == PAYLOAD else 3
 
 
-@njit(cache=True)
+@compiled_only
 def dependent_joint(pivot, k):
     """Loop index of the chart's dependent angle k: all six in loop order for the payload
     chart, (pivot - 1, pivot, pivot + 1) for a joint chart."""
     return k if pivot == PAYLOAD else (pivot + 5 + k) % 6
 
 
-@njit(cache=True)
+@compiled_only
 def independent_joint(pivot, k):
     """Loop index of z[k] (k = 0, 1, 2) in the joint chart with ``pivot``: ascending joint order."""
     a = (pivot + 2) % 6
@@ -227,7 +228,7 @@ def independent_joint(pivot, k):
     return a + b + c - lo - hi
 
 
-@njit(cache=True)
+@compiled_only
 def loop_links(chain, z, links):
     """The six links' transforms round the loop (6 x 3: x, y, angle) at modal coordinates z[3:]."""
     n = chain.n
@@ -247,12 +248,12 @@ def loop_links(chain, z, links):
     links[5, 2] = 0.0
 
 
-@njit(cache=True)
+@compiled_only
 def _link(links, i):
     return (links[i, 0], links[i, 1], links[i, 2])
 
 
-@njit(cache=True)
+@compiled_only
 def loop_angles(chain, pivot, branch, second_branch, z, links, phi):
     """The six loop angles ``phi`` in the chart (pivot, branch, second_branch) at z; returns
     False where the loop cannot close there."""
@@ -307,7 +308,7 @@ def turning_sines(links, phi, base, out):
         out[j] = (ix * oy - iy * ox) / (math.hypot(ix, iy) * math.hypot(ox, oy))
 
 
-@njit(cache=True)
+@compiled_only
 def arm_angles(chain, phi, theta):
     """Loop angles to each arm's joint angles (2 x 3, arm order), each within pi of its
     reference (the plant's initial configuration: continuous wherever a joint stays within
@@ -318,7 +319,7 @@ def arm_angles(chain, phi, theta):
         theta[arm, k] = reference + wrap((phi[joint] if arm == 0 else -phi[joint]) - reference)
 
 
-@njit(cache=True)
+@compiled_only
 def best_pivot(sines):
     """The joint (loop index) where the loop turns most sharply."""
     best = 0
@@ -345,7 +346,7 @@ def chart_branches(pivot, sines):
     return (1.0 if sines[pivot] > 0.0 else -1.0), 0.0
 
 
-@njit(cache=True)
+@compiled_only
 def next_chart(pivot, sines):
     """The chart to continue in from the chart with ``pivot`` at a configuration with these
     turning sines: home where both elbows are well bent, else away from a degenerating pivot."""
@@ -358,7 +359,7 @@ def next_chart(pivot, sines):
     return best if abs(sines[best]) > measure else pivot
 
 
-@njit(cache=True)
+@compiled_only
 def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
     """B = d theta_D / dz (dependent_count x dof) of the chart and the inverses its
     accelerations need (joint chart: A_D^-1 in ``dependent_inverse[0]``; payload chart:
@@ -409,7 +410,7 @@ def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
     return True
 
 
-@njit(cache=True)
+@compiled_only
 def _inverse3(a, out):
     """out = a^-1 for a 3 x 3 matrix (adjugate); False where it is (numerically) singular."""
     det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
@@ -429,7 +430,7 @@ def _inverse3(a, out):
     return True
 
 
-@njit(cache=True)
+@compiled_only
 def dependent_accelerations(pivot, frame_bias, dependent_inverse, out):
     """The dependent angles' accelerations at z'' = 0 (dependent_count) from the payload
     frame's velocity-product accelerations through each arm (velocity_map's inverses)."""
@@ -463,7 +464,7 @@ def joint_rates(pivot, z_rate, b, theta_rate):
         theta_rate[arm, index] = acc
 
 
-@njit(cache=True)
+@compiled_only
 def chart_coordinates(pivot, theta, theta_rate, pose, pose_rate, z, z_rate):
     """Overwrite z[0:3], z'[0:3] with the chart's coordinates: the payload pose and rate, or
     the independent joints' angles and rates (q and q' stay)."""

@@ -45,6 +45,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .jit import compiled_only
 from .linalg import cholesky, cholesky_solve
 
 # the linear part's serialized state: a valid flag, exponential steps since it was built, calls
@@ -99,7 +100,7 @@ def cache_parts(cache, ndof):
     return minv, half, full, blocks[0], blocks[1], blocks[2], blocks[3]
 
 
-@njit(cache=True)
+@compiled_only
 def _inverse_spd(a):
     """a^-1 for a symmetric positive definite ``a`` (Cholesky, a column at a time); None-free:
     NaN where it is not."""
@@ -119,7 +120,7 @@ def _inverse_spd(a):
     return inverse
 
 
-@njit(cache=True)
+@compiled_only
 def _product(a, b):
     """a b for small square matrices (a loop: BLAS's threads cost more than the arithmetic here)."""
     n = a.shape[0]
@@ -238,7 +239,7 @@ def remainder(minv, stiffness, damping, z, v, a, out):
         out[r] = acc
 
 
-@njit(cache=True)
+@compiled_only
 def propagate(e, blocks, weights, z, v, h, z_out, v_out):
     """(z_out, v_out) = e (z, v) + h sum_k blocks[k] weights[k] (blocks: right halves, 2 dof x dof)."""
     n = z.shape[0]

@@ -38,6 +38,7 @@ from numba import njit
 from . import exponential as ex
 from .arm_terms import friction_torque
 from .chain import arm_and_index, next_chart, unpack
+from .jit import compiled_only
 from .kernel import (
     MECHANISM_SINGULAR,
     NOT_FINITE,
@@ -88,7 +89,7 @@ ORDER_EMBEDDED = 2
 RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES, EXPONENTIAL, LINEAR_BUILDS = range(7)
 
 
-@njit(cache=True)
+@compiled_only
 def follow_chart(chain, pivot, branch, second_branch, z, v, tau, ws, a, counters):
     """After an evaluation at (z, z') that left ``ws`` and z'' in ``a``: stop where the chain
     loses mobility, else continue in the chart :func:`plant.chain.next_chart` picks (z, z', a
@@ -105,7 +106,7 @@ def follow_chart(chain, pivot, branch, second_branch, z, v, tau, ws, a, counters
     return acceleration(chain, new, branch, second_branch, z, v, tau, ws, a), new, branch, second_branch
 
 
-@njit(cache=True)
+@compiled_only
 def has_friction(chain):
     for arm in chain.arms:
         for k in range(3):
@@ -114,7 +115,7 @@ def has_friction(chain):
     return False
 
 
-@njit(cache=True)
+@compiled_only
 def friction_damping(chain, damping, jacobian, omega, out):
     """The W matrix's damping: the elastic ``damping`` plus the joint friction's slope at the
     joint rates ``omega`` (joints 1..6) through the joint Jacobian, J^T diag(-d tau_f / d omega) J."""
@@ -130,7 +131,7 @@ def friction_damping(chain, damping, jacobian, omega, out):
                         out[r, c] -= slope * row[r] * row[c]
 
 
-@njit(cache=True)
+@compiled_only
 def joint_rates_of(ws, out):
     """The joint rates 1..6 of the evaluation in ``ws``."""
     for joint in range(6):
@@ -138,7 +139,7 @@ def joint_rates_of(ws, out):
         out[joint] = ws.theta_rate[arm, index]
 
 
-@njit(cache=True)
+@compiled_only
 def stuck_joints(chain, omega):
     """The joints (bit mask, joints 1..6) whose friction slope at the rates ``omega`` exceeds
     :data:`plant.exponential.STUCK_FRACTION` of its Coulomb part's slope at rest."""
@@ -154,7 +155,7 @@ def stuck_joints(chain, omega):
     return float(mask)
 
 
-@njit(cache=True)
+@compiled_only
 def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
     """The integrator's error norm: the RMS of the estimate's entries over their scales."""
     ndof = z0.shape[0]
@@ -166,7 +167,7 @@ def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
     return math.sqrt(err / (2 * ndof))
 
 
-@njit(cache=True)
+@compiled_only
 def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffness, tau, h, rtol, atol_position,
                      atol_velocity, linear, cache, ws, counters):
     """One step of :mod:`plant.exponential`'s ETD3RK over the whole interval ``h`` from (z0, z0', z0'' = a0).
@@ -211,7 +212,7 @@ def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffnes
     return accepted, z1, v1, a1, chart_end
 
 
-@njit(cache=True)
+@compiled_only
 def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_position, atol_velocity, linear,
                         cache, ws, counters, z1, v1, a1):
     """The stages of :func:`exponential_step` (plant.exponential's equations) into z1, v1, a1."""

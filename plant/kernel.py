@@ -44,6 +44,7 @@ from .chain import (
     unpack,
     velocity_map,
 )
+from .jit import compiled_only
 from .kinematics import forward, wrap
 from .linalg import cholesky, cholesky_solve
 
@@ -87,7 +88,7 @@ class Workspace(NamedTuple):
     lower: np.ndarray  # (dof, dof) Cholesky factor of M(z)
 
 
-@njit(cache=True)
+@compiled_only
 def workspace(n):
     nx = 3 + 2 * n
     ndof = 3 + 4 * n
@@ -98,7 +99,7 @@ def workspace(n):
                      np.zeros(ndof), np.zeros((6, ndof)), np.zeros(ndof), np.zeros((ndof, ndof)))
 
 
-@njit(cache=True)
+@compiled_only
 def project_arm(ws, i, n):
     """Add arm i's tree (ws.tree_mass[i], ws.tree_force[i]) to M(z) and f through T."""
     ndof = ws.mass.shape[0]
@@ -138,7 +139,7 @@ def project_arm(ws, i, n):
             ws.mass[q0 + j, q0 + jj] += mt[3 + j, 3 + jj]
 
 
-@njit(cache=True)
+@compiled_only
 def evaluate(chain, pivot, branch, second_branch, z, v, ws):
     """M(z), f(z, z', 0) and J = d theta / dz into ``ws`` in the chart (pivot, branch,
     second_branch), with the configuration and joint rates. Returns a status."""
@@ -181,7 +182,7 @@ def evaluate(chain, pivot, branch, second_branch, z, v, ws):
     return OK
 
 
-@njit(cache=True)
+@compiled_only
 def inspect(chain, ws):
     """After :func:`evaluate`: the loop's turning sines into ``ws.sines`` (what the charts are
     chosen by); MECHANISM_SINGULAR where the six joints lie on one line, else OK."""
@@ -191,7 +192,7 @@ def inspect(chain, ws):
     return OK
 
 
-@njit(cache=True)
+@compiled_only
 def solve_acceleration(mass, force, jacobian, tau, lower, applied, out):
     """z'' = M^-1 (f + J^T tau) into ``out`` from an evaluation's M, f(z, z', 0) and J."""
     for c in range(force.shape[0]):
@@ -205,7 +206,7 @@ def solve_acceleration(mass, force, jacobian, tau, lower, applied, out):
     return OK
 
 
-@njit(cache=True)
+@compiled_only
 def acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, out):
     """z'' into ``out`` at (z, z', tau), with the evaluation left in ``ws``; returns a status."""
     status = evaluate(chain, pivot, branch, second_branch, z, v, ws)
@@ -260,7 +261,7 @@ def signal_vector(values, q, strain_matrix, out):
     out[S_ENERGY] = values[ENERGY]
 
 
-@njit(cache=True)
+@compiled_only
 def payload_rate(ws, v, out):
     """rho' = G_1 x_1' at the state ``ws`` was evaluated at."""
     n = ws.g_elastic.shape[2] // 2
@@ -273,7 +274,7 @@ def payload_rate(ws, v, out):
         out[r] = acc
 
 
-@njit(cache=True)
+@compiled_only
 def change_chart(pivot, ws, z, v):
     """Re-express (z, z'), evaluated in ``ws``, in the chart with ``pivot`` (in place); returns
     its (branch, second_branch)."""
@@ -283,7 +284,7 @@ def change_chart(pivot, ws, z, v):
     return chart_branches(pivot, ws.sines)
 
 
-@njit(cache=True)
+@compiled_only
 def fill_outputs(chain, ws, z, v, out):
     """The outputs (layout above) at the state ``ws`` was evaluated at."""
     n = chain.n
@@ -320,7 +321,7 @@ def memo_size(ndof):
     return 1 + ndof * ndof + ndof + 6 * ndof + OUTPUTS
 
 
-@njit(cache=True)
+@compiled_only
 def memo_parts(memo, ndof):
     """Views of the memo: (M, f, J, outputs)."""
     o = 1
@@ -333,7 +334,7 @@ def memo_parts(memo, ndof):
     return mass, force, jacobian, memo[o:o + OUTPUTS]
 
 
-@njit(cache=True)
+@compiled_only
 def remember(chain, ws, z, v, memo):
     """Store the evaluation in ``ws`` (at z, z') in the memo and mark it valid."""
     mass, force, jacobian, outputs = memo_parts(memo, z.shape[0])

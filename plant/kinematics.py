@@ -28,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from .jit import compiled_only
 from .model import L_BASE, L_BEAM, L_FAR, Model
 from .testbed import ARM_JOINTS
 
@@ -66,7 +67,7 @@ def take(data, offset, size, copy):
     return (view.copy() if copy else view), offset + size
 
 
-@njit(cache=True)
+@compiled_only
 def unpack_geometry(data, o, n, copy):
     """The :class:`ArmGeometry` (n modes per beam) that :func:`flatten` wrote at offset ``o``,
     and the offset after it."""
@@ -176,7 +177,7 @@ def compose(a, b):
     return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
 
 
-@njit(cache=True)
+@compiled_only
 def invert(a):
     """The inverse of the planar transform a = (x, y, angle)."""
     c = math.cos(a[2])
@@ -190,7 +191,7 @@ def wrap(angle):
     return angle - 2.0 * math.pi * math.floor((angle + math.pi) / (2.0 * math.pi))
 
 
-@njit(cache=True)
+@compiled_only
 def solve_dyad(first, second, target, branch):
     """Three consecutive joint angles (a, b, c) with R(a) first R(b) second R(c) = target.
 
@@ -218,7 +219,7 @@ def solve_dyad(first, second, target, branch):
     return wrap(angle_a), wrap(angle_b), wrap(angle_c), sin_turn, True
 
 
-@njit(cache=True)
+@compiled_only
 def wrist_target(geometry, pose):
     """The arm's wrist frame for the payload pose ``pose``, from its shoulder (x, y, angle)."""
     psi = pose[2] + geometry.wrist_offset

@@ -7,6 +7,8 @@ import math
 
 from numba import njit
 
+from .jit import compiled_only
+
 
 @njit(cache=True)
 def cholesky(a, lower):
@@ -31,7 +33,7 @@ def cholesky(a, lower):
     return True
 
 
-@njit(cache=True)
+@compiled_only
 def cholesky_solve(lower, b, x):
     """x = A^-1 b for A = lower lower^T (``x`` may be ``b``)."""
     size = b.shape[0]

@@ -81,3 +81,15 @@ def test_closure_holds_over_a_20_s_driven_run():
 def test_unreachable_pose_is_rejected():
     with pytest.raises(ConfigurationError, match="outside the workspace"):
         Plant().reset(payload_pose=(-0.3, 1.5, 0.0))
+
+
+def test_a_kernel_that_only_compiled_code_calls_refuses_a_call_from_python():
+    """plant.jit's kernels have no Python wrapper; numba's dispatcher would crash the process on
+    such a call, so it raises instead, naming the kernel, and the compiled callers still run."""
+    from coflex.plant import kernel
+
+    plant = Plant(default_parameters(modes_per_beam=2))
+    with pytest.raises(TypeError, match=r"plant\.kernel\.evaluate is called from compiled code only"):
+        kernel.evaluate(None, -1, 1.0, 1.0, plant.get_state().z, plant.get_state().z_rate, None)
+    plant.step(0.002, np.zeros(6))  # evaluate, through the compiled integrator
+    assert np.all(np.isfinite(plant.outputs().payload_pose)) and plant.time == 0.002
