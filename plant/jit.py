@@ -2,8 +2,9 @@
 
 numba writes a Python wrapper for every function it compiles, which unboxes each argument
 from Python objects: for a function of the chain model or the workspace (nested tuples of
-some twenty arrays) that wrapper is most of its compile time, about 0.45 s of a trivial
-function's 0.6 s, and the kernels have some fifty such functions. A function called only from
+some twenty arrays) that wrapper is most of its compile time, about 0.45 s each (a caller and
+a callee of the chain model compile in 1.05 s, in 0.60 s without the callee's wrapper), and the
+kernels have some fifty such functions. A function called only from
 other kernels needs none. Without it numba's own dispatcher would crash the interpreter on a
 call from Python, so :class:`CompiledOnly` raises a TypeError there instead.
 """

@@ -3,7 +3,8 @@ that two workers (and the vcan guest's preparation) never compile the same kerne
 side: ``repository`` runs a few steps of each setting's direct loop (the plant's and the
 controller's kernels of this checkout, cached next to their sources), ``fmu NAME`` builds one
 FMU (its kernels are compiled once per content and kept: fmus/build.py). Cold, on this 2-core
-machine: about 130 s for the repository and 175 s for both FMUs; a few seconds once cached.
+machine: about 115-130 s for the repository, 124 s for Plant.fmu and 69 s for Controller.fmu
+(one at a time, before plant.jit; docs/benchmarks.md); a few seconds once cached.
 
 Run: python -m tests.warm repository | python -m tests.warm fmu NAME FOLDER
 """
