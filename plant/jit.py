@@ -1,12 +1,12 @@
 """numba's decorator for the kernels that only compiled code calls.
 
 numba writes a Python wrapper for every function it compiles, which unboxes each argument
-from Python objects: for a function of the chain model or the workspace (nested tuples of
+from Python objects. For a function of the chain model or the workspace (nested tuples of
 some twenty arrays) that wrapper is most of its compile time, about 0.45 s each (a caller and
-a callee of the chain model compile in 1.05 s, in 0.60 s without the callee's wrapper), and the
-kernels have some fifty such functions. A function called only from
-other kernels needs none. Without it numba's own dispatcher would crash the interpreter on a
-call from Python, so :class:`CompiledOnly` raises a TypeError there instead.
+a callee of the chain model compile in 1.05 s, in 0.60 s without the callee's wrapper), and
+the kernels have some fifty such functions. A function called only from other kernels needs
+none. Without it numba's own dispatcher would crash the interpreter on a call from Python, so
+:class:`CompiledOnly` raises a TypeError there instead.
 """
 
 from __future__ import annotations
