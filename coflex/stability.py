@@ -51,8 +51,8 @@ from coflex.plant import (
     Sensors,
     default_parameters,
 )
+from coflex.plant.integrator import DUE_TOLERANCE
 from coflex.plant.parameters import PlantParameters
-from coflex.plant.plant import DUE_TOLERANCE
 
 from .closed_loop import HOLD_TIME
 

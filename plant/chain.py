@@ -479,9 +479,11 @@ def chart_coordinates(pivot, theta, theta_rate, pose, pose_rate, z, z_rate):
 
 
 @njit(cache=True)
-def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rate):
+def from_payload(model, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rate):
     """A chart and its coordinates from the payload pose and rate and the modal coordinates
-    and rates, each arm's elbow on the side ``elbows`` (+1 / -1 per arm) says.
+    and rates, each arm's elbow on the side ``elbows`` (+1 / -1 per arm) says; ``model``: the
+    chain model packed by :func:`pack`, as every entry point from Python takes it (numba's
+    wrapper unboxes one array, not the chain model's nested tuples).
 
     Returns (status, arm, pivot, branch, second_branch, theta, sines): status 0 = OK, 1 = arm
     ``arm`` cannot reach the payload, 2 = arm ``arm`` is fully stretched or folded and the
@@ -490,6 +492,7 @@ def from_payload(chain, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rat
     payload chart unless an elbow is too close to stretched or folded for it. ``z``,
     ``z_rate`` are filled.
     """
+    chain = unpack(model, False)
     n = chain.n
     theta = np.zeros((2, 3))
     theta_rate = np.zeros((2, 3))

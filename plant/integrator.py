@@ -468,3 +468,60 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     if linear.shape[0] > 0 and chart_now != chart_start:
         linear[ex.VALID] = 0.0  # its M_0 and D_0 were in the chart before
     return z0, v0, chart_now, OK, h_next
+
+
+# a delayed torque due within this of a sub-interval's end acts from there (the delay is a sum of floats)
+DUE_TOLERANCE = 1e-9  # s
+NOT_FINITE_TORQUE = -1  # step's status for a torque that is not finite: nothing was integrated
+
+
+@njit(cache=True, nogil=True)
+def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gains, delay, applied, pending, rtol,
+         atol_position, atol_velocity, max_steps, counters, memo, linear, cache):
+    """The plant's step (:meth:`plant.Plant.step`) in one compiled call: ``tau`` (joints 1..6),
+    scaled by the torque-constant ``gains``, given at ``start`` and acting from ``start + delay``;
+    until then the torques given before act (``applied`` now, ``pending`` rows of the time each
+    will act and its six values). The interval is integrated by :func:`advance` in pieces
+    between the times a torque starts acting.
+
+    Returns (status, z, z', (pivot, branch, second_branch), next step size, applied, pending)
+    after the step; on failure the inputs as they came (``counters``, ``memo``, ``linear``
+    then hold the failed attempt's: the caller passes copies and drops them). Status
+    :data:`NOT_FINITE_TORQUE`: ``tau`` is not finite and nothing was integrated."""
+    chart = (pivot, branch, second_branch)
+    for k in range(6):
+        if not math.isfinite(tau[k]):
+            return NOT_FINITE_TORQUE, z, v, chart, h_start, applied, pending
+    rows = pending.shape[0]
+    queue = np.empty((rows + 1, 7))
+    queue[:rows] = pending
+    queue[rows, 0] = start + delay
+    for k in range(6):
+        queue[rows, 1 + k] = tau[k] * gains[k]
+    acting = applied.copy()
+    end = start + dt
+    due = 0
+    t = start
+    z1 = z
+    v1 = v
+    chart_now = chart
+    h = h_start
+    while True:
+        while due <= rows and queue[due, 0] <= t + DUE_TOLERANCE:
+            acting = queue[due, 1:].copy()
+            due += 1
+        change = queue[due, 0] if due <= rows else math.inf
+        until = end if change >= end - DUE_TOLERANCE else change
+        duration = dt if t == start and until == end else until - t
+        z1, v1, chart_now, status, h = advance(model, chart_now[0], chart_now[1], chart_now[2], z1, v1, duration, h,
+                                               acting, rtol, atol_position, atol_velocity, max_steps, counters, memo,
+                                               linear, cache)
+        if status != OK:
+            return status, z, v, chart, h_start, applied, pending
+        t = until
+        if until == end:
+            break
+    while due <= rows and queue[due, 0] <= end + DUE_TOLERANCE:
+        acting = queue[due, 1:].copy()
+        due += 1
+    return OK, z1, v1, chart_now, h, acting, queue[due:].copy()

@@ -215,7 +215,7 @@ def acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, out):
     return solve_acceleration(ws.mass, ws.force, ws.jacobian, tau, ws.lower, ws.applied, out)
 
 
-@njit(cache=True)
+@compiled_only
 def elastic_matrices(chain):
     """The block-diagonal elastic stiffness and damping matrices in z (every chart's)."""
     n = chain.n
@@ -231,6 +231,12 @@ def elastic_matrices(chain):
                     stiffness[o + r, o + c] = inertia.stiffness[k, r, c]
                     damping[o + r, o + c] = inertia.damping[k, r, c]
     return stiffness, damping
+
+
+@njit(cache=True)
+def packed_elastic_matrices(model):
+    """:func:`elastic_matrices` of the chain model packed by :func:`plant.chain.pack`."""
+    return elastic_matrices(unpack(model, False))
 
 
 # The plant's outputs from an evaluation, in one array: theta 1..6, omega 1..6, payload pose,

@@ -30,8 +30,6 @@ INITIAL_STEP = 2.5e-4
 MAX_INTERNAL_STEPS = 200_000
 COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "chart_changes", "exponential_steps",
             "linear_builds")
-# a delayed torque due within this of a step's end acts from there (the delay is a sum of floats)
-DUE_TOLERANCE = 1e-9  # s
 
 
 @dataclass(frozen=True)
@@ -131,11 +129,10 @@ class Plant:
         p = self.parameters
         self._chain = chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
                                         p.joint_stop_damping, self._initial_angles(), self.actuators)
-        self._gains = self.actuators.torque_gains
-        self._scaled = bool((self._gains != 1.0).any())
+        self._gains = np.ascontiguousarray(self.actuators.torque_gains, dtype=np.float64)
         self._delay = float(self.actuators.delay)
         self._packed = chain.pack(self._chain)
-        self._stiffness, self._damping = kernel.elastic_matrices(self._chain)
+        self._stiffness, self._damping = kernel.packed_elastic_matrices(self._packed)
         # (h/2) kappa at the two gauges of each beam, (4, 2, n): strain from the modal coordinates
         self._strain_matrix = np.ascontiguousarray(self.model.strain_matrix)
         self._zero_torque = np.zeros(6)
@@ -192,7 +189,7 @@ class Plant:
         z = np.zeros(self.dof)
         v = np.zeros(self.dof)
         status, arm, pivot, branch, second_branch, theta, sines = chain.from_payload(
-            self._chain, pose, pose_rate, q, q_rate, np.array(self.parameters.elbow_signs, dtype=float), z, v)
+            self._packed, pose, pose_rate, q, q_rate, np.array(self.parameters.elbow_signs, dtype=float), z, v)
         where = f"payload pose {pose.tolist()} with these elastic coordinates"
         if status == 1:
             raise ConfigurationError(f"{where} is outside the workspace: arm {arm + 1} cannot reach it "
@@ -266,50 +263,13 @@ class Plant:
         """Advance by ``dt`` seconds with the joint torques ``tau`` (N m, joints 1..6) given
         now and held, acting through the actuator model: from ``actuators.delay`` seconds on
         (until then the torques given before act), scaled by the torque-constant errors."""
-        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
-            raise ParameterError(f"dt = {dt!r}: must be a finite number of seconds > 0")
+        if not (type(dt) is float and 0.0 < dt < math.inf):  # else check and convert
+            if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
+                raise ParameterError(f"dt = {dt!r}: must be a finite number of seconds > 0")
+            dt = float(dt)
         if not (type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == (6,)
-                and tau.flags.c_contiguous and math.isfinite(tau.sum())):  # else convert and check
+                and tau.flags.c_contiguous):  # else convert and check (the kernel checks finiteness)
             tau = _vector(tau, 6, "tau")
-        if self._scaled:
-            tau = tau * self._gains
-        if self._delay == 0.0:
-            self._advance(dt, tau)
-            self._state.applied = tau.copy()
-            return
-        s = self._state
-        start = s.time
-        end = start + dt
-        # the torques in transit after this step, should it fail: the state is kept from before it
-        pending = np.vstack((s.pending, np.concatenate(([start + self._delay], tau))))
-        applied = s.applied
-        due = 0
-        t = start
-        try:
-            while True:
-                while due < len(pending) and pending[due, 0] <= t + DUE_TOLERANCE:
-                    applied = np.ascontiguousarray(pending[due, 1:])
-                    due += 1
-                change = pending[due, 0] if due < len(pending) else math.inf
-                until = end if change >= end - DUE_TOLERANCE else change
-                self._advance(until - t, applied)
-                t = until
-                if until == end:
-                    break
-        except StepError:
-            self._state = s
-            self._memo_state = None
-            self._phi_cache[0] = 0.0
-            raise
-        while due < len(pending) and pending[due, 0] <= end + DUE_TOLERANCE:
-            applied = np.ascontiguousarray(pending[due, 1:])
-            due += 1
-        self._state.time = end
-        self._state.applied = applied.copy()
-        self._state.pending = pending[due:].copy()
-
-    def _advance(self, dt: float, tau: np.ndarray) -> None:
-        """Integrate ``dt`` seconds with ``tau`` acting (the actuator model applied)."""
         s = self._state
         chart_ = self.chart
         p = self.parameters
@@ -317,17 +277,19 @@ class Plant:
         if self._memo_state is not s:
             self._memo[0] = 0.0
         linear = s.linear.copy() if s.linear.size else np.zeros(self._linear_size)
-        z, v, (pivot, branch, second_branch), status, h_next = integrator.advance(
+        status, z, v, (pivot, branch, second_branch), h_next, applied, pending = integrator.step(
             self._packed, chart_.pivot - 1, float(chart_.branch), float(chart_.second_branch), s.z, s.z_rate,
-            float(dt), s.step_size,
-            tau, p.rtol, p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters,
-            self._memo, linear, self._phi_cache)
+            s.time, dt, s.step_size, tau, self._gains, self._delay, s.applied, s.pending, p.rtol,
+            p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters, self._memo, linear, self._phi_cache)
         if status != kernel.OK:
+            self._memo_state = None
             self._phi_cache[0] = 0.0  # it may hold a linear part the state does not
+            if status == integrator.NOT_FINITE_TORQUE:
+                _vector(tau, 6, "tau")  # raises, naming the values
             raise self._step_error(status, dt)
         unchanged = (pivot + 1, branch, second_branch) == chart_
         chart_ = chart_ if unchanged else _chart(pivot, branch, second_branch)
-        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, s.applied, s.pending, linear)
+        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, applied, pending, linear)
         self._memo_state = self._state
 
     # -- outputs ----------------------------------------------------------------------------
@@ -393,7 +355,7 @@ class Plant:
         will say so), the references the reported angles stay within pi of."""
         z = np.zeros(self.dof)
         status, _, _, _, _, theta, _ = chain.from_payload(
-            chain.chain_model(self.model), np.array(self.parameters.initial_payload_pose, dtype=float),
+            chain.pack(chain.chain_model(self.model)), np.array(self.parameters.initial_payload_pose, dtype=float),
             np.zeros(3), np.zeros(4 * self.model.n), np.zeros(4 * self.model.n),
             np.array(self.parameters.elbow_signs, dtype=float), z, z.copy())
         return _joint_order(theta) if status == 0 else None

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
-from coflex.plant import ParameterError, Plant, PlantState, StepError, default_parameters, integrator
+from coflex.plant import ActuatorModel, ParameterError, Plant, PlantState, StepError, default_parameters, integrator
 
 from tests.test_full_stretch import drive_into_the_mechanism_singularity
 
@@ -60,11 +62,30 @@ def test_a_step_that_cannot_succeed_raises_and_keeps_the_state():
     (float("nan"), np.zeros(6), "dt = nan"),
     (1e-3, np.zeros(5), "tau has 5 values: expected 6"),
     (1e-3, [0, 0, np.inf, 0, 0, 0], "tau = "),
+    (1e-3, np.array([0.0, 0.0, 0.0, np.nan, 0.0, 0.0]), "tau = [0.0, 0.0, 0.0, nan, 0.0, 0.0]: every value must be finite"),
 ])
 def test_bad_step_input_names_the_value(plant2, dt, tau, message):
-    with pytest.raises(ParameterError, match=message.replace("(", r"\(")):
+    with pytest.raises(ParameterError, match=re.escape(message)):
         plant2.step(dt, tau)
     assert plant2.time == 0.0
+
+
+def test_a_torque_that_is_not_finite_leaves_a_delayed_plant_as_it_was():
+    """The torques in transit too: a NaN given to a plant with a transport delay is refused
+    before it joins them, and the next steps equal a plant that never saw it."""
+    plants = [Plant(actuators=ActuatorModel(delay=0.003)) for _ in range(2)]
+    for plant in plants:
+        plant.step(0.002, np.full(6, 0.2))
+    before = plants[0].get_state()
+    with pytest.raises(ParameterError, match="every value must be finite"):
+        plants[0].step(0.002, np.array([0.1, np.inf, 0.0, 0.0, 0.0, 0.0]))
+    after = plants[0].get_state()
+    np.testing.assert_array_equal(after.pending, before.pending)
+    np.testing.assert_array_equal(after.applied, before.applied)
+    for plant in plants:
+        for _ in range(3):
+            plant.step(0.002, np.full(6, -0.1))
+    np.testing.assert_array_equal(plants[0].get_state().z, plants[1].get_state().z)
 
 
 def test_rosenbrock_coefficients_satisfy_the_order_conditions():
