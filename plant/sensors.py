@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from . import testbed
 from .errors import ParameterError
@@ -144,6 +145,7 @@ class Sensors:
         self._noisy = bool(self._rate_noise.any() or self._strain_noise.any())
         self._block_index = -1
         self._block = np.zeros((_BLOCK, _CHANNELS))
+        self._no_noise = np.zeros(_CHANNELS)
 
     def noise(self, sample: int) -> np.ndarray:
         """Standard normal numbers of sample ``sample``: 6 for the joint rates, then 8 for the gauges."""
@@ -157,29 +159,56 @@ class Sensors:
         return self._block[row]
 
     def measure(self, sample: int, theta, omega, strain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Encoder angles, joint rates and gauges as the testbed's sensors report them."""
+        """Encoder angles, joint rates and gauges as the testbed's sensors report them (views of
+        one new array)."""
         m = self.model
-        theta = np.array(theta, dtype=float)
-        omega = np.array(omega, dtype=float)
-        strain = np.array(strain, dtype=float)
-        if self._noisy:
-            drawn = self.noise(sample)
-            omega += self._rate_noise * drawn[:6]
-            strain += self._strain_noise * drawn[6:]
-        if self._angle_step:
-            theta = np.round(theta / self._angle_step) * self._angle_step
-        if m.rate_resolution:
-            omega = np.round(omega / m.rate_resolution) * m.rate_resolution
-        strain += self._offset
-        if m.strain_resolution:
-            strain = np.round(strain / m.strain_resolution) * m.strain_resolution
-        return theta, omega, strain
+        signals = [_signal(value, size, name) for value, size, name in ((theta, 6, "theta"), (omega, 6, "omega"),
+                                                                        (strain, 8, "strain"))]
+        out = np.empty(20)
+        _sense(*signals, self.noise(sample) if self._noisy else self._no_noise, self._noisy, self._rate_noise,
+               self._strain_noise, self._offset, self._angle_step, float(m.rate_resolution),
+               float(m.strain_resolution), out)
+        return out[0:6], out[6:12], out[12:20]
 
     def actuate(self, tau) -> np.ndarray:
         """Joint torques as the drives apply them."""
         tau = np.array(tau, dtype=float)
         step = self.model.torque_resolution
-        return np.round(tau / step) * step if step else tau
+        return np.rint(tau / step) * step if step else tau
+
+
+def _signal(value, size: int, name: str) -> np.ndarray:
+    array = np.ascontiguousarray(value, dtype=np.float64)
+    if array.shape != (size,):
+        raise ParameterError(f"{name} of shape {array.shape}: expected ({size},)")
+    return array
+
+
+@njit(cache=True)
+def _sense(theta, omega, strain, drawn, noisy, rate_noise, strain_noise, offset, angle_step, rate_resolution,
+           strain_resolution, out):
+    """:meth:`Sensors.measure`'s arithmetic into ``out`` (theta, omega, strain), each value by
+    the operations numpy's array expressions used (noise, rounding half to even, offset), so
+    the results are the same to the bit."""
+    for j in range(6):
+        angle = theta[j]
+        if angle_step != 0.0:
+            angle = np.rint(angle / angle_step) * angle_step
+        out[j] = angle
+        rate = omega[j]
+        if noisy:
+            rate = rate + rate_noise[j] * drawn[j]
+        if rate_resolution != 0.0:
+            rate = np.rint(rate / rate_resolution) * rate_resolution
+        out[6 + j] = rate
+    for g in range(8):
+        value = strain[g]
+        if noisy:
+            value = value + strain_noise[g] * drawn[6 + g]
+        value = value + offset[g]
+        if strain_resolution != 0.0:
+            value = np.rint(value / strain_resolution) * strain_resolution
+        out[12 + g] = value
 
 
 __all__ = ["SensorModel", "Sensors"]

@@ -101,3 +101,27 @@ def test_a_sensor_model_file_reads_back_exactly(tmp_path):
     (tmp_path / "bad.toml").write_text("[sensors]\nstrain_noise_rms = -1.0\n")
     with pytest.raises(ParameterError, match="bad.toml: invalid sensor model: strain_noise_rms = -1.0"):
         SensorModel.load(tmp_path / "bad.toml")
+
+
+def test_the_compiled_measurement_equals_numpy_s_array_arithmetic_to_the_bit():
+    """A second rendering of the sensor rules (numpy's array expressions, rounding half to
+    even), against ``measure``'s compiled loop: the same bits on random signals and on values
+    exactly halfway between two encoder counts, rate steps and gauge steps."""
+    model = SensorModel.testbed(seed=5, strain_offset=2e-6, rate_noise_rms=0.002, strain_resolution=1e-7)
+    sensors = Sensors(model)
+    count = 2 * math.pi / model.encoder_counts_per_rev
+    rng = np.random.default_rng(7)
+    for k in range(400):
+        theta, omega, strain = rng.normal(size=6), 0.3 * rng.normal(size=6), 1e-4 * rng.normal(size=8)
+        if k % 2:  # halfway points
+            theta = (np.round(theta / count) + 0.5) * count
+            strain = (np.round(strain / model.strain_resolution) + 0.5) * model.strain_resolution
+        drawn = sensors.noise(k)
+        expected = (np.round(theta / count) * count,
+                    np.round((omega + model.rate_noise_rms * drawn[:6]) / model.rate_resolution) * model.rate_resolution,
+                    np.round((strain + model.strain_noise_rms * drawn[6:] + model.strain_offset)
+                             / model.strain_resolution) * model.strain_resolution)
+        for got, want in zip(sensors.measure(k, theta, omega, strain), expected):
+            np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+    with pytest.raises(ParameterError, match=r"strain of shape \(7,\): expected \(8,\)"):
+        sensors.measure(0, theta, omega, strain[:7])

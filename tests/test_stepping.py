@@ -6,7 +6,15 @@ import re
 
 import numpy as np
 import pytest
-from coflex.plant import ActuatorModel, ParameterError, Plant, PlantState, StepError, default_parameters, integrator
+from coflex.plant import (
+    ActuatorModel,
+    ParameterError,
+    Plant,
+    PlantState,
+    StepError,
+    default_parameters,
+    integrator,
+)
 
 from tests.test_full_stretch import drive_into_the_mechanism_singularity
 
