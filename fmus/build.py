@@ -5,11 +5,13 @@ wherever numpy, scipy and numba are installed, without coflex.
 
 Isolated: all pythonfmu FMUs in a process share one interpreter and one ``sys.modules``; two
 FMUs bundling modules of the same name would silently run whichever was imported first. So
-each FMU vendors ``plant`` (and ``controller``) inside a package of its own, named after the
-FMU and a hash of the bundled sources (``coflex_plant_<hash>``): the packages import each
-other relatively, so they are copied as they are, and only the slave script's imports of
-``coflex.plant`` ... name the FMU's package; the slave script gets a unique name too. Two builds of identical sources share modules
-safely; any difference in the sources gives other names.
+the FMUs vendor ``plant``, ``controller`` and what the facades use of ``fmus`` inside a package
+named after a hash of those sources and both facades (``coflex_bundle_<hash>``): the packages
+import each other relatively, so they are copied as they are, and only the slave scripts'
+imports of ``coflex.plant`` ... name the bundle; each slave script gets a unique name too
+(``coflex_bundle_<hash>_plant``). Every FMU of one build carries the same bundle, so in one
+process they share its modules (each imported once, from whichever FMU's folder comes first)
+and its compiled kernels; any difference in the sources gives another name.
 
 Native binaries: pythonfmu's own binary is replaced by coflex's (``fmus/native``, built by
 :mod:`fmus.native` for the interpreter given): it loads in hosts without Python and runs
@@ -19,9 +21,10 @@ Compiled kernels (every FMU): numba compiles the plant's and the controller's ke
 the first step and caches them next to their sources (``__pycache__/*.nbi``, ``*.nbc``), keyed
 by the source file's content (numba >= 0.58 hashes it; no path, no time stamp), the function's
 bytecode, numba's version and the CPU (name and features). The build compiles them once per
-content (a first step in a scratch copy of the FMU, kept under ``~/.cache/coflex/kernels``) and
-ships them, so an FMU unpacked anywhere on a machine with the build machine's CPU runs its
-first step without compiling; on another CPU numba compiles as before and adds its kernels.
+content for all FMUs (a first step of each FMU's variants in a scratch copy of the bundle,
+kept under ``~/.cache/coflex/kernels``) and ships them in every FMU, so an FMU unpacked
+anywhere on a machine with the build machine's CPU runs its first step without compiling; on
+another CPU numba compiles as before and adds its kernels.
 
 Complete model structure: pythonfmu writes neither units, InitialUnknowns nor output
 dependencies. The modelDescription.xml is completed here: units for every signal, outputs
@@ -62,11 +65,10 @@ from .native import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-FMUS = {
-    # FMU name: (facade module, packages it bundles)
-    "Plant": ("plant_fmu.py", ("plant", "fmus")),
-    "Controller": ("controller_fmu.py", ("plant", "controller", "fmus")),
-}
+FMUS = {"Plant": "plant_fmu.py", "Controller": "controller_fmu.py"}  # FMU name: its facade module
+# the packages every FMU bundles (the same bundle in each, so that FMUs of these sources in one
+# process share its modules and one compile of its kernels serves them all)
+BUNDLED = ("plant", "controller", "fmus")
 # of fmus/ itself the FMUs carry only what the facades import
 _FACADE_SUPPORT = ("__init__.py", "slave_rules.py")
 _EXTRA_UNITS = {"closure_error": "m", "energy": "J", "sample_period": "s", "trajectory_period": "s",
@@ -96,14 +98,22 @@ def _sources(packages) -> list[Path]:
     return files
 
 
-def vendored_name(fmu: str) -> str:
-    """The unique package name the FMU's bundled sources live under."""
-    facade, packages = FMUS[fmu]
+def vendored_name() -> str:
+    """The unique package name the FMUs' bundled sources (and facades) live under."""
     digest = hashlib.sha256()
-    for path in [Path(__file__).parent / facade, *_sources(packages)]:
+    for path in [*(Path(__file__).parent / FMUS[fmu] for fmu in sorted(FMUS)), *_sources(BUNDLED)]:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
-    return f"coflex_{fmu.lower()}_{digest.hexdigest()[:10]}"
+    return f"coflex_bundle_{digest.hexdigest()[:10]}"
+
+
+def _slave_module(fmu: str) -> str:
+    """The module name of the FMU's slave script (the facade, its imports rewritten)."""
+    return f"{vendored_name()}_{fmu.lower()}"
+
+
+def _slave_script(fmu: str) -> str:
+    return _rewrite_imports((Path(__file__).parent / FMUS[fmu]).read_text(), vendored_name(), BUNDLED)
 
 
 def _rewrite_imports(text: str, package: str, bundled) -> str:
@@ -114,17 +124,16 @@ def _rewrite_imports(text: str, package: str, bundled) -> str:
 
 
 def _stage(fmu: str, stage: Path) -> tuple[Path, Path]:
-    facade, packages = FMUS[fmu]
-    package = vendored_name(fmu)
+    package = vendored_name()
     root = stage / package
     root.mkdir(parents=True)
-    (root / "__init__.py").write_text(f'"""Sources of coflex bundled into {fmu}.fmu."""\n')
-    for name in packages:
+    (root / "__init__.py").write_text('"""Sources of coflex bundled into its FMUs."""\n')
+    for name in BUNDLED:
         (root / name).mkdir()
         for source in _sources([name]):
-            (root / name / source.name).write_text(_rewrite_imports(source.read_text(), package, packages))
-    script = stage / f"{package}_slave.py"
-    script.write_text(_rewrite_imports((Path(__file__).parent / facade).read_text(), package, packages))
+            (root / name / source.name).write_text(_rewrite_imports(source.read_text(), package, BUNDLED))
+    script = stage / f"{_slave_module(fmu)}.py"
+    script.write_text(_slave_script(fmu))
     return script, root
 
 
@@ -236,35 +245,39 @@ def _add(archive: zipfile.ZipFile, name: str, data: bytes, mode: int) -> None:
     archive.writestr(entry, data)
 
 
-# one slave of the FMU's class (found as the runtime finds it) per variant of its parameters,
-# initialized and stepped a few times: what compiles the kernels a run uses
+# for each FMU, one slave of its class (found as the runtime finds it) per variant of its
+# parameters, initialized and stepped a few times: what compiles the kernels a run uses
 _FIRST_STEP = r"""
 import importlib, json, sys
 resources = sys.argv[1]
 sys.path.insert(0, resources)
 from pythonfmu import Fmi2Slave
-with open(resources + "/slavemodule.txt") as f:
-    module = importlib.import_module(f.read().strip())
-found = [v for v in vars(module).values() if isinstance(v, type) and issubclass(v, Fmi2Slave)
-         and v.__module__ == module.__name__]
-for index, variant in enumerate(json.loads(sys.argv[2])):
-    slave = max(found, key=lambda c: len(c.__mro__))(instance_name="kernels", resources=resources, visible=False)
-    names = {v.name for v in slave.vars.values()}
-    for name, value in variant.items():
-        if name not in names:
-            sys.exit(f"no parameter {name!r} in {sorted(names)}")
-        setattr(slave, name, value)
-    slave.setup_experiment(0.0, None, None)
-    slave.enter_initialization_mode()
-    slave.exit_initialization_mode()
-    try:
-        for k in range(3):
-            if not slave.do_step(0.002 * k, 0.002):
-                sys.exit(f"step {k} of {variant} failed: " + "; ".join(str(m) for m in slave._get_log_queue()))
-    except ZeroDivisionError:
-        if index == 0:  # zero inputs are no state of the testbed: a later variant's kernels,
-            raise       # compiled by then, may divide by them
-    slave.terminate()
+
+def first_steps(module_name, variants):
+    module = importlib.import_module(module_name)
+    found = [v for v in vars(module).values() if isinstance(v, type) and issubclass(v, Fmi2Slave)
+             and v.__module__ == module.__name__]
+    for index, variant in enumerate(variants):
+        slave = max(found, key=lambda c: len(c.__mro__))(instance_name="kernels", resources=resources, visible=False)
+        names = {v.name for v in slave.vars.values()}
+        for name, value in variant.items():
+            if name not in names:
+                sys.exit(f"no parameter {name!r} in {sorted(names)}")
+            setattr(slave, name, value)
+        slave.setup_experiment(0.0, None, None)
+        slave.enter_initialization_mode()
+        slave.exit_initialization_mode()
+        try:
+            for k in range(3):
+                if not slave.do_step(0.002 * k, 0.002):
+                    sys.exit(f"step {k} of {variant} failed: " + "; ".join(str(m) for m in slave._get_log_queue()))
+        except ZeroDivisionError:
+            if index == 0:  # zero inputs are no state of the testbed: a later variant's kernels,
+                raise       # compiled by then, may divide by them
+        slave.terminate()
+
+for module_name, variants in json.loads(sys.argv[2]):
+    first_steps(module_name, variants)
 """
 # the parameters of each first step: the defaults, and what reaches kernels they do not (the
 # testbed setting's estimators and friction, the plant's integrator without the exponential step)
@@ -289,11 +302,11 @@ def _kernel_cache_root() -> Path:
 
 
 def compiled_kernels(fmu_path: Path, target: TargetPython) -> dict[str, bytes]:
-    """numba's cache files of the FMU's kernels (names under ``resources/``), from its first
-    steps in ``target``'s environment, once per sources, interpreter, CPU and variants."""
-    fmu = fmu_path.stem
-    digest = hashlib.sha256(repr((vendored_name(fmu), target, _cpu(), _KERNEL_VARIANTS[fmu])).encode()).hexdigest()[:16]
-    kept = _kernel_cache_root() / f"{fmu}_{digest}"
+    """numba's cache files of the bundle's kernels (names under ``resources/``), from the first
+    steps of every FMU in ``target``'s environment, once per sources, interpreter, CPU and
+    variants: every FMU carries the same bundle, so one compile serves them all."""
+    digest = hashlib.sha256(repr((vendored_name(), target, _cpu(), _KERNEL_VARIANTS)).encode()).hexdigest()[:16]
+    kept = _kernel_cache_root() / f"bundle_{digest}"
     kept.parent.mkdir(parents=True, exist_ok=True)
     with open(kept.with_name(f"{kept.name}.lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per content: a second build waits for it
@@ -303,21 +316,23 @@ def compiled_kernels(fmu_path: Path, target: TargetPython) -> dict[str, bytes]:
 
 
 def _compile_kernels(fmu_path: Path, target: TargetPython, kept: Path) -> None:
-    """A few steps of each of the FMU's variants (``_KERNEL_VARIANTS``) in a scratch copy, in
-    ``target``'s environment; numba's cache files they wrote kept in ``kept``."""
-    fmu = fmu_path.stem
+    """A few steps of each FMU's variants (``_KERNEL_VARIANTS``) in a scratch copy of the
+    bundle (from the FMU at ``fmu_path``, with every FMU's slave script), in ``target``'s
+    environment; numba's cache files they wrote kept in ``kept``."""
     with tempfile.TemporaryDirectory(prefix="coflex_kernels_") as scratch:
         with zipfile.ZipFile(fmu_path) as archive:
             archive.extractall(scratch, [n for n in archive.namelist() if n.startswith("resources/")
                                          and not n.startswith("resources/python/")])
         resources = Path(scratch) / "resources"
+        for fmu in FMUS:
+            (resources / f"{_slave_module(fmu)}.py").write_text(_slave_script(fmu))
+        plan = [(_slave_module(fmu), _KERNEL_VARIANTS[fmu]) for fmu in FMUS]
         environment = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "PYTHON"))}
-        done = subprocess.run([target.executable, "-c", _FIRST_STEP, str(resources),
-                               json.dumps(_KERNEL_VARIANTS[fmu])], capture_output=True, text=True, env=environment,
-                              check=False)
+        done = subprocess.run([target.executable, "-c", _FIRST_STEP, str(resources), json.dumps(plan)],
+                              capture_output=True, text=True, env=environment, check=False)
         if done.returncode != 0:
-            raise NativeBuildError(f"{fmu}.fmu: compiling its kernels (a first step) failed:\n"
-                                   f"{done.stderr.strip()[-3000:]}")
+            raise NativeBuildError(f"{fmu_path.name}: compiling the kernels of its bundle (a first step of each "
+                                   f"FMU) failed:\n{done.stderr.strip()[-3000:]}")
         staging = kept.with_name(f"{kept.name}.{os.getpid()}")
         shutil.rmtree(staging, ignore_errors=True)
         for path in sorted(resources.rglob("__pycache__/*.nb[ic]")):

@@ -93,15 +93,19 @@ def test_the_fmus_parameters_start_at_the_models_defaults(fmus):
 
 
 def test_bundled_sources_live_under_names_of_their_own(fmus):
-    names = {}
+    """Both FMUs carry one bundle of the same sources under a name of its own (and of their
+    content: any other sources give another name), never a bare ``plant`` or ``controller``
+    another FMU could shadow, with the same compiled kernels."""
+    bundles = {}
     for name, path in fmus.items():
         with zipfile.ZipFile(path) as archive:
-            names[name] = {n.split("/")[1] for n in archive.namelist() if n.startswith("resources/coflex_")}
-        assert vendored_name(name) in names[name]
-        # no bare top-level plant/controller package that another FMU could shadow
-        assert not any(n.startswith(("resources/plant/", "resources/controller/"))
-                       for n in zipfile.ZipFile(path).namelist())
-    assert vendored_name("Plant") != vendored_name("Controller")
+            names = archive.namelist()
+            assert {n.split("/")[1] for n in names if n.startswith("resources/coflex_")} >= {vendored_name()}
+            assert not any(n.startswith(("resources/plant/", "resources/controller/")) for n in names)
+            bundles[name] = {n: archive.read(n) for n in names if n.startswith(f"resources/{vendored_name()}/")}
+    assert bundles["Plant"] == bundles["Controller"]
+    kernels = {n.rsplit("/", 1)[1].split("-")[0] for n in bundles["Plant"] if n.endswith(".nbi")}
+    assert {"integrator.step", "kernel.snapshot", "law.law_step_packed", "estimation.estimate"} <= kernels
 
 
 def test_plant_fmu_alone_matches_the_plant_class(fmus, cache):
@@ -126,7 +130,7 @@ def test_plant_fmu_alone_matches_the_plant_class(fmus, cache):
     np.testing.assert_allclose(result["strain_3"], [o.strain[2] for o in expected], atol=1e-12)
     np.testing.assert_allclose(result["payload_x"], [o.payload_pose[0] for o in expected], atol=1e-9)
     # the bundled copy, not this process' plant package, ran inside the FMU
-    vendored = [m for m in sys.modules if m.startswith(vendored_name("Plant")) and m.endswith(".kernel")]
+    vendored = [m for m in sys.modules if m.startswith(vendored_name()) and m.endswith(".kernel")]
     assert vendored and sys.modules[vendored[0]] is not sys.modules["coflex.plant.kernel"]
 
 

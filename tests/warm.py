@@ -2,9 +2,10 @@
 that two workers (and the vcan guest's preparation) never compile the same kernels side by
 side: ``repository`` runs a few steps of each setting's direct loop (the plant's and the
 controller's kernels of this checkout, cached next to their sources), ``fmu NAME`` builds one
-FMU (its kernels are compiled once per content and kept: fmus/build.py). Cold, on this 2-core
-machine: about 115-130 s for the repository, 124 s for Plant.fmu and 69 s for Controller.fmu
-(one at a time, before plant.jit; docs/benchmarks.md); a few seconds once cached.
+FMU (the kernels of the bundle both FMUs carry are compiled once per content and kept:
+fmus/build.py, so the second FMU's build waits for the first's). Cold, on this 2-core machine:
+about 125 s for the repository and 141 s for the FMUs' bundle, side by side (the warm-up's wall
+time 145 s; 167 s when each FMU compiled its own, docs/benchmarks.md); a few seconds once cached.
 
 Run: python -m tests.warm repository | python -m tests.warm fmu NAME FOLDER
 """
