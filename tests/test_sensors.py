@@ -105,8 +105,9 @@ def test_a_sensor_model_file_reads_back_exactly(tmp_path):
 
 def test_the_compiled_measurement_equals_numpy_s_array_arithmetic_to_the_bit():
     """A second rendering of the sensor rules (numpy's array expressions, rounding half to
-    even), against ``measure``'s compiled loop: the same bits on random signals and on values
-    exactly halfway between two encoder counts, rate steps and gauge steps."""
+    even), against ``measure``'s compiled loop: the same bits on random signals, on angles
+    exactly halfway between two encoder counts and on gauges halfway between two steps before
+    their noise."""
     model = SensorModel.testbed(seed=5, strain_offset=2e-6, rate_noise_rms=0.002, strain_resolution=1e-7)
     sensors = Sensors(model)
     count = 2 * math.pi / model.encoder_counts_per_rev
