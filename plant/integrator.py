@@ -498,7 +498,7 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
     queue[rows, 0] = start + delay
     for k in range(6):
         queue[rows, 1 + k] = tau[k] * gains[k]
-    acting = applied.copy()
+    acting = applied
     end = start + dt
     due = 0
     t = start
@@ -508,7 +508,7 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
     h = h_start
     while True:
         while due <= rows and queue[due, 0] <= t + DUE_TOLERANCE:
-            acting = queue[due, 1:].copy()
+            acting = queue[due, 1:]
             due += 1
         change = queue[due, 0] if due <= rows else math.inf
         until = end if change >= end - DUE_TOLERANCE else change
@@ -522,6 +522,6 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
         if until == end:
             break
     while due <= rows and queue[due, 0] <= end + DUE_TOLERANCE:
-        acting = queue[due, 1:].copy()
+        acting = queue[due, 1:]
         due += 1
-    return OK, z1, v1, chart_now, h, acting, queue[due:].copy()
+    return OK, z1, v1, chart_now, h, acting.copy(), queue[due:].copy()

@@ -127,11 +127,10 @@ class Plant:
             raise ParameterError(f"actuators = {self.actuators!r}: expected a plant.ActuatorModel")
         self.model: Model = build_model(self.parameters)
         p = self.parameters
-        self._chain = chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
-                                        p.joint_stop_damping, self._initial_angles(), self.actuators)
+        self._packed = chain.pack(chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
+                                                    p.joint_stop_damping, self._initial_angles(), self.actuators))
         self._gains = np.ascontiguousarray(self.actuators.torque_gains, dtype=np.float64)
         self._delay = float(self.actuators.delay)
-        self._packed = chain.pack(self._chain)
         self._stiffness, self._damping = kernel.packed_elastic_matrices(self._packed)
         # (h/2) kappa at the two gauges of each beam, (4, 2, n): strain from the modal coordinates
         self._strain_matrix = np.ascontiguousarray(self.model.strain_matrix)
