@@ -19,12 +19,16 @@
    profile beside Plant.fmu, both undamped (their damping laws differ): both real-time factors,
    their ratio (goal: Plant.fmu >= 10x Exudyn) and the largest distance between their payload
    positions. Exudyn at 0.4 ms steps (converged to 1e-8 m) and at 2 ms (one per period).
+5. Standalone FMUs (``coflex build-fmus --standalone``) on both of their paths, in process and
+   out of process (a worker per instance): their sizes, per-step cost of the 22 s adaptive
+   co-simulation, the first and a later ``fmi2Instantiate`` (bench_standalone.py, which
+   also runs alone; ``--skip-standalone`` leaves this out).
 
 "before" is the same plant with ``exponential_step`` off (Plant.fmu's parameter): the
 Rosenbrock-W method alone, the integrator before issue 26. Repeats alternate between all
 measurements, so that all see the same machine load; the figures are medians (ranges beside).
 
-Run: python benchmarks/bench_fmus.py [--repeats 5]
+Run: python benchmarks/bench_fmus.py [--repeats 5] [--skip-standalone]
 """
 
 from __future__ import annotations
@@ -150,6 +154,7 @@ def _line(label: str, walls: list[float], simulated: float, steps: int) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--skip-standalone", action="store_true", help="leave out the standalone FMUs' two paths")
     args = parser.parse_args()
 
     from coflex.fmus.build import build_fmus
@@ -236,6 +241,11 @@ def main() -> None:
     print("  where the paper setting's time goes (after):")
     for label, wall in parts.items():
         print(f"    {label:<42} {wall / scenario_steps * 1e6:6.1f} us per step  {wall / paper:5.0%}")
+    if not args.skip_standalone:
+        from bench_standalone import compare_paths
+
+        print("\nstandalone FMUs (coflex build-fmus --standalone), in process and out of process:")
+        compare_paths(min(args.repeats, 3))
 
 
 if __name__ == "__main__":

@@ -150,17 +150,10 @@ def run(fmus: dict[str, Path], plant_folder: Path, cache: Path, stop_time: float
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--stop-time", type=float, default=22.0)
-    parser.add_argument("--calls", type=int, default=5000, help="fmi2GetReal calls timed per run")
-    parser.add_argument("--fmus", type=Path, help="a folder with standalone Plant.fmu and Controller.fmu "
-                                                  "(default: built now)")
-    args = parser.parse_args()
-    if args.fmus is not None:
-        fmus = {name: args.fmus / f"{name}.fmu" for name in ("Plant", "Controller")}
-    else:
+def compare_paths(repeats: int = 3, stop_time: float = 22.0, calls: int = 5000, fmus: dict[str, Path] | None = None) -> None:
+    """Print the standalone FMUs' sizes and both paths' figures (the module's docstring);
+    ``fmus``: standalone Plant.fmu and Controller.fmu, built now if not given."""
+    if fmus is None:
         fmus = build_fmus(Path(tempfile.mkdtemp(prefix="bench_standalone_")), standalone=True)
     cache = Path.home() / ".cache" / "coflex" / "fmus"
     folders = {name: extracted(path, cache) for name, path in fmus.items()}
@@ -168,14 +161,14 @@ def main() -> None:
         print(f"{name}.fmu: {path.stat().st_size / 1e6:.1f} MB "
               f"({sum(p.stat().st_size for p in folders[name].rglob('*') if p.is_file()) / 1e6:.0f} MB unpacked)")
     print(f"the socket pair alone (wire.h frames of a step's size, one process each end): "
-          f"{socket_round_trip(20000, max(args.repeats, 3)) * 1e6:.1f} us per round trip")
+          f"{socket_round_trip(20000, max(repeats, 3)) * 1e6:.1f} us per round trip")
     for environment in PATHS.values():  # untimed: numba's kernels compiled and cached in the unpack folder
         run(fmus, folders["Plant"], cache, 0.02, 10, environment)
     found: dict[str, list[dict]] = {name: [] for name in PATHS}
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         for name, environment in PATHS.items():
-            found[name].append(run(fmus, folders["Plant"], cache, args.stop_time, args.calls, environment))
-    print(f"\nmedians of {args.repeats} repeats, the {args.stop_time:g} s adaptive co-simulation through both FMUs "
+            found[name].append(run(fmus, folders["Plant"], cache, stop_time, calls, environment))
+    print(f"\nmedians of {repeats} repeats, the {stop_time:g} s adaptive co-simulation through both FMUs "
           f"(fmpy master, Gauss-Seidel, 2 ms steps); load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores")
     print(f"{'':24}{'per step':>12}{'real time':>11}{'CPU per step':>14}{'fmi2GetReal':>13}"
@@ -187,6 +180,18 @@ def main() -> None:
               f"{statistics.median(r['call'] for r in runs) * 1e6:10.1f} us"
               f"{statistics.median(r['first'] for r in runs) * 1e3:14.0f} ms"
               f"{statistics.median(r['later'] for r in runs) * 1e3:6.0f} ms")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--stop-time", type=float, default=22.0)
+    parser.add_argument("--calls", type=int, default=5000, help="fmi2GetReal calls timed per run")
+    parser.add_argument("--fmus", type=Path, help="a folder with standalone Plant.fmu and Controller.fmu "
+                                                  "(default: built now)")
+    args = parser.parse_args()
+    fmus = None if args.fmus is None else {name: args.fmus / f"{name}.fmu" for name in ("Plant", "Controller")}
+    compare_paths(args.repeats, args.stop_time, args.calls, fmus)
 
 
 if __name__ == "__main__":
