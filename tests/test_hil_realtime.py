@@ -195,15 +195,22 @@ def test_a_repeated_torque_frame_is_stale_in_real_time(drives):
 
 @pytest.mark.realtime
 def test_realtime_emulator_without_commands_follows_the_wall_clock():
+    """The plant stays a period behind the wall clock, judged against the clock readings that
+    bracket the last serve() call: a process preempted outside that call (a loaded machine)
+    cannot make the plant look late."""
     drives = Drives("rt-idle")
     try:
         start = time.perf_counter()  # at most the plant's time 0: SYNC 0 is stamped after it
         drives.sync(0)
-        stop = start + 0.05
-        while time.perf_counter() < stop:  # the serving loop's idle path, without a controller
+        synced = time.perf_counter()  # at least the plant's time 0
+        before = after = synced
+        while after < start + 0.05:  # the serving loop's idle path, without a controller
+            before = time.perf_counter()
             drives.emulator.serve(idle_timeout=0.0)
-        lag = (time.perf_counter() - start) - drives.emulator.plant.time
-        assert 0.99 * PERIOD <= lag <= 2 * PERIOD + 0.005  # a period behind, no more
+            after = time.perf_counter()
+        plant_time = drives.emulator.plant.time
+        assert (after - start) - plant_time >= 0.99 * PERIOD  # never ahead of the clock less a period
+        assert (before - synced) - plant_time <= 2 * PERIOD + 0.001  # a period behind, no more
     finally:
         drives.close()
 
