@@ -127,6 +127,27 @@ def sampled(package, modes: int, profile: np.ndarray, profile_name: str, **toler
     return samples
 
 
+def friction_regimes(package, modes: int, profile: np.ndarray, profile_name: str) -> dict[str, tuple[int, float]]:
+    """Per 2 ms step, by whether a joint's friction is in its steep band near rest at the
+    step's start (the exponential step's own test, ``STUCK_FRACTION`` of the slope at rest):
+    {regime: (steps, right-hand sides per step)}."""
+    from coflex.plant.exponential import STUCK_FRACTION
+
+    model = actuators(package, profile_name)
+    plant = package.Plant(package.default_parameters(modes_per_beam=modes), model)
+    found: dict[str, list[int]] = {"a joint in the band": [], "none in the band": []}
+    rates = np.abs(plant.outputs().omega)
+    before = plant.counters["rhs_evaluations"]
+    for tau in profile:
+        stuck = bool(np.any(1.0 - np.tanh(rates / model.friction_velocity) ** 2 > STUCK_FRACTION))
+        plant.step(DT, tau)
+        after = plant.counters["rhs_evaluations"]
+        found["a joint in the band" if stuck else "none in the band"].append(after - before)
+        before = after
+        rates = np.abs(plant.outputs().omega)
+    return {name: (len(counts), float(np.mean(counts)) if counts else 0.0) for name, counts in found.items()}
+
+
 def errors(samples, reference) -> dict[str, float]:
     out = {}
     for name in OUTPUTS:
@@ -190,6 +211,12 @@ def main() -> None:
             old, new = (result[name][0].counters.get(key, 0) / steps for name in packages)
             print(f"  {label:22s}{old:10.2f}   {new:10.2f}")
         print(f"  chart changes         {'-':>10s}   {result['new'][0].counters['chart_changes']:10d}")
+        if actuators(plant, phase).has_friction:
+            regimes = friction_regimes(plant, modes, profile, phase)
+            total = sum(n * rhs for n, rhs in regimes.values())
+            for regime, (n, rhs) in regimes.items():
+                print(f"  new, steps starting with {regime}: {n / steps:.0%} of the steps, {rhs:.2f} rhs each, "
+                      f"{n * rhs / total:.0%} of all right-hand sides")
         for name in OUTPUTS:
             print(f"  max error {name:12s} {accuracy['old'][name]:10.2e}   {accuracy['new'][name]:10.2e}")
         for name in packages:

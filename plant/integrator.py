@@ -12,7 +12,12 @@ L-stable and stiffly accurate. Being a W-method it keeps its order with an appro
 Jacobian; the one used here, [[0, 1], [-M^-1 K, -M^-1 D]] with M frozen at the step start,
 holds all of the stiffness of the elastic modes, and reduces each stage's linear system to
 one Cholesky factor of g^2 M + g D + K of the size of z. K and D act on the modal coordinates,
-which every chart shares, so they are the same in every chart.
+which every chart shares, so they are the same in every chart. The error estimate is filtered
+through that factor, (I - h gamma J)^-1 err (Shampine 1984; Hairer and Wanner, Sec. IV.8, as in
+RADAU5): the raw difference of the two solutions overstates the error of stiff components
+that the method itself damps (a joint stuck in its friction band, damped at up to 100 N m s/rad);
+filtered, the testbed's sensed loop takes 5 % fewer right-hand sides, at the same accuracy
+against a tight reference (docs/benchmarks.md).
 
 Between steps the chart follows the chain (:mod:`plant.chain`): after each accepted step the
 chart :func:`plant.chain.next_chart` picks (away from a degenerating pivot or elbow, back home
@@ -302,6 +307,8 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     rv = np.empty(ndof)
     rhs = np.empty(ndof)
     sol = np.empty(ndof)
+    ezs = np.empty(ndof)
+    evs = np.empty(ndof)
     z0 = z.copy()
     v0 = v.copy()
     a0 = np.empty(ndof)
@@ -413,9 +420,23 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                 for s in range(4):
                     ez += ROS_E[s] * uz[s, r]
                     ev += ROS_E[s] * uv[s, r]
+                ezs[r] = ez
+                evs[r] = ev
+            # the estimate filtered through W: (I - h gamma J) e' = e, i.e.
+            # (g^2 M + g D + K) e'_z = g (M e_v + (g M + D) e_z), e'_v = g (e'_z - e_z)
+            for r in range(ndof):
+                acc = 0.0
+                for c in range(ndof):
+                    acc += mass0[r, c] * (evs[c] + gi * ezs[c]) + damping0[r, c] * ezs[c]
+                rhs[r] = gi * acc
+            cholesky_solve(wlow, rhs, sol)
+            for r in range(ndof):
+                evs[r] = gi * (sol[r] - ezs[r])
+                ezs[r] = sol[r]
+            for r in range(ndof):
                 sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
                 sv = atol_velocity + rtol * max(abs(v0[r]), abs(v1[r]))
-                err += (ez / sz) ** 2 + (ev / sv) ** 2
+                err += (ezs[r] / sz) ** 2 + (evs[r] / sv) ** 2
             err = math.sqrt(err / (2 * ndof))
             if not math.isfinite(err):
                 failed = True
