@@ -161,6 +161,23 @@ def stuck_joints(chain, omega):
 
 
 @compiled_only
+def solve_w(mass, damping, lower, g, scale, rz, rv, scratch, out_z, out_v):
+    """(out_z, out_v) = scale (1/(h gamma) - J)^-1 (r_z, r_v) with the W factor ``lower`` of
+    g^2 M + g D + K, g = 1/(h gamma): (g^2 M + g D + K) out_z = scale (M r_v + (g M + D) r_z)
+    and out_v = g out_z - scale r_z. scale 1 is a stage's solve; scale g is (I - h gamma J)^-1,
+    which filters the error estimate."""
+    ndof = rz.shape[0]
+    for r in range(ndof):
+        acc = 0.0
+        for c in range(ndof):
+            acc += mass[r, c] * (rv[c] + g * rz[c]) + damping[r, c] * rz[c]
+        scratch[r] = scale * acc
+    cholesky_solve(lower, scratch, out_z)
+    for r in range(ndof):
+        out_v[r] = g * out_z[r] - scale * rz[r]
+
+
+@compiled_only
 def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
     """The integrator's error norm: the RMS of the estimate's entries over their scales."""
     ndof = z0.shape[0]
@@ -306,9 +323,8 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     rz = np.empty(ndof)
     rv = np.empty(ndof)
     rhs = np.empty(ndof)
-    sol = np.empty(ndof)
-    ezs = np.empty(ndof)
-    evs = np.empty(ndof)
+    ez_filtered = np.empty(ndof)
+    ev_filtered = np.empty(ndof)
     z0 = z.copy()
     v0 = v.copy()
     a0 = np.empty(ndof)
@@ -388,8 +404,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                     failed = True
                     status = st
                     break
-            # r = f + sum_j C_sj / h u_j; then (g^2 M + g D + K) u_z = M r_v + (g M + D) r_z
-            # and u_v = g u_z - r_z
+            # r = f + sum_j C_sj / h u_j; then u = (1/(h gamma) - J)^-1 r
             for r in range(ndof):
                 accz = vs[r]
                 accv = fv[r]
@@ -398,15 +413,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                     accv += (ROS_C[s, j] / h) * uv[j, r]
                 rz[r] = accz
                 rv[r] = accv
-            for r in range(ndof):
-                acc = 0.0
-                for c in range(ndof):
-                    acc += mass0[r, c] * (rv[c] + gi * rz[c]) + damping0[r, c] * rz[c]
-                rhs[r] = acc
-            cholesky_solve(wlow, rhs, sol)
-            for r in range(ndof):
-                uz[s, r] = sol[r]
-                uv[s, r] = gi * sol[r] - rz[r]
+            solve_w(mass0, damping0, wlow, gi, 1.0, rz, rv, rhs, uz[s], uv[s])
         err = 0.0
         z1 = z0.copy()
         v1 = v0.copy()
@@ -420,23 +427,13 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                 for s in range(4):
                     ez += ROS_E[s] * uz[s, r]
                     ev += ROS_E[s] * uv[s, r]
-                ezs[r] = ez
-                evs[r] = ev
-            # the estimate filtered through W: (I - h gamma J) e' = e, i.e.
-            # (g^2 M + g D + K) e'_z = g (M e_v + (g M + D) e_z), e'_v = g (e'_z - e_z)
-            for r in range(ndof):
-                acc = 0.0
-                for c in range(ndof):
-                    acc += mass0[r, c] * (evs[c] + gi * ezs[c]) + damping0[r, c] * ezs[c]
-                rhs[r] = gi * acc
-            cholesky_solve(wlow, rhs, sol)
-            for r in range(ndof):
-                evs[r] = gi * (sol[r] - ezs[r])
-                ezs[r] = sol[r]
+                rz[r] = ez
+                rv[r] = ev
+            solve_w(mass0, damping0, wlow, gi, gi, rz, rv, rhs, ez_filtered, ev_filtered)  # (I - h gamma J)^-1 e
             for r in range(ndof):
                 sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
                 sv = atol_velocity + rtol * max(abs(v0[r]), abs(v1[r]))
-                err += (ezs[r] / sz) ** 2 + (evs[r] / sv) ** 2
+                err += (ez_filtered[r] / sz) ** 2 + (ev_filtered[r] / sv) ** 2
             err = math.sqrt(err / (2 * ndof))
             if not math.isfinite(err):
                 failed = True
