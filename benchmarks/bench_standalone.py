@@ -3,7 +3,8 @@ worker per instance, COFLEX_FMU_PROCESS=out), the latter both as built (set call
 fmi2DoStep's reply carrying the outputs: one round trip per step and FMU) and with
 COFLEX_FMU_PIPELINE=off (every fmi2 call waits for its reply: how the worker path began, six
 round trips per step). Printed: FMU sizes; the round trip of the socket pair itself (a C
-echo over wire.h's frames, no FMU); one fmi2GetReal of one variable; the first and a later
+echo over wire.h's frames, no FMU) beside the same exchange through shared memory with futex wake-ups
+(the transport the worker does not use: what it would save per round trip); one fmi2GetReal of one variable; the first and a later
 fmi2Instantiate; the 22 s adaptive co-simulation through both FMUs (per-step cost, real-time
 factor, and the CPU time per step of the host and its workers together, which a loaded
 machine's waiting for a core does not inflate). Medians of the repeats; the paths' runs interleave in each repeat, so that a shared
@@ -76,6 +77,66 @@ int main(int argc, char **argv)
 }
 """
 
+# the same exchange without a socket: the request and the reply copied through shared memory, each
+# side asleep on a futex until the other bumps its sequence number (what a shared-memory transport
+# would cost per round trip; the worker keeps the socket, whose end of file tells each side that
+# the other is gone)
+_FUTEX_ECHO = r"""
+#define _GNU_SOURCE
+#include <linux/futex.h>
+#include <stdatomic.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/mman.h>
+#include <sys/syscall.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+
+typedef struct { _Atomic unsigned request, reply; double in[8], out[24]; } Shared;
+
+static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
+static void wake(_Atomic unsigned *word) { syscall(SYS_futex, word, FUTEX_WAKE, 1, NULL, NULL, 0); }
+static void wait_for(_Atomic unsigned *word, unsigned value)
+{
+    unsigned seen;
+    while ((seen = atomic_load(word)) != value) syscall(SYS_futex, word, FUTEX_WAIT, seen, NULL, NULL, 0);
+}
+
+int main(int argc, char **argv)
+{
+    int trips = atoi(argv[1]);
+    Shared *s = mmap(NULL, sizeof *s, PROT_READ | PROT_WRITE, MAP_SHARED | MAP_ANONYMOUS, -1, 0);
+    if (s == MAP_FAILED) return 1;
+    atomic_store(&s->request, 0);
+    atomic_store(&s->reply, 0);
+    pid_t child = fork();
+    if (child == 0) {
+        double in[8];
+        for (unsigned k = 1; k <= (unsigned)trips; k++) {
+            wait_for(&s->request, k);
+            memcpy(in, s->in, sizeof in);
+            for (int j = 0; j < 24; j++) s->out[j] = j + in[0];
+            atomic_store(&s->reply, k);
+            wake(&s->reply);
+        }
+        _exit(0);
+    }
+    double out[24], start = now();
+    for (unsigned k = 1; k <= (unsigned)trips; k++) {
+        for (int j = 0; j < 8; j++) s->in[j] = j;
+        atomic_store(&s->request, k);
+        wake(&s->request);
+        wait_for(&s->reply, k);
+        memcpy(out, s->out, sizeof out);
+    }
+    printf("%.9f\n", (now() - start) / trips);
+    waitpid(child, NULL, 0);
+    return 0;
+}
+"""
+
 _RUN = r"""
 import ctypes, json, os, sys, time
 from pathlib import Path
@@ -131,10 +192,11 @@ print(json.dumps({"first": times[0], "later": times[1], "call": times[2], "run":
 """
 
 
-def socket_round_trip(trips: int, repeats: int) -> float:
-    """The median over ``repeats`` of the mean round trip of ``trips`` frames (s)."""
+def round_trip(source: str, trips: int, repeats: int) -> float:
+    """The median over ``repeats`` of the mean round trip of ``trips`` exchanges of the C
+    program ``source`` (:data:`_ECHO`, :data:`_FUTEX_ECHO`), in s."""
     out = Path(tempfile.mkdtemp(prefix="bench_wire_"))
-    (out / "echo.c").write_text(_ECHO)
+    (out / "echo.c").write_text(source)
     subprocess.run([compiler(), "-O2", "-std=gnu11", f"-I{ROOT / 'fmus' / 'native'}", str(out / "echo.c"), "-o",
                     str(out / "echo")], check=True, capture_output=True)
     return statistics.median(float(subprocess.run([str(out / "echo"), str(trips)], check=True, capture_output=True,
@@ -160,8 +222,13 @@ def compare_paths(repeats: int = 3, stop_time: float = 22.0, calls: int = 5000, 
     for name, path in fmus.items():
         print(f"{name}.fmu: {path.stat().st_size / 1e6:.1f} MB "
               f"({sum(p.stat().st_size for p in folders[name].rglob('*') if p.is_file()) / 1e6:.0f} MB unpacked)")
+    trips = {name: [] for name in ("socket", "futex")}
+    for _ in range(max(repeats, 3)):  # alternating, so that both see the same load
+        trips["socket"].append(round_trip(_ECHO, 20000, 1))
+        trips["futex"].append(round_trip(_FUTEX_ECHO, 20000, 1))
     print(f"the socket pair alone (wire.h frames of a step's size, one process each end): "
-          f"{socket_round_trip(20000, max(repeats, 3)) * 1e6:.1f} us per round trip")
+          f"{statistics.median(trips['socket']) * 1e6:.1f} us per round trip; the same exchange through shared "
+          f"memory and futexes: {statistics.median(trips['futex']) * 1e6:.1f} us")
     for environment in PATHS.values():  # untimed: numba's kernels compiled and cached in the unpack folder
         run(fmus, folders["Plant"], cache, 0.02, 10, environment)
     found: dict[str, list[dict]] = {name: [] for name in PATHS}
