@@ -195,7 +195,8 @@ for name in DISTRIBUTIONS:
                    "tags": [line.split(":", 1)[1].strip() for line in wheel.splitlines() if line.startswith("Tag:")]}
 print(json.dumps({
     "stdlib": sysconfig.get_paths()["stdlib"],
-    "dynload": os.path.dirname(importlib.import_module("_struct").__file__),
+    # the extension modules' folder (no module names it for sure: Debian builds _struct in)
+    "dynload": sysconfig.get_config_var("DESTSHARED") or next(p for p in sys.path if p.endswith("lib-dynload")),
     "libpython": LIBPYTHON,
     "version": "{}.{}".format(*sys.version_info[:2]),
     "distributions": found,

@@ -37,25 +37,36 @@ HOST_PACKAGES = ("numpy<2", "fmpy")  # the second environment: no numba, scipy, 
 WORKER = "coflex_fmu_work"  # the worker's process name (comm: 15 characters)
 
 
+SYSTEM_PREFIXES = ("/usr", "/usr/local")  # a Python installed there shares the prefix with everything else
+
+
 def _hidden() -> list[str]:
-    """Every folder a Python of this machine lives in, and coflex's caches."""
+    """Every folder a Python of this machine lives in, and coflex's caches. A build
+    environment made from the system's Python (Debian's, as on a machine whose only Python is
+    that) cannot have its prefix hidden: its interpreters and libpython are hidden instead."""
     pyenv = Path(os.environ.get("PYENV_ROOT", Path.home() / ".pyenv"))
-    folders = [str(ROOT), str(Path(sys.base_prefix).resolve()), str(Path(sys.prefix).resolve()),
-               str(Path.home() / ".cache" / "coflex"), *glob.glob("/usr/lib/python3*"),
-               *glob.glob("/usr/local/lib/python3*")]
+    prefixes = {str(Path(sys.base_prefix).resolve()), str(Path(sys.prefix).resolve())}
+    entries = [str(ROOT), str(Path.home() / ".cache" / "coflex"), *glob.glob("/usr/lib/python3*"),
+               *glob.glob("/usr/local/lib/python3*"), *(p for p in prefixes if p not in SYSTEM_PREFIXES)]
+    for prefix in prefixes & set(SYSTEM_PREFIXES):
+        entries += [*glob.glob(f"{prefix}/bin/python3*"), *glob.glob(f"{prefix}/lib/libpython3*.so*"),
+                    *glob.glob(f"{prefix}/lib/*/libpython3*.so*")]
     if pyenv.is_dir():
-        folders.append(str(pyenv))
-    folders = sorted({f for f in folders if Path(f).is_dir()})
-    # a folder inside another hidden one is hidden with it (and its mount point is gone)
-    return [f for f in folders if not any(f != g and f.startswith(g.rstrip("/") + "/") for g in folders)]
+        entries.append(str(pyenv))
+    entries = sorted({e for e in entries if Path(e).is_dir() or (Path(e).is_file() and not Path(e).is_symlink())})
+    # an entry inside a hidden folder is hidden with it (and its mount point is gone)
+    return [e for e in entries if not any(e != g and e.startswith(g.rstrip("/") + "/") for g in entries)]
 
 
 def _run_hidden(command: list[str], hide: list[str], **kwargs) -> subprocess.CompletedProcess:
-    """``command`` in a private mount namespace with an empty tmpfs over each of ``hide``;
-    it first checks that none of them shows anything."""
-    mounts = " && ".join(f"mount -t tmpfs coflex-hidden '{folder}'" for folder in hide)
-    checks = " && ".join(f"[ -z \"$(ls -A '{folder}')\" ]" for folder in hide)
-    script = f"{mounts} && {checks} && exec \"$@\""
+    """``command`` in a private mount namespace with an empty tmpfs over each folder of
+    ``hide`` and /dev/null over each file; it first checks that none of them shows anything."""
+    folders = [h for h in hide if Path(h).is_dir()]
+    files = [h for h in hide if not Path(h).is_dir()]
+    mounts = [f"mount -t tmpfs coflex-hidden '{folder}'" for folder in folders]
+    mounts += [f"mount --bind /dev/null '{file}'" for file in files]
+    checks = [f"[ -z \"$(ls -A '{folder}')\" ]" for folder in folders] + [f"[ ! -s '{file}' ]" for file in files]
+    script = f"{' && '.join(mounts + checks)} && exec \"$@\""
     return subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script, "hidden", *command],
                           capture_output=True, text=True, **kwargs)
 
@@ -194,7 +205,7 @@ def test_fmpy_from_another_environment_runs_the_adaptive_scenario_with_the_build
             "connections": connections, "steps": SCENARIO_STEPS, "step": STEP}
     (tmp_path / "plan.json").write_text(json.dumps(plan))
     (tmp_path / "host.py").write_text(_FMPY_HOST)
-    hide = [f for f in _hidden() if not f.startswith("/usr/lib/python3")]  # the second environment's Python
+    hide = [f for f in _hidden() if not f.startswith(("/usr/lib/python3", "/usr/bin/python3"))]  # the second environment's
     completed = _run_hidden([str(other_host), str(tmp_path / "host.py"), str(tmp_path / "plan.json"),
                              str(tmp_path / "rows.npy")], hide, timeout=1800)
     assert completed.returncode == 0, (completed.stdout + completed.stderr)[-3000:]
