@@ -291,6 +291,20 @@ def _bundle_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "coflex" / "standalone"
 
 
+def probe_installation(target: TargetPython, modules: list[str], distributions: tuple[str, ...]) -> dict:
+    """Where ``target``'s standard library, extension modules and libpython are, and the files
+    of ``distributions``, after importing ``modules`` (all it then imported: "modules")."""
+    probe = _BUNDLE_PROBE.replace("NAMES", repr(modules)).replace("DISTRIBUTIONS", repr(distributions))
+    probe = probe.replace("LIBPYTHON", repr(target.libpython))
+    try:
+        done = subprocess.run([target.executable, "-c", probe], capture_output=True, text=True, timeout=300,
+                              check=True)
+    except subprocess.CalledProcessError as error:
+        raise NativeBuildError(f"cannot list what {target.executable} runs the FMUs with: "
+                               f"{error.stderr.strip()[-2000:]}") from error
+    return json.loads(done.stdout)
+
+
 def build_standalone(target: TargetPython | None = None) -> StandaloneBundle:
     """The interpreter, its standard library and the packages the FMUs import, trimmed to what
     runs, as one folder an FMU carries; built from ``target``'s installation and cached under
@@ -301,17 +315,8 @@ def build_standalone(target: TargetPython | None = None) -> StandaloneBundle:
         raise NativeBuildError(f"{target.executable} has no shared libpython (it was built without "
                                "--enable-shared): a standalone FMU carries that library; use an interpreter built "
                                "with it (pyenv's, conda's, Debian's python3 with libpython3.X)")
-    scipy_modules = _scipy_imports()
-    names = ["numpy", "numba", "llvmlite", "pythonfmu.fmi2slave", *scipy_modules]
-    probe = _BUNDLE_PROBE.replace("NAMES", repr(names)).replace("DISTRIBUTIONS", repr(BUNDLED_DISTRIBUTIONS))
-    probe = probe.replace("LIBPYTHON", repr(target.libpython))
-    try:
-        done = subprocess.run([target.executable, "-c", probe], capture_output=True, text=True, timeout=300,
-                              check=True)
-    except subprocess.CalledProcessError as error:
-        raise NativeBuildError(f"cannot list what {target.executable} runs the FMUs with: "
-                               f"{error.stderr.strip()[-2000:]}") from error
-    found = json.loads(done.stdout)
+    names = ["numpy", "numba", "llvmlite", "pythonfmu.fmi2slave", *_scipy_imports()]
+    found = probe_installation(target, names, BUNDLED_DISTRIBUTIONS)
     # the scipy subpackages the FMUs' code imports, with what those import in turn
     scipy_parts = sorted({m.split(".")[1] for m in found["modules"] if m.startswith("scipy.") and m.count(".") >= 1})
     digest = hashlib.sha256(repr((_BUNDLE_FORMAT, target, scipy_parts, sorted(

@@ -268,6 +268,26 @@ def test_an_instance_whose_worker_dies_is_an_error_that_names_it(host, standalon
     assert "status Error (3)" in stderr, stderr[-3000:]
 
 
+def test_the_bundle_probe_finds_the_extension_modules_of_a_python_that_builds_struct_in():
+    """Debian's Python builds _struct into the interpreter, so that module does not name the
+    folder of its extension modules; the probe still finds it, the folder its _ctypes was loaded
+    from (a standalone build from Debian's Python failed there, found on aarch64)."""
+    from coflex.fmus.native import TargetPython, probe_installation
+
+    python = shutil.which("python3", path="/usr/bin")
+    if python is None:
+        pytest.fail("no /usr/bin/python3 (Debian: apt-get install python3-venv)")
+    facts = json.loads(subprocess.run(
+        [python, "-c", "import _ctypes, json, os, sys; print(json.dumps([sys.builtin_module_names, "
+                       "os.path.dirname(_ctypes.__file__), '{}.{}'.format(*sys.version_info[:2])]))"],
+        check=True, capture_output=True, text=True).stdout)
+    builtin, ctypes_folder, version = facts
+    assert "_struct" in builtin  # the case this is about
+    found = probe_installation(TargetPython(python, version, "", "", (), "/usr"), [], ())
+    assert Path(found["dynload"]).resolve() == Path(ctypes_folder).resolve()
+    assert found["version"] == version
+
+
 def test_an_older_glibc_than_the_fmu_needs_is_refused_at_instantiation_naming_both(host, standalone, tmp_path):  # noqa: F811
     copy = tmp_path / "Plant"
     shutil.copytree(standalone["Plant"], copy, symlinks=True)
