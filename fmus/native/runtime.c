@@ -304,10 +304,16 @@ static int add_to_path(const char *path, int front)
 }
 
 /* The build environment's site-packages after the host's own (for hosts that run Python
-   already but not from that environment): the host's packages stay first. */
+   already but not from that environment): the host's packages stay first. The FMU's own
+   Python gets its site-packages by name: the site.py it carries may not add it (Debian's adds
+   dist-packages folders instead). */
 static int add_site_dirs(void)
 {
-    if (standalone_home != NULL) return 0; /* the FMU's own Python has its own site-packages */
+    if (standalone_home != NULL) {
+        char dir[4096];
+        snprintf(dir, sizeof dir, "%s/lib/python" BUILT_FOR_VERSION "/site-packages", standalone_home);
+        return add_to_path(dir, 0);
+    }
     char dirs[] = COFLEX_SITE_DIRS;
     for (char *save = NULL, *dir = strtok_r(dirs, ":", &save); dir; dir = strtok_r(NULL, ":", &save)) {
         if (add_to_path(dir, 0) != 0) return -1;
