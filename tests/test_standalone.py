@@ -3,7 +3,8 @@
 Each FMU carries its Python and packages, and outside the environment it was built from runs
 its instances in worker processes. "A machine without coflex" is this one with every Python
 hidden: a private mount namespace (``unshare -m``, root needed) with an empty tmpfs over the
-checkout (and its virtual environment), pyenv, ``/usr/lib/python3*`` and coflex's caches. In
+checkout (and its virtual environment), pyenv, ``/usr/lib/python3*`` and coflex's caches (and
+/dev/null over a system Python's interpreters and libpython, where that built them). In
 it the native C host runs both FMUs coupled, and fmpy from a second environment (Debian's
 Python, numpy < 2, no numba, scipy, pythonfmu or coflex) co-simulates them; both equal the
 fmpy master's run in the build environment to 1e-12. Workers end with their host, even one
