@@ -192,15 +192,18 @@ print(json.dumps({"first": times[0], "later": times[1], "call": times[2], "run":
 """
 
 
-def round_trip(source: str, trips: int, repeats: int) -> float:
-    """The median over ``repeats`` of the mean round trip of ``trips`` exchanges of the C
-    program ``source`` (:data:`_ECHO`, :data:`_FUTEX_ECHO`), in s."""
+def echo_program(source: str) -> Path:
+    """The C program ``source`` (:data:`_ECHO`, :data:`_FUTEX_ECHO`) compiled."""
     out = Path(tempfile.mkdtemp(prefix="bench_wire_"))
     (out / "echo.c").write_text(source)
     subprocess.run([compiler(), "-O2", "-std=gnu11", f"-I{ROOT / 'fmus' / 'native'}", str(out / "echo.c"), "-o",
                     str(out / "echo")], check=True, capture_output=True)
-    return statistics.median(float(subprocess.run([str(out / "echo"), str(trips)], check=True, capture_output=True,
-                                                  text=True).stdout) for _ in range(repeats))
+    return out / "echo"
+
+
+def round_trip(program: Path, trips: int) -> float:
+    """The mean round trip of ``trips`` exchanges of an :func:`echo_program` (s)."""
+    return float(subprocess.run([str(program), str(trips)], check=True, capture_output=True, text=True).stdout)
 
 
 def run(fmus: dict[str, Path], plant_folder: Path, cache: Path, stop_time: float, calls: int, environment: dict):
@@ -222,10 +225,11 @@ def compare_paths(repeats: int = 3, stop_time: float = 22.0, calls: int = 5000, 
     for name, path in fmus.items():
         print(f"{name}.fmu: {path.stat().st_size / 1e6:.1f} MB "
               f"({sum(p.stat().st_size for p in folders[name].rglob('*') if p.is_file()) / 1e6:.0f} MB unpacked)")
-    trips = {name: [] for name in ("socket", "futex")}
+    programs = {"socket": echo_program(_ECHO), "futex": echo_program(_FUTEX_ECHO)}
+    trips: dict[str, list[float]] = {name: [] for name in programs}
     for _ in range(max(repeats, 3)):  # alternating, so that both see the same load
-        trips["socket"].append(round_trip(_ECHO, 20000, 1))
-        trips["futex"].append(round_trip(_FUTEX_ECHO, 20000, 1))
+        for name, program in programs.items():
+            trips[name].append(round_trip(program, 20000))
     print(f"the socket pair alone (wire.h frames of a step's size, one process each end): "
           f"{statistics.median(trips['socket']) * 1e6:.1f} us per round trip; the same exchange through shared "
           f"memory and futexes: {statistics.median(trips['futex']) * 1e6:.1f} us")
