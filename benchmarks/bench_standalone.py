@@ -1,14 +1,17 @@
 """Standalone FMUs on both paths: in process (the build environment) and out of process (a
-worker per instance, COFLEX_FMU_PROCESS=out), the latter both as built (set calls pipelined,
-fmi2DoStep's reply carrying the outputs: one round trip per step and FMU) and with
-COFLEX_FMU_PIPELINE=off (every fmi2 call waits for its reply: how the worker path began, six
-round trips per step). Printed: FMU sizes; the round trip of the socket pair itself (a C
-echo over wire.h's frames, no FMU) beside the same exchange through shared memory with futex wake-ups
-(the transport the worker does not use: what it would save per round trip); one fmi2GetReal of one variable; the first and a later
-fmi2Instantiate; the 22 s adaptive co-simulation through both FMUs (per-step cost, real-time
-factor, and the CPU time per step of the host and its workers together, which a loaded
-machine's waiting for a core does not inflate). Medians of the repeats; the paths' runs interleave in each repeat, so that a shared
-machine's load falls on all of them alike (their ratios matter more than the figures).
+worker per instance, COFLEX_FMU_PROCESS=out), the latter as built (set calls pipelined,
+fmi2DoStep's reply carrying the outputs: one round trip per step and FMU; the worker moved
+onto the waiting host thread's CPU), with COFLEX_FMU_PIPELINE=off (every fmi2 call waits for
+its reply: how the worker path began, six round trips per step) and with COFLEX_FMU_FOLLOW=off
+(the worker wherever the kernel puts it, as before). Printed: FMU sizes; the
+round trip of the socket pair itself (a C echo over wire.h's frames, no FMU; its ends wherever
+the kernel puts them, then both on one CPU) beside the same exchange through shared memory with
+futex wake-ups (the transport the worker does not use); one fmi2GetReal of one variable; the
+first and a later fmi2Instantiate; the 22 s adaptive co-simulation through both FMUs in coflex run's paper
+setting (per-step cost, real-time factor, and the CPU time per step of the host and its
+workers together, which a loaded machine's waiting for a core does not inflate). Medians of
+the repeats; the paths' runs interleave in each repeat, so that a shared machine's load falls
+on all of them alike (their ratios matter more than the figures).
 
     python benchmarks/bench_standalone.py [--repeats 3] [--stop-time 22] [--fmus DIR]
 """
@@ -28,12 +31,20 @@ from coflex.fmus.build import build_fmus
 from coflex.fmus.master import extracted
 from coflex.fmus.native import compiler
 
+from coflex.run import RunSettings, component_parameters
+
 ROOT = Path(__file__).resolve().parent.parent
 PATHS = {  # name: the host's environment
     "in process": {"COFLEX_FMU_PROCESS": "in"},
     "out, every call waits": {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "off"},
     "out, pipelined": {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "on"},
+    "out, pipelined, not following": {"COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_PIPELINE": "on",
+                                      "COFLEX_FMU_FOLLOW": "off"},
 }
+# the co-simulation: the 22 s adaptive scenario in coflex run's paper setting (bench_fmus.py's;
+# before the worker followed its host's CPU, this benchmark ran the controller's defaults, which
+# estimate the payload's pose with the observer instead of reading it)
+SCENARIO = component_parameters("adaptive", RunSettings(), "paper")
 
 # one process, one end of a socket pair each: the parent sends a request frame of a step's
 # size, the child answers with a reply frame, as loader.c and worker.c do
@@ -180,7 +191,7 @@ def cpu_seconds():  # of this process and its workers (the master's instances)
             total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
     return total
 
-simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, cache=Path(sys.argv[3]))
+simulation = CoSimulation(fmus, parameters=json.loads(sys.argv[6]), cache=Path(sys.argv[3]))
 simulation.run(0.0)  # instantiated and initialized
 steps = round(float(sys.argv[4]) / simulation.step)
 cpu, start = cpu_seconds(), time.perf_counter()
@@ -201,14 +212,18 @@ def echo_program(source: str) -> Path:
     return out / "echo"
 
 
-def round_trip(program: Path, trips: int) -> float:
-    """The mean round trip of ``trips`` exchanges of an :func:`echo_program` (s)."""
-    return float(subprocess.run([str(program), str(trips)], check=True, capture_output=True, text=True).stdout)
+def round_trip(program: Path, trips: int, cpu: int | None = None) -> float:
+    """The mean round trip of ``trips`` exchanges of an :func:`echo_program` (s), both ends on
+    CPU ``cpu`` if given, else wherever the kernel puts them."""
+    pin = None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu}))
+    return float(subprocess.run([str(program), str(trips)], check=True, capture_output=True, text=True,
+                                preexec_fn=pin).stdout)
 
 
 def run(fmus: dict[str, Path], plant_folder: Path, cache: Path, stop_time: float, calls: int, environment: dict):
     done = subprocess.run([sys.executable, "-c", _RUN, json.dumps({k: str(v) for k, v in fmus.items()}),
-                           str(plant_folder), str(cache), str(stop_time), str(calls)], check=False, cwd=ROOT,
+                           str(plant_folder), str(cache), str(stop_time), str(calls), json.dumps(SCENARIO)],
+                          check=False, cwd=ROOT,
                           env={**os.environ, **environment}, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the benchmark's run failed ({environment}):\n{done.stderr[-3000:]}")
@@ -226,13 +241,16 @@ def compare_paths(repeats: int = 3, stop_time: float = 22.0, calls: int = 5000, 
         print(f"{name}.fmu: {path.stat().st_size / 1e6:.1f} MB "
               f"({sum(p.stat().st_size for p in folders[name].rglob('*') if p.is_file()) / 1e6:.0f} MB unpacked)")
     programs = {"socket": echo_program(_ECHO), "futex": echo_program(_FUTEX_ECHO)}
-    trips: dict[str, list[float]] = {name: [] for name in programs}
-    for _ in range(max(repeats, 3)):  # alternating, so that both see the same load
+    cpu = min(os.sched_getaffinity(0))
+    trips: dict[str, list[float]] = {}
+    for _ in range(max(repeats, 3)):  # alternating, so that all see the same load
         for name, program in programs.items():
-            trips[name].append(round_trip(program, 20000))
-    print(f"the socket pair alone (wire.h frames of a step's size, one process each end): "
-          f"{statistics.median(trips['socket']) * 1e6:.1f} us per round trip; the same exchange through shared "
-          f"memory and futexes: {statistics.median(trips['futex']) * 1e6:.1f} us")
+            trips.setdefault(name, []).append(round_trip(program, 20000))
+            trips.setdefault(f"{name}, one CPU", []).append(round_trip(program, 20000, cpu))
+    us = {name: statistics.median(values) * 1e6 for name, values in trips.items()}
+    print(f"the socket pair alone (wire.h frames of a step's size, one process each end): {us['socket']:.1f} us "
+          f"per round trip, {us['socket, one CPU']:.1f} us with both ends on one CPU; the same exchange through "
+          f"shared memory and futexes: {us['futex']:.1f} us, {us['futex, one CPU']:.1f} us on one CPU")
     for environment in PATHS.values():  # untimed: numba's kernels compiled and cached in the unpack folder
         run(fmus, folders["Plant"], cache, 0.02, 10, environment)
     found: dict[str, list[dict]] = {name: [] for name in PATHS}
@@ -242,12 +260,12 @@ def compare_paths(repeats: int = 3, stop_time: float = 22.0, calls: int = 5000, 
     print(f"\nmedians of {repeats} repeats, the {stop_time:g} s adaptive co-simulation through both FMUs "
           f"(fmpy master, Gauss-Seidel, 2 ms steps); load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores")
-    print(f"{'':24}{'per step':>12}{'real time':>11}{'CPU per step':>14}{'fmi2GetReal':>13}"
+    print(f"{'':32}{'per step':>12}{'real time':>11}{'CPU per step':>14}{'fmi2GetReal':>13}"
           f"{'1st instantiate':>17}{'later':>9}")
     for name, runs in found.items():
         per_step = statistics.median(r["run"] / r["steps"] for r in runs)
         cpu = statistics.median(r["cpu"] / r["steps"] for r in runs)
-        print(f"{name:24}{per_step * 1e6:9.1f} us{0.002 / per_step:9.1f}x{cpu * 1e6:11.1f} us"
+        print(f"{name:32}{per_step * 1e6:9.1f} us{0.002 / per_step:9.1f}x{cpu * 1e6:11.1f} us"
               f"{statistics.median(r['call'] for r in runs) * 1e6:10.1f} us"
               f"{statistics.median(r['first'] for r in runs) * 1e3:14.0f} ms"
               f"{statistics.median(r['later'] for r in runs) * 1e3:6.0f} ms")

@@ -421,6 +421,64 @@ def test_values_read_after_a_step_out_of_process_are_bitwise_those_of_the_in_pro
     assert np.ptp(inside) > 1.0  # the plant moved, and 7.25 + n came back as set
 
 
+# A host of Plant.fmu out of process that moves its own thread from CPU to CPU: after each
+# call that waits for the worker, the CPUs the worker may run on (printed as JSON).
+_MOVING_HOST = r"""
+import json, os, sys
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+from tests.test_standalone import _workers_of
+
+folder = sys.argv[1]
+description = read_model_description(folder)
+slave = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                  modelIdentifier=description.coSimulation.modelIdentifier, instanceName="Plant")
+cpus = sorted(os.sched_getaffinity(0))
+slave.instantiate()
+worker, = _workers_of(os.getpid())
+seen = {"host": cpus, "instantiated": sorted(os.sched_getaffinity(worker))}
+slave.setupExperiment(startTime=0.0)
+slave.enterInitializationMode()
+slave.exitInitializationMode()
+for n, cpu in enumerate((cpus[-1], cpus[0], cpus[-1])):
+    os.sched_setaffinity(0, {cpu})
+    slave.doStep(currentCommunicationPoint=n * 0.002, communicationStepSize=0.002)
+    seen[f"step {n} on {cpu}"] = sorted(os.sched_getaffinity(worker))
+slave.terminate()
+slave.freeInstance()
+print(json.dumps(seen))
+"""
+
+
+def _moving_host(standalone, follow: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", _MOVING_HOST, str(standalone["Plant"])], check=False, cwd=ROOT,
+                          env={**os.environ, "COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_FOLLOW": follow},
+                          capture_output=True, text=True, timeout=900)
+
+
+def test_the_worker_follows_the_cpu_of_the_host_thread_that_waits_for_it(standalone):
+    """Out of process, each call that waits moves the worker onto the CPU the waiting host
+    thread runs on (the wake-ups between them then stay on one CPU); COFLEX_FMU_FOLLOW=off
+    leaves the worker free on every CPU the host may use, and any other value is refused by name."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip(f"one CPU to run on ({cpus}): nothing to follow")
+    following = _moving_host(standalone, "on")
+    assert following.returncode == 0, following.stderr[-3000:]
+    seen = json.loads(following.stdout.strip().splitlines()[-1])
+    assert len(seen["instantiated"]) == 1 and seen["instantiated"][0] in seen["host"]
+    for key, allowed in seen.items():
+        if key.startswith("step"):
+            assert allowed == [int(key.split()[-1])], (key, allowed)
+    free = _moving_host(standalone, "off")
+    assert free.returncode == 0, free.stderr[-3000:]
+    seen = json.loads(free.stdout.strip().splitlines()[-1])
+    assert all(allowed == seen["host"] for key, allowed in seen.items() if key != "host"), seen
+    refused = _moving_host(standalone, "sometimes")
+    assert refused.returncode != 0
+    assert "COFLEX_FMU_FOLLOW=sometimes: expected on or off" in refused.stdout + refused.stderr
+
+
 _BAD_SET_HOST = r"""
 import ctypes, json, sys
 from fmpy import read_model_description

@@ -18,7 +18,11 @@
    are sent with the next call that waits for a reply (their errors surface there, wire.h),
    and fmi2DoStep's reply carries the Real values the host read after its previous step,
    from which the following fmi2GetReal is answered (COFLEX_FMU_PIPELINE=off: every call
-   waits for its reply and nothing is kept). */
+   waits for its reply and nothing is kept). Before each call that waits, the worker is moved
+   to the CPU the waiting host thread runs on, if it is not there already (COFLEX_FMU_FOLLOW=off:
+   left where the kernel puts it): host and worker then take turns on one CPU, and the wake-ups
+   between them stay on it instead of waking a second, idle CPU, which costs a virtual machine
+   tens of microseconds each (docs/fmus.md). */
 
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -27,7 +31,9 @@
 #include <fcntl.h>
 #include <gnu/libc-version.h>
 #include <limits.h>
+#include <poll.h>
 #include <pthread.h>
+#include <sched.h>
 #include <signal.h>
 #include <spawn.h>
 #include <stdarg.h>
@@ -52,6 +58,7 @@
 #define WORKER_NAME "coflex_fmu_worker"
 #define MODE_VARIABLE "COFLEX_FMU_PROCESS"
 #define PIPELINE_VARIABLE "COFLEX_FMU_PIPELINE"
+#define FOLLOW_VARIABLE "COFLEX_FMU_FOLLOW"
 #define PENDING_LIMIT (1u << 20) /* bytes of set calls kept before one waits for its reply */
 #define WANTED_LIMIT 65536       /* value references read after a step */
 #define OUTPUT_LINES 20 /* of a dead worker's output, in the error */
@@ -122,6 +129,8 @@ typedef struct {
     char **strings; /* what the last fmi2GetString's pointers point to */
     size_t string_count;
     int pipeline;   /* set calls not waited for, values read with the step (COFLEX_FMU_PIPELINE) */
+    int follow;     /* the worker follows the waiting host thread's CPU (COFLEX_FMU_FOLLOW) */
+    int worker_cpu; /* the CPU the worker was last moved to, -1 for none */
     Buffer pending; /* the set calls not sent yet, as frames */
     /* the Real variables the host read since its last fmi2DoStep: read by the next one */
     fmi2ValueReference *wanted;
@@ -324,11 +333,54 @@ static fmi2Status worker_died(Instance *i, const char *call)
     return fmi2Error;
 }
 
+/* The worker onto the CPU this thread runs on, which it leaves to the worker while it waits
+   for the reply. Where the kernel refuses (a CPU outside the worker's cpuset), following stops
+   and the worker stays free to run anywhere. */
+static void follow_host_cpu(Instance *i)
+{
+    int cpu = sched_getcpu();
+    if (cpu < 0 || cpu == i->worker_cpu) return;
+    if (cpu >= CPU_SETSIZE) return;
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(cpu, &set);
+    if (sched_setaffinity(i->pid, sizeof set, &set) != 0) {
+        i->follow = 0;
+        if (i->worker_cpu >= 0) { /* free again, everywhere the host may run */
+            cpu_set_t all;
+            if (sched_getaffinity(0, sizeof all, &all) == 0) sched_setaffinity(i->pid, sizeof all, &all);
+        }
+        return;
+    }
+    i->worker_cpu = cpu;
+}
+
+#define YIELD_BUDGET_NS 100000 /* of the host thread's own CPU time, per wait */
+
+/* Until the worker's reply is there: this thread yields its CPU to the worker (which follows
+   it there) rather than sleeping, so that the reply needs no wake-up on another CPU. What it
+   spends itself doing so is bounded by YIELD_BUDGET_NS (a worker elsewhere, or blocked); then
+   the read blocks as before. */
+static void yield_until_reply(Instance *i)
+{
+    struct timespec start, now;
+    if (clock_gettime(CLOCK_THREAD_CPUTIME_ID, &start) != 0) return;
+    for (;;) {
+        struct pollfd ready = {.fd = i->socket, .events = POLLIN};
+        if (poll(&ready, 1, 0) != 0) return;
+        sched_yield();
+        if (clock_gettime(CLOCK_THREAD_CPUTIME_ID, &now) != 0 ||
+            (now.tv_sec - start.tv_sec) * 1000000000L + (now.tv_nsec - start.tv_nsec) > YIELD_BUDGET_NS)
+            return;
+    }
+}
+
 /* The request in i->frame to the worker, its log messages to the host's logger, its reply's
    status; the reply's values are then read from i->frame. */
 static fmi2Status call(Instance *i, const char *name)
 {
     if (i->dead) return worker_died(i, name);
+    if (i->follow) follow_host_cpu(i);
     if (i->frame.failed) {
         tellf(&i->callbacks, i->name, fmi2Error, "%s: out of memory", name);
         i->frame.failed = 0;
@@ -345,6 +397,7 @@ static fmi2Status call(Instance *i, const char *name)
     } else if (send_frame(i->socket, &i->frame) != 0) {
         return worker_died(i, name);
     }
+    if (i->follow && i->worker_cpu >= 0) yield_until_reply(i);
     for (;;) {
         if (receive_frame(i->socket, &i->inbox, &i->frame) != 0) return worker_died(i, name);
         uint32_t kind = get_u32(&i->frame);
@@ -532,7 +585,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               fmi2Boolean visible, fmi2Boolean loggingOn)
 {
     const char *name = instanceName ? instanceName : "";
-    const char *mode = getenv(MODE_VARIABLE), *pipeline = getenv(PIPELINE_VARIABLE);
+    const char *mode = getenv(MODE_VARIABLE), *pipeline = getenv(PIPELINE_VARIABLE), *follow = getenv(FOLLOW_VARIABLE);
     if (mode != NULL && mode[0] != '\0' && strcmp(mode, "in") != 0 && strcmp(mode, "out") != 0 &&
         strcmp(mode, "auto") != 0) {
         tellf(functions, name, fmi2Fatal, "fmi2Instantiate: " MODE_VARIABLE "=%s: expected in, out or auto", mode);
@@ -540,6 +593,10 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     if (pipeline != NULL && pipeline[0] != '\0' && strcmp(pipeline, "on") != 0 && strcmp(pipeline, "off") != 0) {
         tellf(functions, name, fmi2Fatal, "fmi2Instantiate: " PIPELINE_VARIABLE "=%s: expected on or off", pipeline);
+        return NULL;
+    }
+    if (follow != NULL && follow[0] != '\0' && strcmp(follow, "on") != 0 && strcmp(follow, "off") != 0) {
+        tellf(functions, name, fmi2Fatal, "fmi2Instantiate: " FOLLOW_VARIABLE "=%s: expected on or off", follow);
         return NULL;
     }
     if (binaries[0] == '\0' && find_binaries() != 0) {
@@ -578,6 +635,8 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     i->socket = i->output = -1;
     i->pipeline = pipeline == NULL || strcmp(pipeline, "off") != 0;
+    i->follow = follow == NULL || strcmp(follow, "off") != 0;
+    i->worker_cpu = -1;
     if (functions != NULL) i->callbacks = *functions;
     if (out) return instantiate_remote(i, fmuType, fmuGUID, fmuResourceLocation, visible, loggingOn);
     pthread_once(&load_once, load);
