@@ -9,9 +9,11 @@
    (:func:`coflex.run.component_parameters`): the paper's (exact signals, ideal actuators)
    and the testbed's (the sensed loop, the sensor imperfections, the actuators' delay and
    friction, the delay-predicting controller); goals 50x and 40x real time, the testbed
-   within 20 % of the paper's time. Where the paper setting's time goes: the plant alone on
-   the run's recorded torques, the controller alone (its compiled law) on the run's recorded
-   inputs, and the rest (master, FMI calls, the FMUs' runtime and facades).
+   within 20 % of the paper's time. The same again with each run in a process of its own,
+   numba's reference counts atomic (numba's own) and single-thread (plant.jit: what ``coflex
+   run`` and the FMUs' worker processes use), side by side. Where the paper setting's time goes:
+   the plant alone on the run's recorded torques, the controller alone (its compiled law) on
+   the run's recorded inputs, and the rest (master, FMI calls, the FMUs' runtime and facades).
 
 4. Where the ``exudyn`` package is installed (``pip install exudyn``): an independent Exudyn
    model of the same chain (tests/reference/exudyn_chain.py: geometrically exact beam elements,
@@ -34,7 +36,10 @@ Run: python benchmarks/bench_fmus.py [--repeats 5] [--skip-standalone]
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -104,6 +109,23 @@ def cosimulation(fmus, cache: Path, setting: str, exponential: bool = True) -> t
     wall = time.perf_counter() - start
     simulation.terminate()
     return wall, table
+
+
+def cosimulation_child(fmus, cache: Path, setting: str, refcounts: str) -> float:
+    """:func:`cosimulation`'s wall time in a process of its own whose numba counts references
+    as ``refcounts`` says (COFLEX_NUMBA_REFCOUNTS, plant.jit: fixed per process); the second
+    of two runs there, as in this process (the first loads the FMUs' kernels)."""
+    script = ("import json, sys\n"
+              "from pathlib import Path\n"
+              "from bench_fmus import cosimulation\n"
+              "fmus = {k: Path(v) for k, v in json.loads(sys.argv[1]).items()}\n"
+              "print([cosimulation(fmus, Path(sys.argv[2]), sys.argv[3])[0] for _ in range(2)][-1])\n")
+    done = subprocess.run([sys.executable, "-c", script, json.dumps({k: str(v) for k, v in fmus.items()}), str(cache),
+                           setting], cwd=Path(__file__).parent, capture_output=True, text=True, check=False,
+                          env={**os.environ, "COFLEX_NUMBA_REFCOUNTS": refcounts})
+    if done.returncode != 0:
+        raise RuntimeError(f"the co-simulation with {refcounts} reference counts failed:\n{done.stderr[-3000:]}")
+    return float(done.stdout.split()[-1])
 
 
 EXUDYN_DURATION = 2.0  # s: the side-by-side run of issue 26
@@ -189,6 +211,10 @@ def main() -> None:
                  + [f"Plant.strain_{k}" for k in range(1, 9)]
                  + [f"Plant.payload_{k}" for k in ("x", "y", "phi", "vx", "vy", "omega")])
         inputs = np.ascontiguousarray(np.column_stack([paper_table[n] for n in names])[:-1])
+        for setting in ("paper", "testbed"):
+            for refcounts in ("atomic", "single-thread"):
+                walls.setdefault(f"{setting} child {refcounts}", []).append(
+                    cosimulation_child(fmus, cache, setting, refcounts))
         walls.setdefault("plant_recorded", []).append(plant_alone(torques))
         walls.setdefault("controller", []).append(controller_alone(inputs))
         if exudyn is not None:
@@ -220,6 +246,16 @@ def main() -> None:
     for version in versions:
         ratio = median[f"testbed {version}"] / median[f"paper {version}"]
         print(f"  testbed / paper time, {version}: {ratio:.2f}" + ("   goal <= 1.20" if version == "after" else ""))
+    print("  the same (after), each run in a process of its own, numba's reference counts atomic (numba's) and "
+          "single-thread (coflex run's and the FMUs' workers', plant.jit):")
+    for setting, goal in (("paper", 50), ("testbed", 40)):
+        for refcounts in ("atomic", "single-thread"):
+            print(_line(f"{setting} setting, {refcounts}", walls[f"{setting} child {refcounts}"], SCENARIO,
+                        scenario_steps) + (f"   goal >= {goal}x" if refcounts == "single-thread" else ""))
+        print(f"  {setting} single-thread / atomic: "
+              f"x{median[f'{setting} child atomic'] / median[f'{setting} child single-thread']:.2f}")
+    ratio = median["testbed child single-thread"] / median["paper child single-thread"]
+    print(f"  testbed / paper time, single-thread: {ratio:.2f}   goal <= 1.20")
     if exudyn is None:
         print("Exudyn: not installed (pip install exudyn), the side-by-side with it left out")
     else:

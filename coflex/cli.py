@@ -58,6 +58,9 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from coflex.fmus.build import build_fmus
+    from coflex.plant.jit import use_single_thread_refcounts
+
+    use_single_thread_refcounts()  # the co-simulations run one after another in this one thread (plant.jit)
 
     from .closed_loop import SCENARIOS, SETTINGS
     from .run import run_scenarios, summary_table

@@ -1,4 +1,4 @@
-"""numba's decorator for the kernels that only compiled code calls.
+"""numba's decorator for the kernels that only compiled code calls, and its reference counts.
 
 numba writes a Python wrapper for every function it compiles, which unboxes each argument
 from Python objects. For a function of the chain model or the workspace (nested tuples of
@@ -7,12 +7,25 @@ a callee of the chain model compile in 1.05 s, in 0.60 s without the callee's wr
 the kernels have some fifty such functions. A function called only from other kernels needs
 none. Without it numba's own dispatcher would crash the interpreter on a call from Python, so
 :class:`CompiledOnly` raises a TypeError there instead.
+
+numba counts the references to every array it handles with atomic operations (``lock inc``
+on x86-64), about 3 000 per step of the plant; on the project's 2-core virtual machine they
+were a quarter to a third of the step (57-65 against 42-43 us, the same arithmetic). Atomic
+counts are only needed where two threads may count references to one array at once. In a
+process whose numba code runs in one thread only (an FMU's worker process), the environment
+variable ``COFLEX_NUMBA_REFCOUNTS=single-thread`` makes them plain increments:
+:func:`use_single_thread_refcounts`, applied at import before numba's runtime starts.
 """
 
 from __future__ import annotations
 
+import os
+
 from numba import njit
 from numba.core.registry import CPUDispatcher
+
+REFCOUNTS_VARIABLE = "COFLEX_NUMBA_REFCOUNTS"
+REFCOUNTS = ("atomic", "single-thread")
 
 
 class CompiledOnly(CPUDispatcher):
@@ -29,3 +42,45 @@ def compiled_only(function):
     dispatcher = njit(cache=True, no_cpython_wrapper=True)(function)
     dispatcher.__class__ = CompiledOnly
     return dispatcher
+
+
+def use_single_thread_refcounts() -> bool:
+    """numba's reference counts as plain (non-atomic) increments and decrements, for a process
+    whose compiled code runs in one thread only; True where that took effect. It must come
+    before numba's runtime starts (its first compiled or cached function): False after that,
+    and False where numba's runtime is not built as this expects (the counts stay atomic)."""
+    from llvmlite import ir
+    from numba.core.runtime import nrtdynmod
+    from numba.core.runtime.nrt import rtsys
+
+    define = getattr(nrtdynmod, "_define_atomic_inc_dec", None)
+    word = getattr(nrtdynmod, "_word_type", None)
+    if rtsys._init or define is None or word is None:
+        return False
+    if getattr(define, "single_thread", False):
+        return True
+
+    def define_plain(module, op, ordering):  # numba's signature; the new count returned, as its atomic one
+        function = ir.Function(module, ir.FunctionType(word, [word.as_pointer()]), name=f"nrt_atomic_{op}")
+        [pointer] = function.args
+        builder = ir.IRBuilder(function.append_basic_block())
+        count = getattr(builder, op)(builder.load(pointer), ir.Constant(word, 1))
+        builder.store(count, pointer)
+        builder.ret(count)
+        return function
+
+    define_plain.single_thread = True  # type: ignore[attr-defined]
+    nrtdynmod._define_atomic_inc_dec = define_plain
+    return True
+
+
+def _refcounts_from_environment() -> None:
+    """:data:`REFCOUNTS_VARIABLE` applied (unset or ``atomic``: numba's own counts)."""
+    value = os.environ.get(REFCOUNTS_VARIABLE, "")
+    if value not in ("", *REFCOUNTS):
+        raise ValueError(f"{REFCOUNTS_VARIABLE}={value!r}: expected one of {REFCOUNTS}")
+    if value == "single-thread":
+        use_single_thread_refcounts()
+
+
+_refcounts_from_environment()

@@ -437,6 +437,8 @@ cpus = sorted(os.sched_getaffinity(0))
 slave.instantiate()
 worker, = _workers_of(os.getpid())
 seen = {"host": cpus, "instantiated": sorted(os.sched_getaffinity(worker))}
+environment = dict(entry.split("=", 1) for entry in open(f"/proc/{worker}/environ").read().split("\0") if "=" in entry)
+refcounts = environment.get("COFLEX_NUMBA_REFCOUNTS")
 slave.setupExperiment(startTime=0.0)
 slave.enterInitializationMode()
 slave.exitInitializationMode()
@@ -446,14 +448,19 @@ for n, cpu in enumerate((cpus[-1], cpus[0], cpus[-1])):
     seen[f"step {n} on {cpu}"] = sorted(os.sched_getaffinity(worker))
 slave.terminate()
 slave.freeInstance()
-print(json.dumps(seen))
+print(json.dumps({"refcounts": refcounts, "cpus": seen}))
 """
 
 
-def _moving_host(standalone, follow: str) -> subprocess.CompletedProcess:
+def _moving_host(standalone, follow: str, **environment) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", _MOVING_HOST, str(standalone["Plant"])], check=False, cwd=ROOT,
-                          env={**os.environ, "COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_FOLLOW": follow},
+                          env={**os.environ, "COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_FOLLOW": follow, **environment},
                           capture_output=True, text=True, timeout=900)
+
+
+def _seen(completed: subprocess.CompletedProcess) -> dict:
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    return json.loads(completed.stdout.strip().splitlines()[-1])
 
 
 def test_the_worker_follows_the_cpu_of_the_host_thread_that_waits_for_it(standalone):
@@ -463,20 +470,29 @@ def test_the_worker_follows_the_cpu_of_the_host_thread_that_waits_for_it(standal
     cpus = sorted(os.sched_getaffinity(0))
     if len(cpus) < 2:
         pytest.skip(f"one CPU to run on ({cpus}): nothing to follow")
-    following = _moving_host(standalone, "on")
-    assert following.returncode == 0, following.stderr[-3000:]
-    seen = json.loads(following.stdout.strip().splitlines()[-1])
+    seen = _seen(_moving_host(standalone, "on"))["cpus"]
     assert len(seen["instantiated"]) == 1 and seen["instantiated"][0] in seen["host"]
     for key, allowed in seen.items():
         if key.startswith("step"):
             assert allowed == [int(key.split()[-1])], (key, allowed)
-    free = _moving_host(standalone, "off")
-    assert free.returncode == 0, free.stderr[-3000:]
-    seen = json.loads(free.stdout.strip().splitlines()[-1])
+    seen = _seen(_moving_host(standalone, "off"))["cpus"]
     assert all(allowed == seen["host"] for key, allowed in seen.items() if key != "host"), seen
     refused = _moving_host(standalone, "sometimes")
     assert refused.returncode != 0
     assert "COFLEX_FMU_FOLLOW=sometimes: expected on or off" in refused.stdout + refused.stderr
+
+
+def test_the_worker_counts_numbas_references_in_one_thread_unless_the_host_says_otherwise(standalone):
+    """The worker runs its compiled code in one thread, so the loader gives it numba's plain
+    reference counts (plant.jit; the values stay the in-process path's to the bit:
+    test_values_read_after_a_step_out_of_process_are_bitwise_those_of_the_in_process_path); a
+    host that sets COFLEX_NUMBA_REFCOUNTS passes its own."""
+    environment = {k: v for k, v in os.environ.items() if k != "COFLEX_NUMBA_REFCOUNTS"}
+    completed = subprocess.run([sys.executable, "-c", _MOVING_HOST, str(standalone["Plant"])], check=False, cwd=ROOT,
+                               env={**environment, "COFLEX_FMU_PROCESS": "out"}, capture_output=True, text=True,
+                               timeout=900)
+    assert _seen(completed)["refcounts"] == "single-thread"
+    assert _seen(_moving_host(standalone, "on", COFLEX_NUMBA_REFCOUNTS="atomic"))["refcounts"] == "atomic"
 
 
 _BAD_SET_HOST = r"""

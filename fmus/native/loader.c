@@ -445,15 +445,19 @@ static int interpreter_of(const char *path, char *interpreter, size_t size)
 
 /* The worker's environment: the host's, with BLAS single-threaded unless the host says
    otherwise (each worker's OpenBLAS would keep a thread per core spinning between the small
-   solves of one instance; a worker per instance multiplies them). NULL when out of memory. */
+   solves of one instance; a worker per instance multiplies them), and numba's reference counts
+   plain increments unless the host says otherwise (the worker runs its compiled code in one
+   thread; atomic counts cost a quarter of the plant's step: plant/jit.py). NULL when out of
+   memory. */
 static char **worker_environment(void)
 {
     size_t n = 0;
     while (environ[n] != NULL) n++;
-    char **result = malloc((n + 2) * sizeof *result);
+    char **result = malloc((n + 3) * sizeof *result);
     if (result == NULL) return NULL;
     memcpy(result, environ, n * sizeof *result);
     if (getenv("OPENBLAS_NUM_THREADS") == NULL) result[n++] = "OPENBLAS_NUM_THREADS=1";
+    if (getenv("COFLEX_NUMBA_REFCOUNTS") == NULL) result[n++] = "COFLEX_NUMBA_REFCOUNTS=single-thread";
     result[n] = NULL;
     return result;
 }
