@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 
 from coflex.fmus.controller_fmu import default as controller_default
 from coflex.plant import ParameterError, PlantError, SensorModel, default_parameters
@@ -60,7 +61,8 @@ def _run(args: argparse.Namespace) -> int:
     from coflex.fmus.build import build_fmus
     from coflex.plant.jit import use_single_thread_refcounts
 
-    use_single_thread_refcounts()  # the co-simulations run one after another in this one thread (plant.jit)
+    if threading.active_count() == 1:  # a process of its own: its co-simulations run in this thread alone
+        use_single_thread_refcounts()  # (plant.jit); not beside other threads (a test runner, a notebook)
 
     from .closed_loop import SCENARIOS, SETTINGS
     from .run import run_scenarios, summary_table

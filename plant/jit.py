@@ -11,9 +11,10 @@ none. Without it numba's own dispatcher would crash the interpreter on a call fr
 numba counts the references to every array it handles with atomic operations (``lock inc``
 on x86-64), about 3 000 per step of the plant; on the project's 2-core virtual machine they
 were a quarter to a third of the step (57-65 against 42-43 us, the same arithmetic). Atomic
-counts are only needed where two threads may count references to one array at once. In a
-process whose numba code runs in one thread only (an FMU's worker process), the environment
-variable ``COFLEX_NUMBA_REFCOUNTS=single-thread`` makes them plain increments:
+counts are only needed where two threads may count references to one array at once (a
+numba-owned array passed to compiled code in two threads). In a process whose numba code runs in
+one thread only (an FMU's worker process, ``coflex run``), the environment variable
+``COFLEX_NUMBA_REFCOUNTS=single-thread`` makes them plain increments:
 :func:`use_single_thread_refcounts`, applied at import before numba's runtime starts.
 """
 
