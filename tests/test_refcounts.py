@@ -1,6 +1,7 @@
 """numba's reference counts as plain increments (plant.jit, COFLEX_NUMBA_REFCOUNTS): the same
 plant to the bit, the same allocations all freed, atomic operations gone from numba's runtime,
-refused once that runtime has started, and what an FMU's worker process gets."""
+refused once that runtime has started, and where coflex run takes them (what an FMU's worker
+process gets: tests/test_standalone.py)."""
 
 from __future__ import annotations
 
@@ -64,3 +65,29 @@ def test_a_bad_value_is_refused_by_name_and_a_started_runtime_keeps_its_counts()
         cwd=ROOT, capture_output=True, text=True, timeout=300, env={**os.environ, "COFLEX_NUMBA_REFCOUNTS": "atomic"})
     assert late.returncode == 0, late.stderr[-3000:]
     assert late.stdout.split() == ["False", "True"]
+
+
+# coflex run in a process of its own, or beside another thread (as under a test runner or in
+# a notebook); then what numba's runtime counts with
+_RUN = r"""
+import sys, threading
+from coflex.cli import main
+from numba.core.runtime.nrt import rtsys
+
+if sys.argv[2] == "beside a thread":
+    threading.Thread(target=threading.Event().wait, daemon=True).start()
+assert main(["run", "--scenario", "fixed", "--setting", "paper", "--stop-time", "0.02", "--out", sys.argv[1],
+             "--quiet"]) == 0
+print("atomic" if "atomicrmw" in rtsys.library.get_llvm_str() else "single-thread")
+"""
+
+
+def test_coflex_run_counts_in_one_thread_only_as_a_process_of_its_own(tmp_path):
+    environment = {k: v for k, v in os.environ.items() if k != "COFLEX_NUMBA_REFCOUNTS"}
+    found = {}
+    for where in ("alone", "beside a thread"):
+        completed = subprocess.run([sys.executable, "-c", _RUN, str(tmp_path / where.replace(" ", "_")), where],
+                                   cwd=ROOT, capture_output=True, text=True, timeout=900, env=environment)
+        assert completed.returncode == 0, completed.stderr[-3000:]
+        found[where] = completed.stdout.split()[-1]
+    assert found == {"alone": "single-thread", "beside a thread": "atomic"}
