@@ -56,10 +56,10 @@ def use_single_thread_refcounts() -> bool:
 
     define = getattr(nrtdynmod, "_define_atomic_inc_dec", None)
     word = getattr(nrtdynmod, "_word_type", None)
+    if getattr(define, "single_thread", False):  # already, the runtime started with it or not yet
+        return True
     if rtsys._init or define is None or word is None:
         return False
-    if getattr(define, "single_thread", False):
-        return True
 
     def define_plain(module, op, ordering):  # numba's signature; the new count returned, as its atomic one
         function = ir.Function(module, ir.FunctionType(word, [word.as_pointer()]), name=f"nrt_atomic_{op}")

@@ -453,8 +453,11 @@ print(json.dumps({"refcounts": refcounts, "cpus": seen}))
 
 
 def _moving_host(standalone, follow: str, **environment) -> subprocess.CompletedProcess:
+    """:data:`_MOVING_HOST` out of process; numba's reference counts left to the loader unless
+    ``environment`` names them."""
+    base = {k: v for k, v in os.environ.items() if k != "COFLEX_NUMBA_REFCOUNTS"}
     return subprocess.run([sys.executable, "-c", _MOVING_HOST, str(standalone["Plant"])], check=False, cwd=ROOT,
-                          env={**os.environ, "COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_FOLLOW": follow, **environment},
+                          env={**base, "COFLEX_FMU_PROCESS": "out", "COFLEX_FMU_FOLLOW": follow, **environment},
                           capture_output=True, text=True, timeout=900)
 
 
@@ -468,8 +471,8 @@ def test_the_worker_follows_the_cpu_of_the_host_thread_that_waits_for_it(standal
     thread runs on (the wake-ups between them then stay on one CPU); COFLEX_FMU_FOLLOW=off
     leaves the worker free on every CPU the host may use, and any other value is refused by name."""
     cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
-        pytest.skip(f"one CPU to run on ({cpus}): nothing to follow")
+    if len(cpus) < 2:  # as the module's fixture does for root and unshare: a need, named
+        pytest.fail(f"this test needs two CPUs to move its host between; it may run on {cpus}")
     seen = _seen(_moving_host(standalone, "on"))["cpus"]
     assert len(seen["instantiated"]) == 1 and seen["instantiated"][0] in seen["host"]
     for key, allowed in seen.items():
@@ -487,11 +490,7 @@ def test_the_worker_counts_numbas_references_in_one_thread_unless_the_host_says_
     reference counts (plant.jit; the values stay the in-process path's to the bit:
     test_values_read_after_a_step_out_of_process_are_bitwise_those_of_the_in_process_path); a
     host that sets COFLEX_NUMBA_REFCOUNTS passes its own."""
-    environment = {k: v for k, v in os.environ.items() if k != "COFLEX_NUMBA_REFCOUNTS"}
-    completed = subprocess.run([sys.executable, "-c", _MOVING_HOST, str(standalone["Plant"])], check=False, cwd=ROOT,
-                               env={**environment, "COFLEX_FMU_PROCESS": "out"}, capture_output=True, text=True,
-                               timeout=900)
-    assert _seen(completed)["refcounts"] == "single-thread"
+    assert _seen(_moving_host(standalone, "on"))["refcounts"] == "single-thread"
     assert _seen(_moving_host(standalone, "on", COFLEX_NUMBA_REFCOUNTS="atomic"))["refcounts"] == "atomic"
 
 

@@ -59,6 +59,7 @@
 #define MODE_VARIABLE "COFLEX_FMU_PROCESS"
 #define PIPELINE_VARIABLE "COFLEX_FMU_PIPELINE"
 #define FOLLOW_VARIABLE "COFLEX_FMU_FOLLOW"
+#define REFCOUNTS_VARIABLE "COFLEX_NUMBA_REFCOUNTS" /* plant/jit.py's */
 #define PENDING_LIMIT (1u << 20) /* bytes of set calls kept before one waits for its reply */
 #define WANTED_LIMIT 65536       /* value references read after a step */
 #define OUTPUT_LINES 20 /* of a dead worker's output, in the error */
@@ -130,7 +131,7 @@ typedef struct {
     size_t string_count;
     int pipeline;   /* set calls not waited for, values read with the step (COFLEX_FMU_PIPELINE) */
     int follow;     /* the worker follows the waiting host thread's CPU (COFLEX_FMU_FOLLOW) */
-    int worker_cpu; /* the CPU the worker was last moved to, -1 for none */
+    int worker_cpu; /* the CPU the worker was moved to, -1 while it is free */
     Buffer pending; /* the set calls not sent yet, as frames */
     /* the Real variables the host read since its last fmi2DoStep: read by the next one */
     fmi2ValueReference *wanted;
@@ -339,8 +340,7 @@ static fmi2Status worker_died(Instance *i, const char *call)
 static void follow_host_cpu(Instance *i)
 {
     int cpu = sched_getcpu();
-    if (cpu < 0 || cpu == i->worker_cpu) return;
-    if (cpu >= CPU_SETSIZE) return;
+    if (cpu < 0 || cpu >= CPU_SETSIZE || cpu == i->worker_cpu) return;
     cpu_set_t set;
     CPU_ZERO(&set);
     CPU_SET(cpu, &set);
@@ -350,6 +350,7 @@ static void follow_host_cpu(Instance *i)
             cpu_set_t all;
             if (sched_getaffinity(0, sizeof all, &all) == 0) sched_setaffinity(i->pid, sizeof all, &all);
         }
+        i->worker_cpu = -1;
         return;
     }
     i->worker_cpu = cpu;
@@ -397,7 +398,7 @@ static fmi2Status call(Instance *i, const char *name)
     } else if (send_frame(i->socket, &i->frame) != 0) {
         return worker_died(i, name);
     }
-    if (i->follow && i->worker_cpu >= 0) yield_until_reply(i);
+    if (i->worker_cpu >= 0) yield_until_reply(i); /* on the worker's CPU */
     for (;;) {
         if (receive_frame(i->socket, &i->inbox, &i->frame) != 0) return worker_died(i, name);
         uint32_t kind = get_u32(&i->frame);
@@ -457,7 +458,7 @@ static char **worker_environment(void)
     if (result == NULL) return NULL;
     memcpy(result, environ, n * sizeof *result);
     if (getenv("OPENBLAS_NUM_THREADS") == NULL) result[n++] = "OPENBLAS_NUM_THREADS=1";
-    if (getenv("COFLEX_NUMBA_REFCOUNTS") == NULL) result[n++] = "COFLEX_NUMBA_REFCOUNTS=single-thread";
+    if (getenv(REFCOUNTS_VARIABLE) == NULL) result[n++] = REFCOUNTS_VARIABLE "=single-thread";
     result[n] = NULL;
     return result;
 }
