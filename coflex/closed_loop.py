@@ -60,6 +60,7 @@ class ClosedLoopResult:
     friction: np.ndarray  # the adapted Coulomb (joints 1..6) and viscous friction (0 without adapt_friction)
     error: str | None = None
     config: ControllerConfig = field(default_factory=ControllerConfig)
+    plant_counters: dict[str, int] = field(default_factory=dict)  # the plant's integrator work (Plant.counters)
 
     def metrics(self, motion_time: float | None = None) -> dict:
         return scenario_metrics(self, motion_time)
@@ -103,7 +104,7 @@ def run_closed_loop(config: ControllerConfig, plant_parameters: PlantParameters 
             error = str(failure)
             break
     arrays = {k: np.array(v) for k, v in rows.items()}
-    return ClosedLoopResult(**arrays, error=error, config=config)
+    return ClosedLoopResult(**arrays, error=error, config=config, plant_counters=plant.counters)
 
 
 def scenario_config(name: str, **overrides) -> ControllerConfig:

@@ -179,6 +179,16 @@ def test_paper_claims_hold_in_closed_loop(paper_runs):
     assert m_adaptive["final_a_hat"][3] > 0.5609
 
 
+def test_the_paper_setting_takes_every_period_as_one_exponential_step(paper_runs):
+    """plant.exponential's claim, on the runs users make: with the paper's exact signals and
+    ideal actuators, each 2 ms period of the 22 s scenarios is one exponential step of three
+    evaluations (the result's plant_counters, what bench_testbed_cost.py compares settings by)."""
+    for name in ("fixed", "adaptive"):
+        counters, periods = paper_runs[name].plant_counters, len(paper_runs[name].time) - 1
+        assert counters["exponential_steps"] == counters["steps"] == periods, (name, counters)
+        assert counters["rejected_steps"] == 0 and counters["rhs_evaluations"] == 3 * periods + 1, (name, counters)
+
+
 TRACKING = ("fixed", "adaptive", "adaptive_c1_0.25")  # the scenarios that complete in every setting
 
 
