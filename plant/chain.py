@@ -153,14 +153,14 @@ def pack(chain: ChainModel) -> np.ndarray:
 
 
 @compiled_only
-def _unpack_arm(data, o, n, copy):
-    geometry, o = unpack_geometry(data, o, n, copy)
+def _unpack_arm(data, o, n, borrow):
+    geometry, o = unpack_geometry(data, o, n, borrow)
     body_mass = (data[o], data[o + 1])
     axial_moment = (data[o + 2], data[o + 3])
     axial_second_moment = (data[o + 4], data[o + 5])
-    modal_moment, o = take(data, o + 6, 2 * n, copy)
-    modal_axial_moment, o = take(data, o, 2 * n, copy)
-    modal_mass, o = take(data, o, 2 * n * n, copy)
+    modal_moment, o = take(data, o + 6, 2 * n, borrow)
+    modal_axial_moment, o = take(data, o, 2 * n, borrow)
+    modal_mass, o = take(data, o, 2 * n * n, borrow)
     far_mass = (data[o], data[o + 1])
     far_moment = (data[o + 2], data[o + 3])
     far_second_moment = (data[o + 4], data[o + 5])
@@ -168,8 +168,8 @@ def _unpack_arm(data, o, n, copy):
     end_moment = (data[o + 7], data[o + 8])
     end_second_moment = data[o + 9]
     rotor = (data[o + 10], data[o + 11], data[o + 12])
-    stiffness, o = take(data, o + 13, 2 * n * n, copy)
-    damping, o = take(data, o, 2 * n * n, copy)
+    stiffness, o = take(data, o + 13, 2 * n * n, borrow)
+    damping, o = take(data, o, 2 * n * n, borrow)
     inertia = ArmInertia(body_mass, axial_moment, axial_second_moment, modal_moment.reshape(2, n),
                          modal_axial_moment.reshape(2, n), modal_mass.reshape(2, n, n), far_mass, far_moment,
                          far_second_moment, end_mass, end_moment, end_second_moment, rotor,
@@ -182,15 +182,27 @@ def _unpack_arm(data, o, n, copy):
     return Arm(geometry, inertia, stops, reference, friction), o + 18
 
 
-@njit(cache=True)
-def unpack(data, copy):
-    """The :class:`ChainModel` that :func:`pack` flattened into ``data``: views into it, or
-    (``copy``) arrays of its own, which the kernel works on some 20 % faster (worth it for the
-    integrator's several evaluations per call)."""
+@compiled_only
+def _unpacked(data, borrow):
     n = int(data[0])
-    arm1, o = _unpack_arm(data, 1, n, copy)
-    arm2, o = _unpack_arm(data, o, n, copy)
+    arm1, o = _unpack_arm(data, 1, n, borrow)
+    arm2, o = _unpack_arm(data, o, n, borrow)
     return ChainModel((arm1, arm2), n)
+
+
+@njit(cache=True)
+def unpack(data):
+    """The :class:`ChainModel` that :func:`pack` flattened into ``data``: views into it."""
+    return _unpacked(data, False)
+
+
+@compiled_only
+def borrow_chain(data):
+    """:func:`unpack`'s chain model in views that count no references (:func:`plant.jit.borrowed`),
+    for the kernels that evaluate it many times within the call ``data`` was given to: plain
+    views all count on ``data``'s one counter, which cost some 20 % of the arithmetic, and arrays
+    of their own a copy per call. Compiled code only, so none of them reaches Python."""
+    return _unpacked(data, True)
 
 
 @compiled_only
@@ -492,7 +504,7 @@ def from_payload(model, pose, pose_rate, elastic, elastic_rate, elbows, z, z_rat
     payload chart unless an elbow is too close to stretched or folded for it. ``z``,
     ``z_rate`` are filled.
     """
-    chain = unpack(model, False)
+    chain = unpack(model)
     n = chain.n
     theta = np.zeros((2, 3))
     theta_rate = np.zeros((2, 3))

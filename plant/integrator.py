@@ -42,7 +42,7 @@ from numba import njit
 
 from . import exponential as ex
 from .arm_terms import friction_torque
-from .chain import arm_and_index, next_chart, unpack
+from .chain import arm_and_index, borrow_chain, next_chart
 from .jit import compiled_only
 from .kernel import (
     MECHANISM_SINGULAR,
@@ -53,13 +53,14 @@ from .kernel import (
     STEP_UNDERFLOW,
     TOO_MANY_STEPS,
     acceleration,
+    borrowed_workspace,
     change_chart,
     elastic_matrices,
     inspect,
     memo_parts,
     remember,
     solve_acceleration,
-    workspace,
+    workspace_size,
 )
 from .linalg import cholesky, cholesky_solve
 
@@ -288,7 +289,7 @@ def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_
 
 @njit(cache=True, nogil=True)  # a plant in a thread (the HIL drive emulator) leaves the interpreter free
 def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, rtol, atol_position,
-            atol_velocity, max_steps, counters, memo, linear, cache):
+            atol_velocity, max_steps, counters, memo, linear, cache, scratch, columns):
     """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch,
     second_branch); ``model``: the chain model packed by :func:`plant.chain.pack`.
 
@@ -300,12 +301,13 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     (:func:`plant.exponential.linear_size`, or empty: W-method only) and ``cache``
     (:func:`plant.exponential.cache_size`): the exponential step's linear part, updated in
     place, and its phi-functions; the whole interval is first tried as one exponential step,
-    then, if that is refused, integrated by ROS34PW2. The workspace is allocated here: unboxing
-    one passed from Python costs more than that.
+    then, if that is refused, integrated by ROS34PW2. ``scratch`` and ``columns`` hold the
+    workspace (:func:`plant.kernel.borrowed_workspace`; zeros, from the caller, which keeps them
+    alive through the call).
     """
-    chain = unpack(model, True)
+    chain = borrow_chain(model)
     ndof = z.shape[0]
-    ws = workspace(chain.n)
+    ws = borrowed_workspace(scratch, columns, chain.n)
     kf, df = elastic_matrices(chain)
     # the friction's slope joins the elastic damping in W (a W-method keeps its order with
     # any Jacobian; with it, the stiff smoothed Coulomb law near rest costs no small steps)
@@ -510,6 +512,9 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
     for k in range(6):
         if not math.isfinite(tau[k]):
             return NOT_FINITE_TORQUE, z, v, chart, h_start, applied, pending
+    n = int(model[0])
+    scratch = np.zeros(workspace_size(n))  # the evaluations' workspace: advance borrows its arrays
+    columns = np.zeros(3 + 4 * n, dtype=np.int64)
     rows = pending.shape[0]
     queue = np.empty((rows + 1, 7))
     queue[:rows] = pending
@@ -533,7 +538,7 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
         duration = dt if t == start and until == end else until - t
         z1, v1, chart_now, status, h = advance(model, chart_now[0], chart_now[1], chart_now[2], z1, v1, duration, h,
                                                acting, rtol, atol_position, atol_velocity, max_steps, counters, memo,
-                                               linear, cache)
+                                               linear, cache, scratch, columns)
         if status != OK:
             return status, z, v, chart, h_start, applied, pending
         t = until

@@ -16,14 +16,20 @@ numba-owned array passed to compiled code in two threads). In a process whose nu
 one thread only (an FMU's worker process, ``coflex run``), the environment variable
 ``COFLEX_NUMBA_REFCOUNTS=single-thread`` makes them plain increments:
 :func:`use_single_thread_refcounts`, applied at import before numba's runtime starts.
+
+Most of those counts are not needed anywhere: the chain model and the workspace live for one
+call of the integrator, and every one of their arrays is a view of an array the caller holds
+throughout it. :func:`borrowed` makes such a view count no references at all, in any process.
 """
 
 from __future__ import annotations
 
 import os
 
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
 from numba.core.registry import CPUDispatcher
+from numba.extending import intrinsic
 
 REFCOUNTS_VARIABLE = "COFLEX_NUMBA_REFCOUNTS"
 REFCOUNTS = ("atomic", "single-thread")
@@ -43,6 +49,28 @@ def compiled_only(function):
     dispatcher = njit(cache=True, no_cpython_wrapper=True)(function)
     dispatcher.__class__ = CompiledOnly
     return dispatcher
+
+
+@intrinsic
+def borrowed(typingctx, array):
+    """A view of ``array`` (compiled code only) that counts no references: it has no memory
+    owner of its own (numba's meminfo is null), so handing it to a function or taking views of
+    it costs no atomic operation. Valid only while ``array``'s memory is alive: for the views
+    of an array the compiled call was given, which its caller holds until the call returns.
+    Never returned to Python (numpy would get memory nobody owns)."""
+    if not isinstance(array, types.Array):
+        return None
+
+    def codegen(context, builder, signature, args):
+        source = context.make_array(array)(context, builder, value=args[0])
+        view = context.make_array(array)(context, builder)
+        for name in ("nitems", "itemsize", "data", "shape", "strides"):
+            setattr(view, name, getattr(source, name))
+        view.meminfo = cgutils.get_null_value(view.meminfo.type)
+        view.parent = cgutils.get_null_value(view.parent.type)
+        return view._getvalue()
+
+    return array(array), codegen
 
 
 def use_single_thread_refcounts() -> bool:

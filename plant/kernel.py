@@ -44,7 +44,7 @@ from .chain import (
     unpack,
     velocity_map,
 )
-from .jit import compiled_only
+from .jit import borrowed, compiled_only
 from .kinematics import forward, wrap
 from .linalg import cholesky, cholesky_solve
 
@@ -90,6 +90,7 @@ class Workspace(NamedTuple):
 
 @compiled_only
 def workspace(n):
+    """A workspace of arrays of its own (for a call that returns some of them to Python)."""
     nx = 3 + 2 * n
     ndof = 3 + 4 * n
     return Workspace(np.zeros((6, 3)), np.zeros(6), np.zeros(6), np.zeros((2, 3)), np.zeros((2, 3)),
@@ -97,6 +98,62 @@ def workspace(n):
                      np.zeros((2, nx, nx)), np.zeros((2, nx)), np.zeros((2, 3, 3)), np.zeros((6, ndof)), np.zeros(6),
                      np.zeros((3, ndof)), np.zeros((3, ndof)), np.zeros(ndof, dtype=np.int64), frame_scratch(n), np.zeros((ndof, ndof)),
                      np.zeros(ndof), np.zeros((6, ndof)), np.zeros(ndof), np.zeros((ndof, ndof)))
+
+
+@njit(cache=True)
+def workspace_size(n):
+    """The float64 entries of :func:`borrowed_workspace`'s buffer (every field but ``columns``)."""
+    nx = 3 + 2 * n
+    ndof = 3 + 4 * n
+    return 96 + 12 * n + 2 * nx * nx + 8 * nx + 2 * ndof * ndof + 20 * ndof
+
+
+@compiled_only
+def _slot(buffer, offset, size):
+    return borrowed(buffer[offset:offset + size]), offset + size
+
+
+@compiled_only
+def borrowed_workspace(buffer, columns, n):
+    """A workspace whose arrays are borrowed views (:func:`plant.jit.borrowed`) of ``buffer``
+    (zeros, :func:`workspace_size` long) and ``columns`` (ndof int64), which the caller holds
+    while the workspace is used: a kernel hands the workspace's arrays from function to function
+    without counting a reference to each of them on every call."""
+    nx = 3 + 2 * n
+    ndof = 3 + 4 * n
+    links, o = _slot(buffer, 0, 18)
+    phi, o = _slot(buffer, o, 6)
+    sines, o = _slot(buffer, o, 6)
+    theta, o = _slot(buffer, o, 6)
+    theta_rate, o = _slot(buffer, o, 6)
+    pose, o = _slot(buffer, o, 6)
+    g_theta, o = _slot(buffer, o, 18)
+    g_elastic, o = _slot(buffer, o, 12 * n)
+    frame_bias, o = _slot(buffer, o, 6)
+    tree_mass, o = _slot(buffer, o, 2 * nx * nx)
+    tree_force, o = _slot(buffer, o, 2 * nx)
+    dependent_inverse, o = _slot(buffer, o, 18)
+    b, o = _slot(buffer, o, 6 * ndof)
+    dependent_bias, o = _slot(buffer, o, 6)
+    arm_jacobian, o = _slot(buffer, o, 3 * ndof)
+    weighted, o = _slot(buffer, o, 3 * ndof)
+    joint, o = _slot(buffer, o, 2 * nx)
+    joint_angle, o = _slot(buffer, o, nx)
+    tip, o = _slot(buffer, o, 2 * nx)
+    tip_angle, o = _slot(buffer, o, nx)
+    mass, o = _slot(buffer, o, ndof * ndof)
+    force, o = _slot(buffer, o, ndof)
+    jacobian, o = _slot(buffer, o, 6 * ndof)
+    applied, o = _slot(buffer, o, ndof)
+    lower, o = _slot(buffer, o, ndof * ndof)
+    if o != buffer.shape[0] or columns.shape[0] != ndof:
+        raise ValueError("borrowed_workspace: the buffers do not match workspace_size(n) and ndof")
+    return Workspace(links.reshape(6, 3), phi, sines, theta.reshape(2, 3), theta_rate.reshape(2, 3), pose.reshape(2, 3),
+                     g_theta.reshape(2, 3, 3), g_elastic.reshape(2, 3, 2 * n), frame_bias.reshape(2, 3),
+                     tree_mass.reshape(2, nx, nx), tree_force.reshape(2, nx), dependent_inverse.reshape(2, 3, 3),
+                     b.reshape(6, ndof), dependent_bias, arm_jacobian.reshape(3, ndof), weighted.reshape(3, ndof),
+                     borrowed(columns), FrameScratch(joint.reshape(2, nx), joint_angle, tip.reshape(2, nx), tip_angle),
+                     mass.reshape(ndof, ndof), force, jacobian.reshape(6, ndof), applied, lower.reshape(ndof, ndof))
 
 
 @compiled_only
@@ -236,7 +293,7 @@ def elastic_matrices(chain):
 @njit(cache=True)
 def packed_elastic_matrices(model):
     """:func:`elastic_matrices` of the chain model packed by :func:`plant.chain.pack`."""
-    return elastic_matrices(unpack(model, False))
+    return elastic_matrices(unpack(model))
 
 
 # The plant's outputs from an evaluation, in one array: theta 1..6, omega 1..6, payload pose,
@@ -356,7 +413,7 @@ def snapshot(model, pivot, branch, second_branch, z, v, tau):
     """What the plant's methods read at one state, in one call: (status, M, f(z, z', tau),
     outputs (layout above), d theta / dz (6 x dof), turning sines (joint order)).
     ``model``: the chain model packed by :func:`plant.chain.pack`."""
-    chain = unpack(model, False)
+    chain = unpack(model)
     ws = workspace(chain.n)
     outputs = np.zeros(OUTPUTS)
     status = evaluate(chain, pivot, branch, second_branch, z, v, ws)

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .jit import compiled_only
+from .jit import borrowed, compiled_only
 from .model import L_BASE, L_BEAM, L_FAR, Model
 from .testbed import ARM_JOINTS
 
@@ -60,22 +60,24 @@ def flatten(item, values: list[float] | None = None) -> list[float]:
     return values
 
 
-@njit(cache=True)
-def take(data, offset, size, copy):
-    """The ``size`` numbers at ``offset`` of a flat layout (a view, or a copy) and the offset after them."""
+@compiled_only
+def take(data, offset, size, borrow):
+    """The ``size`` numbers at ``offset`` of a flat layout (a view; ``borrow``: one that counts no
+    references, :func:`plant.jit.borrowed`, for use within the call ``data`` was given to) and
+    the offset after them."""
     view = data[offset:offset + size]
-    return (view.copy() if copy else view), offset + size
+    return (borrowed(view) if borrow else view), offset + size
 
 
 @compiled_only
-def unpack_geometry(data, o, n, copy):
+def unpack_geometry(data, o, n, borrow):
     """The :class:`ArmGeometry` (n modes per beam) that :func:`flatten` wrote at offset ``o``,
-    and the offset after it."""
-    base, o = take(data, o, 2, copy)
-    reach, o = take(data, o, 2, copy)
-    far_length, o = take(data, o, 2, copy)
-    tip_phi, o = take(data, o, 2 * n, copy)
-    tip_slope, o = take(data, o, 2 * n, copy)
+    and the offset after it (``borrow``: as :func:`take`)."""
+    base, o = take(data, o, 2, borrow)
+    reach, o = take(data, o, 2, borrow)
+    far_length, o = take(data, o, 2, borrow)
+    tip_phi, o = take(data, o, 2 * n, borrow)
+    tip_slope, o = take(data, o, 2 * n, borrow)
     return ArmGeometry(base, reach, far_length, tip_phi.reshape(2, n), tip_slope.reshape(2, n),
                        data[o], data[o + 1]), o + 2
 

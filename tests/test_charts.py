@@ -28,12 +28,11 @@ def _same(a, b, path="chain"):
 
 
 @pytest.mark.parametrize("modes", [0, 2, 3])
-@pytest.mark.parametrize("copy", [False, True])
-def test_the_packed_model_unpacks_to_the_same_named_tuples(modes, copy):
+def test_the_packed_model_unpacks_to_the_same_named_tuples(modes):
     limits = tuple((-3.0 + 0.1 * j, 3.0 - 0.1 * j) for j in range(6))
     plant = Plant(default_parameters(modes_per_beam=modes, joint_limits=limits))
     model = chain.chain_model(plant.model, limits, 1e4, 20.0, np.arange(6) * 0.1)
-    _same(model, chain.unpack(chain.pack(model), copy))
+    _same(model, chain.unpack(chain.pack(model)))
 
 
 def test_charts_name_their_coordinates():

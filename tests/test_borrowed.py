@@ -1,0 +1,61 @@
+"""plant.jit.borrowed: views that count no references, for the chain model and the workspace
+of the integrator's call (the plant's results bit for bit are the other tests')."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from coflex.plant import Plant, chain, default_parameters, kernel
+from coflex.plant.jit import borrowed, compiled_only
+from numba import njit
+
+
+@compiled_only
+def _fill(rows, value):
+    for r in range(rows.shape[0]):
+        for c in range(rows.shape[1]):
+            rows[r, c] = value + r
+
+
+@njit
+def _through_borrowed(data):
+    view = borrowed(data[2:8])
+    matrix = view.reshape(2, 3)
+    _fill(matrix, 10.0)
+    matrix[1] = borrowed(data[:3])  # a row of it, written from another borrowed view
+    return view.shape[0], matrix.shape
+
+
+def test_a_borrowed_view_reads_and_writes_the_callers_memory():
+    data = np.arange(10, dtype=np.float64)
+    assert _through_borrowed(data) == (6, (2, 3))
+    np.testing.assert_array_equal(data, [0, 1, 10, 10, 10, 0, 1, 2, 8, 9])
+
+
+def test_the_borrowed_chain_model_and_workspace_do_not_reach_python():
+    """Their arrays would point at memory nobody owns once the call returns: the functions that
+    make them have no Python entry (the plain, counted views do)."""
+    packed = Plant(default_parameters())._packed
+    with pytest.raises(TypeError, match="called from compiled code only"):
+        chain.borrow_chain(packed)
+    with pytest.raises(TypeError, match="called from compiled code only"):
+        kernel.borrowed_workspace(np.zeros(kernel.workspace_size(2)), np.zeros(11, dtype=np.int64), 2)
+    assert chain.unpack(packed).n == 2
+
+
+@njit
+def _workspace_in(buffer, columns, n):
+    ws = kernel.borrowed_workspace(buffer, columns, n)
+    ws.lower[-1, -1] = 7.0  # the buffer's last entry
+    ws.links[0, 0] = 3.0  # its first
+    return ws.mass.shape
+
+
+def test_the_borrowed_workspace_tiles_its_buffer_exactly():
+    for modes in (0, 1, 2, 3):
+        ndof = 3 + 4 * modes
+        buffer = np.zeros(kernel.workspace_size(modes))
+        assert _workspace_in(buffer, np.zeros(ndof, dtype=np.int64), modes) == (ndof, ndof)
+        assert buffer[-1] == 7.0 and buffer[0] == 3.0 and np.count_nonzero(buffer) == 2
+        with pytest.raises(ValueError, match="do not match workspace_size"):
+            _workspace_in(np.zeros(kernel.workspace_size(modes) + 1), np.zeros(ndof, dtype=np.int64), modes)
