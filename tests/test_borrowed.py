@@ -29,7 +29,7 @@ def _through_borrowed(data):
 def test_a_borrowed_view_reads_and_writes_the_callers_memory():
     data = np.arange(10, dtype=np.float64)
     assert _through_borrowed(data) == (6, (2, 3))
-    np.testing.assert_array_equal(data, [0, 1, 10, 10, 10, 0, 1, 2, 8, 9])
+    np.testing.assert_array_equal(data, [0, 1, 10, 10, 10, 0, 1, 10, 8, 9])  # data[2] was written first
 
 
 def test_the_borrowed_chain_model_and_workspace_do_not_reach_python():
