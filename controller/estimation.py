@@ -117,15 +117,16 @@ def estimator_parameters(model: Model, kind: str, sample_period: float, bandwidt
 
 
 @compiled_only
-def unpack_estimator(data, o, n):
+def unpack_estimator(data, o, n, borrow):
     """The :class:`EstimatorParameters` (n modes per beam) that ``plant.kinematics.flatten``
-    wrote at offset ``o`` (views into ``data``), and the offset after them."""
-    arm1, o = unpack_geometry(data, o, n, False)
-    arm2, o = unpack_geometry(data, o, n, False)
-    gauge, o = take(data, o, 4 * n * 8, False)
+    wrote at offset ``o`` (views into ``data``; ``borrow``: views that count no references, as
+    ``plant.kinematics.take``'s), and the offset after them."""
+    arm1, o = unpack_geometry(data, o, n, borrow)
+    arm2, o = unpack_geometry(data, o, n, borrow)
+    gauge, o = take(data, o, 4 * n * 8, borrow)
     kind = int(data[o])
-    transition, o = take(data, o + 1, 9, False)
-    gain, o = take(data, o, 3, False)
+    transition, o = take(data, o + 1, 9, borrow)
+    gain, o = take(data, o, 3, borrow)
     return EstimatorParameters((arm1, arm2), gauge.reshape(4 * n, 8), kind, transition.reshape(3, 3), gain,
                                data[o], data[o + 1]), o + 2
 

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from ..plant import testbed
-from ..plant.jit import compiled_only
+from ..plant.jit import borrowed, compiled_only
 from ..plant.kinematics import flatten, forward, take
 from ..plant.model import build_model
 from . import estimation, friction, payload_model, prediction
@@ -175,31 +175,33 @@ def pack(parameters: LawParameters) -> np.ndarray:
     return np.array(flatten(parameters, [float(modes)]), dtype=np.float64)
 
 
-@njit(cache=True)
-def unpack(data):
-    """The :class:`LawParameters` that :func:`pack` flattened into ``data`` (views into it)."""
-    estimator, o = unpack_estimator(data, 1, int(data[0]))
+@compiled_only
+def unpack(data, borrow):
+    """The :class:`LawParameters` that :func:`pack` flattened into ``data``: views into it
+    (``borrow``: views that count no references, ``plant.jit.borrowed``, for the call ``data``
+    was given to; compiled code only, so none of them reaches Python)."""
+    estimator, o = unpack_estimator(data, 1, int(data[0]), borrow)
     mu = data[o]
-    shares, o = take(data, o + 1, 2, False)
+    shares, o = take(data, o + 1, 2, borrow)
     lambda_gain = data[o]
-    feedback, o = take(data, o + 1, 9, False)
-    gamma, o = take(data, o, 4, False)
+    feedback, o = take(data, o + 1, 9, borrow)
+    gamma, o = take(data, o, 4, borrow)
     adaptive, freeze, bounded = data[o] != 0.0, data[o + 1] != 0.0, data[o + 2] != 0.0
-    lower, o = take(data, o + 3, 4, False)
-    upper, o = take(data, o, 4, False)
+    lower, o = take(data, o + 3, 4, borrow)
+    upper, o = take(data, o, 4, borrow)
     torque_limit, period = data[o], data[o + 1]
-    centre, o = take(data, o + 2, 3, False)
+    centre, o = take(data, o + 2, 3, borrow)
     radius, trajectory_period = data[o], data[o + 1]
-    a_initial, o = take(data, o + 2, 4, False)
+    a_initial, o = take(data, o + 2, 4, borrow)
     delay = data[o]
-    inverse_inertia, o = take(data, o + 1, 36, False)
-    transit, o = take(data, o, HISTORY, False)
-    last, o = take(data, o, HISTORY, False)
+    inverse_inertia, o = take(data, o + 1, 36, borrow)
+    transit, o = take(data, o, HISTORY, borrow)
+    last, o = take(data, o, HISTORY, borrow)
     filter_weight = data[o]
     adapt_friction = data[o + 1] != 0.0
-    friction_gain, o = take(data, o + 2, friction.PARAMETERS, False)
+    friction_gain, o = take(data, o + 2, friction.PARAMETERS, borrow)
     friction_velocity, friction_regressor = data[o], int(data[o + 1])
-    friction_initial, o = take(data, o + 2, friction.PARAMETERS, False)
+    friction_initial, o = take(data, o + 2, friction.PARAMETERS, borrow)
     return LawParameters(estimator, mu, shares, lambda_gain, feedback.reshape(3, 3), gamma, adaptive, freeze,
                          bounded, lower, upper, torque_limit, period, centre, radius, trajectory_period,
                          a_initial, delay, inverse_inertia.reshape(6, 6), transit, last, filter_weight,
@@ -415,7 +417,7 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
 @njit(cache=True)
 def law_step_packed(t, data, state, inputs, ideal_payload_sensor, out):
     """:func:`law_step` on the parameters :func:`pack` flattened into ``data``."""
-    return law_step(t, unpack(data), state, inputs, ideal_payload_sensor, out)
+    return law_step(t, unpack(data, True), borrowed(state), borrowed(inputs), ideal_payload_sensor, borrowed(out))
 
 
 class Law:

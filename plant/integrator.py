@@ -43,7 +43,7 @@ from numba import njit
 from . import exponential as ex
 from .arm_terms import friction_torque
 from .chain import arm_and_index, borrow_chain, next_chart
-from .jit import compiled_only
+from .jit import borrowed, compiled_only
 from .kernel import (
     MECHANISM_SINGULAR,
     NOT_FINITE,
@@ -308,6 +308,12 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     chain = borrow_chain(model)
     ndof = z.shape[0]
     ws = borrowed_workspace(scratch, columns, chain.n)
+    # the caller's arrays, handed on and sliced all through the call: borrowed, they count nothing
+    tau = borrowed(tau)
+    counters = borrowed(counters)
+    memo = borrowed(memo)
+    linear = borrowed(linear)
+    cache = borrowed(cache)
     kf, df = elastic_matrices(chain)
     # the friction's slope joins the elastic damping in W (a W-method keeps its order with
     # any Jacobian; with it, the stiff smoothed Coulomb law near rest costs no small steps)
