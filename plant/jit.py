@@ -9,17 +9,19 @@ none. Without it numba's own dispatcher would crash the interpreter on a call fr
 :class:`CompiledOnly` raises a TypeError there instead.
 
 numba counts the references to every array it handles with atomic operations (``lock inc``
-on x86-64), about 3 000 per step of the plant; on the project's 2-core virtual machine they
-were a quarter to a third of the step (57-65 against 42-43 us, the same arithmetic). Atomic
-counts are only needed where two threads may count references to one array at once (a
+on x86-64): a call counts one for each array it is given, each array in a named tuple
+included. The plant's step counted about 3 000 (1 537 increfs and as many decrefs), on the
+project's 2-core virtual machine a quarter to a third of the step (57-65 against 42-43 us, the
+same arithmetic). Most of them were not needed anywhere: the chain model and the workspace live
+for one call of the integrator, and each of their arrays is a view of an array the caller holds
+throughout it. :func:`borrowed` makes such a view count no references at all, in any process and
+any thread (the integrator's and the packed law's: 152 increfs per plant step remain).
+
+Atomic counts are only needed where two threads may count references to one array at once (a
 numba-owned array passed to compiled code in two threads). In a process whose numba code runs in
 one thread only (an FMU's worker process, ``coflex run``), the environment variable
-``COFLEX_NUMBA_REFCOUNTS=single-thread`` makes them plain increments:
+``COFLEX_NUMBA_REFCOUNTS=single-thread`` makes the rest plain increments:
 :func:`use_single_thread_refcounts`, applied at import before numba's runtime starts.
-
-Most of those counts are not needed anywhere: the chain model and the workspace live for one
-call of the integrator, and every one of their arrays is a view of an array the caller holds
-throughout it. :func:`borrowed` makes such a view count no references at all, in any process.
 """
 
 from __future__ import annotations
