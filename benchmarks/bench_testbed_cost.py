@@ -1,7 +1,7 @@
 """Where the testbed setting's extra time goes (issue 26's goal: within 20 % of the paper's).
 
 The 22 s adaptive scenario in the direct closed loop (coflex.closed_loop, the reference the
-co-simulation reproduces: the same plant and controller without FMI), in the paper setting, the
+co-simulation reproduces: the same plant and the same compiled law as the FMUs', without FMI), in the paper setting, the
 testbed setting, and the testbed setting with one of its parts changed: the gauges without
 noise, the joints without Coulomb friction, the observer at half its bandwidth. For each: the
 wall time (median, alternating repeats) against the paper's, the plant's integrator work per
@@ -51,7 +51,7 @@ VARIANTS = {
 def run(variant: str, stop: float = STOP):
     """The adaptive scenario in ``variant`` for ``stop`` seconds: (wall time, result)."""
     controller, sensors, actuators = VARIANTS[variant]
-    config = scenario_config("adaptive", **controller)
+    config = scenario_config("adaptive", **controller, implementation="compiled")  # Controller.fmu's law
     start = time.perf_counter()
     result = run_closed_loop(config, None, stop, sensors, actuators)
     wall = time.perf_counter() - start
