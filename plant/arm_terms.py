@@ -83,19 +83,13 @@ NO_FRICTION = JointFriction((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0)
 
 
 class FrameScratch(NamedTuple):
-    """The frames' Jacobians during :func:`tree_terms` (separate arrays: numba's reference
-    counts on views of one array serialize, and cost more than the arithmetic here)."""
+    """The frames' Jacobians during :func:`tree_terms` (part of the workspace:
+    :func:`plant.kernel.borrowed_workspace`)."""
 
     joint: np.ndarray  # (2, nx) origin of the current joint frame
     joint_angle: np.ndarray  # (nx,)
     tip: np.ndarray  # (2, nx) a beam's tip
     tip_angle: np.ndarray  # (nx,)
-
-
-@compiled_only
-def frame_scratch(n):
-    nx = 3 + 2 * n
-    return FrameScratch(np.zeros((2, nx)), np.zeros(nx), np.zeros((2, nx)), np.zeros(nx))
 
 
 class Arm(NamedTuple):

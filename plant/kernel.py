@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .arm_terms import FrameScratch, frame_scratch, stop_torque, tree_terms
+from .arm_terms import FrameScratch, stop_torque, tree_terms
 from .chain import (
     MECHANISM_SINGULAR_BELOW,
     PAYLOAD,
@@ -44,8 +44,8 @@ from .chain import (
     unpack,
     velocity_map,
 )
-from .jit import borrowed, compiled_only
-from .kinematics import forward, wrap
+from .jit import compiled_only
+from .kinematics import forward, take, wrap
 from .linalg import cholesky, cholesky_solve
 
 OK, OUT_OF_CHART, NOT_POSITIVE_DEFINITE, STEP_UNDERFLOW, NOT_FINITE, TOO_MANY_STEPS, MECHANISM_SINGULAR = range(7)
@@ -88,29 +88,19 @@ class Workspace(NamedTuple):
     lower: np.ndarray  # (dof, dof) Cholesky factor of M(z)
 
 
-@compiled_only
-def workspace(n):
-    """A workspace of arrays of its own (for a call that returns some of them to Python)."""
-    nx = 3 + 2 * n
-    ndof = 3 + 4 * n
-    return Workspace(np.zeros((6, 3)), np.zeros(6), np.zeros(6), np.zeros((2, 3)), np.zeros((2, 3)),
-                     np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros((2, 3, 2 * n)), np.zeros((2, 3)),
-                     np.zeros((2, nx, nx)), np.zeros((2, nx)), np.zeros((2, 3, 3)), np.zeros((6, ndof)), np.zeros(6),
-                     np.zeros((3, ndof)), np.zeros((3, ndof)), np.zeros(ndof, dtype=np.int64), frame_scratch(n), np.zeros((ndof, ndof)),
-                     np.zeros(ndof), np.zeros((6, ndof)), np.zeros(ndof), np.zeros((ndof, ndof)))
-
-
 @njit(cache=True)
 def workspace_size(n):
-    """The float64 entries of :func:`borrowed_workspace`'s buffer (every field but ``columns``)."""
+    """The float64 entries of a workspace's buffer (every field but ``columns``)."""
     nx = 3 + 2 * n
     ndof = 3 + 4 * n
     return 96 + 12 * n + 2 * nx * nx + 8 * nx + 2 * ndof * ndof + 20 * ndof
 
 
 @compiled_only
-def _slot(buffer, offset, size):
-    return borrowed(buffer[offset:offset + size]), offset + size
+def workspace(n):
+    """A workspace of its own (plain views of one buffer): for a call that returns some of its
+    arrays to Python."""
+    return _carved(np.zeros(workspace_size(n)), np.zeros(3 + 4 * n, dtype=np.int64), n, False)
 
 
 @compiled_only
@@ -119,40 +109,48 @@ def borrowed_workspace(buffer, columns, n):
     (zeros, :func:`workspace_size` long) and ``columns`` (ndof int64), which the caller holds
     while the workspace is used: a kernel hands the workspace's arrays from function to function
     without counting a reference to each of them on every call."""
+    return _carved(buffer, columns, n, True)
+
+
+@compiled_only
+def _carved(buffer, columns, n, borrow):
+    """The workspace's fields, in order, as views of ``buffer`` and ``columns`` (``borrow``: as
+    :func:`plant.kinematics.take`)."""
     nx = 3 + 2 * n
     ndof = 3 + 4 * n
-    links, o = _slot(buffer, 0, 18)
-    phi, o = _slot(buffer, o, 6)
-    sines, o = _slot(buffer, o, 6)
-    theta, o = _slot(buffer, o, 6)
-    theta_rate, o = _slot(buffer, o, 6)
-    pose, o = _slot(buffer, o, 6)
-    g_theta, o = _slot(buffer, o, 18)
-    g_elastic, o = _slot(buffer, o, 12 * n)
-    frame_bias, o = _slot(buffer, o, 6)
-    tree_mass, o = _slot(buffer, o, 2 * nx * nx)
-    tree_force, o = _slot(buffer, o, 2 * nx)
-    dependent_inverse, o = _slot(buffer, o, 18)
-    b, o = _slot(buffer, o, 6 * ndof)
-    dependent_bias, o = _slot(buffer, o, 6)
-    arm_jacobian, o = _slot(buffer, o, 3 * ndof)
-    weighted, o = _slot(buffer, o, 3 * ndof)
-    joint, o = _slot(buffer, o, 2 * nx)
-    joint_angle, o = _slot(buffer, o, nx)
-    tip, o = _slot(buffer, o, 2 * nx)
-    tip_angle, o = _slot(buffer, o, nx)
-    mass, o = _slot(buffer, o, ndof * ndof)
-    force, o = _slot(buffer, o, ndof)
-    jacobian, o = _slot(buffer, o, 6 * ndof)
-    applied, o = _slot(buffer, o, ndof)
-    lower, o = _slot(buffer, o, ndof * ndof)
+    links, o = take(buffer, 0, 18, borrow)
+    phi, o = take(buffer, o, 6, borrow)
+    sines, o = take(buffer, o, 6, borrow)
+    theta, o = take(buffer, o, 6, borrow)
+    theta_rate, o = take(buffer, o, 6, borrow)
+    pose, o = take(buffer, o, 6, borrow)
+    g_theta, o = take(buffer, o, 18, borrow)
+    g_elastic, o = take(buffer, o, 12 * n, borrow)
+    frame_bias, o = take(buffer, o, 6, borrow)
+    tree_mass, o = take(buffer, o, 2 * nx * nx, borrow)
+    tree_force, o = take(buffer, o, 2 * nx, borrow)
+    dependent_inverse, o = take(buffer, o, 18, borrow)
+    b, o = take(buffer, o, 6 * ndof, borrow)
+    dependent_bias, o = take(buffer, o, 6, borrow)
+    arm_jacobian, o = take(buffer, o, 3 * ndof, borrow)
+    weighted, o = take(buffer, o, 3 * ndof, borrow)
+    joint, o = take(buffer, o, 2 * nx, borrow)
+    joint_angle, o = take(buffer, o, nx, borrow)
+    tip, o = take(buffer, o, 2 * nx, borrow)
+    tip_angle, o = take(buffer, o, nx, borrow)
+    mass, o = take(buffer, o, ndof * ndof, borrow)
+    force, o = take(buffer, o, ndof, borrow)
+    jacobian, o = take(buffer, o, 6 * ndof, borrow)
+    applied, o = take(buffer, o, ndof, borrow)
+    lower, o = take(buffer, o, ndof * ndof, borrow)
+    index, _ = take(columns, 0, ndof, borrow)
     if o != buffer.shape[0] or columns.shape[0] != ndof:
-        raise ValueError("borrowed_workspace: the buffers do not match workspace_size(n) and ndof")
+        raise ValueError("workspace: the buffers do not match workspace_size(n) and ndof")
     return Workspace(links.reshape(6, 3), phi, sines, theta.reshape(2, 3), theta_rate.reshape(2, 3), pose.reshape(2, 3),
                      g_theta.reshape(2, 3, 3), g_elastic.reshape(2, 3, 2 * n), frame_bias.reshape(2, 3),
                      tree_mass.reshape(2, nx, nx), tree_force.reshape(2, nx), dependent_inverse.reshape(2, 3, 3),
                      b.reshape(6, ndof), dependent_bias, arm_jacobian.reshape(3, ndof), weighted.reshape(3, ndof),
-                     borrowed(columns), FrameScratch(joint.reshape(2, nx), joint_angle, tip.reshape(2, nx), tip_angle),
+                     index, FrameScratch(joint.reshape(2, nx), joint_angle, tip.reshape(2, nx), tip_angle),
                      mass.reshape(ndof, ndof), force, jacobian.reshape(6, ndof), applied, lower.reshape(ndof, ndof))
 
 
