@@ -121,16 +121,23 @@ def _inverse_spd(a):
 
 
 @compiled_only
-def _product(a, b):
-    """a b for small square matrices (a loop: BLAS's threads cost more than the arithmetic here)."""
+def _multiply(a, b, out):
+    """out = a b for small square matrices, ``out`` distinct from both (a loop: BLAS's threads
+    cost more than the arithmetic here; its inner loop runs along rows, which vectorizes)."""
     n = a.shape[0]
-    out = np.zeros((n, n))
+    out[:, :] = 0.0
     for r in range(n):
         for k in range(n):
             ark = a[r, k]
-            if ark != 0.0:
-                for c in range(n):
-                    out[r, c] += ark * b[k, c]
+            for c in range(n):
+                out[r, c] += ark * b[k, c]
+
+
+@compiled_only
+def _product(a, b):
+    """a b, a new matrix."""
+    out = np.empty((a.shape[0], b.shape[1]))
+    _multiply(a, b, out)
     return out
 
 
@@ -138,7 +145,8 @@ def _product(a, b):
 def phi_functions(x):
     """(phi_0, phi_1, phi_2, phi_3) of x and of x / 2 (square matrices): phi_3's Taylor series at
     x / 2^m (norm at most SCALED_NORM, m >= 1), phi_2, phi_1, phi_0 from phi_k = y phi_{k+1} + I / k!,
-    then m doublings phi_k(2y) = 2^-k (phi_0(y) phi_k(y) + sum_{j=1..k} phi_j(y) / (k - j)!)."""
+    then m doublings phi_k(2y) = 2^-k (phi_0(y) phi_k(y) + sum_{j=1..k} phi_j(y) / (k - j)!).
+    In place in a few matrices: a rebuild of the linear part allocates nothing per product."""
     n = x.shape[0]
     norm = 0.0
     for c in range(n):
@@ -150,23 +158,55 @@ def phi_functions(x):
     while norm / 2.0 ** m > SCALED_NORM:
         m += 1
     y = x / 2.0 ** m
-    identity = np.eye(n)
-    p3 = identity / math.gamma(TAYLOR_DEGREE + 4.0)
+    p0 = np.empty((n, n))
+    p1 = np.empty((n, n))
+    p2 = np.empty((n, n))
+    p3 = np.zeros((n, n))
+    q0 = np.empty((n, n))
+    q1 = np.empty((n, n))
+    q2 = np.empty((n, n))
+    q3 = np.empty((n, n))
+    product = np.empty((n, n))
+    for r in range(n):
+        p3[r, r] = 1.0 / math.gamma(TAYLOR_DEGREE + 4.0)
     for j in range(TAYLOR_DEGREE - 1, -1, -1):
-        p3 = _product(y, p3) + identity / math.gamma(j + 4.0)
-    p2 = _product(y, p3) + 0.5 * identity
-    p1 = _product(y, p2) + identity
-    p0 = _product(y, p1) + identity
+        _multiply(y, p3, product)
+        p3[:, :] = product
+        _add_to_diagonal(p3, 1.0 / math.gamma(j + 4.0))
+    _multiply(y, p3, p2)
+    _add_to_diagonal(p2, 0.5)
+    _multiply(y, p2, p1)
+    _add_to_diagonal(p1, 1.0)
+    _multiply(y, p1, p0)
+    _add_to_diagonal(p0, 1.0)
     half = (p0, p1, p2, p3)
     for level in range(m):
         if level == m - 1:
-            half = (p0, p1, p2, p3)
-        q3 = (_product(p0, p3) + p1 / 2.0 + p2 + p3) / 8.0
-        q2 = (_product(p0, p2) + p1 + p2) / 4.0
-        q1 = (_product(p0, p1) + p1) / 2.0
-        p0 = _product(p0, p0)
-        p1, p2, p3 = q1, q2, q3
+            half = (p0.copy(), p1.copy(), p2.copy(), p3.copy())
+        _multiply(p0, p3, product)
+        for r in range(n):
+            for c in range(n):
+                q3[r, c] = (product[r, c] + p1[r, c] / 2.0 + p2[r, c] + p3[r, c]) / 8.0
+        _multiply(p0, p2, product)
+        for r in range(n):
+            for c in range(n):
+                q2[r, c] = (product[r, c] + p1[r, c] + p2[r, c]) / 4.0
+        _multiply(p0, p1, product)
+        for r in range(n):
+            for c in range(n):
+                q1[r, c] = (product[r, c] + p1[r, c]) / 2.0
+        _multiply(p0, p0, q0)
+        p0, q0 = q0, p0
+        p1, q1 = q1, p1
+        p2, q2 = q2, p2
+        p3, q3 = q3, p3
     return (p0, p1, p2, p3), half
+
+
+@compiled_only
+def _add_to_diagonal(a, value):
+    for r in range(a.shape[0]):
+        a[r, r] += value
 
 
 @njit(cache=True)

@@ -55,13 +55,14 @@ from .kernel import (
     acceleration,
     borrowed_workspace,
     change_chart,
-    elastic_matrices,
+    fill_elastic_matrices,
     inspect,
     memo_parts,
     remember,
     solve_acceleration,
     workspace_size,
 )
+from .kinematics import take
 from .linalg import cholesky, cholesky_solve
 
 # ROS34PW2: stage coupling alpha, Gamma (diagonal gamma), weights b and embedded b_hat.
@@ -89,6 +90,19 @@ ROS_C = np.diag(np.diag(_GAMMA_INV)) - _GAMMA_INV
 ROS_M = B @ _GAMMA_INV
 ROS_E = (B - B_HAT) @ _GAMMA_INV
 ORDER_EMBEDDED = 2
+
+# the exponential step's vectors (z1'' and its stages'), each dof long
+EXPONENTIAL_VECTORS = 12
+
+
+@njit(cache=True)
+def scratch_size(n):
+    """The float64 entries of :func:`step`'s scratch buffer (zeros): the evaluations' workspace
+    (:func:`plant.kernel.workspace_size`), then :func:`advance`'s own arrays (six dof x dof
+    matrices, two 4 x dof, one of the six joint rates, 14 vectors and the exponential step's)."""
+    ndof = 3 + 4 * n
+    return workspace_size(n) + 6 * ndof * ndof + 8 * ndof + 6 + (14 + EXPONENTIAL_VECTORS) * ndof
+
 
 # counters: right-hand sides, accepted steps, rejected steps, W factorizations, chart changes,
 # exponential steps (of the accepted ones), rebuilds of the exponential step's linear part
@@ -192,18 +206,20 @@ def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
 
 @compiled_only
 def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffness, tau, h, rtol, atol_position,
-                     atol_velocity, linear, cache, ws, counters):
+                     atol_velocity, linear, cache, ws, counters, buffer):
     """One step of :mod:`plant.exponential`'s ETD3RK over the whole interval ``h`` from (z0, z0', z0'' = a0).
 
     Rebuilds the linear part from (M, D with the friction's slope) at the start where it is
     missing, old, or the friction's stuck joints changed, and its phi-functions where the cache
     does not hold them for h. Returns (accepted, z1, z1', z1'', chart at the end); accepted, ``ws``
     holds the evaluation at the end, in that chart. Refused, the linear part is marked for a
-    rebuild and later calls back off (:data:`plant.exponential.BACKOFF_LIMIT`)."""
+    rebuild and later calls back off (:data:`plant.exponential.BACKOFF_LIMIT`). ``buffer``
+    (:data:`EXPONENTIAL_VECTORS` x dof): the stages' vectors, z1'' first; z1 and z1' are new
+    arrays (the caller may return them)."""
     ndof = z0.shape[0]
     z1 = np.empty(ndof)
     v1 = np.empty(ndof)
-    a1 = np.empty(ndof)
+    a1, _ = take(buffer, 0, ndof, True)
     stuck = stuck_joints(chain, omega0)
     if linear[ex.VALID] != 1.0 or linear[ex.AGE] >= ex.REFRESH_AFTER or linear[ex.STUCK] != stuck:
         mass_l, damping_l = ex.linear_parts(linear, ndof)
@@ -218,7 +234,7 @@ def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffnes
     chart_end = chart
     if cache[0] == h or ex.build_cache(stiffness, linear, h, cache):
         accepted, chart_end = _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_position,
-                                                  atol_velocity, linear, cache, ws, counters, z1, v1, a1)
+                                                  atol_velocity, linear, cache, ws, counters, z1, v1, a1, buffer)
     if accepted:
         linear[ex.AGE] += 1.0
         linear[ex.BACKOFF] = 1.0
@@ -237,17 +253,24 @@ def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffnes
 
 @compiled_only
 def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_position, atol_velocity, linear,
-                        cache, ws, counters, z1, v1, a1):
-    """The stages of :func:`exponential_step` (plant.exponential's equations) into z1, v1, a1."""
+                        cache, ws, counters, z1, v1, a1, buffer):
+    """The stages of :func:`exponential_step` (plant.exponential's equations) into z1, v1, a1,
+    their vectors in ``buffer`` after a1's."""
     ndof = z0.shape[0]
     _, damping_l = ex.linear_parts(linear, ndof)
     minv, e_half, e_full, p1_half, p1, p2, p_err = ex.cache_parts(cache, ndof)
-    r0 = np.empty(ndof)
-    r2 = np.empty(ndof)
-    r3 = np.empty(ndof)
-    zs = np.empty(ndof)
-    vs = np.empty(ndof)
-    a_s = np.empty(ndof)
+    o = ndof
+    r0, o = take(buffer, o, ndof, True)
+    r2, o = take(buffer, o, ndof, True)
+    r3, o = take(buffer, o, ndof, True)
+    zs, o = take(buffer, o, ndof, True)
+    vs, o = take(buffer, o, ndof, True)
+    a_s, o = take(buffer, o, ndof, True)
+    w3, o = take(buffer, o, ndof, True)
+    w_mid, o = take(buffer, o, ndof, True)
+    w_err, o = take(buffer, o, ndof, True)
+    ez, o = take(buffer, o, ndof, True)
+    ev, o = take(buffer, o, ndof, True)
     ex.remainder(minv, stiffness, damping_l, z0, v0, a0, r0)
     ex.propagate(e_half, (p1_half,), (r0,), z0, v0, 0.5 * h, zs, vs)
     status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
@@ -255,18 +278,18 @@ def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_
     if status != OK:
         return False, chart
     ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, r2)
-    w3 = 2.0 * r2 - r0
+    for r in range(ndof):
+        w3[r] = 2.0 * r2[r] - r0[r]
     ex.propagate(e_full, (p1,), (w3,), z0, v0, h, zs, vs)
     status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
     counters[RHS] += 1
     if status != OK:
         return False, chart
     ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, r3)
-    w_mid = 2.0 * (r2 - r0)
-    w_err = r0 - 2.0 * r2 + r3
+    for r in range(ndof):
+        w_mid[r] = 2.0 * (r2[r] - r0[r])
+        w_err[r] = r0[r] - 2.0 * r2[r] + r3[r]
     ex.propagate(e_full, (p1, p2, p_err), (r0, w_mid, w_err), z0, v0, h, z1, v1)
-    ez = np.zeros(ndof)
-    ev = np.zeros(ndof)
     for r in range(2 * ndof):
         acc = 0.0
         for c in range(ndof):
@@ -301,41 +324,63 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     (:func:`plant.exponential.linear_size`, or empty: W-method only) and ``cache``
     (:func:`plant.exponential.cache_size`): the exponential step's linear part, updated in
     place, and its phi-functions; the whole interval is first tried as one exponential step,
-    then, if that is refused, integrated by ROS34PW2. ``scratch`` and ``columns`` hold the
-    workspace (:func:`plant.kernel.borrowed_workspace`; zeros, from the caller, which keeps them
-    alive through the call).
+    then, if that is refused, integrated by ROS34PW2. ``scratch`` (:func:`scratch_size`) and
+    ``columns`` hold the workspace (:func:`plant.kernel.borrowed_workspace`) and the integrator's
+    own arrays (zeros, from the caller, which keeps them alive through the call): an accepted
+    exponential step allocates only the two state vectors it returns.
     """
     chain = borrow_chain(model)
     ndof = z.shape[0]
-    ws = borrowed_workspace(scratch, columns, chain.n)
+    size = workspace_size(chain.n)
+    ws = borrowed_workspace(scratch[:size], columns, chain.n)
     # the caller's arrays, handed on and sliced all through the call: borrowed, they count nothing
     tau = borrowed(tau)
     counters = borrowed(counters)
     memo = borrowed(memo)
     linear = borrowed(linear)
     cache = borrowed(cache)
-    kf, df = elastic_matrices(chain)
+    # the integrator's own arrays, carved from the rest of the scratch buffer (scratch_size)
+    square = ndof * ndof
+    kf, o = take(scratch, size, square, True)
+    df, o = take(scratch, o, square, True)
+    damping0, o = take(scratch, o, square, True)
+    mass0, o = take(scratch, o, square, True)
+    wmat, o = take(scratch, o, square, True)
+    wlow, o = take(scratch, o, square, True)
+    uz, o = take(scratch, o, 4 * ndof, True)
+    uv, o = take(scratch, o, 4 * ndof, True)
+    kf = kf.reshape(ndof, ndof)
+    df = df.reshape(ndof, ndof)
+    damping0 = damping0.reshape(ndof, ndof)
+    mass0 = mass0.reshape(ndof, ndof)
+    wmat = wmat.reshape(ndof, ndof)
+    wlow = wlow.reshape(ndof, ndof)
+    uz = uz.reshape(4, ndof)
+    uv = uv.reshape(4, ndof)
+    omega0, o = take(scratch, o, 6, True)
+    zs, o = take(scratch, o, ndof, True)
+    vs, o = take(scratch, o, ndof, True)
+    fv, o = take(scratch, o, ndof, True)
+    rz, o = take(scratch, o, ndof, True)
+    rv, o = take(scratch, o, ndof, True)
+    rhs, o = take(scratch, o, ndof, True)
+    ez_filtered, o = take(scratch, o, ndof, True)
+    ev_filtered, o = take(scratch, o, ndof, True)
+    # the state at the step's start and its candidate end, swapped on acceptance
+    z0, o = take(scratch, o, ndof, True)
+    v0, o = take(scratch, o, ndof, True)
+    a0, o = take(scratch, o, ndof, True)
+    z1, o = take(scratch, o, ndof, True)
+    v1, o = take(scratch, o, ndof, True)
+    a1, o = take(scratch, o, ndof, True)
+    stages, o = take(scratch, o, EXPONENTIAL_VECTORS * ndof, True)
+    fill_elastic_matrices(chain, kf, df)
     # the friction's slope joins the elastic damping in W (a W-method keeps its order with
     # any Jacobian; with it, the stiff smoothed Coulomb law near rest costs no small steps)
     frictional = has_friction(chain)
-    damping0 = df.copy()
-    omega0 = np.empty(6)
-    mass0 = np.empty((ndof, ndof))
-    wmat = np.empty((ndof, ndof))
-    wlow = np.empty((ndof, ndof))
-    uz = np.zeros((4, ndof))
-    uv = np.zeros((4, ndof))
-    zs = np.empty(ndof)
-    vs = np.empty(ndof)
-    fv = np.empty(ndof)
-    rz = np.empty(ndof)
-    rv = np.empty(ndof)
-    rhs = np.empty(ndof)
-    ez_filtered = np.empty(ndof)
-    ev_filtered = np.empty(ndof)
-    z0 = z.copy()
-    v0 = v.copy()
-    a0 = np.empty(ndof)
+    damping0[:, :] = df
+    z0[:] = z
+    v0[:] = v
     t = 0.0
     h = min(h_start, duration)
     h_min = 1e-12 + 1e-12 * duration
@@ -367,12 +412,12 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
         if linear[ex.SKIP] > 0.0:
             linear[ex.SKIP] -= 1.0
         else:
-            accepted, z1, v1, a1, chart_end = exponential_step(
+            accepted, z_end, v_end, _, chart_end = exponential_step(
                 chain, chart_now, z0, v0, a0, mass0, damping0, omega0, kf, tau, duration, rtol, atol_position,
-                atol_velocity, linear, cache, ws, counters)
+                atol_velocity, linear, cache, ws, counters, stages)
             if accepted:
-                remember(chain, ws, z1, v1, memo)
-                return z1, v1, chart_end, OK, h_start
+                remember(chain, ws, z_end, v_end, memo)
+                return z_end, v_end, chart_end, OK, h_start
     h_next = h_start
     steps = 0
     while t < duration:
@@ -423,12 +468,13 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                 rv[r] = accv
             solve_w(mass0, damping0, wlow, gi, 1.0, rz, rv, rhs, uz[s], uv[s])
         err = 0.0
-        z1 = z0.copy()
-        v1 = v0.copy()
+        z1[:] = z0
+        v1[:] = v0
         if not failed:
             for s in range(4):
-                z1 += ROS_M[s] * uz[s]
-                v1 += ROS_M[s] * uv[s]
+                for r in range(ndof):
+                    z1[r] += ROS_M[s] * uz[s, r]
+                    v1[r] += ROS_M[s] * uv[s, r]
             for r in range(ndof):
                 ez = 0.0
                 ev = 0.0
@@ -455,7 +501,6 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
         factor = 0.9 * err ** (-1.0 / (ORDER_EMBEDDED + 1)) if err > 0.0 else 4.0
         factor = min(4.0, max(0.2, factor))
         if err <= 1.0:
-            a1 = np.empty(ndof)
             chart_next = chart_now
             st = acceleration(chain, chart_now[0], chart_now[1], chart_now[2], z1, v1, tau, ws, a1)
             counters[RHS] += 1
@@ -473,9 +518,9 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                 continue
             counters[ACCEPTED] += 1
             t = duration if last else t + h
-            z0 = z1
-            v0 = v1
-            a0 = a1
+            z0, z1 = z1, z0
+            v0, v1 = v1, v0
+            a0, a1 = a1, a0
             chart_now = chart_next
             mass0[:, :] = ws.mass
             if frictional:
@@ -493,7 +538,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     remember(chain, ws, z0, v0, memo)  # ws holds the evaluation at (z0, v0): the last one
     if linear.shape[0] > 0 and chart_now != chart_start:
         linear[ex.VALID] = 0.0  # its M_0 and D_0 were in the chart before
-    return z0, v0, chart_now, OK, h_next
+    return z0.copy(), v0.copy(), chart_now, OK, h_next  # arrays of their own: the scratch dies with the step
 
 
 # a delayed torque due within this of a sub-interval's end acts from there (the delay is a sum of floats)
@@ -519,7 +564,7 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
         if not math.isfinite(tau[k]):
             return NOT_FINITE_TORQUE, z, v, chart, h_start, applied, pending
     n = int(model[0])
-    scratch = np.zeros(workspace_size(n))  # the evaluations' workspace: advance borrows its arrays
+    scratch = np.zeros(scratch_size(n))  # the evaluations' workspace and advance's arrays: advance borrows them
     columns = np.zeros(3 + 4 * n, dtype=np.int64)
     rows = pending.shape[0]
     queue = np.empty((rows + 1, 7))

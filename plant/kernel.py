@@ -273,10 +273,19 @@ def acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, out):
 @compiled_only
 def elastic_matrices(chain):
     """The block-diagonal elastic stiffness and damping matrices in z (every chart's)."""
-    n = chain.n
-    ndof = 3 + 4 * n
+    ndof = 3 + 4 * chain.n
     stiffness = np.zeros((ndof, ndof))
     damping = np.zeros((ndof, ndof))
+    fill_elastic_matrices(chain, stiffness, damping)
+    return stiffness, damping
+
+
+@compiled_only
+def fill_elastic_matrices(chain, stiffness, damping):
+    """:func:`elastic_matrices` into ``stiffness`` and ``damping`` (dof x dof each)."""
+    n = chain.n
+    stiffness[:, :] = 0.0
+    damping[:, :] = 0.0
     for i in range(2):
         inertia = chain.arms[i].inertia
         for k in range(2):
@@ -285,7 +294,6 @@ def elastic_matrices(chain):
                 for c in range(n):
                     stiffness[o + r, o + c] = inertia.stiffness[k, r, c]
                     damping[o + r, o + c] = inertia.damping[k, r, c]
-    return stiffness, damping
 
 
 @njit(cache=True)
@@ -363,10 +371,13 @@ def fill_outputs(chain, ws, z, v, out):
     for r in range(ndof):
         for c in range(ndof):
             energy += 0.5 * v[r] * ws.mass[r, c] * v[c]
-    stiffness, _ = elastic_matrices(chain)
-    for r in range(3, ndof):
-        for c in range(3, ndof):
-            energy += 0.5 * z[r] * stiffness[r, c] * z[c]
+    for i in range(2):  # the elastic energy, beam by beam (the stiffness is block diagonal)
+        stiffness = chain.arms[i].inertia.stiffness
+        for k in range(2):
+            o = 3 + (2 * i + k) * n
+            for r in range(n):
+                for c in range(n):
+                    energy += 0.5 * z[o + r] * stiffness[k, r, c] * z[o + c]
     for i in range(2):
         for k in range(3):
             _, potential = stop_torque(chain.arms[i].stops, k, ws.theta[i, k], ws.theta_rate[i, k])
