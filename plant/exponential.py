@@ -123,14 +123,31 @@ def _inverse_spd(a):
 @compiled_only
 def _multiply(a, b, out):
     """out = a b for small square matrices, ``out`` distinct from both (a loop: BLAS's threads
-    cost more than the arithmetic here; its inner loop runs along rows, which vectorizes)."""
+    cost more than the arithmetic here)."""
     n = a.shape[0]
-    out[:, :] = 0.0
     for r in range(n):
+        for c in range(n):
+            out[r, c] = 0.0
         for k in range(n):
             ark = a[r, k]
             for c in range(n):
                 out[r, c] += ark * b[k, c]
+
+
+@compiled_only
+def _multiply_columns(a, b, out, first):
+    """out[:, first:] = a b[:, first:] (as :func:`_multiply`; row views, which numba's loops
+    run faster over than a column range that starts at a variable)."""
+    n = a.shape[0]
+    width = n - first
+    for r in range(n):
+        row = out[r, first:]
+        row[:] = 0.0
+        for k in range(n):
+            ark = a[r, k]
+            source = b[k, first:]
+            for c in range(width):
+                row[c] += ark * source[c]
 
 
 @compiled_only
@@ -142,11 +159,16 @@ def _product(a, b):
 
 
 @njit(cache=True)
-def phi_functions(x):
-    """(phi_0, phi_1, phi_2, phi_3) of x and of x / 2 (square matrices): phi_3's Taylor series at
-    x / 2^m (norm at most SCALED_NORM, m >= 1), phi_2, phi_1, phi_0 from phi_k = y phi_{k+1} + I / k!,
-    then m doublings phi_k(2y) = 2^-k (phi_0(y) phi_k(y) + sum_{j=1..k} phi_j(y) / (k - j)!).
-    In place in a few matrices: a rebuild of the linear part allocates nothing per product."""
+def phi_functions(x, first=0):
+    """(phi_0, phi_1, phi_2, phi_3) of x and of x / 2 (square matrices), of phi_1..phi_3 only
+    the columns from ``first`` on (the others 0: the step uses the right halves alone).
+
+    phi_3's Taylor series at y = x / 2^m (norm at most SCALED_NORM, m >= 1) by Paterson and
+    Stockmeyer's scheme (Higham, Functions of Matrices, 2008, Sec. 4.4.3: powers up to y^3, then
+    Horner in y^3, 5 products for degree 10 against Horner's 10), phi_2, phi_1, phi_0 from
+    phi_k = y phi_{k+1} + I / k!, then m doublings phi_k(2y) = 2^-k (phi_0(y) phi_k(y) +
+    sum_{j=1..k} phi_j(y) / (k - j)!), which act column by column on phi_1..phi_3. In place in
+    a few matrices: a rebuild of the linear part allocates nothing per product."""
     n = x.shape[0]
     norm = 0.0
     for c in range(n):
@@ -158,42 +180,60 @@ def phi_functions(x):
     while norm / 2.0 ** m > SCALED_NORM:
         m += 1
     y = x / 2.0 ** m
+    y2 = np.empty((n, n))
+    y3 = np.empty((n, n))
     p0 = np.empty((n, n))
     p1 = np.empty((n, n))
     p2 = np.empty((n, n))
-    p3 = np.zeros((n, n))
+    p3 = np.empty((n, n))
     q0 = np.empty((n, n))
     q1 = np.empty((n, n))
     q2 = np.empty((n, n))
     q3 = np.empty((n, n))
     product = np.empty((n, n))
-    for r in range(n):
-        p3[r, r] = 1.0 / math.gamma(TAYLOR_DEGREE + 4.0)
-    for j in range(TAYLOR_DEGREE - 1, -1, -1):
-        _multiply(y, p3, product)
-        p3[:, :] = product
-        _add_to_diagonal(p3, 1.0 / math.gamma(j + 4.0))
+    _multiply(y, y, y2)
+    _multiply(y2, y, y3)
+    chunks = (TAYLOR_DEGREE + 3) // 3  # phi_3 = sum_i (y^3)^i (c_3i I + c_3i+1 y + c_3i+2 y^2), c_j = 1/(j+3)!
+    for i in range(chunks - 1, -1, -1):
+        if i == chunks - 1:
+            p3[:, :] = 0.0
+        else:
+            _multiply(p3, y3, product)
+            p3[:, :] = product
+        for power in range(3):
+            j = 3 * i + power
+            if j <= TAYLOR_DEGREE:
+                coefficient = 1.0 / math.gamma(j + 4.0)
+                if power == 0:
+                    _add_to_diagonal(p3, coefficient)
+                else:
+                    term = y if power == 1 else y2
+                    for r in range(n):
+                        for c in range(n):
+                            p3[r, c] += coefficient * term[r, c]
     _multiply(y, p3, p2)
     _add_to_diagonal(p2, 0.5)
     _multiply(y, p2, p1)
     _add_to_diagonal(p1, 1.0)
     _multiply(y, p1, p0)
     _add_to_diagonal(p0, 1.0)
+    for p in (p1, p2, p3, q1, q2, q3):
+        p[:, :first] = 0.0
     half = (p0, p1, p2, p3)
     for level in range(m):
         if level == m - 1:
             half = (p0.copy(), p1.copy(), p2.copy(), p3.copy())
-        _multiply(p0, p3, product)
+        _multiply_columns(p0, p3, product, first)
         for r in range(n):
-            for c in range(n):
+            for c in range(first, n):
                 q3[r, c] = (product[r, c] + p1[r, c] / 2.0 + p2[r, c] + p3[r, c]) / 8.0
-        _multiply(p0, p2, product)
+        _multiply_columns(p0, p2, product, first)
         for r in range(n):
-            for c in range(n):
+            for c in range(first, n):
                 q2[r, c] = (product[r, c] + p1[r, c] + p2[r, c]) / 4.0
-        _multiply(p0, p1, product)
+        _multiply_columns(p0, p1, product, first)
         for r in range(n):
-            for c in range(n):
+            for c in range(first, n):
                 q1[r, c] = (product[r, c] + p1[r, c]) / 2.0
         _multiply(p0, p0, q0)
         p0, q0 = q0, p0
@@ -239,7 +279,7 @@ def build_cache(stiffness, linear, h, cache):
         for c in range(ndof):
             x[ndof + r, c] = -h * mk[r, c] / scale
             x[ndof + r, ndof + c] = -h * md[r, c]
-    full, half = phi_functions(x)
+    full, half = phi_functions(x, ndof)  # the cache keeps phi_1..phi_3's right halves only
     minv, e_half, e_full, p1_half, p1, p2, p_err = cache_parts(cache, ndof)
     minv[:, :] = minv_new
     # back from the balanced coordinates: entry (i, j) times t_j / t_i, t = (s, ..., s, 1, ..., 1)

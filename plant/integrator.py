@@ -214,8 +214,8 @@ def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffnes
     does not hold them for h. Returns (accepted, z1, z1', z1'', chart at the end); accepted, ``ws``
     holds the evaluation at the end, in that chart. Refused, the linear part is marked for a
     rebuild and later calls back off (:data:`plant.exponential.BACKOFF_LIMIT`). ``buffer``
-    (:data:`EXPONENTIAL_VECTORS` x dof): the stages' vectors, z1'' first; z1 and z1' are new
-    arrays (the caller may return them)."""
+    (:data:`EXPONENTIAL_VECTORS` x dof): the stages' vectors; the z1'' returned is its first, a
+    borrowed view, while z1 and z1' are new arrays (the caller may return them)."""
     ndof = z0.shape[0]
     z1 = np.empty(ndof)
     v1 = np.empty(ndof)
@@ -316,9 +316,9 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch,
     second_branch); ``model``: the chain model packed by :func:`plant.chain.pack`.
 
-    Returns (z, z', (pivot, branch, second_branch), status, next step size). ``counters`` (int64[5]) accumulates
-    right-hand-side evaluations, accepted and rejected steps, W factorizations and chart
-    changes. ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at
+    Returns (z, z', (pivot, branch, second_branch), status, next step size). ``counters`` (int64, the layout
+    above) accumulates right-hand-side evaluations, accepted, rejected and exponential steps, W
+    factorizations, chart changes and rebuilds of the linear part. ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at
     (z, z') to start from; on success it holds the evaluation at the result. On failure the
     inputs come back unchanged and the memo is marked invalid. ``linear``
     (:func:`plant.exponential.linear_size`, or empty: W-method only) and ``cache``
@@ -326,8 +326,10 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     place, and its phi-functions; the whole interval is first tried as one exponential step,
     then, if that is refused, integrated by ROS34PW2. ``scratch`` (:func:`scratch_size`) and
     ``columns`` hold the workspace (:func:`plant.kernel.borrowed_workspace`) and the integrator's
-    own arrays (zeros, from the caller, which keeps them alive through the call): an accepted
-    exponential step allocates only the two state vectors it returns.
+    own arrays, borrowed (from the caller, which keeps them alive through the call; nothing
+    read from them is left from an earlier call): of the arrays a step's vectors and matrices
+    need, only the state it returns is allocated (the remainders' and a chart change's few
+    temporaries aside).
     """
     chain = borrow_chain(model)
     ndof = z.shape[0]
@@ -374,6 +376,8 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     v1, o = take(scratch, o, ndof, True)
     a1, o = take(scratch, o, ndof, True)
     stages, o = take(scratch, o, EXPONENTIAL_VECTORS * ndof, True)
+    if o != scratch.shape[0]:
+        raise ValueError("advance: the scratch buffer does not match scratch_size(n)")
     fill_elastic_matrices(chain, kf, df)
     # the friction's slope joins the elastic damping in W (a W-method keeps its order with
     # any Jacobian; with it, the stiff smoothed Coulomb law near rest costs no small steps)
