@@ -59,3 +59,38 @@ def test_the_borrowed_workspace_tiles_its_buffer_exactly():
         assert buffer[-1] == 7.0 and buffer[0] == 3.0 and np.count_nonzero(buffer) == 2
         with pytest.raises(ValueError, match="do not match workspace_size"):
             _workspace_in(np.zeros(kernel.workspace_size(modes) + 1), np.zeros(ndof, dtype=np.int64), modes)
+
+
+@pytest.mark.parametrize("exponential", [True, False])
+def test_the_integrator_returns_a_state_of_its_own_and_refuses_a_scratch_buffer_of_another_size(exponential):
+    """advance carves its arrays from the caller's scratch buffer (borrowed): the state it returns
+    must be new memory, neither that buffer nor the caller's z and z' (it would point at memory
+    nobody owns once the step's buffer is freed), and a buffer that does not fit is refused."""
+    from coflex.plant import exponential as ex
+    from coflex.plant import integrator
+
+    plant = Plant(default_parameters(exponential_step=exponential))
+    plant.step(0.002, np.full(6, 0.5))
+    state = plant.get_state()
+    chart_ = plant.chart
+    ndof = plant.dof
+    n = (ndof - 3) // 4
+    z, v = state.z.copy(), state.z_rate.copy()
+    linear = np.zeros(ex.linear_size(ndof)) if exponential else np.zeros(0)
+
+    def advance(scratch):
+        return integrator.advance(plant._packed, chart_.pivot - 1, float(chart_.branch), float(chart_.second_branch),
+                                  z, v, 0.002, 1e-4, np.full(6, 0.5), 1e-6, 1e-8, 1e-6, 10_000,
+                                  np.zeros(len(state.counters), dtype=np.int64), np.zeros(kernel.memo_size(ndof)),
+                                  linear, np.zeros(ex.cache_size(ndof)), scratch, np.zeros(ndof, dtype=np.int64))
+
+    scratch = np.zeros(integrator.scratch_size(n))
+    z_end, v_end, _, status, _ = advance(scratch)
+    assert status == kernel.OK
+    assert not np.array_equal(z_end, z)
+    for result in (z_end, v_end):
+        assert not np.shares_memory(result, scratch) and not np.shares_memory(result, z)
+        assert not np.shares_memory(result, v)
+    np.testing.assert_array_equal(z, state.z)  # the caller's state untouched
+    with pytest.raises(ValueError, match="scratch_size"):
+        advance(np.zeros(integrator.scratch_size(n) - 1))

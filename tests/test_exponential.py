@@ -34,14 +34,22 @@ def _oscillators(seed: int = 3) -> np.ndarray:
     return a
 
 
+@pytest.mark.parametrize("velocity_forcing", [False, True])
 @pytest.mark.parametrize("h", [2e-4, 2e-3, 2e-2])
-def test_phi_functions_solve_the_linear_equation_with_polynomial_forcing(h):
+def test_phi_functions_solve_the_linear_equation_with_polynomial_forcing(h, velocity_forcing):
     """y' = A y + b0 + b1 t / h + b2 (t / h)^2 / 2 has y(h) = phi_0 y0 + h (phi_1 b0 + phi_2 b1 + phi_3 b2),
-    and the same at h / 2 with the half-step functions (b's rescaled)."""
+    and the same at h / 2 with the half-step functions (b's rescaled); with the forcing in the
+    velocities alone (as the step's remainder g), from phi_1..phi_3's right halves alone (the
+    cache's, ``first``), their left halves 0."""
     a = _oscillators()
     rng = np.random.default_rng(5)
     y0, b0, b1, b2 = rng.normal(size=(4, a.shape[0]))
-    (p0, p1, p2, p3), (q0, q1, q2, q3) = exponential.phi_functions(h * a)
+    first = a.shape[0] // 2 if velocity_forcing else 0
+    for b in (b0, b1, b2):
+        b[:first] = 0.0
+    (p0, p1, p2, p3), (q0, q1, q2, q3) = exponential.phi_functions(h * a, first)
+    for p in (p1, p2, p3, q1, q2, q3):
+        assert not p[:, :first].any()
 
     def exact(t_end):
         solution = solve_ivp(lambda t, y: a @ y + b0 + b1 * t / h + b2 * (t / h) ** 2 / 2, (0.0, t_end), y0,
