@@ -316,10 +316,11 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     """Integrate over ``duration`` with tau held, from (z, z') in the chart (pivot, branch,
     second_branch); ``model``: the chain model packed by :func:`plant.chain.pack`.
 
-    Returns (z, z', (pivot, branch, second_branch), status, next step size). ``counters`` (int64, the layout
-    above) accumulates right-hand-side evaluations, accepted, rejected and exponential steps, W
-    factorizations, chart changes and rebuilds of the linear part. ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at
-    (z, z') to start from; on success it holds the evaluation at the result. On failure the
+    Returns (z, z', (pivot, branch, second_branch), status, next step size). ``counters``
+    (int64, the layout above) accumulates right-hand-side evaluations, accepted, rejected and
+    exponential steps, W factorizations, chart changes and rebuilds of the linear part.
+    ``memo`` (:func:`plant.kernel.memo_size`): if marked valid, the evaluation at (z, z') to
+    start from; on success it holds the evaluation at the result. On failure the
     inputs come back unchanged and the memo is marked invalid. ``linear``
     (:func:`plant.exponential.linear_size`, or empty: W-method only) and ``cache``
     (:func:`plant.exponential.cache_size`): the exponential step's linear part, updated in
