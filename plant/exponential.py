@@ -121,23 +121,10 @@ def _inverse_spd(a):
 
 
 @compiled_only
-def _multiply(a, b, out):
-    """out = a b for small square matrices, ``out`` distinct from both (a loop: BLAS's threads
-    cost more than the arithmetic here)."""
-    n = a.shape[0]
-    for r in range(n):
-        for c in range(n):
-            out[r, c] = 0.0
-        for k in range(n):
-            ark = a[r, k]
-            for c in range(n):
-                out[r, c] += ark * b[k, c]
-
-
-@compiled_only
-def _multiply_columns(a, b, out, first):
-    """out[:, first:] = a b[:, first:] (as :func:`_multiply`; row views, which numba's loops
-    run faster over than a column range that starts at a variable)."""
+def _multiply(a, b, out, first):
+    """out[:, first:] = a b[:, first:] for small square matrices, ``out`` distinct from both (a
+    loop: BLAS's threads cost more than the arithmetic here; along row views, which numba's
+    loops run faster over than a column range that starts at a variable)."""
     n = a.shape[0]
     width = n - first
     for r in range(n):
@@ -154,7 +141,7 @@ def _multiply_columns(a, b, out, first):
 def _product(a, b):
     """a b, a new matrix."""
     out = np.empty((a.shape[0], b.shape[1]))
-    _multiply(a, b, out)
+    _multiply(a, b, out, 0)
     return out
 
 
@@ -191,14 +178,14 @@ def phi_functions(x, first=0):
     q2 = np.empty((n, n))
     q3 = np.empty((n, n))
     product = np.empty((n, n))
-    _multiply(y, y, y2)
-    _multiply(y2, y, y3)
+    _multiply(y, y, y2, 0)
+    _multiply(y2, y, y3, 0)
     chunks = (TAYLOR_DEGREE + 3) // 3  # phi_3 = sum_i (y^3)^i (c_3i I + c_3i+1 y + c_3i+2 y^2), c_j = 1/(j+3)!
     for i in range(chunks - 1, -1, -1):
         if i == chunks - 1:
             p3[:, :] = 0.0
         else:
-            _multiply(p3, y3, product)
+            _multiply(p3, y3, product, 0)
             p3[:, :] = product
         for power in range(3):
             j = 3 * i + power
@@ -211,11 +198,11 @@ def phi_functions(x, first=0):
                     for r in range(n):
                         for c in range(n):
                             p3[r, c] += coefficient * term[r, c]
-    _multiply(y, p3, p2)
+    _multiply(y, p3, p2, 0)
     _add_to_diagonal(p2, 0.5)
-    _multiply(y, p2, p1)
+    _multiply(y, p2, p1, 0)
     _add_to_diagonal(p1, 1.0)
-    _multiply(y, p1, p0)
+    _multiply(y, p1, p0, 0)
     _add_to_diagonal(p0, 1.0)
     for p in (p1, p2, p3, q1, q2, q3):
         p[:, :first] = 0.0
@@ -223,19 +210,19 @@ def phi_functions(x, first=0):
     for level in range(m):
         if level == m - 1:
             half = (p0.copy(), p1.copy(), p2.copy(), p3.copy())
-        _multiply_columns(p0, p3, product, first)
+        _multiply(p0, p3, product, first)
         for r in range(n):
             for c in range(first, n):
                 q3[r, c] = (product[r, c] + p1[r, c] / 2.0 + p2[r, c] + p3[r, c]) / 8.0
-        _multiply_columns(p0, p2, product, first)
+        _multiply(p0, p2, product, first)
         for r in range(n):
             for c in range(first, n):
                 q2[r, c] = (product[r, c] + p1[r, c] + p2[r, c]) / 4.0
-        _multiply_columns(p0, p1, product, first)
+        _multiply(p0, p1, product, first)
         for r in range(n):
             for c in range(first, n):
                 q1[r, c] = (product[r, c] + p1[r, c]) / 2.0
-        _multiply(p0, p0, q0)
+        _multiply(p0, p0, q0, 0)
         p0, q0 = q0, p0
         p1, q1 = q1, p1
         p2, q2 = q2, p2

@@ -62,7 +62,7 @@ from .kernel import (
     solve_acceleration,
     workspace_size,
 )
-from .kinematics import take
+from .kinematics import take, take_matrix
 from .linalg import cholesky, cholesky_solve
 
 # ROS34PW2: stage coupling alpha, Gamma (diagonal gamma), weights b and embedded b_hat.
@@ -342,24 +342,16 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     memo = borrowed(memo)
     linear = borrowed(linear)
     cache = borrowed(cache)
+    scratch = borrowed(scratch)
     # the integrator's own arrays, carved from the rest of the scratch buffer (scratch_size)
-    square = ndof * ndof
-    kf, o = take(scratch, size, square, True)
-    df, o = take(scratch, o, square, True)
-    damping0, o = take(scratch, o, square, True)
-    mass0, o = take(scratch, o, square, True)
-    wmat, o = take(scratch, o, square, True)
-    wlow, o = take(scratch, o, square, True)
-    uz, o = take(scratch, o, 4 * ndof, True)
-    uv, o = take(scratch, o, 4 * ndof, True)
-    kf = kf.reshape(ndof, ndof)
-    df = df.reshape(ndof, ndof)
-    damping0 = damping0.reshape(ndof, ndof)
-    mass0 = mass0.reshape(ndof, ndof)
-    wmat = wmat.reshape(ndof, ndof)
-    wlow = wlow.reshape(ndof, ndof)
-    uz = uz.reshape(4, ndof)
-    uv = uv.reshape(4, ndof)
+    kf, o = take_matrix(scratch, size, ndof, ndof, True)
+    df, o = take_matrix(scratch, o, ndof, ndof, True)
+    damping0, o = take_matrix(scratch, o, ndof, ndof, True)
+    mass0, o = take_matrix(scratch, o, ndof, ndof, True)
+    wmat, o = take_matrix(scratch, o, ndof, ndof, True)
+    wlow, o = take_matrix(scratch, o, ndof, ndof, True)
+    uz, o = take_matrix(scratch, o, 4, ndof, True)
+    uv, o = take_matrix(scratch, o, 4, ndof, True)
     omega0, o = take(scratch, o, 6, True)
     zs, o = take(scratch, o, ndof, True)
     vs, o = take(scratch, o, ndof, True)

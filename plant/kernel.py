@@ -271,18 +271,9 @@ def acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, out):
 
 
 @compiled_only
-def elastic_matrices(chain):
-    """The block-diagonal elastic stiffness and damping matrices in z (every chart's)."""
-    ndof = 3 + 4 * chain.n
-    stiffness = np.zeros((ndof, ndof))
-    damping = np.zeros((ndof, ndof))
-    fill_elastic_matrices(chain, stiffness, damping)
-    return stiffness, damping
-
-
-@compiled_only
 def fill_elastic_matrices(chain, stiffness, damping):
-    """:func:`elastic_matrices` into ``stiffness`` and ``damping`` (dof x dof each)."""
+    """The block-diagonal elastic stiffness and damping matrices in z (every chart's) into
+    ``stiffness`` and ``damping`` (dof x dof each)."""
     n = chain.n
     stiffness[:, :] = 0.0
     damping[:, :] = 0.0
@@ -298,8 +289,14 @@ def fill_elastic_matrices(chain, stiffness, damping):
 
 @njit(cache=True)
 def packed_elastic_matrices(model):
-    """:func:`elastic_matrices` of the chain model packed by :func:`plant.chain.pack`."""
-    return elastic_matrices(unpack(model))
+    """(stiffness, damping): :func:`fill_elastic_matrices` of the chain model packed by
+    :func:`plant.chain.pack`."""
+    chain = unpack(model)
+    ndof = 3 + 4 * chain.n
+    stiffness = np.zeros((ndof, ndof))
+    damping = np.zeros((ndof, ndof))
+    fill_elastic_matrices(chain, stiffness, damping)
+    return stiffness, damping
 
 
 # The plant's outputs from an evaluation, in one array: theta 1..6, omega 1..6, payload pose,

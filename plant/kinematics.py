@@ -70,6 +70,13 @@ def take(data, offset, size, borrow):
 
 
 @compiled_only
+def take_matrix(data, offset, rows, columns, borrow):
+    """:func:`take` of ``rows`` x ``columns`` numbers, as that matrix."""
+    view, offset = take(data, offset, rows * columns, borrow)
+    return view.reshape(rows, columns), offset
+
+
+@compiled_only
 def unpack_geometry(data, o, n, borrow):
     """The :class:`ArmGeometry` (n modes per beam) that :func:`flatten` wrote at offset ``o``,
     and the offset after it (``borrow``: as :func:`take`)."""
