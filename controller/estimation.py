@@ -132,11 +132,18 @@ def unpack_estimator(data, o, n, borrow):
 
 
 @njit(cache=True)
-def estimate(e, state, theta, omega, strain, phi_reference, pose, rate, elastic):
+def work_size(modes):
+    """The length of :func:`estimate`'s work buffer: one arm's pose and Jacobians."""
+    return 3 + 9 + 6 * modes
+
+
+@njit(cache=True)
+def estimate(e, state, theta, omega, strain, phi_reference, pose, rate, elastic, work):
     """One sample: the payload pose and rate into ``pose`` and ``rate``, the beams' modal
     coordinates (B1, B2, B5, B4) into ``elastic``; advances ``state``.
 
-    ``theta``, ``omega`` per arm in arm order (2 x 3), ``strain`` the 8 gauges.
+    ``theta``, ``omega`` per arm in arm order (2 x 3), ``strain`` the 8 gauges; ``work``
+    (:func:`work_size`): temporaries.
     """
     n = e.arms[0].tip_phi.shape[1]
     modes = 4 * n
@@ -146,20 +153,20 @@ def estimate(e, state, theta, omega, strain, phi_reference, pose, rate, elastic)
             acc += e.gauge_inverse[i, k] * strain[k]
         elastic[i] = acc
     started = state[E_STARTED] != 0.0
-    elastic_rate = np.zeros(modes)
+    elastic_rate = state[E_PREVIOUS + modes:E_PREVIOUS + 2 * modes]  # the derivative filter's q'
     if e.kind == DERIVATIVE:  # backward-Euler discretization of s / (tau s + 1)
         f = e.filter_weight
         for i in range(modes):
+            q_rate = 0.0
             if started:
-                elastic_rate[i] = f * state[E_PREVIOUS + modes + i] + (1.0 - f) * (
-                    elastic[i] - state[E_PREVIOUS + i]) / e.period
+                q_rate = f * elastic_rate[i] + (1.0 - f) * (elastic[i] - state[E_PREVIOUS + i]) / e.period
             state[E_PREVIOUS + i] = elastic[i]
-            state[E_PREVIOUS + modes + i] = elastic_rate[i]
+            elastic_rate[i] = q_rate
     # the sensed pose from both arms' flexible kinematics, averaged; for the derivative
     # estimator also rho' = J_theta theta' + J_e q' of each arm (eq. 5), averaged
-    arm_pose = np.empty(3)
-    jacobian_theta = np.empty((3, 3))
-    jacobian_elastic = np.empty((3, 2 * n))
+    arm_pose = work[0:3]
+    jacobian_theta = work[3:12].reshape(3, 3)
+    jacobian_elastic = work[12:12 + 6 * n].reshape(3, 2 * n)
     for r in range(3):
         pose[r] = 0.0
         rate[r] = 0.0
@@ -183,15 +190,19 @@ def estimate(e, state, theta, omega, strain, phi_reference, pose, rate, elastic)
                 x[1, r] = 0.0
                 x[2, r] = 0.0
         else:
-            predicted = e.transition @ x
+            t = e.transition
             for r in range(3):
-                innovation = pose[r] - predicted[0, r]
+                position = t[0, 0] * x[0, r] + t[0, 1] * x[1, r] + t[0, 2] * x[2, r]
+                velocity = t[1, 0] * x[0, r] + t[1, 1] * x[1, r] + t[1, 2] * x[2, r]
+                acceleration = t[2, 0] * x[0, r] + t[2, 1] * x[1, r] + t[2, 2] * x[2, r]
+                innovation = pose[r] - position
                 if r == 2:
                     innovation = math.atan2(math.sin(innovation), math.cos(innovation))
-                pose[r] = predicted[0, r]
-                rate[r] = predicted[1, r]
-                for k in range(3):
-                    x[k, r] = predicted[k, r] + e.gain[k] * innovation
+                pose[r] = position
+                rate[r] = velocity
+                x[0, r] = position + e.gain[0] * innovation
+                x[1, r] = velocity + e.gain[1] * innovation
+                x[2, r] = acceleration + e.gain[2] * innovation
     state[E_STARTED] = 1.0
 
 
@@ -218,7 +229,7 @@ class PayloadEstimator:
         theta, omega = arm_order(measurements.theta), arm_order(measurements.omega)
         pose, rate, elastic = np.empty(3), np.empty(3), np.empty(4 * self.modes)
         estimate(self.parameters, self.state, theta, omega, np.asarray(measurements.strain, dtype=float),
-                 float(phi_reference), pose, rate, elastic)
+                 float(phi_reference), pose, rate, elastic, np.empty(work_size(self.modes)))
         return PayloadEstimate(pose, rate, elastic.reshape(4, self.modes))
 
 

@@ -113,11 +113,9 @@ def solve3(a, b, x):
 def joint_image(jacobians, vector, out):
     """The joint rates 1..6 of both rigid arms that move the payload at ``vector``:
     J_itheta^-1 ``vector`` for each arm (``jacobians`` (2, 3, 3), arm order)."""
-    x = np.empty(3)
-    for arm in range(2):
-        solve3(jacobians[arm], vector, x)
-        for k in range(3):
-            out[k if arm == 0 else 5 - k] = x[k]
+    solve3(jacobians[0], vector, out[0:3])
+    solve3(jacobians[1], vector, out[3:6])  # in arm order: joints 6, 5, 4
+    out[3], out[5] = out[5], out[3]
 
 
 @njit(cache=True)

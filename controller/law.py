@@ -33,7 +33,7 @@ from numba import njit
 
 from ..plant import testbed
 from ..plant.jit import borrowed, compiled_only
-from ..plant.kinematics import flatten, forward, take
+from ..plant.kinematics import flatten, forward, take, take_matrix
 from ..plant.model import build_model
 from . import estimation, friction, payload_model, prediction
 from .config import (
@@ -254,10 +254,23 @@ def predict(delay, desired_now, desired_pose, desired_rate, pose, rate, predicte
         predicted_rate[r] = rate[r] + desired_rate[r] - desired_now[1, r]
 
 
+# the sample's temporaries, carved from one buffer (law_step_packed's; numba allocates every
+# array it makes, and a sample used to make some sixty): 25 vectors of 3, 4 matrices of 2 x 3,
+# 7 vectors of 6, 3 matrices of 3 x 3, 2 of 2 x 3 x 3, W (3 x 4), W^T P s_mu and Y_f
+WORK_FIXED = 25 * 3 + 4 * 6 + 7 * 6 + 3 * 9 + 2 * 18 + 12 + 4 + friction.PARAMETERS
+
+
+@njit(cache=True)
+def work_size(modes):
+    """The length of :func:`law_step`'s work buffer for ``modes`` per beam."""
+    return WORK_FIXED + 4 * modes + 6 * modes + estimation.work_size(modes)
+
+
 @compiled_only
-def law_step(t, p, state, inputs, ideal_payload_sensor, out):
+def law_step(t, p, state, inputs, ideal_payload_sensor, out, work):
     """One sample at time ``t``: fills ``out``, advances ``state``. Returns NOT_FINITE, with the
-    state untouched, if a measurement is not finite."""
+    state untouched, if a measurement is not finite. ``work`` (:func:`work_size`, borrowed):
+    the sample's temporaries; nothing is read from it before it is written."""
     for i in range(I_POSE + (6 if ideal_payload_sensor else 0)):
         if not math.isfinite(inputs[i]):
             return NOT_FINITE
@@ -270,35 +283,73 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
     free = state[x + X_FREE:x + X_TORQUES]
     torques = state[x + X_TORQUES:x + EXTRA_STATE].reshape(HISTORY, 6)
     started = state[S_ESTIMATOR + E_STARTED] != 0.0
-    desired_pose = np.empty(3)
-    desired_rate = np.empty(3)
-    desired_acceleration = np.empty(3)
+    desired_pose, o = take(work, 0, 3, True)
+    desired_rate, o = take(work, o, 3, True)
+    desired_acceleration, o = take(work, o, 3, True)
+    unused_acceleration, o = take(work, o, 3, True)
+    rho, o = take(work, o, 3, True)
+    rho_rate, o = take(work, o, 3, True)
+    pose_ahead, o = take(work, o, 3, True)
+    rate_ahead, o = take(work, o, 3, True)
+    rho_mu, o = take(work, o, 3, True)
+    rho_mu_rate, o = take(work, o, 3, True)
+    blend, o = take(work, o, 3, True)
+    blend_rate, o = take(work, o, 3, True)
+    blend_rate_now, o = take(work, o, 3, True)
+    pose, o = take(work, o, 3, True)
+    error, o = take(work, o, 3, True)
+    error_rate, o = take(work, o, 3, True)
+    s_mu, o = take(work, o, 3, True)
+    reference_rate, o = take(work, o, 3, True)
+    reference_acceleration, o = take(work, o, 3, True)
+    nu, o = take(work, o, 3, True)
+    nu_r, o = take(work, o, 3, True)
+    nu_r_dot, o = take(work, o, 3, True)
+    wrench, o = take(work, o, 3, True)  # W a_hat, in the body frame
+    body_s, o = take(work, o, 3, True)  # P s_mu
+    tau_hat, o = take(work, o, 3, True)
+    desired_now, o = take_matrix(work, o, 2, 3, True)  # rho_d and rho_d' at the sample itself
+    theta, o = take_matrix(work, o, 2, 3, True)
+    omega, o = take_matrix(work, o, 2, 3, True)
+    omega_ahead, o = take_matrix(work, o, 2, 3, True)
+    joint_rates, o = take(work, o, 6, True)  # joints 1..6
+    predicted, o = take(work, o, 6, True)
+    tau, o = take(work, o, 6, True)
+    s_theta, o = take(work, o, 6, True)
+    regressor_rates, o = take(work, o, 6, True)
+    prediction_work, o = take(work, o, 12, True)
+    jacobian, o = take_matrix(work, o, 3, 3, True)
+    rate_map, o = take_matrix(work, o, 3, 3, True)
+    rate_map_dot, o = take_matrix(work, o, 3, 3, True)
+    shared_flat, o = take(work, o, 18, True)
+    jacobians_flat, o = take(work, o, 18, True)
+    w, o = take_matrix(work, o, 3, 4, True)
+    gradient, o = take(work, o, 4, True)  # W^T P s_mu
+    y, o = take(work, o, friction.PARAMETERS, True)
+    elastic, o = take(work, o, 4 * n, True)
+    unused, o = take_matrix(work, o, 3, 2 * n, True)
+    estimator_work, o = take(work, o, estimation.work_size(n), True)
+    if o != work.shape[0]:
+        raise ValueError("law_step: the work buffer does not match work_size(modes)")
+    shared = shared_flat.reshape(2, 3, 3)
+    jacobians = jacobians_flat.reshape(2, 3, 3)
     circle(t + p.delay, p.centre, p.radius, p.trajectory_period, desired_pose, desired_rate,
            desired_acceleration)
-    desired_now = np.empty((2, 3))  # rho_d and rho_d' at the sample itself
     if delayed:
-        unused_acceleration = np.empty(3)
         circle(t, p.centre, p.radius, p.trajectory_period, desired_now[0], desired_now[1],
                unused_acceleration)
     else:
         for r in range(3):
             desired_now[0, r], desired_now[1, r] = desired_pose[r], desired_rate[r]
-    theta = np.empty((2, 3))
-    omega = np.empty((2, 3))
     for k in range(3):  # each arm's joints in arm order: joints 1, 2, 3 and 6, 5, 4
         theta[0, k], theta[1, k] = inputs[I_THETA + k], inputs[I_THETA + 5 - k]
         omega[0, k], omega[1, k] = inputs[I_OMEGA + k], inputs[I_OMEGA + 5 - k]
-    rho = np.empty(3)
-    rho_rate = np.empty(3)
-    elastic = np.empty(p.estimator.gauge_inverse.shape[0])
     estimate(p.estimator, state[S_ESTIMATOR:], theta, omega, inputs[I_STRAIN:I_STRAIN + 8], desired_now[0, 2],
-             rho, rho_rate, elastic)
+             rho, rho_rate, elastic, estimator_work)
     if ideal_payload_sensor:
         for r in range(3):
             rho[r], rho_rate[r] = inputs[I_POSE + r], inputs[I_RATE + r]
     # the state at the instant the torques act (controller.prediction): the joint rates, then the pose
-    joint_rates = np.empty(6)  # joints 1..6
-    predicted = np.empty(6)
     for i in range(6):
         joint_rates[i] = inputs[I_OMEGA + i]
         predicted[i] = joint_rates[i]
@@ -307,28 +358,17 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
             for i in range(6):
                 previous[i] = joint_rates[i]
         predict_joint_rates(p.delay, p.period, p.filter_weight, p.inverse_inertia, p.transit, p.last,
-                            joint_rates, previous, free, torques, predicted)
-    omega_ahead = np.empty((2, 3))
+                            joint_rates, previous, free, torques, predicted, prediction_work)
     for k in range(3):
         omega_ahead[0, k], omega_ahead[1, k] = predicted[k], predicted[5 - k]
-    pose_ahead = np.empty(3)
-    rate_ahead = np.empty(3)
     if delayed:
         predict(p.delay, desired_now, desired_pose, desired_rate, rho, rho_rate, pose_ahead, rate_ahead)
     else:
         for r in range(3):
             pose_ahead[r], rate_ahead[r] = rho[r], rho_rate[r]
     # the mu-tip pose and rate, eqs. (6)-(7), with the rigid Jacobians scaled by C_i
-    shared = np.empty((2, 3, 3))
-    jacobians = np.empty((2, 3, 3))
-    rho_mu = np.empty(3)
-    rho_mu_rate = np.empty(3)
-    blend = np.zeros(3)
-    blend_rate = np.zeros(3)
-    blend_rate_now = np.zeros(3)
-    pose = np.empty(3)
-    jacobian = np.empty((3, 3))
-    unused = np.empty((3, elastic.shape[0] // 2))
+    for r in range(3):
+        blend[r] = blend_rate[r] = blend_rate_now[r] = 0.0
     for arm in range(2):
         forward(p.estimator.arms[arm], theta[arm], elastic, False, desired_now[0, 2], pose, jacobian, unused)
         for r in range(3):
@@ -341,47 +381,51 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
     if delayed:  # the joint angles at t + D by the trapezoid of their rates now and predicted
         for r in range(3):
             blend[r] += 0.5 * p.delay * (blend_rate_now[r] + blend_rate[r])
-    error = np.empty(3)
-    error_rate = np.empty(3)
     for r in range(3):
         rho_mu[r] = p.mu * pose_ahead[r] + (1.0 - p.mu) * blend[r]
         rho_mu_rate[r] = p.mu * rate_ahead[r] + (1.0 - p.mu) * blend_rate[r]
         error[r] = rho_mu[r] - desired_pose[r]
         error_rate[r] = rho_mu_rate[r] - desired_rate[r]
     error[2] = math.atan2(math.sin(error[2]), math.cos(error[2]))
-    s_mu = np.empty(3)
-    reference_rate = np.empty(3)
-    reference_acceleration = np.empty(3)
     for r in range(3):
         s_mu[r] = error_rate[r] + lam * error[r]  # (15)
         reference_rate[r] = desired_rate[r] - lam * error[r]
         reference_acceleration[r] = desired_acceleration[r] - lam * error_rate[r]
     # (13)-(14): nu = P rho', nu_r = P rho_r', nu_r' = P' rho_r' + P rho_r''
-    rate_map = np.empty((3, 3))
-    rate_map_dot = np.empty((3, 3))
     body_rate_map_into(pose_ahead[2], rate_ahead[2], rate_map, rate_map_dot)
-    nu = rate_map @ rate_ahead
-    nu_r = rate_map @ reference_rate
-    nu_r_dot = rate_map_dot @ reference_rate + rate_map @ reference_acceleration
-    w = np.empty((3, 4))
+    for r in range(3):
+        nu[r] = nu_r[r] = nu_r_dot[r] = 0.0
+        for c in range(3):
+            nu[r] += rate_map[r, c] * rate_ahead[c]
+            nu_r[r] += rate_map[r, c] * reference_rate[c]
+            nu_r_dot[r] += rate_map_dot[r, c] * reference_rate[c] + rate_map[r, c] * reference_acceleration[c]
     regressor_into(nu_r_dot, nu_r, nu, w)  # (16)
     a_hat = state[S_A_HAT:S_A_HAT + 4]
     for i in range(4):
         out[O_A_HAT + i] = a_hat[i]
     for i in range(friction.PARAMETERS):
         out[O_FRICTION + i] = theta_f[i]
-    tau_hat = rate_map.T @ (w @ a_hat) - p.feedback @ s_mu  # (22)
-    tau = np.empty(6)
+    for r in range(3):
+        wrench[r] = body_s[r] = 0.0
+        for i in range(4):
+            wrench[r] += w[r, i] * a_hat[i]
+        for c in range(3):
+            body_s[r] += rate_map[r, c] * s_mu[c]
+    for r in range(3):  # (22): tau_hat = P^T W a_hat - K_d s_mu
+        tau_hat[r] = 0.0
+        for c in range(3):
+            tau_hat[r] += rate_map[c, r] * wrench[c] - p.feedback[r, c] * s_mu[c]
     for arm in range(2):  # (8): tau_i = C_i J_itheta^T tau_hat, in joint order 1..6
         for k in range(3):
             torque = 0.0
             for r in range(3):
                 torque += shared[arm, r, k] * tau_hat[r]
             tau[k if arm == 0 else 5 - k] = torque
-    y = np.zeros(friction.PARAMETERS)
-    s_theta = np.zeros(6)
+    for i in range(friction.PARAMETERS):
+        y[i] = 0.0
+    for i in range(6):
+        s_theta[i] = 0.0
     if p.adapt_friction:  # tau += Y_f theta_f_hat at the chosen joint rates
-        regressor_rates = np.empty(6)
         if p.friction_regressor == friction.DESIRED:
             friction.joint_image(jacobians, desired_rate, regressor_rates)
         elif p.friction_regressor == friction.REFERENCE:
@@ -397,7 +441,11 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
         if abs(tau[i]) > p.torque_limit:
             saturated = True
         out[O_TAU + i] = min(max(tau[i], -p.torque_limit), p.torque_limit)
-    adapt(p, a_hat, w.T @ (rate_map @ s_mu), saturated)  # (23)
+    for i in range(4):
+        gradient[i] = 0.0
+        for r in range(3):
+            gradient[i] += w[r, i] * body_s[r]
+    adapt(p, a_hat, gradient, saturated)  # (23)
     if p.adapt_friction and not (saturated and p.freeze_when_saturated):
         friction.adapt(theta_f, p.friction_gain, y, s_theta, p.period)  # (23)'s form for theta_f
     if delayed:
@@ -417,7 +465,9 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out):
 @njit(cache=True)
 def law_step_packed(t, data, state, inputs, ideal_payload_sensor, out):
     """:func:`law_step` on the parameters :func:`pack` flattened into ``data``."""
-    return law_step(t, unpack(data, True), borrowed(state), borrowed(inputs), ideal_payload_sensor, borrowed(out))
+    work = np.empty(work_size(int(data[0])))
+    return law_step(t, unpack(data, True), borrowed(state), borrowed(inputs), ideal_payload_sensor, borrowed(out),
+                    borrowed(work))
 
 
 class Law:
@@ -488,7 +538,8 @@ class PythonLaw(Law):
         theta, omega = arm_order(inputs[I_THETA:I_THETA + 6]), arm_order(joint_rates)
         rho, rho_rate = np.empty(3), np.empty(3)
         estimate(p.estimator, self.state[S_ESTIMATOR:], theta, omega, inputs[I_STRAIN:I_STRAIN + 8],
-                 float(now.pose[2]), rho, rho_rate, np.empty(p.estimator.gauge_inverse.shape[0]))
+                 float(now.pose[2]), rho, rho_rate, np.empty(p.estimator.gauge_inverse.shape[0]),
+                 np.empty(estimation.work_size(p.estimator.arms[0].tip_phi.shape[1])))
         if ideal_payload_sensor:
             rho, rho_rate = inputs[I_POSE:I_POSE + 3].copy(), inputs[I_RATE:I_RATE + 3].copy()
         # eqs. (6)-(7) with J_itheta(theta_i, q_i) ~ J_itheta(theta_i, 0)
@@ -501,7 +552,7 @@ class PythonLaw(Law):
                 previous[:] = joint_rates
             predicted = np.empty(6)
             predict_joint_rates(p.delay, p.period, p.filter_weight, p.inverse_inertia, p.transit, p.last,
-                                joint_rates, previous, free, torques, predicted)
+                                joint_rates, previous, free, torques, predicted, np.empty(12))
             omega_ahead = arm_order(predicted)
             blend_rate = shared[0] @ omega_ahead[0] + shared[1] @ omega_ahead[1]
             blend = blend + 0.5 * p.delay * (shared[0] @ omega[0] + shared[1] @ omega[1] + blend_rate)

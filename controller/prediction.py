@@ -79,14 +79,18 @@ def inverse_joint_inertia(modes_per_beam: int) -> np.ndarray:
 
 @njit(cache=True)
 def predict_joint_rates(delay, period, filter_weight, inverse_inertia, transit, last, omega, previous, free,
-                        torques, out):
+                        torques, out, work):
     """omega(t + D) of joints 1..6 into ``out`` (see the module), and g_f updated in ``free``:
     ``omega`` now, ``previous`` those of the sample before, ``torques`` (HISTORY, 6) those given
     at samples k - 1, k - 2, ..., ``transit`` and ``last`` the :func:`torque_weights` of the
-    windows [0, D) and [-h, 0), ``filter_weight`` the low pass's weight of the last g_f."""
+    windows [0, D) and [-h, 0), ``filter_weight`` the low pass's weight of the last g_f;
+    ``work``: 12 temporaries."""
     h = period
-    impulse = np.zeros(6)  # int_t^(t+D) tau, and the mean of tau over the last period
-    mean_last = np.zeros(6)
+    impulse = work[0:6]  # int_t^(t+D) tau, and the mean of tau over the last period
+    mean_last = work[6:12]
+    for i in range(6):
+        impulse[i] = 0.0
+        mean_last[i] = 0.0
     for j in range(torques.shape[0]):
         for i in range(6):
             impulse[i] += transit[j] * torques[j, i]

@@ -395,7 +395,7 @@ def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
                     acc -= inv[index, r] * g_elastic[arm, r, c]
                 b[k, 3 + 2 * n * arm + c] = acc
         return True
-    a_dep = np.empty((3, 3))
+    a_dep = b[:, :3]  # B's first columns, written only after A_D is inverted
     for k in range(3):
         arm, index = arm_and_index(dependent_joint(pivot, k))
         sign = 1.0 if arm == 0 else -1.0
@@ -405,20 +405,21 @@ def velocity_map(pivot, n, g_theta, g_elastic, dependent_inverse, b):
     if not _inverse3(a_dep, inv):
         return False
     # A's columns for z: the independent joints, then arm 1's modes (G_1q), arm 2's (-G_2q)
-    column = np.empty(3)
     for c in range(ndof):
         if c < 3:
             arm, index = arm_and_index(independent_joint(pivot, c))
             sign = 1.0 if arm == 0 else -1.0
-            for r in range(3):
-                column[r] = sign * g_theta[arm, r, index]
+            column_0 = sign * g_theta[arm, 0, index]
+            column_1 = sign * g_theta[arm, 1, index]
+            column_2 = sign * g_theta[arm, 2, index]
         else:
             arm = 0 if c < 3 + 2 * n else 1
             sign = 1.0 if arm == 0 else -1.0
-            for r in range(3):
-                column[r] = sign * g_elastic[arm, r, c - 3 - 2 * n * arm]
+            column_0 = sign * g_elastic[arm, 0, c - 3 - 2 * n * arm]
+            column_1 = sign * g_elastic[arm, 1, c - 3 - 2 * n * arm]
+            column_2 = sign * g_elastic[arm, 2, c - 3 - 2 * n * arm]
         for k in range(3):
-            b[k, c] = -(inv[k, 0] * column[0] + inv[k, 1] * column[1] + inv[k, 2] * column[2])
+            b[k, c] = -(inv[k, 0] * column_0 + inv[k, 1] * column_1 + inv[k, 2] * column_2)
     return True
 
 

@@ -113,11 +113,11 @@ def forward(geometry, theta, q, flexible, phi_reference, pose, jacobian_theta, j
     n = geometry.tip_phi.shape[1]
     x = geometry.base[0]
     y = geometry.base[1]
-    joints_x = np.empty(3)
-    joints_y = np.empty(3)
-    tips = np.empty((2, 4))  # per body: x, y, cos, sin of the beam's tip frame
-    joints_x[0] = x
-    joints_y[0] = y
+    # each joint's position waits in jacobian_theta's first two rows until the payload's is known;
+    # the beams' tip frames (x, y, cos, sin) in scalars: arrays here would be allocations
+    jacobian_theta[0, 0] = y
+    jacobian_theta[1, 0] = x
+    tip_x0 = tip_y0 = c0 = s0 = tip_x1 = tip_y1 = c1 = s1 = 0.0
     angle = 0.0
     for k in range(2):
         angle += theta[k]
@@ -131,15 +131,15 @@ def forward(geometry, theta, q, flexible, phi_reference, pose, jacobian_theta, j
                 slope += geometry.tip_slope[k, j] * q[k * n + j]
         tip_x = x + geometry.reach[k] * c - deflection * s
         tip_y = y + geometry.reach[k] * s + deflection * c
-        tips[k, 0] = tip_x
-        tips[k, 1] = tip_y
-        tips[k, 2] = c
-        tips[k, 3] = s
+        if k == 0:
+            tip_x0, tip_y0, c0, s0 = tip_x, tip_y, c, s
+        else:
+            tip_x1, tip_y1, c1, s1 = tip_x, tip_y, c, s
         angle += slope
         x = tip_x + geometry.far_length[k] * math.cos(angle)
         y = tip_y + geometry.far_length[k] * math.sin(angle)
-        joints_x[k + 1] = x
-        joints_y[k + 1] = y
+        jacobian_theta[0, k + 1] = y
+        jacobian_theta[1, k + 1] = x
     angle += theta[2]
     half = geometry.half_length
     mx = x + half * math.cos(angle)
@@ -149,16 +149,17 @@ def forward(geometry, theta, q, flexible, phi_reference, pose, jacobian_theta, j
     pose[1] = my
     pose[2] = phi_reference + math.atan2(math.sin(phi), math.cos(phi))
     for k in range(3):  # each joint turns the payload about itself
-        jacobian_theta[0, k] = -(my - joints_y[k])
-        jacobian_theta[1, k] = mx - joints_x[k]
+        jacobian_theta[0, k] = -(my - jacobian_theta[0, k])
+        jacobian_theta[1, k] = mx - jacobian_theta[1, k]
         jacobian_theta[2, k] = 1.0
     if flexible:  # mode j moves its beam's tip by tip_phi_j (-s, c) and turns the rest by tip_slope_j
         for k in range(2):
+            tip_x, tip_y, c, s = (tip_x0, tip_y0, c0, s0) if k == 0 else (tip_x1, tip_y1, c1, s1)
             for j in range(n):
                 w = geometry.tip_phi[k, j]
                 w_slope = geometry.tip_slope[k, j]
-                jacobian_elastic[0, k * n + j] = -w * tips[k, 3] - w_slope * (my - tips[k, 1])
-                jacobian_elastic[1, k * n + j] = w * tips[k, 2] + w_slope * (mx - tips[k, 0])
+                jacobian_elastic[0, k * n + j] = -w * s - w_slope * (my - tip_y)
+                jacobian_elastic[1, k * n + j] = w * c + w_slope * (mx - tip_x)
                 jacobian_elastic[2, k * n + j] = w_slope
 
 

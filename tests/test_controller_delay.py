@@ -73,7 +73,7 @@ def test_the_prediction_is_exact_for_joints_that_are_inertias_under_a_steady_loa
     for k in range(300):
         omega = rate(k * h)
         prediction.predict_joint_rates(delay, h, weight, inverse_inertia, transit, last, omega, previous,
-                                       free, torques, predicted)
+                                       free, torques, predicted, np.empty(12))
         if k >= 250:
             truth = rate(k * h + delay)
             np.testing.assert_allclose(predicted, truth, rtol=0, atol=1e-9 * np.abs(truth).max())

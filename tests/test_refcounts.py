@@ -45,7 +45,7 @@ def test_single_thread_counts_step_the_plant_to_the_bit_and_free_every_allocatio
     assert atomic["atomic"] and not plain["atomic"]
     assert plain["counters"]["rhs_evaluations"] > 600  # both integrators ran: the counts were exercised
     assert plain["state"] == atomic["state"] and plain["signals"] == atomic["signals"]
-    assert plain["allocated"] == atomic["allocated"] > 10_000
+    assert plain["allocated"] == atomic["allocated"] > 5_000  # about 30 a step: the states it returns among them
     assert plain["freed"] == atomic["freed"] and plain["meminfos"] == atomic["meminfos"]
     assert plain["allocated"] - plain["freed"] < 100  # what the plant still holds: nothing leaks per step
 
