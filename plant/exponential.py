@@ -290,9 +290,10 @@ def build_cache(stiffness, linear, h, cache):
 
 
 @njit(cache=True)
-def remainder(minv, stiffness, damping, z, v, a, force, out):
-    """g's velocity half: z'' + M_0^-1 (K z + D_0 z'), with K z + D_0 z' in ``force``."""
+def remainder(minv, stiffness, damping, z, v, a, out):
+    """g's velocity half: z'' + M_0^-1 (K z + D_0 z')."""
     n = z.shape[0]
+    force = np.empty(n)
     for r in range(n):
         acc = 0.0
         for c in range(n):

@@ -92,7 +92,7 @@ ROS_E = (B - B_HAT) @ _GAMMA_INV
 ORDER_EMBEDDED = 2
 
 # the exponential step's vectors (z1'' and its stages'), each dof long
-EXPONENTIAL_VECTORS = 13
+EXPONENTIAL_VECTORS = 12
 
 
 @njit(cache=True)
@@ -271,14 +271,13 @@ def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_
     w_err, o = take(buffer, o, ndof, True)
     ez, o = take(buffer, o, ndof, True)
     ev, o = take(buffer, o, ndof, True)
-    force, o = take(buffer, o, ndof, True)
-    ex.remainder(minv, stiffness, damping_l, z0, v0, a0, force, r0)
+    ex.remainder(minv, stiffness, damping_l, z0, v0, a0, r0)
     ex.propagate(e_half, (p1_half,), (r0,), z0, v0, 0.5 * h, zs, vs)
     status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
     counters[RHS] += 1
     if status != OK:
         return False, chart
-    ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, force, r2)
+    ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, r2)
     for r in range(ndof):
         w3[r] = 2.0 * r2[r] - r0[r]
     ex.propagate(e_full, (p1,), (w3,), z0, v0, h, zs, vs)
@@ -286,7 +285,7 @@ def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_
     counters[RHS] += 1
     if status != OK:
         return False, chart
-    ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, force, r3)
+    ex.remainder(minv, stiffness, damping_l, zs, vs, a_s, r3)
     for r in range(ndof):
         w_mid[r] = 2.0 * (r2[r] - r0[r])
         w_err[r] = r0[r] - 2.0 * r2[r] + r3[r]
