@@ -53,6 +53,10 @@ class SlaveRules(_Slave):
         self._output_values = np.zeros(0)
         self._output_index: dict[int, int] = {}
         self._output_refs: list[int] = []
+        # the tuples of value references the runtime hands in for every input / output in order
+        # (fmus/native/runtime.c keeps one per call type): recognized by identity after the first
+        self._all_inputs: tuple[int, ...] | None = None
+        self._all_outputs: tuple[int, ...] | None = None
 
     def _build(self):
         """The model the facade wraps, built from its parameters on first use (each facade's own)."""
@@ -102,8 +106,10 @@ class SlaveRules(_Slave):
         return self._output_values
 
     def get_real(self, vrs):
-        if vrs == self._output_refs:  # every output in order: what a master reads each step
-            return self._current_outputs()  # read (copied) by the runtime before anything changes it
+        if vrs is self._all_outputs or self._every(vrs, self._output_refs, "_all_outputs"):
+            # every output in order, what a master reads each step: read (copied) by the runtime
+            # before anything changes it
+            return self._current_outputs()
         index = self._output_index
         try:
             positions = [index[vr] for vr in vrs]
@@ -112,8 +118,8 @@ class SlaveRules(_Slave):
         return self._current_outputs()[positions]
 
     def set_real(self, vrs, values) -> None:
-        if vrs == self._input_refs:  # every input in order: what a master sets each step
-            self._input_values[:] = values
+        if vrs is self._all_inputs or self._every(vrs, self._input_refs, "_all_inputs"):
+            self._input_values[:] = values  # every input in order: what a master sets each step
             return
         index = self._input_index
         inputs = self._input_values
@@ -123,6 +129,15 @@ class SlaveRules(_Slave):
                 super().set_real([vr], [value])
             else:
                 inputs[position] = value
+
+    def _every(self, vrs, refs: list[int], seen: str) -> bool:
+        """Whether ``vrs`` are ``refs`` in order; a tuple that is, kept in ``seen``, is known by
+        identity from then on."""
+        if list(vrs) != refs:
+            return False
+        if type(vrs) is tuple:
+            setattr(self, seen, vrs)
+        return True
 
     # -- parameters and errors ----------------------------------------------------------
     def _set_parameter(self, name: str, value) -> None:

@@ -40,6 +40,15 @@
 #define STRINGIFY(x) STRINGIFY_(x)
 #define BUILT_FOR_VERSION STRINGIFY(PY_MAJOR_VERSION) "." STRINGIFY(PY_MINOR_VERSION)
 
+/* The value references of a component's last get or set call of one type, and the tuple the
+   slave was handed for them: a master passes the same references every step, so the tuple is
+   built once and the slave recognizes it by identity (fmus/slave_rules.py). */
+typedef struct {
+    fmi2ValueReference *refs;
+    size_t count;
+    PyObject *tuple;
+} References;
+
 typedef struct {
     char *name;
     char *resources;
@@ -54,6 +63,8 @@ typedef struct {
     PyObject *string_values; /* bytes the last fmi2GetString's pointers point into */
     double last_successful_time;
     int wants_to_terminate;
+    References last_refs[2][4]; /* [get, set][Real, Integer, Boolean, String] */
+    Py_ssize_t view_shape, view_stride; /* of the memoryview fmi2SetReal hands the slave */
 } Component;
 
 /* -- the host's logger ------------------------------------------------------------------ */
@@ -365,6 +376,9 @@ static void free_strings(char **strings, size_t count)
 
 static void free_component(Component *c)
 {
+    for (int d = 0; d < 2; d++) {
+        for (int k = 0; k < 4; k++) free(c->last_refs[d][k].refs);
+    }
     free(c->name);
     free(c->resources);
     free_strings(c->categories, c->category_count);
@@ -510,6 +524,9 @@ void fmi2FreeInstance(fmi2Component component)
         PyGILState_STATE gil = PyGILState_Ensure();
         flush_log(c);
         Py_CLEAR(c->string_values);
+        for (int d = 0; d < 2; d++) {
+            for (int k = 0; k < 4; k++) Py_CLEAR(c->last_refs[d][k].tuple);
+        }
         Py_CLEAR(c->log_queue);
         Py_CLEAR(c->slave);
         Py_CLEAR(c->slave_class);
@@ -608,6 +625,34 @@ fmi2Status fmi2Reset(fmi2Component component)
     return status;
 }
 
+/* -- calls into the slave ------------------------------------------------------------------- */
+
+/* The slave's methods the communication steps call, by interned name (made under the GIL at
+   the first call): a vectorcall on them makes no argument tuple and no bound method. */
+enum { DO_STEP, GET_REAL, GET_INTEGER, GET_BOOLEAN, GET_STRING, SET_REAL, SET_INTEGER, SET_BOOLEAN, SET_STRING,
+       METHOD_COUNT };
+static const char *const METHOD_NAMES[METHOD_COUNT] = {"do_step", "get_real", "get_integer", "get_boolean",
+                                                       "get_string", "set_real", "set_integer", "set_boolean",
+                                                       "set_string"};
+static PyObject *method_names[METHOD_COUNT];
+
+/* slave.<method>(first[, second]), taking the references to `first` and `second` (either may be
+   NULL: a failed conversion, reported as the Python error it set); NULL with the error set. */
+static PyObject *call_method(PyObject *slave, int method, PyObject *first, PyObject *second)
+{
+    PyObject *result = NULL;
+    int pair = method == DO_STEP || method >= SET_REAL;
+    if (method_names[method] == NULL) method_names[method] = PyUnicode_InternFromString(METHOD_NAMES[method]);
+    if (method_names[method] != NULL && first != NULL && (second != NULL || !pair)) {
+        PyObject *args[3] = {slave, first, second};
+        size_t count = second != NULL ? 3 : 2;
+        result = PyObject_VectorcallMethod(method_names[method], args, count | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    }
+    Py_XDECREF(first);
+    Py_XDECREF(second);
+    return result;
+}
+
 fmi2Status fmi2DoStep(fmi2Component component, fmi2Real currentCommunicationPoint,
                       fmi2Real communicationStepSize, fmi2Boolean noSetFMUStatePriorToCurrentPoint)
 {
@@ -615,8 +660,8 @@ fmi2Status fmi2DoStep(fmi2Component component, fmi2Real currentCommunicationPoin
     WITH_SLAVE(c, component)
     PyGILState_STATE gil = PyGILState_Ensure();
     fmi2Status status;
-    PyObject *result = PyObject_CallMethod(c->slave, "do_step", "dd", currentCommunicationPoint,
-                                           communicationStepSize);
+    PyObject *result = call_method(c->slave, DO_STEP, PyFloat_FromDouble(currentCommunicationPoint),
+                                   PyFloat_FromDouble(communicationStepSize));
     int done = result ? PyObject_IsTrue(result) : -1;
     Py_XDECREF(result);
     if (done < 0) {
@@ -635,20 +680,31 @@ fmi2Status fmi2DoStep(fmi2Component component, fmi2Real currentCommunicationPoin
 
 /* -- variables --------------------------------------------------------------------------------- */
 
-static PyObject *reference_list(const fmi2ValueReference vr[], size_t nvr)
+/* The value references as a tuple of ints (a new reference): the one of the last call in `last`
+   where they are the same, else a new one, then kept there. */
+static PyObject *reference_tuple(References *last, const fmi2ValueReference vr[], size_t nvr)
 {
-    PyObject *list = PyList_New((Py_ssize_t)nvr);
-    for (size_t i = 0; list != NULL && i < nvr; i++) {
-        PyObject *item = PyLong_FromUnsignedLong(vr[i]);
-        if (item == NULL) Py_CLEAR(list);
-        else PyList_SET_ITEM(list, (Py_ssize_t)i, item);
+    if (last->tuple != NULL && last->count == nvr && memcmp(last->refs, vr, nvr * sizeof *vr) == 0) {
+        return Py_NewRef(last->tuple);
     }
-    return list;
+    PyObject *tuple = PyTuple_New((Py_ssize_t)nvr);
+    for (size_t i = 0; tuple != NULL && i < nvr; i++) {
+        PyObject *item = PyLong_FromUnsignedLong(vr[i]);
+        if (item == NULL) Py_CLEAR(tuple);
+        else PyTuple_SET_ITEM(tuple, (Py_ssize_t)i, item);
+    }
+    fmi2ValueReference *kept = tuple ? malloc(nvr * sizeof *vr) : NULL;
+    if (kept != NULL) { /* else not kept: the next call builds its tuple again */
+        memcpy(kept, vr, nvr * sizeof *vr);
+        free(last->refs);
+        last->refs = kept;
+        last->count = nvr;
+        Py_XSETREF(last->tuple, Py_NewRef(tuple));
+    }
+    return tuple;
 }
 
 typedef enum { REAL, INTEGER, BOOLEAN, STRING } Kind;
-static const char *const GETTERS[] = {"get_real", "get_integer", "get_boolean", "get_string"};
-static const char *const SETTERS[] = {"set_real", "set_integer", "set_boolean", "set_string"};
 static const char *const GET_CALLS[] = {"fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2GetString"};
 static const char *const SET_CALLS[] = {"fmi2SetReal", "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString"};
 
@@ -677,11 +733,10 @@ static fmi2Status get_values(fmi2Component component, Kind kind, const fmi2Value
     if (nvr == 0) return fmi2OK;
     PyGILState_STATE gil = PyGILState_Ensure();
     fmi2Status status = fmi2OK;
-    PyObject *refs = reference_list(vr, nvr);
-    PyObject *result = refs ? PyObject_CallMethod(c->slave, GETTERS[kind], "O", refs) : NULL;
+    PyObject *result = call_method(c->slave, GET_REAL + (int)kind, reference_tuple(&c->last_refs[0][kind], vr, nvr),
+                                   NULL);
     if (kind == REAL && result != NULL && copy_doubles(result, values, nvr)) { /* a float64 array */
         Py_DECREF(result);
-        Py_DECREF(refs);
         flush_log(c);
         PyGILState_Release(gil);
         return fmi2OK;
@@ -692,7 +747,7 @@ static fmi2Status get_values(fmi2Component component, Kind kind, const fmi2Value
         status = python_error(c, GET_CALLS[kind]);
     } else if ((size_t)PySequence_Fast_GET_SIZE(sequence) != nvr) {
         emitf(c, fmi2Error, "logStatusError", "%s: %s returned %zd values for %zu value references",
-              GET_CALLS[kind], GETTERS[kind], PySequence_Fast_GET_SIZE(sequence), nvr);
+              GET_CALLS[kind], METHOD_NAMES[GET_REAL + kind], PySequence_Fast_GET_SIZE(sequence), nvr);
         status = fmi2Error;
     } else {
         PyObject **items = PySequence_Fast_ITEMS(sequence);
@@ -723,7 +778,6 @@ static fmi2Status get_values(fmi2Component component, Kind kind, const fmi2Value
     Py_XDECREF(strings);
     Py_XDECREF(sequence);
     Py_XDECREF(result);
-    Py_XDECREF(refs);
     flush_log(c);
     PyGILState_Release(gil);
     return status;
@@ -747,17 +801,50 @@ static PyObject *value_list(Kind kind, const void *values, size_t nvr)
     return list;
 }
 
+/* The host's `nvr` doubles at `values` as a read-only float64 memoryview, not copied (a new
+   reference; `shape` and `stride` must outlive it). The caller releases it after the call. */
+static PyObject *real_view(const void *values, size_t nvr, Py_ssize_t *shape, Py_ssize_t *stride)
+{
+    static char format[] = "d";
+    *shape = (Py_ssize_t)nvr;
+    *stride = (Py_ssize_t)sizeof(fmi2Real);
+    Py_buffer buffer = {.buf = (void *)values, .obj = NULL, .len = (Py_ssize_t)(nvr * sizeof(fmi2Real)),
+                        .itemsize = sizeof(fmi2Real), .readonly = 1, .ndim = 1, .format = format,
+                        .shape = shape, .strides = stride, .suboffsets = NULL, .internal = NULL};
+    return PyMemoryView_FromBuffer(&buffer);
+}
+
+static PyObject *release_name;
+
+/* memoryview.release(): a slave that kept the view can no longer read the host's memory. The
+   error the call may have raised stays set. */
+static void release_view(PyObject *view)
+{
+    PyObject *type, *value, *traceback;
+    PyErr_Fetch(&type, &value, &traceback);
+    if (release_name == NULL) release_name = PyUnicode_InternFromString("release");
+    PyObject *args[1] = {view};
+    PyObject *released = release_name ? PyObject_VectorcallMethod(release_name, args, 1, NULL) : NULL;
+    if (released == NULL) PyErr_Clear();
+    Py_XDECREF(released);
+    PyErr_Restore(type, value, traceback);
+}
+
 static fmi2Status set_values(fmi2Component component, Kind kind, const fmi2ValueReference vr[], size_t nvr,
                              const void *values)
 {
     WITH_SLAVE(c, component)
     if (nvr == 0) return fmi2OK;
     PyGILState_STATE gil = PyGILState_Ensure();
-    PyObject *refs = reference_list(vr, nvr);
-    PyObject *list = refs ? value_list(kind, values, nvr) : NULL;
-    PyObject *result = list ? PyObject_CallMethod(c->slave, SETTERS[kind], "OO", refs, list) : NULL;
-    Py_XDECREF(refs);
-    Py_XDECREF(list);
+    PyObject *refs = reference_tuple(&c->last_refs[1][kind], vr, nvr);
+    /* Reals as a memoryview of the host's doubles, released after the call */
+    PyObject *view = kind == REAL ? real_view(values, nvr, &c->view_shape, &c->view_stride) : NULL;
+    PyObject *given = kind == REAL ? Py_XNewRef(view) : value_list(kind, values, nvr);
+    PyObject *result = call_method(c->slave, SET_REAL + (int)kind, refs, given);
+    if (view != NULL) {
+        release_view(view);
+        Py_DECREF(view);
+    }
     fmi2Status status = finish(c, result, SET_CALLS[kind]);
     PyGILState_Release(gil);
     return status;
