@@ -15,7 +15,8 @@ project's 2-core virtual machine a quarter to a third of the step (57-65 against
 same arithmetic). Most of them were not needed anywhere: the chain model and the workspace live
 for one call of the integrator, and each of their arrays is a view of an array the caller holds
 throughout it. :func:`borrowed` makes such a view count no references at all, in any process and
-any thread: the integrator and the packed law borrow theirs, and 152 increfs per plant step remain.
+any thread: the integrator and the packed law borrow theirs, and about 70 increfs per plant step
+remain (docs/benchmarks.md).
 
 Atomic counts are only needed where two threads may count references to one array at once (a
 numba-owned array passed to compiled code in two threads). In a process whose numba code runs in

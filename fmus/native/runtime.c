@@ -64,7 +64,6 @@ typedef struct {
     double last_successful_time;
     int wants_to_terminate;
     References last_refs[2][4]; /* [get, set][Real, Integer, Boolean, String] */
-    Py_ssize_t view_shape, view_stride; /* of the memoryview fmi2SetReal hands the slave */
 } Component;
 
 /* -- the host's logger ------------------------------------------------------------------ */
@@ -801,33 +800,21 @@ static PyObject *value_list(Kind kind, const void *values, size_t nvr)
     return list;
 }
 
-/* The host's `nvr` doubles at `values` as a read-only float64 memoryview, not copied (a new
-   reference; `shape` and `stride` must outlive it). The caller releases it after the call. */
-static PyObject *real_view(const void *values, size_t nvr, Py_ssize_t *shape, Py_ssize_t *stride)
+/* The host's `nvr` doubles at `values` as a float64 memoryview over a copy the view owns (a new
+   reference): a slave may keep it, or arrays made from it, without reading the host's memory. */
+static PyObject *real_view(const void *values, size_t nvr)
 {
-    static char format[] = "d";
-    *shape = (Py_ssize_t)nvr;
-    *stride = (Py_ssize_t)sizeof(fmi2Real);
-    Py_buffer buffer = {.buf = (void *)values, .obj = NULL, .len = (Py_ssize_t)(nvr * sizeof(fmi2Real)),
-                        .itemsize = sizeof(fmi2Real), .readonly = 1, .ndim = 1, .format = format,
-                        .shape = shape, .strides = stride, .suboffsets = NULL, .internal = NULL};
-    return PyMemoryView_FromBuffer(&buffer);
-}
-
-static PyObject *release_name;
-
-/* memoryview.release(): a slave that kept the view can no longer read the host's memory. The
-   error the call may have raised stays set. */
-static void release_view(PyObject *view)
-{
-    PyObject *type, *value, *traceback;
-    PyErr_Fetch(&type, &value, &traceback);
-    if (release_name == NULL) release_name = PyUnicode_InternFromString("release");
-    PyObject *args[1] = {view};
-    PyObject *released = release_name ? PyObject_VectorcallMethod(release_name, args, 1, NULL) : NULL;
-    if (released == NULL) PyErr_Clear();
-    Py_XDECREF(released);
-    PyErr_Restore(type, value, traceback);
+    static PyObject *cast_name, *format;
+    if (cast_name == NULL) cast_name = PyUnicode_InternFromString("cast");
+    if (format == NULL) format = PyUnicode_InternFromString("d");
+    if (cast_name == NULL || format == NULL) return NULL;
+    PyObject *copy = PyByteArray_FromStringAndSize((const char *)values, (Py_ssize_t)(nvr * sizeof(fmi2Real)));
+    PyObject *bytes = copy ? PyMemoryView_FromObject(copy) : NULL;
+    Py_XDECREF(copy); /* the views keep it */
+    PyObject *args[2] = {bytes, format};
+    PyObject *doubles = bytes ? PyObject_VectorcallMethod(cast_name, args, 2, NULL) : NULL;
+    Py_XDECREF(bytes);
+    return doubles;
 }
 
 static fmi2Status set_values(fmi2Component component, Kind kind, const fmi2ValueReference vr[], size_t nvr,
@@ -837,14 +824,8 @@ static fmi2Status set_values(fmi2Component component, Kind kind, const fmi2Value
     if (nvr == 0) return fmi2OK;
     PyGILState_STATE gil = PyGILState_Ensure();
     PyObject *refs = reference_tuple(&c->last_refs[1][kind], vr, nvr);
-    /* Reals as a memoryview of the host's doubles, released after the call */
-    PyObject *view = kind == REAL ? real_view(values, nvr, &c->view_shape, &c->view_stride) : NULL;
-    PyObject *given = kind == REAL ? Py_XNewRef(view) : value_list(kind, values, nvr);
+    PyObject *given = refs == NULL ? NULL : kind == REAL ? real_view(values, nvr) : value_list(kind, values, nvr);
     PyObject *result = call_method(c->slave, SET_REAL + (int)kind, refs, given);
-    if (view != NULL) {
-        release_view(view);
-        Py_DECREF(view);
-    }
     fmi2Status status = finish(c, result, SET_CALLS[kind]);
     PyGILState_Release(gil);
     return status;
