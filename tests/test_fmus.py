@@ -342,6 +342,45 @@ def test_reset_returns_the_fmu_to_its_initial_state(fmus, cache):
     assert first_end[0] != first_start[0]
 
 
+def test_interleaved_value_reference_sets_read_and_write_the_right_variables(fmus, cache):
+    """The runtime keeps the last value references of each call type and the slave knows them by
+    identity (fmus/native/runtime.c, fmus/slave_rules.py): every input and output in order,
+    alternating with subsets in other orders, reads and sets exactly the variables named, as the
+    Plant class does with the same torques."""
+    unzipdir = extracted(fmus["Plant"], cache)
+    description = read_model_description(str(unzipdir))
+    variables = {v.name: v for v in description.modelVariables}
+    outputs = [v.valueReference for v in description.modelVariables if v.causality == "output" and v.type == "Real"]
+    names = [v.name for v in description.modelVariables if v.causality == "output" and v.type == "Real"]
+    torques = [variables[f"tau_{i}"].valueReference for i in range(1, 7)]
+    instance = instantiate_fmu(str(unzipdir), description, "CoSimulation")
+    instance.setupExperiment(startTime=0.0)
+    instance.enterInitializationMode()
+    instance.exitInitializationMode()
+    plant = Plant()
+    signals = np.empty(28)
+    for k in range(12):
+        tau = AMPLITUDE * np.sin(2 * np.pi * FREQUENCY * 0.002 * k)
+        if k % 3 == 0:  # every input in order
+            instance.setReal(torques, list(tau))
+        elif k % 3 == 1:  # all of them, reversed
+            instance.setReal(torques[::-1], list(tau[::-1]))
+        else:  # every input in order, then two again in another order with other values
+            instance.setReal(torques, list(tau + 1.0))
+            instance.setReal([torques[4], torques[1]], [tau[4] + 1.0, tau[1] + 1.0])
+            tau = tau + 1.0
+        assert instance.getReal(torques[::-1]) == list(tau[::-1])  # inputs read back, not outputs
+        instance.doStep(k * 0.002, 0.002)
+        plant.step(0.002, tau)
+        expected = dict(zip(names, plant.signals(signals)))
+        every = instance.getReal(outputs)
+        subset = instance.getReal(outputs[5::-2])
+        again = instance.getReal(outputs)
+        np.testing.assert_allclose(every, [expected[n] for n in names], rtol=0, atol=1e-12)
+        assert subset == every[5::-2] and again == every
+    instance.freeInstance()
+
+
 def test_rebuilding_identical_sources_reuses_the_unpacked_fmu(fmus, tmp_path):
     import subprocess
 
