@@ -269,7 +269,7 @@ def work_size(modes):
 @compiled_only
 def law_step(t, p, state, inputs, ideal_payload_sensor, out, work):
     """One sample at time ``t``: fills ``out``, advances ``state``. Returns NOT_FINITE, with the
-    state untouched, if a measurement is not finite. ``work`` (:func:`work_size`, borrowed):
+    state untouched, if a measurement is not finite. ``work`` (:func:`work_size`):
     the sample's temporaries; nothing is read from it before it is written."""
     for i in range(I_POSE + (6 if ideal_payload_sensor else 0)):
         if not math.isfinite(inputs[i]):
@@ -466,8 +466,10 @@ def law_step(t, p, state, inputs, ideal_payload_sensor, out, work):
 def law_step_packed(t, data, state, inputs, ideal_payload_sensor, out):
     """:func:`law_step` on the parameters :func:`pack` flattened into ``data``."""
     work = np.empty(work_size(int(data[0])))
+    # work passed as itself, not borrowed: compiled code frees an array after its last use, so
+    # a borrowed view alone would leave law_step writing into freed memory (plant.jit.borrowed)
     return law_step(t, unpack(data, True), borrowed(state), borrowed(inputs), ideal_payload_sensor, borrowed(out),
-                    borrowed(work))
+                    work)
 
 
 class Law:

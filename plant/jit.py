@@ -60,7 +60,9 @@ def borrowed(typingctx, array):
     owner of its own (numba's meminfo is null), so handing it to a function or taking views of
     it costs no atomic operation. Valid only while ``array``'s memory is alive: for the views
     of an array the compiled call was given, which its caller holds until the call returns.
-    Never returned to Python (numpy would get memory nobody owns)."""
+    Not for an array the compiled code allocated itself: numba frees that after its last use,
+    which ``borrowed(array)`` may be (pass the array itself to the callee that borrows from
+    it). Never returned to Python (numpy would get memory nobody owns)."""
     if not isinstance(array, types.Array):
         return None
 

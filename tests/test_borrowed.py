@@ -8,6 +8,7 @@ import pytest
 from coflex.plant import Plant, chain, default_parameters, kernel
 from coflex.plant.jit import borrowed, compiled_only
 from numba import njit
+from numba.core import ir as numba_ir
 
 
 @compiled_only
@@ -94,3 +95,25 @@ def test_the_integrator_returns_a_state_of_its_own_and_refuses_a_scratch_buffer_
     np.testing.assert_array_equal(z, state.z)  # the caller's state untouched
     with pytest.raises(ValueError, match="scratch_size"):
         advance(np.zeros(integrator.scratch_size(n) - 1))
+
+
+def test_the_law_keeps_the_work_buffer_it_allocates_until_law_step_returns():
+    """law_step_packed allocates the sample's work buffer and law_step borrows from it. numba
+    frees an array after its last use: had the buffer reached law_step only as a borrowed view,
+    it would be freed before the call and law_step would write into freed memory. Read from
+    numba's typed IR of the function, compiled here afresh, in statement order: the buffer's
+    ``del`` comes after the call to law_step."""
+    from coflex.controller import law
+    from coflex.controller.controller import Controller
+
+    compiled = law.CompiledLaw(Controller().parameters)
+    fresh = njit(law.law_step_packed.py_func)
+    fresh(0.0, compiled._packed, compiled.state.copy(), np.zeros(law.INPUTS), True, np.zeros(law.OUTPUTS))
+    annotation = fresh.overloads[fresh.signatures[0]].type_annotation
+    statements = [statement for block in annotation.blocks.values() for statement in block.body]
+    callee = next(s.target.name for s in statements
+                  if isinstance(s, numba_ir.Assign) and isinstance(s.value, numba_ir.Global) and s.value.name == "law_step")
+    call = next(i for i, s in enumerate(statements) if isinstance(s, numba_ir.Assign)
+                and isinstance(s.value, numba_ir.Expr) and s.value.op == "call" and s.value.func.name == callee)
+    freed = next(i for i, s in enumerate(statements) if isinstance(s, numba_ir.Del) and s.value == "work")
+    assert freed > call, "the work buffer is freed before law_step runs"
