@@ -129,19 +129,20 @@ def test_realtime_clocks_follow_the_wall_clock(controller_fmu, tmp_path):
     assert summary["cycles"] == 101 and summary["deadline_misses"] < summary["cycles"] // 2
     trace = np.genfromtxt(tmp_path / "trace.csv", delimiter=",", names=True)
     assert trace["time"][-1] == pytest.approx(1.0, abs=0.05) and elapsed > 1.0
-    # each sample at its SYNC's wall time, as the adapter logged it when it sent it (up to a
-    # constant: the first send is the slow one): within the emulator's 10 % tolerance plus
-    # 2 ms for nine in ten, within three periods for all but one and ten for that one (a busy
-    # machine stalls a process now and then: 55 ms once in CI, with the guest booting beside);
-    # a plant 1 % off the wall clock would be 10 ms off by the end
+    # each sample's plant time against its SYNC's wall time, as the adapter logged it when it sent
+    # it (up to a constant: the first send is the slow one). A plant clock 1 % off the wall clock
+    # drifts by 8 ms between the run's first and last fifths; a loaded machine only delays single
+    # samples (by up to 55 ms once in CI, with the guest booting beside; the 90th percentile at
+    # 5 ms with a second test run beside), which the fifths' medians and the median deviation
+    # do not see
     sent = [m.timestamp for m in can.ASCReader(str(tmp_path / "hil" / "traffic.asc"))
             if m.arbitration_id == 0x80 and not m.is_rx]
     assert len(sent) == summary["cycles"] == len(trace)
     offset = trace["time"] - (np.array(sent) - sent[0])
-    offset = np.abs(offset - np.median(offset))
-    worst, second = np.sort(offset)[::-1][:2]
-    assert np.percentile(offset, 90) <= 0.1 / rate + 2e-3 and second <= 3 / rate and worst <= 10 / rate, \
-        (np.percentile(offset, 90), second, worst)
+    fifth = len(offset) // 5
+    drift = np.median(offset[-fifth:]) - np.median(offset[:fifth])
+    deviation = np.median(np.abs(offset - np.median(offset)))
+    assert abs(drift) <= 4e-3 and deviation <= 0.1 / rate + 2e-3, (drift, deviation)
 
 
 def test_can_budget_command_prints_the_load_and_fails_when_over_the_bus():
