@@ -32,7 +32,8 @@ from coflex.hil.cia402 import profile as p
 from coflex.hil.cia402.adapter import Cia402Adapter
 from coflex.hil.cia402.description import BusDescription
 from coflex.hil.cia402.master import Cia402Master, ConfigurationError
-from coflex.plant import ActuatorModel, Plant, SensorModel, default_parameters
+from coflex.hil.supervisor import Envelope
+from coflex.plant import ActuatorModel, Plant, SensorModel, default_parameters, testbed
 
 from tests.strict_drives import ONE_BUS, TWO_BUSES, StrictDriveSet
 
@@ -194,8 +195,9 @@ def controller_fmu(tmp_path_factory):
 
 
 def adapter_run(devices, buses, layout, controller_fmu, cycles: int, scenario: str = "fixed",
-                reset_faults: bool = False, deadline: float | None = None):
-    settings = AdapterSettings(clock="lockstep", deadline=deadline, ready_timeout=5.0)
+                reset_faults: bool = False, deadline: float | None = None, envelope: Envelope | None = None):
+    settings = AdapterSettings(clock="lockstep", deadline=deadline, ready_timeout=5.0,
+                               **({} if envelope is None else {"envelope": envelope}))
     return Cia402Adapter(buses, BusDescription.load(layout), controller_fmu, {"mode": scenario}, settings,
                          reset_faults=reset_faults).run(cycles=cycles)
 
@@ -384,7 +386,12 @@ def test_a_drive_left_in_fault_is_refused_without_reset_faults_and_recovered_wit
         assert_ready(devices, faulted=(4, 5, 6))
         assert all(devices.nodes[n].transitions[before[n]:] == [] for n in (1, 2, 3))  # none was enabled
         marks = emcy_marks(devices)
-        recovered = adapter_run(devices, buses, layouts["two buses"], controller_fmu, 150, reset_faults=True).summary
+        # the first run stopped where its drives' wall-clock heartbeat timeout found the payload,
+        # anywhere along the circle: the recovered run may start up to its diameter from the
+        # trajectory's start (0.15009 m once, against the testbed envelope's 0.15)
+        anywhere = Envelope(tracking_error_limit=3.0 * testbed.CIRCLE_RADIUS)
+        recovered = adapter_run(devices, buses, layouts["two buses"], controller_fmu, 150, reset_faults=True,
+                                envelope=anywhere).summary
         assert recovered.stop_reason == "completed" and recovered.drives_disabled, recovered.text()
         assert [(f["node"], f["reset"]) for f in recovered.faults_at_start] == [(n, True) for n in (4, 5, 6)]
         assert all([e.code for e in devices.emcy_log(n)[marks[n]:]] == [0x0000] for n in (4, 5, 6))  # the resets
