@@ -54,7 +54,7 @@ class FrictionFastStep:
         self.probe.set_state(state)
         self.torque = torque
         self.n = n = self.probe.dof
-        self.coulomb, self.viscous, self.velocity = actuators.coulomb, actuators.viscous, actuators.friction_velocity
+        self.actuators = actuators
         self.y0 = np.r_[state.z, state.z_rate]
         mass = self.probe.mass_matrix(state.z)
         self.jacobian = self.probe.joint_jacobian(state.z)
@@ -65,15 +65,15 @@ class FrictionFastStep:
                            [-inverse @ self.probe.stiffness_matrix(), -inverse @ damping]])
         self.g_matrix = np.r_[np.zeros((n, 6)), inverse @ self.jacobian.T]
 
-    def friction(self, w):
-        return -(self.coulomb * np.tanh(w / self.velocity) + self.viscous * w)
-
     def slope(self, w):
-        return -(self.coulomb * (1.0 - np.tanh(w / self.velocity) ** 2) / self.velocity + self.viscous)
+        """d tau_f / d omega of the actuator model's friction law (ActuatorModel.friction_torque)."""
+        a = self.actuators
+        return -(a.coulomb * (1.0 - np.tanh(w / a.friction_velocity) ** 2) / a.friction_velocity + a.viscous)
 
     def fast(self, y):
         w = self.jacobian @ y[self.n:]
-        return self.a @ y + self.g_matrix @ (self.friction(w) - self.friction(self.w0) - self.slope(self.w0) * (w - self.w0))
+        friction = self.actuators.friction_torque
+        return self.a @ y + self.g_matrix @ (friction(w) - friction(self.w0) - self.slope(self.w0) * (w - self.w0))
 
     def slow(self, y):
         """g(y) = f(y) - the fast part: one full evaluation of the chain."""
