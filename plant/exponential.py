@@ -49,9 +49,10 @@ from .jit import compiled_only
 from .linalg import cholesky, cholesky_solve
 
 # the linear part's serialized state: a valid flag, exponential steps since it was built, calls
-# to leave to the W-method, the next back-off, the friction's stuck joints (a bit mask); then
-# M_0 and D_0 (dof x dof each)
-VALID, AGE, SKIP, BACKOFF, STUCK, LINEAR_HEADER = range(6)
+# to leave to the W-method, the next back-off, the friction's stuck joints (a bit mask), the
+# frictional step's (plant.frictional) calls to leave and its next back-off; then M_0 and D_0
+# (dof x dof each)
+VALID, AGE, SKIP, BACKOFF, STUCK, FRICTIONAL_SKIP, FRICTIONAL_BACKOFF, LINEAR_HEADER = range(8)
 REFRESH_AFTER = 25  # exponential steps with one A (50 ms at the control period)
 BACKOFF_LIMIT = 64  # calls
 # a joint counts as stuck where its friction's slope exceeds this fraction of the slope at rest
@@ -323,3 +324,15 @@ def propagate(e, blocks, weights, z, v, h, z_out, v_out):
             z_out[r] = acc
         else:
             v_out[r - n] = acc
+
+
+@compiled_only
+def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
+    """The integrator's error norm: the RMS of the estimate's entries over their scales."""
+    ndof = z0.shape[0]
+    err = 0.0
+    for r in range(ndof):
+        sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
+        sv = atol_velocity + rtol * max(abs(v0[r]), abs(v1[r]))
+        err += (ez[r] / sz) ** 2 + (ev[r] / sv) ** 2
+    return math.sqrt(err / (2 * ndof))

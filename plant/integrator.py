@@ -41,6 +41,7 @@ import numpy as np
 from numba import njit
 
 from . import exponential as ex
+from . import frictional as fr
 from .arm_terms import friction_torque
 from .chain import arm_and_index, borrow_chain, next_chart
 from .jit import borrowed, compiled_only
@@ -99,14 +100,16 @@ EXPONENTIAL_VECTORS = 12
 def scratch_size(n):
     """The float64 entries of :func:`step`'s scratch buffer (zeros): the evaluations' workspace
     (:func:`plant.kernel.workspace_size`), then :func:`advance`'s own arrays (six dof x dof
-    matrices, two 4 x dof, one of the six joint rates, 14 vectors and the exponential step's)."""
+    matrices, two 4 x dof, the joint Jacobian at the start, one of the six joint rates, 14 vectors
+    and the exponential step's)."""
     ndof = 3 + 4 * n
-    return workspace_size(n) + 6 * ndof * ndof + 8 * ndof + 6 + (14 + EXPONENTIAL_VECTORS) * ndof
+    return workspace_size(n) + 6 * ndof * ndof + 14 * ndof + 6 + (14 + EXPONENTIAL_VECTORS) * ndof
 
 
 # counters: right-hand sides, accepted steps, rejected steps, W factorizations, chart changes,
-# exponential steps (of the accepted ones), rebuilds of the exponential step's linear part
-RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES, EXPONENTIAL, LINEAR_BUILDS = range(7)
+# exponential steps (of the accepted ones), rebuilds of the exponential step's linear part,
+# frictional steps (of the accepted ones, plant.frictional), the frictional step's fast substeps
+RHS, ACCEPTED, REJECTED, FACTORIZATIONS, CHART_CHANGES, EXPONENTIAL, LINEAR_BUILDS, FRICTIONAL, FAST = range(9)
 
 
 @compiled_only
@@ -190,18 +193,6 @@ def solve_w(mass, damping, lower, g, scale, rz, rv, scratch, out_z, out_v):
     cholesky_solve(lower, scratch, out_z)
     for r in range(ndof):
         out_v[r] = g * out_z[r] - scale * rz[r]
-
-
-@compiled_only
-def error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity):
-    """The integrator's error norm: the RMS of the estimate's entries over their scales."""
-    ndof = z0.shape[0]
-    err = 0.0
-    for r in range(ndof):
-        sz = atol_position + rtol * max(abs(z0[r]), abs(z1[r]))
-        sv = atol_velocity + rtol * max(abs(v0[r]), abs(v1[r]))
-        err += (ez[r] / sz) ** 2 + (ev[r] / sv) ** 2
-    return math.sqrt(err / (2 * ndof))
 
 
 @compiled_only
@@ -298,7 +289,7 @@ def _exponential_stages(chain, chart, z0, v0, a0, stiffness, tau, h, rtol, atol_
             ez[r] = acc
         else:
             ev[r - ndof] = acc
-    err = error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+    err = ex.error_norm(ez, ev, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
     if not err <= 1.0:  # NaN too
         return False, chart
     status = acceleration(chain, chart[0], chart[1], chart[2], z1, v1, tau, ws, a1)
@@ -352,6 +343,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     wlow, o = take_matrix(scratch, o, ndof, ndof, True)
     uz, o = take_matrix(scratch, o, 4, ndof, True)
     uv, o = take_matrix(scratch, o, 4, ndof, True)
+    jacobian0, o = take_matrix(scratch, o, 6, ndof, True)
     omega0, o = take(scratch, o, 6, True)
     zs, o = take(scratch, o, ndof, True)
     vs, o = take(scratch, o, ndof, True)
@@ -386,6 +378,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     if memo[0] == 1.0:
         mass_m, force_m, jacobian_m, outputs_m = memo_parts(memo, ndof)
         mass0[:, :] = mass_m
+        jacobian0[:, :] = jacobian_m
         omega0[:] = outputs_m[OMEGA:OMEGA + 6]
         if frictional:
             friction_damping(chain, df, jacobian_m, omega0, damping0)
@@ -397,6 +390,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             status, p, b, b2 = follow_chart(chain, pivot, branch, second_branch, z0, v0, tau, ws, a0, counters)
             chart_now = (p, b, b2)
         mass0[:, :] = ws.mass
+        jacobian0[:, :] = ws.jacobian
         if status == OK:
             joint_rates_of(ws, omega0)
             if frictional:
@@ -415,6 +409,33 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             if accepted:
                 remember(chain, ws, z_end, v_end, memo)
                 return z_end, v_end, chart_end, OK, h_start
+        if frictional and linear[ex.FRICTIONAL_SKIP] > 0.0:
+            linear[ex.FRICTIONAL_SKIP] -= 1.0
+        elif frictional:
+            counts = np.zeros(2, dtype=np.int64)
+            accepted, z_end, v_end, a_end, _ = fr.frictional_step(
+                chain, chart_now, z0, v0, a0, mass0, jacobian0, kf, df, tau, duration, rtol, atol_position,
+                atol_velocity, ws, counts)
+            counters[RHS] += counts[0]
+            counters[FAST] += counts[1]
+            chart_end = chart_now
+            if accepted:
+                st, p, b, b2 = follow_chart(chain, chart_now[0], chart_now[1], chart_now[2], z_end, v_end, tau, ws,
+                                            a_end, counters)
+                chart_end = (p, b, b2)
+                accepted = st == OK
+            if accepted:
+                counters[ACCEPTED] += 1
+                counters[FRICTIONAL] += 1
+                linear[ex.FRICTIONAL_BACKOFF] = 1.0
+                if chart_end != chart_start:
+                    linear[ex.VALID] = 0.0
+                remember(chain, ws, z_end, v_end, memo)
+                return z_end, v_end, chart_end, OK, h_start
+            counters[REJECTED] += 1
+            backoff = max(1.0, linear[ex.FRICTIONAL_BACKOFF])
+            linear[ex.FRICTIONAL_SKIP] = backoff - 1.0
+            linear[ex.FRICTIONAL_BACKOFF] = min(2.0 * backoff, float(ex.BACKOFF_LIMIT))
     h_next = h_start
     steps = 0
     while t < duration:

@@ -29,7 +29,7 @@ from .testbed import ARM_BODIES, default_parameters
 INITIAL_STEP = 2.5e-4
 MAX_INTERNAL_STEPS = 200_000
 COUNTERS = ("rhs_evaluations", "steps", "rejected_steps", "factorizations", "chart_changes", "exponential_steps",
-            "linear_builds")
+            "linear_builds", "frictional_steps", "fast_steps")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,559 @@
+"""The integrator's frictional step: a control period where a joint's friction crosses its steep
+band near rest, with that friction solved in the chain's own modes and the chain evaluated only
+at the exponential step's three nodes (compiled).
+
+Where the sensed loop's torque chatter keeps joints sticking and slipping, the smoothed Coulomb
+law turns from a 100 N m s/rad damper into a constant torque within a period, and the
+exponential step (:mod:`plant.exponential`) refuses: its linear part cannot hold that. Over one
+period the chain's configuration barely moves, so the step here splits the dynamics as
+
+    q'' = -Lambda q - d q' + B(t) tau_f(C(t) q') + g,
+
+in the modal coordinates q of (M_0, K) at the period's start (M_0 Phi = K Phi Lambda^-1 ...,
+Phi^T M_0 Phi = I, z = Phi q; d the elastic damping's diagonal there), with the joint rates
+w = C(t) q' = J(z(t)) z' and the friction's map B(t) = Phi^T M_0 M(z(t))^-1 J(z(t))^T
+interpolated through the nodes where the chain is evaluated: between the period's start and
+end a joint's rate moves by J's change times the other joints' rates, which the band's width
+of 1e-3 rad/s cannot ignore (with J frozen at the start, the prototype in
+``benchmarks/bench_friction_band.py`` refused half the periods of the motion). g is the rest,
+from the chain's evaluations, interpolated as in ETD3RK (Cox and Matthews 2002): nodes 0, h/2,
+h, the stages' solves as the exponential step's propagations.
+
+The fast system is solved on fixed substeps: each mode's 2 x 2 exponential and phi-functions
+exactly (:func:`mode_matrices`), the friction linear in time over a substep and implicit at its
+end (a six-joint Newton iteration), which is order 2 and A-stable for the stiff band. The last
+solve runs on :data:`SUBSTEPS` and on half as many substeps; their difference estimates its
+error (Richardson), and their extrapolation is the result. The error estimate is that plus the
+ETD3RK's own (its last term, in the modes' linear part). Measured on the testbed's refused
+periods against the plant at tolerances 1e-4 tighter: hundreds of times more accurate than the
+W-method at the start and in the final hold, as accurate during the motion, and its estimate
+refuses the periods it cannot take (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .chain import arm_and_index
+from .exponential import error_norm
+from .jit import compiled_only
+from .kernel import OK, acceleration
+from .linalg import cholesky, cholesky_solve
+
+SUBSTEPS = 16  # of the last solve over the period (and SUBSTEPS / 2 for its error estimate)
+STAGE_SUBSTEPS = 4  # per period, of the stages' solves (their errors reach the result only through g)
+NEWTON_ITERATIONS = 25
+# mode matrices per level: E (2 x 2), then delta phi_1, delta^2 phi_2, delta^3 phi_3 times e_2 (q and q')
+E00, E01, E10, E11, P1Q, P1V, P2Q, P2V, P3Q, P3V, MODE_ENTRIES = range(11)
+LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, LEVELS = range(5)
+TAYLOR_TOLERANCE = 1e-17
+
+
+@compiled_only
+def modal_basis(mass, lower, stiffness, damping, phi, lam, modal_damping):
+    """The modes of (M, K): Phi with Phi^T M Phi = I and Phi^T K Phi = diag(lam) (``lower`` = chol
+    M), and d_i = phi_i^T D phi_i. Returns False where the eigenproblem fails."""
+    n = mass.shape[0]
+    x = np.empty((n, n))
+    column = np.empty(n)
+    for c in range(n):  # x = L^-1 K
+        for r in range(n):
+            s = stiffness[r, c]
+            for k in range(r):
+                s -= lower[r, k] * column[k]
+            column[r] = s / lower[r, r]
+        x[:, c] = column
+    kt = np.empty((n, n))
+    for c in range(n):  # kt = L^-1 x^T = L^-1 K L^-T
+        for r in range(n):
+            s = x[c, r]
+            for k in range(r):
+                s -= lower[r, k] * column[k]
+            column[r] = s / lower[r, r]
+        kt[:, c] = column
+    for r in range(n):
+        for c in range(r):
+            mean = 0.5 * (kt[r, c] + kt[c, r])
+            kt[r, c] = mean
+            kt[c, r] = mean
+    values, vectors = np.linalg.eigh(kt)
+    for c in range(n):  # phi = L^-T u
+        for r in range(n - 1, -1, -1):
+            s = vectors[r, c]
+            for k in range(r + 1, n):
+                s -= lower[k, r] * phi[k, c]
+            phi[r, c] = s / lower[r, r]
+        lam[c] = max(values[c], 0.0)
+        acc = 0.0
+        for r in range(n):
+            row = 0.0
+            for k in range(n):
+                row += damping[r, k] * phi[k, c]
+            acc += phi[r, c] * row
+        modal_damping[c] = acc
+        if not math.isfinite(lam[c] + acc):
+            return False
+    return True
+
+
+@compiled_only
+def mode_matrices(stiffness, damping, delta, out):
+    """For q'' + d q' + k q = u(s), u = u_0 + u_1 s + u_2 s^2 / 2: e^{delta S} and delta^j phi_j(delta S)
+    e_2 (j = 1..3), S = [[0, 1], [-k, -d]], into ``out`` (:data:`MODE_ENTRIES`), so that over delta
+    (q, q') -> E (q, q') + P1 u_0 + P2 u_1 + P3 u_2. phi_3's Taylor series in the balanced
+    coordinates (sqrt(k) q, q'), where both off-diagonal entries are the mode's frequency; the
+    others from phi_j = X phi_{j+1} + I / j!."""
+    scale = math.sqrt(stiffness) if stiffness > 1.0 else 1.0
+    x00 = 0.0
+    x01 = delta * scale
+    x10 = -delta * stiffness / scale
+    x11 = -delta * damping
+    norm = max(abs(x01), abs(x10) + abs(x11))
+    degree = 0
+    c = 1.0 / 6.0  # 1 / (degree + 3)!
+    term = norm / 24.0  # the first neglected term's bound, norm^(degree + 1) / (degree + 4)!
+    while term >= TAYLOR_TOLERANCE and degree < 60:
+        degree += 1
+        c /= degree + 3.0
+        term *= norm / (degree + 4.0)
+    a00, a01, a10, a11 = c, 0.0, 0.0, c
+    for j in range(degree - 1, -1, -1):
+        c *= j + 4.0  # 1 / (j + 3)!
+        b00 = x00 * a00 + x01 * a10 + c
+        b01 = x00 * a01 + x01 * a11
+        b10 = x10 * a00 + x11 * a10
+        b11 = x10 * a01 + x11 * a11 + c
+        a00, a01, a10, a11 = b00, b01, b10, b11
+    p3q, p3v = a01, a11  # phi_3 e_2
+    p2q = x00 * a01 + x01 * a11
+    p2v = x10 * a01 + x11 * a11 + 0.5
+    p1q = x00 * p2q + x01 * p2v
+    p1v = x10 * p2q + x11 * p2v + 1.0
+    # phi_1 in full for e^X = X phi_1 + I: phi_1 = X phi_2 + I, phi_2 = X phi_3 + I / 2
+    f200 = x00 * a00 + x01 * a10 + 0.5
+    f210 = x10 * a00 + x11 * a10
+    f100 = x00 * f200 + x01 * f210 + 1.0
+    f110 = x10 * f200 + x11 * f210
+    e00 = x00 * f100 + x01 * f110 + 1.0
+    e10 = x10 * f100 + x11 * f110
+    e01 = x00 * p1q + x01 * p1v
+    e11 = x10 * p1q + x11 * p1v + 1.0
+    # back from the balanced coordinates: q = (scaled q) / scale
+    out[E00] = e00
+    out[E01] = e01 / scale
+    out[E10] = e10 * scale
+    out[E11] = e11
+    out[P1Q] = delta * p1q / scale
+    out[P1V] = delta * p1v
+    out[P2Q] = delta * delta * p2q / scale
+    out[P2V] = delta * delta * p2v
+    out[P3Q] = delta ** 3 * p3q / scale
+    out[P3V] = delta ** 3 * p3v
+
+
+@compiled_only
+def _lagrange(times, count, t, weights):
+    for i in range(count):
+        w = 1.0
+        for j in range(count):
+            if j != i:
+                w *= (t - times[j]) / (times[i] - times[j])
+        weights[i] = w
+
+
+@compiled_only
+def _maps_at(times, count, node_c, node_b, t, weights, c_out, b_out):
+    """C(t) and B(t) through the nodes (Lagrange: constant, linear or quadratic)."""
+    _lagrange(times, count, t, weights)
+    n = c_out.shape[1]
+    for j in range(6):
+        for k in range(n):
+            acc_c = 0.0
+            acc_b = 0.0
+            for i in range(count):
+                acc_c += weights[i] * node_c[i, j, k]
+                acc_b += weights[i] * node_b[i, k, j]
+            c_out[j, k] = acc_c
+            b_out[k, j] = acc_b
+
+
+@compiled_only
+def friction_law(chain):
+    """The six joints' friction parameters (joints 1..6): rows Coulomb, viscous, smoothing rate;
+    read once, since the chain's arms are a tuple that a joint's index reaches only by copying."""
+    law = np.empty((3, 6))
+    for joint in range(6):
+        arm, index = arm_and_index(joint)
+        friction = chain.arms[arm].friction
+        law[0, joint] = friction.coulomb[index]
+        law[1, joint] = friction.viscous[index]
+        law[2, joint] = friction.velocity
+    return law
+
+
+@compiled_only
+def joint_friction(law, w, torque, slope):
+    """The six joints' friction torques and slopes at joint rates ``w`` (joints 1..6):
+    :func:`plant.arm_terms.friction_torque`'s law."""
+    for joint in range(6):
+        c = law[0, joint]
+        b = law[1, joint]
+        if c == 0.0:
+            torque[joint] = -b * w[joint]
+            slope[joint] = -b
+        else:
+            t = math.tanh(w[joint] / law[2, joint])
+            torque[joint] = -(c * t + b * w[joint])
+            slope[joint] = -(c * (1.0 - t * t) / law[2, joint] + b)
+
+
+@compiled_only
+def fast_rate(law, lam, modal_damping, c_map, b_map, q, qd, out, w, torque, slope):
+    """The fast system's q'' at (q, q') with the maps C, B: -lam q - d q' + B tau_f(C q')."""
+    n = q.shape[0]
+    for j in range(6):
+        acc = 0.0
+        for k in range(n):
+            acc += c_map[j, k] * qd[k]
+        w[j] = acc
+    joint_friction(law, w, torque, slope)
+    for k in range(n):
+        acc = -lam[k] * q[k] - modal_damping[k] * qd[k]
+        for j in range(6):
+            acc += b_map[k, j] * torque[j]
+        out[k] = acc
+
+
+@compiled_only
+def _solve_small(a, b, x):
+    """x = a^-1 b (Gaussian elimination with partial pivoting, ``a`` overwritten); False if singular."""
+    n = b.shape[0]
+    for r in range(n):
+        x[r] = b[r]
+    for k in range(n):
+        p = k
+        for r in range(k + 1, n):
+            if abs(a[r, k]) > abs(a[p, k]):
+                p = r
+        if a[p, k] == 0.0:
+            return False
+        if p != k:
+            for c in range(n):
+                a[k, c], a[p, c] = a[p, c], a[k, c]
+            x[k], x[p] = x[p], x[k]
+        for r in range(k + 1, n):
+            f = a[r, k] / a[k, k]
+            if f != 0.0:
+                for c in range(k, n):
+                    a[r, c] -= f * a[k, c]
+                x[r] -= f * x[k]
+    for r in range(n - 1, -1, -1):
+        s = x[r]
+        for c in range(r + 1, n):
+            s -= a[r, c] * x[c]
+        x[r] = s / a[r, r]
+    return True
+
+
+@compiled_only
+def _residual(w, known, s6, torque, out):
+    """out = w - known - S6 tau (the substep's implicit equation); returns its squared norm."""
+    size = 0.0
+    for j in range(6):
+        acc = w[j] - known[j]
+        for i in range(6):
+            acc -= s6[j, i] * torque[i]
+        out[j] = acc
+        size += acc * acc
+    return size
+
+
+@compiled_only
+def fast_solve(law, modes, substeps, duration, period, forcing, times, count, node_c, node_b, q, qd,
+               newton_tolerance, counts):
+    """The fast system from (q, q') over ``duration`` on ``substeps`` substeps (``modes``: their
+    :func:`mode_matrices`, ndof x :data:`MODE_ENTRIES`), forced by the polynomial forcing[0] +
+    forcing[1] s + forcing[2] s^2, s = t / ``period``; in place. Over each substep the friction
+    forcing B tau_f is linear in time, its end value implicit (Newton on the six joint rates).
+    Returns False where the iteration fails; counts[1] counts the substeps."""
+    n = q.shape[0]
+    delta = duration / substeps
+    weights = np.empty(3)
+    c_map = np.empty((6, n))
+    b_map = np.empty((n, 6))
+    scaled_p2 = np.empty(n)
+    base_q = np.empty(n)
+    base_v = np.empty(n)
+    f_now = np.empty(n)
+    known = np.empty(6)
+    w = np.empty(6)
+    torque = np.empty(6)
+    slope = np.empty(6)
+    residual = np.empty(6)
+    trial = np.empty(6)
+    step = np.empty(6)
+    s6 = np.empty((6, 6))
+    jm = np.empty((6, 6))
+    for k in range(n):
+        scaled_p2[k] = modes[k, P2V] / delta
+    _maps_at(times, count, node_c, node_b, 0.0, weights, c_map, b_map)
+    for j in range(6):
+        acc = 0.0
+        for k in range(n):
+            acc += c_map[j, k] * qd[k]
+        w[j] = acc
+    joint_friction(law, w, torque, slope)
+    for k in range(n):
+        acc = 0.0
+        for j in range(6):
+            acc += b_map[k, j] * torque[j]
+        f_now[k] = acc
+    t = 0.0
+    for _ in range(substeps):
+        # the forcing's Taylor coefficients at the substep's start
+        s = t / period
+        for k in range(n):
+            u0 = forcing[0, k] + s * (forcing[1, k] + s * forcing[2, k]) + f_now[k]
+            u1 = (forcing[1, k] + 2.0 * s * forcing[2, k]) / period - f_now[k] / delta
+            u2 = 2.0 * forcing[2, k] / (period * period)
+            m = modes[k]
+            base_q[k] = m[E00] * q[k] + m[E01] * qd[k] + m[P1Q] * u0 + m[P2Q] * u1 + m[P3Q] * u2
+            base_v[k] = m[E10] * q[k] + m[E11] * qd[k] + m[P1V] * u0 + m[P2V] * u1 + m[P3V] * u2
+        t_end = t + delta
+        _maps_at(times, count, node_c, node_b, t_end, weights, c_map, b_map)
+        for j in range(6):
+            acc = 0.0
+            for k in range(n):
+                acc += c_map[j, k] * base_v[k]
+            known[j] = acc
+            for i in range(6):
+                acc = 0.0
+                for k in range(n):
+                    acc += c_map[j, k] * scaled_p2[k] * b_map[k, i]
+                s6[j, i] = acc
+        # w = known + S6 tau_f(w): Newton from the rates the friction's old value gives (``torque``
+        # holds it), backtracking
+        for j in range(6):
+            acc = known[j]
+            for i in range(6):
+                acc += s6[j, i] * torque[i]
+            w[j] = acc
+        joint_friction(law, w, torque, slope)
+        size = _residual(w, known, s6, torque, residual)
+        converged = False
+        for _ in range(NEWTON_ITERATIONS):
+            if counts.shape[0] > 2:
+                counts[2] += 1
+            for j in range(6):
+                for i in range(6):
+                    jm[j, i] = (1.0 if i == j else 0.0) - s6[j, i] * slope[i]
+                residual[j] = -residual[j]
+            if not _solve_small(jm, residual, step):
+                return False
+            largest = 0.0
+            for j in range(6):
+                largest = max(largest, abs(step[j]))
+            fraction = 1.0
+            for _ in range(8):
+                for j in range(6):
+                    trial[j] = w[j] + fraction * step[j]
+                joint_friction(law, trial, torque, slope)
+                trial_size = _residual(trial, known, s6, torque, residual)
+                if counts.shape[0] > 3:
+                    counts[3] += 1
+                if trial_size <= size or fraction < 0.01:
+                    break
+                fraction *= 0.5
+            for j in range(6):
+                w[j] = trial[j]
+            size = trial_size
+            if largest <= newton_tolerance:
+                converged = True
+                break
+        if not converged:
+            return False
+        for k in range(n):
+            acc = 0.0
+            for j in range(6):
+                acc += b_map[k, j] * torque[j]
+            f_now[k] = acc
+            q[k] = base_q[k] + modes[k, P2Q] * acc / delta
+            qd[k] = base_v[k] + modes[k, P2V] * acc / delta
+        t = t_end
+        counts[1] += 1
+    return True
+
+
+@compiled_only
+def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out):
+    """C = J Phi and B = Phi^T M_0 M^-1 J^T at the evaluation in ``ws`` (``lower``: chol M there)."""
+    n = phi.shape[0]
+    column = np.empty(n)
+    solved = np.empty((n, 6))
+    for j in range(6):
+        for k in range(n):
+            acc = 0.0
+            for r in range(n):
+                acc += ws.jacobian[j, r] * phi[r, k]
+            c_out[j, k] = acc
+        cholesky_solve(lower, ws.jacobian[j], column)
+        solved[:, j] = column
+    for k in range(n):
+        for j in range(6):
+            acc = 0.0
+            for r in range(n):
+                acc += phi_t_mass[k, r] * solved[r, j]
+            b_out[k, j] = acc
+
+
+@compiled_only
+def _to_modes(phi_t_mass, x, out):
+    n = x.shape[0]
+    for k in range(n):
+        acc = 0.0
+        for r in range(n):
+            acc += phi_t_mass[k, r] * x[r]
+        out[k] = acc
+
+
+@compiled_only
+def _from_modes(phi, x, out):
+    n = x.shape[0]
+    for r in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += phi[r, k] * x[k]
+        out[r] = acc
+
+
+@compiled_only
+def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elastic_damping, tau, h, rtol,
+                    atol_position, atol_velocity, ws, counts):
+    """One period ``h`` from (z0, z0', z0'' = a0) by the module's method; M_0 = ``mass0`` and J_0 =
+    ``jacobian0`` at the start. Returns (accepted, z1, z1', z1'', error estimate); accepted, ``ws``
+    holds the evaluation at (z1, z1') in ``chart`` (the caller follows the chart). ``counts``
+    (int64, 2) counts the chain's evaluations and the fast system's substeps."""
+    n = z0.shape[0]
+    z1 = np.empty(n)
+    v1 = np.empty(n)
+    a1 = np.empty(n)
+    lower0 = np.empty((n, n))
+    phi = np.empty((n, n))
+    lam = np.empty(n)
+    modal_damping = np.empty(n)
+    if not cholesky(mass0, lower0):
+        return False, z1, v1, a1, math.inf
+    if not modal_basis(mass0, lower0, stiffness, elastic_damping, phi, lam, modal_damping):
+        return False, z1, v1, a1, math.inf
+    phi_t_mass = np.empty((n, n))
+    for k in range(n):
+        for r in range(n):
+            acc = 0.0
+            for c in range(n):
+                acc += phi[c, k] * mass0[c, r]
+            phi_t_mass[k, r] = acc
+    modes = np.empty((LEVELS, n, MODE_ENTRIES))
+    for k in range(n):
+        mode_matrices(lam[k], modal_damping[k], h / SUBSTEPS, modes[LEVEL_FINE, k])
+        mode_matrices(lam[k], modal_damping[k], 2.0 * h / SUBSTEPS, modes[LEVEL_HALF, k])
+        mode_matrices(lam[k], modal_damping[k], h / STAGE_SUBSTEPS, modes[LEVEL_STAGE, k])
+        mode_matrices(lam[k], modal_damping[k], h, modes[LEVEL_PERIOD, k])
+    times = np.array([0.0, 0.5 * h, h])
+    node_c = np.empty((3, 6, n))
+    node_b = np.empty((3, n, 6))
+    for j in range(6):
+        for k in range(n):
+            acc = 0.0
+            for r in range(n):
+                acc += jacobian0[j, r] * phi[r, k]
+            node_c[0, j, k] = acc
+            node_b[0, k, j] = acc  # Phi^T M_0 M_0^-1 J_0^T = (J_0 Phi)^T
+    q_start = np.empty(n)
+    qd_start = np.empty(n)
+    _to_modes(phi_t_mass, z0, q_start)
+    _to_modes(phi_t_mass, v0, qd_start)
+    w = np.empty(6)
+    torque = np.empty(6)
+    slope = np.empty(6)
+    rate = np.empty(n)
+    accel = np.empty(n)
+    g = np.empty((3, n))  # g at the nodes, in the modes
+    forcing = np.zeros((3, n))
+    q = np.empty(n)
+    qd = np.empty(n)
+    zs = np.empty(n)
+    vs = np.empty(n)
+    a_s = np.empty(n)
+    newton_tolerance = 1e-3 * atol_velocity
+    law = friction_law(chain)
+    fast_rate(law, lam, modal_damping, node_c[0], node_b[0], q_start, qd_start, rate, w, torque, slope)
+    _to_modes(phi_t_mass, a0, accel)
+    for k in range(n):
+        g[0, k] = accel[k] - rate[k]
+    # the stages: U_2 over h/2 with g_0, U_3 over h with 2 g_2 - g_0 (the maps through the nodes so far)
+    for stage in range(1, 3):
+        for k in range(n):
+            forcing[0, k] = g[0, k] if stage == 1 else 2.0 * g[1, k] - g[0, k]
+        q[:] = q_start
+        qd[:] = qd_start
+        duration = times[stage]
+        if not fast_solve(law, modes[LEVEL_STAGE], STAGE_SUBSTEPS * stage // 2, duration, h, forcing, times,
+                          stage, node_c, node_b, q, qd, newton_tolerance, counts):
+            return False, z1, v1, a1, math.inf
+        _from_modes(phi, q, zs)
+        _from_modes(phi, qd, vs)
+        status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
+        counts[0] += 1
+        if status != OK:
+            return False, z1, v1, a1, math.inf
+        _node_maps(ws, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage])
+        fast_rate(law, lam, modal_damping, node_c[stage], node_b[stage], q, qd, rate, w, torque, slope)
+        _to_modes(phi_t_mass, a_s, accel)
+        for k in range(n):
+            g[stage, k] = accel[k] - rate[k]
+    # the result: g through its three values, on SUBSTEPS and on half as many (Richardson)
+    for k in range(n):
+        forcing[0, k] = g[0, k]
+        forcing[1, k] = 4.0 * g[1, k] - 3.0 * g[0, k] - g[2, k]
+        forcing[2, k] = 2.0 * (g[0, k] - 2.0 * g[1, k] + g[2, k])
+    q_fine = q_start.copy()
+    qd_fine = qd_start.copy()
+    if not fast_solve(law, modes[LEVEL_FINE], SUBSTEPS, h, h, forcing, times, 3, node_c, node_b, q_fine,
+                      qd_fine, newton_tolerance, counts):
+        return False, z1, v1, a1, math.inf
+    q[:] = q_start
+    qd[:] = qd_start
+    if not fast_solve(law, modes[LEVEL_HALF], SUBSTEPS // 2, h, h, forcing, times, 3, node_c, node_b, q, qd,
+                      newton_tolerance, counts):
+        return False, z1, v1, a1, math.inf
+    eq = np.empty(n)
+    ev = np.empty(n)
+    for k in range(n):
+        dq = (q_fine[k] - q[k]) / 3.0
+        dqd = (qd_fine[k] - qd[k]) / 3.0
+        q_fine[k] += dq
+        qd_fine[k] += dqd
+        # ETD3RK's last term, h (4 phi_3 - phi_2)(g_0 - 2 g_2 + g_3), in the modes' linear part
+        m = modes[LEVEL_PERIOD, k]
+        wk = g[0, k] - 2.0 * g[1, k] + g[2, k]
+        eq[k] = (4.0 * m[P3Q] / (h * h) - m[P2Q] / h) * wk
+        ev[k] = (4.0 * m[P3V] / (h * h) - m[P2V] / h) * wk
+        q[k] = dq
+        qd[k] = dqd
+    _from_modes(phi, q_fine, z1)
+    _from_modes(phi, qd_fine, v1)
+    ez = np.empty(n)
+    evz = np.empty(n)
+    _from_modes(phi, q, ez)
+    _from_modes(phi, qd, evz)
+    err = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+    _from_modes(phi, eq, ez)
+    _from_modes(phi, ev, evz)
+    err += error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+    if not err <= 1.0:  # NaN too
+        return False, z1, v1, a1, err
+    status = acceleration(chain, chart[0], chart[1], chart[2], z1, v1, tau, ws, a1)
+    counts[0] += 1
+    return status == OK, z1, v1, a1, err
