@@ -35,10 +35,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from .chain import arm_and_index
 from .exponential import error_norm
 from .jit import compiled_only
+from .kinematics import take, take_matrix
 from .kernel import OK, acceleration
 from .linalg import cholesky, cholesky_solve
 
@@ -49,15 +51,15 @@ NEWTON_ITERATIONS = 25
 E00, E01, E10, E11, P1Q, P1V, P2Q, P2V, P3Q, P3V, MODE_ENTRIES = range(11)
 LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, LEVELS = range(5)
 TAYLOR_TOLERANCE = 1e-17
+SATURATED = 20.0  # tanh(x) rounds to 1 from here on: the law's value without computing it
 
 
 @compiled_only
-def modal_basis(mass, lower, stiffness, damping, phi, lam, modal_damping):
+def modal_basis(mass, lower, stiffness, damping, phi, lam, modal_damping, x, kt, column):
     """The modes of (M, K): Phi with Phi^T M Phi = I and Phi^T K Phi = diag(lam) (``lower`` = chol
-    M), and d_i = phi_i^T D phi_i. Returns False where the eigenproblem fails."""
+    M), and d_i = phi_i^T D phi_i (``x``, ``kt``: n x n scratch, ``column``: n). Returns False where
+    the eigenproblem fails."""
     n = mass.shape[0]
-    x = np.empty((n, n))
-    column = np.empty(n)
     for c in range(n):  # x = L^-1 K
         for r in range(n):
             s = stiffness[r, c]
@@ -65,7 +67,6 @@ def modal_basis(mass, lower, stiffness, damping, phi, lam, modal_damping):
                 s -= lower[r, k] * column[k]
             column[r] = s / lower[r, r]
         x[:, c] = column
-    kt = np.empty((n, n))
     for c in range(n):  # kt = L^-1 x^T = L^-1 K L^-T
         for r in range(n):
             s = x[c, r]
@@ -180,17 +181,16 @@ def _maps_at(times, count, node_c, node_b, t, weights, c_out, b_out):
 
 
 @compiled_only
-def friction_law(chain):
-    """The six joints' friction parameters (joints 1..6): rows Coulomb, viscous, smoothing rate;
-    read once, since the chain's arms are a tuple that a joint's index reaches only by copying."""
-    law = np.empty((3, 6))
+def friction_law(chain, law):
+    """The six joints' friction parameters (joints 1..6) into ``law`` (3 x 6): rows Coulomb,
+    viscous, smoothing rate; read once, since the chain's arms are a tuple that a joint's index
+    reaches only by copying."""
     for joint in range(6):
         arm, index = arm_and_index(joint)
         friction = chain.arms[arm].friction
         law[0, joint] = friction.coulomb[index]
         law[1, joint] = friction.viscous[index]
         law[2, joint] = friction.velocity
-    return law
 
 
 @compiled_only
@@ -204,9 +204,17 @@ def joint_friction(law, w, torque, slope):
             torque[joint] = -b * w[joint]
             slope[joint] = -b
         else:
-            t = math.tanh(w[joint] / law[2, joint])
-            torque[joint] = -(c * t + b * w[joint])
-            slope[joint] = -(c * (1.0 - t * t) / law[2, joint] + b)
+            x = w[joint] / law[2, joint]
+            if x >= SATURATED:
+                torque[joint] = -(c + b * w[joint])
+                slope[joint] = -b
+            elif x <= -SATURATED:
+                torque[joint] = c - b * w[joint]
+                slope[joint] = -b
+            else:
+                t = math.tanh(x)
+                torque[joint] = -(c * t + b * w[joint])
+                slope[joint] = -(c * (1.0 - t * t) / law[2, joint] + b)
 
 
 @compiled_only
@@ -270,34 +278,52 @@ def _residual(w, known, s6, torque, out):
     return size
 
 
+@njit(cache=True)
+def fast_work_size(n):
+    """:func:`fast_solve`'s work buffer (float64 entries) for n coordinates."""
+    return 123 + 16 * n
+
+
+@njit(cache=True)
+def work_size(n):
+    """:func:`frictional_step`'s work buffer (float64 entries) for n coordinates."""
+    return 5 * n * n + (32 + LEVELS * MODE_ENTRIES + 36) * n + 3 + 36 + fast_work_size(n)
+
+
 @compiled_only
 def fast_solve(law, modes, substeps, duration, period, forcing, times, count, node_c, node_b, q, qd,
-               newton_tolerance, counts):
+               newton_tolerance, counts, work):
     """The fast system from (q, q') over ``duration`` on ``substeps`` substeps (``modes``: their
     :func:`mode_matrices`, ndof x :data:`MODE_ENTRIES`), forced by the polynomial forcing[0] +
     forcing[1] s + forcing[2] s^2, s = t / ``period``; in place. Over each substep the friction
     forcing B tau_f is linear in time, its end value implicit (Newton on the six joint rates).
-    Returns False where the iteration fails; counts[1] counts the substeps."""
+    Returns False where the iteration fails; counts[1] counts the substeps. ``work``:
+    :func:`fast_work_size` entries."""
     n = q.shape[0]
     delta = duration / substeps
-    weights = np.empty(3)
-    c_map = np.empty((6, n))
-    b_map = np.empty((n, 6))
-    scaled_p2 = np.empty(n)
-    base_q = np.empty(n)
-    base_v = np.empty(n)
-    f_now = np.empty(n)
-    known = np.empty(6)
-    w = np.empty(6)
-    torque = np.empty(6)
-    slope = np.empty(6)
-    residual = np.empty(6)
-    trial = np.empty(6)
-    step = np.empty(6)
-    s6 = np.empty((6, 6))
-    jm = np.empty((6, 6))
+    weights, o = take(work, 0, 3, True)
+    c_map, o = take_matrix(work, o, 6, n, True)
+    b_map, o = take_matrix(work, o, n, 6, True)
+    scaled_p2, o = take(work, o, n, True)
+    base_q, o = take(work, o, n, True)
+    base_v, o = take(work, o, n, True)
+    f_now, o = take(work, o, n, True)
+    known, o = take(work, o, 6, True)
+    w, o = take(work, o, 6, True)
+    torque, o = take(work, o, 6, True)
+    slope, o = take(work, o, 6, True)
+    residual, o = take(work, o, 6, True)
+    trial, o = take(work, o, 6, True)
+    step, o = take(work, o, 6, True)
+    s6, o = take_matrix(work, o, 6, 6, True)
+    jm, o = take_matrix(work, o, 6, 6, True)
+    earlier, o = take(work, o, 6, True)
     for k in range(n):
         scaled_p2[k] = modes[k, P2V] / delta
+    smoothing = 1.0
+    for j in range(6):
+        if law[0, j] != 0.0:
+            smoothing = min(smoothing, law[2, j])
     _maps_at(times, count, node_c, node_b, 0.0, weights, c_map, b_map)
     for j in range(6):
         acc = 0.0
@@ -305,6 +331,8 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
             acc += c_map[j, k] * qd[k]
         w[j] = acc
     joint_friction(law, w, torque, slope)
+    for j in range(6):
+        earlier[j] = torque[j]
     for k in range(n):
         acc = 0.0
         for j in range(6):
@@ -333,13 +361,15 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
                 for k in range(n):
                     acc += c_map[j, k] * scaled_p2[k] * b_map[k, i]
                 s6[j, i] = acc
-        # w = known + S6 tau_f(w): Newton from the rates the friction's old value gives (``torque``
-        # holds it), backtracking
+        # w = known + S6 tau_f(w): Newton from the rates the friction extrapolated from the last two
+        # substeps gives (``torque`` holds the last one's, ``earlier`` the one's before), backtracking
         for j in range(6):
             acc = known[j]
             for i in range(6):
-                acc += s6[j, i] * torque[i]
+                acc += s6[j, i] * (2.0 * torque[i] - earlier[i])
             w[j] = acc
+        for j in range(6):
+            earlier[j] = torque[j]
         joint_friction(law, w, torque, slope)
         size = _residual(w, known, s6, torque, residual)
         converged = False
@@ -361,15 +391,15 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
                     trial[j] = w[j] + fraction * step[j]
                 joint_friction(law, trial, torque, slope)
                 trial_size = _residual(trial, known, s6, torque, residual)
-                if counts.shape[0] > 3:
-                    counts[3] += 1
                 if trial_size <= size or fraction < 0.01:
                     break
                 fraction *= 0.5
             for j in range(6):
                 w[j] = trial[j]
             size = trial_size
-            if largest <= newton_tolerance:
+            # converged where the step was below the tolerance, or a full step's quadratic
+            # remainder (about step^2 / the smoothing rate) is
+            if largest <= newton_tolerance or (fraction == 1.0 and largest * largest <= newton_tolerance * smoothing):
                 converged = True
                 break
         if not converged:
@@ -387,11 +417,10 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
 
 
 @compiled_only
-def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out):
-    """C = J Phi and B = Phi^T M_0 M^-1 J^T at the evaluation in ``ws`` (``lower``: chol M there)."""
+def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out, column, solved):
+    """C = J Phi and B = Phi^T M_0 M^-1 J^T at the evaluation in ``ws`` (``lower``: chol M there;
+    ``column``: n and ``solved``: n x 6 scratch)."""
     n = phi.shape[0]
-    column = np.empty(n)
-    solved = np.empty((n, 6))
     for j in range(6):
         for k in range(n):
             acc = 0.0
@@ -430,39 +459,59 @@ def _from_modes(phi, x, out):
 
 @compiled_only
 def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elastic_damping, tau, h, rtol,
-                    atol_position, atol_velocity, ws, counts):
+                    atol_position, atol_velocity, ws, counts, work):
     """One period ``h`` from (z0, z0', z0'' = a0) by the module's method; M_0 = ``mass0`` and J_0 =
     ``jacobian0`` at the start. Returns (accepted, z1, z1', z1'', error estimate); accepted, ``ws``
     holds the evaluation at (z1, z1') in ``chart`` (the caller follows the chart). ``counts``
-    (int64, 2) counts the chain's evaluations and the fast system's substeps."""
+    (int64, 2) counts the chain's evaluations and the fast system's substeps; ``work``:
+    :func:`work_size` entries, borrowed (z1'' is a view of it, z1 and z1' are arrays of their own)."""
     n = z0.shape[0]
     z1 = np.empty(n)
     v1 = np.empty(n)
-    a1 = np.empty(n)
-    lower0 = np.empty((n, n))
-    phi = np.empty((n, n))
-    lam = np.empty(n)
-    modal_damping = np.empty(n)
+    lower0, o = take_matrix(work, 0, n, n, True)
+    phi, o = take_matrix(work, o, n, n, True)
+    phi_t_mass, o = take_matrix(work, o, n, n, True)
+    x, o = take_matrix(work, o, n, n, True)
+    kt, o = take_matrix(work, o, n, n, True)
+    lam, o = take(work, o, n, True)
+    modal_damping, o = take(work, o, n, True)
+    modes_flat, o = take(work, o, LEVELS * n * MODE_ENTRIES, True)
+    modes = modes_flat.reshape(LEVELS, n, MODE_ENTRIES)
+    nodes_flat, o = take(work, o, 36 * n, True)
+    node_c = nodes_flat[:18 * n].reshape(3, 6, n)
+    node_b = nodes_flat[18 * n:].reshape(3, n, 6)
+    g, o = take_matrix(work, o, 3, n, True)  # g at the nodes, in the modes
+    forcing, o = take_matrix(work, o, 3, n, True)
+    solved, o = take_matrix(work, o, n, 6, True)
+    vectors, o = take_matrix(work, o, 18, n, True)
+    q_start, qd_start, rate, accel, q, qd = vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5]
+    zs, vs, a_s, a1, q_fine, qd_fine = vectors[6], vectors[7], vectors[8], vectors[9], vectors[10], vectors[11]
+    eq, ev, ez, evz, column = vectors[12], vectors[13], vectors[14], vectors[15], vectors[16]
+    times, o = take(work, o, 3, True)
+    joint, o = take_matrix(work, o, 3, 6, True)
+    w, torque, slope = joint[0], joint[1], joint[2]
+    law, o = take_matrix(work, o, 3, 6, True)
+    fast_work, o = take(work, o, fast_work_size(n), True)
+    if o != work.shape[0]:
+        raise ValueError("frictional_step: the work buffer does not match work_size(n)")
     if not cholesky(mass0, lower0):
         return False, z1, v1, a1, math.inf
-    if not modal_basis(mass0, lower0, stiffness, elastic_damping, phi, lam, modal_damping):
+    if not modal_basis(mass0, lower0, stiffness, elastic_damping, phi, lam, modal_damping, x, kt, column):
         return False, z1, v1, a1, math.inf
-    phi_t_mass = np.empty((n, n))
     for k in range(n):
         for r in range(n):
             acc = 0.0
             for c in range(n):
                 acc += phi[c, k] * mass0[c, r]
             phi_t_mass[k, r] = acc
-    modes = np.empty((LEVELS, n, MODE_ENTRIES))
     for k in range(n):
         mode_matrices(lam[k], modal_damping[k], h / SUBSTEPS, modes[LEVEL_FINE, k])
         mode_matrices(lam[k], modal_damping[k], 2.0 * h / SUBSTEPS, modes[LEVEL_HALF, k])
         mode_matrices(lam[k], modal_damping[k], h / STAGE_SUBSTEPS, modes[LEVEL_STAGE, k])
         mode_matrices(lam[k], modal_damping[k], h, modes[LEVEL_PERIOD, k])
-    times = np.array([0.0, 0.5 * h, h])
-    node_c = np.empty((3, 6, n))
-    node_b = np.empty((3, n, 6))
+    times[0] = 0.0
+    times[1] = 0.5 * h
+    times[2] = h
     for j in range(6):
         for k in range(n):
             acc = 0.0
@@ -470,24 +519,11 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
                 acc += jacobian0[j, r] * phi[r, k]
             node_c[0, j, k] = acc
             node_b[0, k, j] = acc  # Phi^T M_0 M_0^-1 J_0^T = (J_0 Phi)^T
-    q_start = np.empty(n)
-    qd_start = np.empty(n)
     _to_modes(phi_t_mass, z0, q_start)
     _to_modes(phi_t_mass, v0, qd_start)
-    w = np.empty(6)
-    torque = np.empty(6)
-    slope = np.empty(6)
-    rate = np.empty(n)
-    accel = np.empty(n)
-    g = np.empty((3, n))  # g at the nodes, in the modes
-    forcing = np.zeros((3, n))
-    q = np.empty(n)
-    qd = np.empty(n)
-    zs = np.empty(n)
-    vs = np.empty(n)
-    a_s = np.empty(n)
+    forcing[:, :] = 0.0
     newton_tolerance = 1e-3 * atol_velocity
-    law = friction_law(chain)
+    friction_law(chain, law)
     fast_rate(law, lam, modal_damping, node_c[0], node_b[0], q_start, qd_start, rate, w, torque, slope)
     _to_modes(phi_t_mass, a0, accel)
     for k in range(n):
@@ -500,7 +536,7 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         qd[:] = qd_start
         duration = times[stage]
         if not fast_solve(law, modes[LEVEL_STAGE], STAGE_SUBSTEPS * stage // 2, duration, h, forcing, times,
-                          stage, node_c, node_b, q, qd, newton_tolerance, counts):
+                          stage, node_c, node_b, q, qd, newton_tolerance, counts, fast_work):
             return False, z1, v1, a1, math.inf
         _from_modes(phi, q, zs)
         _from_modes(phi, qd, vs)
@@ -508,7 +544,7 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         counts[0] += 1
         if status != OK:
             return False, z1, v1, a1, math.inf
-        _node_maps(ws, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage])
+        _node_maps(ws, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage], column, solved)
         fast_rate(law, lam, modal_damping, node_c[stage], node_b[stage], q, qd, rate, w, torque, slope)
         _to_modes(phi_t_mass, a_s, accel)
         for k in range(n):
@@ -518,18 +554,16 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         forcing[0, k] = g[0, k]
         forcing[1, k] = 4.0 * g[1, k] - 3.0 * g[0, k] - g[2, k]
         forcing[2, k] = 2.0 * (g[0, k] - 2.0 * g[1, k] + g[2, k])
-    q_fine = q_start.copy()
-    qd_fine = qd_start.copy()
+    q_fine[:] = q_start
+    qd_fine[:] = qd_start
     if not fast_solve(law, modes[LEVEL_FINE], SUBSTEPS, h, h, forcing, times, 3, node_c, node_b, q_fine,
-                      qd_fine, newton_tolerance, counts):
+                      qd_fine, newton_tolerance, counts, fast_work):
         return False, z1, v1, a1, math.inf
     q[:] = q_start
     qd[:] = qd_start
     if not fast_solve(law, modes[LEVEL_HALF], SUBSTEPS // 2, h, h, forcing, times, 3, node_c, node_b, q, qd,
-                      newton_tolerance, counts):
+                      newton_tolerance, counts, fast_work):
         return False, z1, v1, a1, math.inf
-    eq = np.empty(n)
-    ev = np.empty(n)
     for k in range(n):
         dq = (q_fine[k] - q[k]) / 3.0
         dqd = (qd_fine[k] - qd[k]) / 3.0
@@ -544,8 +578,6 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         qd[k] = dqd
     _from_modes(phi, q_fine, z1)
     _from_modes(phi, qd_fine, v1)
-    ez = np.empty(n)
-    evz = np.empty(n)
     _from_modes(phi, q, ez)
     _from_modes(phi, qd, evz)
     err = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)

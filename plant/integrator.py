@@ -413,9 +413,10 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
             linear[ex.FRICTIONAL_SKIP] -= 1.0
         elif frictional:
             counts = np.zeros(2, dtype=np.int64)
+            frictional_work = np.empty(fr.work_size(ndof))  # only where it is tried: the scratch stays small
             accepted, z_end, v_end, a_end, _ = fr.frictional_step(
                 chain, chart_now, z0, v0, a0, mass0, jacobian0, kf, df, tau, duration, rtol, atol_position,
-                atol_velocity, ws, counts)
+                atol_velocity, ws, counts, frictional_work)
             counters[RHS] += counts[0]
             counters[FAST] += counts[1]
             chart_end = chart_now
