@@ -40,16 +40,17 @@ from numba import njit
 from .chain import arm_and_index
 from .exponential import error_norm
 from .jit import compiled_only
-from .kinematics import take, take_matrix
 from .kernel import OK, acceleration
+from .kinematics import take, take_matrix
 from .linalg import cholesky, cholesky_solve
 
 SUBSTEPS = 16  # of the last solve over the period (and SUBSTEPS / 2 for its error estimate)
+MAX_SUBSTEPS = 64  # where the fast solve's estimate refuses SUBSTEPS, it doubles them up to this
 STAGE_SUBSTEPS = 4  # per period, of the stages' solves (their errors reach the result only through g)
 NEWTON_ITERATIONS = 25
 # mode matrices per level: E (2 x 2), then delta phi_1, delta^2 phi_2, delta^3 phi_3 times e_2 (q and q')
 E00, E01, E10, E11, P1Q, P1V, P2Q, P2V, P3Q, P3V, MODE_ENTRIES = range(11)
-LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, LEVELS = range(5)
+LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, LEVEL_FINER, LEVELS = range(6)
 TAYLOR_TOLERANCE = 1e-17
 SATURATED = 20.0  # tanh(x) rounds to 1 from here on: the law's value without computing it
 
@@ -374,8 +375,6 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
         size = _residual(w, known, s6, torque, residual)
         converged = False
         for _ in range(NEWTON_ITERATIONS):
-            if counts.shape[0] > 2:
-                counts[2] += 1
             for j in range(6):
                 for i in range(6):
                     jm[j, i] = (1.0 if i == j else 0.0) - s6[j, i] * slope[i]
@@ -554,6 +553,11 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         forcing[0, k] = g[0, k]
         forcing[1, k] = 4.0 * g[1, k] - 3.0 * g[0, k] - g[2, k]
         forcing[2, k] = 2.0 * (g[0, k] - 2.0 * g[1, k] + g[2, k])
+    for k in range(n):  # ETD3RK's last term, h (4 phi_3 - phi_2)(g_0 - 2 g_2 + g_3), in the modes' linear part
+        m = modes[LEVEL_PERIOD, k]
+        wk = g[0, k] - 2.0 * g[1, k] + g[2, k]
+        eq[k] = (4.0 * m[P3Q] / (h * h) - m[P2Q] / h) * wk
+        ev[k] = (4.0 * m[P3V] / (h * h) - m[P2V] / h) * wk
     q_fine[:] = q_start
     qd_fine[:] = qd_start
     if not fast_solve(law, modes[LEVEL_FINE], SUBSTEPS, h, h, forcing, times, 3, node_c, node_b, q_fine,
@@ -564,26 +568,36 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
     if not fast_solve(law, modes[LEVEL_HALF], SUBSTEPS // 2, h, h, forcing, times, 3, node_c, node_b, q, qd,
                       newton_tolerance, counts, fast_work):
         return False, z1, v1, a1, math.inf
-    for k in range(n):
-        dq = (q_fine[k] - q[k]) / 3.0
-        dqd = (qd_fine[k] - qd[k]) / 3.0
-        q_fine[k] += dq
-        qd_fine[k] += dqd
-        # ETD3RK's last term, h (4 phi_3 - phi_2)(g_0 - 2 g_2 + g_3), in the modes' linear part
-        m = modes[LEVEL_PERIOD, k]
-        wk = g[0, k] - 2.0 * g[1, k] + g[2, k]
-        eq[k] = (4.0 * m[P3Q] / (h * h) - m[P2Q] / h) * wk
-        ev[k] = (4.0 * m[P3V] / (h * h) - m[P2V] / h) * wk
-        q[k] = dq
-        qd[k] = dqd
-    _from_modes(phi, q_fine, z1)
-    _from_modes(phi, qd_fine, v1)
-    _from_modes(phi, q, ez)
-    _from_modes(phi, qd, evz)
-    err = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
-    _from_modes(phi, eq, ez)
-    _from_modes(phi, ev, evz)
-    err += error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+    substeps = SUBSTEPS
+    dq, dqd, result_q, result_qd = rate, accel, zs, vs  # free by now
+    while True:
+        for k in range(n):  # Richardson: the finer solution's error and its extrapolation
+            dq[k] = (q_fine[k] - q[k]) / 3.0
+            dqd[k] = (qd_fine[k] - qd[k]) / 3.0
+            result_q[k] = q_fine[k] + dq[k]
+            result_qd[k] = qd_fine[k] + dqd[k]
+        _from_modes(phi, result_q, z1)
+        _from_modes(phi, result_qd, v1)
+        _from_modes(phi, dq, ez)
+        _from_modes(phi, dqd, evz)
+        err_inner = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+        _from_modes(phi, eq, ez)
+        _from_modes(phi, ev, evz)
+        err_outer = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
+        err = err_inner + err_outer
+        if err <= 1.0 or not err_outer <= 1.0 or substeps >= MAX_SUBSTEPS:
+            break
+        # the fast solve's own error too large: twice the substeps, the finer solution the coarser one
+        substeps *= 2
+        for k in range(n):
+            mode_matrices(lam[k], modal_damping[k], h / substeps, modes[LEVEL_FINER, k])
+        q[:] = q_fine
+        qd[:] = qd_fine
+        q_fine[:] = q_start
+        qd_fine[:] = qd_start
+        if not fast_solve(law, modes[LEVEL_FINER], substeps, h, h, forcing, times, 3, node_c, node_b, q_fine,
+                          qd_fine, newton_tolerance, counts, fast_work):
+            return False, z1, v1, a1, math.inf
     if not err <= 1.0:  # NaN too
         return False, z1, v1, a1, err
     status = acceleration(chain, chart[0], chart[1], chart[2], z1, v1, tau, ws, a1)

@@ -1,0 +1,193 @@
+"""The integrator's frictional step (plant.frictional): its mode matrices against scipy's matrix
+exponential, its modal basis against scipy's generalized eigenproblem, its fast solve against
+scipy's Radau on the same equation written here from the module's docstring, and the plant with
+it against the Rosenbrock-W method at tight tolerances where joints stick and slip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters, frictional
+from numba import njit
+from scipy.integrate import solve_ivp
+from scipy.linalg import eigh, expm
+
+PERIOD = 0.002
+
+
+@njit(cache=False)
+def _mode_matrices(stiffness, damping, delta):
+    out = np.empty(frictional.MODE_ENTRIES)
+    frictional.mode_matrices(stiffness, damping, delta, out)
+    return out
+
+
+@njit(cache=False)
+def _modal_basis(mass, stiffness, damping):
+    n = mass.shape[0]
+    lower = np.empty((n, n))
+    frictional.cholesky(mass, lower)
+    phi = np.empty((n, n))
+    lam = np.empty(n)
+    modal_damping = np.empty(n)
+    ok = frictional.modal_basis(mass, lower, stiffness, damping, phi, lam, modal_damping, np.empty((n, n)),
+                                np.empty((n, n)), np.empty(n))
+    return ok, phi, lam, modal_damping
+
+
+@njit(cache=False)
+def _fast_solve(law, modes, substeps, duration, forcing, times, count, node_c, node_b, q, qd):
+    counts = np.zeros(2, dtype=np.int64)
+    work = np.empty(frictional.fast_work_size(q.shape[0]))
+    ok = frictional.fast_solve(law, modes, substeps, duration, duration, forcing, times, count, node_c, node_b, q,
+                               qd, 1e-13, counts, work)
+    return ok, counts[1]
+
+
+@pytest.mark.parametrize("stiffness", [0.0, 40.0, 4e3, 1.6e6])
+@pytest.mark.parametrize("damping", [0.0, 0.7, 25.0])
+@pytest.mark.parametrize("delta", [PERIOD / 16, PERIOD / 4, PERIOD])
+def test_mode_matrices_are_the_exact_propagator_of_a_mode_with_polynomial_forcing(stiffness, damping, delta):
+    """For q'' + d q' + k q = u0 + u1 s + u2 s^2 / 2 the exact flow over delta is the top rows of
+    expm of the augmented matrix [[S, e2, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, 0]] delta."""
+    m = _mode_matrices(stiffness, damping, delta)
+    augmented = np.zeros((5, 5))
+    augmented[0, 1] = 1.0
+    augmented[1, 0], augmented[1, 1], augmented[1, 2] = -stiffness, -damping, 1.0
+    augmented[2, 3] = augmented[3, 4] = 1.0
+    x = expm(delta * augmented)
+    f = frictional
+    mine = np.array([[m[f.E00], m[f.E01], m[f.P1Q], m[f.P2Q], m[f.P3Q]],
+                     [m[f.E10], m[f.E11], m[f.P1V], m[f.P2V], m[f.P3V]]])
+    scale = np.array([1.0, max(1.0, np.sqrt(stiffness))])[:, None]  # q' rows are the frequency times q's
+    np.testing.assert_allclose(mine / scale, x[:2] / scale, rtol=1e-11, atol=1e-13)
+
+
+def test_the_modal_basis_diagonalizes_mass_and_stiffness():
+    rng = np.random.default_rng(4)
+    n = 11
+    a = rng.normal(size=(n, n))
+    mass = a @ a.T + n * np.eye(n)
+    b = rng.normal(size=(n, 8))
+    stiffness = b @ np.diag(np.logspace(2, 6, 8)) @ b.T  # three rigid modes, as the chain's
+    damping = 0.01 * stiffness + 0.1 * np.eye(n)
+    ok, phi, lam, modal_damping = _modal_basis(mass, stiffness, damping)
+    assert ok
+    np.testing.assert_allclose(phi.T @ mass @ phi, np.eye(n), atol=1e-10)
+    truth = np.clip(eigh(stiffness, mass, eigvals_only=True), 0.0, None)
+    np.testing.assert_allclose(np.sort(lam), np.sort(truth), rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(phi.T @ stiffness @ phi, np.diag(lam), atol=1e-7 * lam.max())
+    np.testing.assert_allclose(modal_damping, np.diag(phi.T @ damping @ phi), rtol=1e-10, atol=1e-14 * modal_damping.max())
+
+
+def _fast_system(seed: int = 7):
+    """Eleven modes up to the chain's 200 Hz, six joints with the testbed's friction, the joint
+    rates' and the friction's maps moving quadratically in time, a quadratic forcing."""
+    rng = np.random.default_rng(seed)
+    n = 11
+    lam = np.r_[0.0, 0.0, 0.0, (2 * np.pi * np.linspace(8.0, 200.0, n - 3)) ** 2]
+    modal_damping = 0.02 * np.sqrt(lam) + 0.05
+    node_c = np.stack([rng.normal(size=(6, n)) * 0.3 for _ in range(3)])
+    node_c[1] = node_c[0] + 0.01 * node_c[1]
+    node_c[2] = node_c[0] + 0.02 * node_c[2]
+    node_b = np.ascontiguousarray(np.transpose(node_c, (0, 2, 1))) * 2.0
+    times = np.array([0.0, PERIOD / 2, PERIOD])
+    forcing = rng.normal(size=(3, n)) * np.array([[0.5], [0.3], [0.2]])
+    law = np.array([[0.1] * 6, [0.02] * 6, [1e-3] * 6])
+    q0 = rng.normal(size=n) * 1e-4
+    qd0 = rng.normal(size=n) * 2e-3  # joint rates of a few times the friction band's width
+    return lam, modal_damping, node_c, node_b, times, forcing, law, q0, qd0
+
+
+def _maps(times, node, t):
+    weights = [np.prod([(t - times[j]) / (times[i] - times[j]) for j in range(3) if j != i]) for i in range(3)]
+    return sum(w * m for w, m in zip(weights, node))
+
+
+@pytest.mark.parametrize("band", [1e-3, 1e-1])
+def test_the_fast_solve_converges_to_its_equation_at_second_order(band):
+    """q'' = -lam q - d q' + B(t) tau_f(C(t) q') + p(t/h), against DOP853 at tight tolerances: order
+    2 through the testbed's friction band (joint rates crossing its knee within the period) and,
+    where the friction is smooth on the substeps' scale (a band 100 times wider), Richardson's
+    extrapolation from 16 and 8 substeps gains two orders."""
+    lam, modal_damping, node_c, node_b, times, forcing, law, q0, qd0 = _fast_system()
+    law[2] = band
+
+    def rate(t, y):
+        n = lam.size
+        q, qd = y[:n], y[n:]
+        w = _maps(times, node_c, t) @ qd
+        torque = -(law[0] * np.tanh(w / law[2]) + law[1] * w)
+        s = t / PERIOD
+        return np.r_[qd, -lam * q - modal_damping * qd + _maps(times, node_b, t) @ torque
+                     + forcing[0] + s * forcing[1] + s * s * forcing[2]]
+
+    exact = solve_ivp(rate, (0.0, PERIOD), np.r_[q0, qd0], method="DOP853", rtol=1e-13, atol=1e-16).y[:, -1]
+    results = {}
+    for substeps in (8, 16, 32):
+        modes = np.stack([_mode_matrices(k, d, PERIOD / substeps) for k, d in zip(lam, modal_damping)])
+        q, qd = q0.copy(), qd0.copy()
+        ok, taken = _fast_solve(law, modes, substeps, PERIOD, forcing, times, 3, node_c, node_b, q, qd)
+        assert ok and taken == substeps
+        results[substeps] = np.r_[q, qd]
+    errors = {k: np.max(np.abs(v - exact)) for k, v in results.items()}
+    assert 3.0 < errors[8] / errors[16] < 5.0 and 3.0 < errors[16] / errors[32] < 5.0
+    if band > 1e-2:
+        richardson = results[16] + (results[16] - results[8]) / 3.0
+        assert np.max(np.abs(richardson - exact)) < 0.01 * errors[16]
+
+
+def _stick_slip_torques(periods: int, seed: int = 11) -> np.ndarray:
+    """Torque chatter of the sensed loop's size (0.2 N m RMS per period) about small means, at
+    joints whose Coulomb friction is 0.1 N m: they stick and slip every few periods."""
+    rng = np.random.default_rng(seed)
+    mean = np.array([0.05, -0.04, 0.03, -0.03, 0.04, -0.05])
+    return mean + 0.2 * rng.normal(size=(periods, 6))
+
+
+def test_where_joints_stick_and_slip_the_frictional_step_takes_the_periods_as_accurately_as_the_w_method():
+    torques = _stick_slip_torques(300)
+
+    def run(**changes):
+        plant = Plant(default_parameters(**changes), ActuatorModel.testbed())
+        outputs = []
+        for tau in torques:
+            plant.step(PERIOD, tau)
+            outputs.append(plant.outputs())
+        return plant, outputs
+
+    reference = run(rtol=1e-11, atol_position=1e-13, atol_velocity=1e-11, exponential_step=False)[1]
+    plant, fast = run()
+    _, rosenbrock = run(exponential_step=False)
+    counters = plant.counters
+    assert counters["frictional_steps"] > 0.3 * len(torques)
+    assert counters["rhs_evaluations"] < 5.0 * len(torques)
+    for name in ("theta", "omega", "payload_pose", "strain"):
+        error = max(np.max(np.abs(getattr(f, name) - getattr(r, name))) for f, r in zip(fast, reference))
+        error_rosenbrock = max(np.max(np.abs(getattr(f, name) - getattr(r, name)))
+                               for f, r in zip(rosenbrock, reference))
+        assert error <= 2.0 * error_rosenbrock, name
+
+
+def test_a_restored_state_repeats_bit_for_bit_through_frictional_steps():
+    torques = _stick_slip_torques(120, seed=3)
+    plant = Plant(default_parameters(), ActuatorModel.testbed())
+    for tau in torques[:60]:
+        plant.step(PERIOD, tau)
+    saved = plant.get_state()
+
+    def continued(p):
+        for tau in torques[60:]:
+            p.step(PERIOD, tau)
+        return p.outputs(), p.counters
+
+    first, counters = continued(plant)
+    plant.set_state(saved)
+    again, _ = continued(plant)
+    other = Plant(default_parameters(), ActuatorModel.testbed())
+    other.set_state(PlantState.from_array(saved.to_array(), other.dof))
+    elsewhere, _ = continued(other)
+    for out in (again, elsewhere):
+        for name in ("theta", "omega", "strain", "payload_pose", "payload_rate"):
+            np.testing.assert_array_equal(getattr(out, name), getattr(first, name))
+    assert counters["frictional_steps"] > 0
