@@ -207,7 +207,8 @@ def main() -> None:
                   f"us per step {old / len(profile) * 1e6:.1f} -> {new / len(profile) * 1e6:.1f}")
         steps = len(profile)
         for label, key in (("rhs / step", "rhs_evaluations"), ("internal steps / step", "steps"),
-                           ("exponential / step", "exponential_steps"), ("rejected / step", "rejected_steps")):
+                           ("exponential / step", "exponential_steps"), ("frictional / step", "frictional_steps"),
+                           ("fast substeps / step", "fast_steps"), ("rejected / step", "rejected_steps")):
             old, new = (result[name][0].counters.get(key, 0) / steps for name in packages)
             print(f"  {label:22s}{old:10.2f}   {new:10.2f}")
         print(f"  chart changes         {'-':>10s}   {result['new'][0].counters['chart_changes']:10d}")

@@ -50,9 +50,9 @@ from .linalg import cholesky, cholesky_solve
 
 # the linear part's serialized state: a valid flag, exponential steps since it was built, calls
 # to leave to the W-method, the next back-off, the friction's stuck joints (a bit mask), the
-# frictional step's (plant.frictional) calls to leave and its next back-off; then M_0 and D_0
-# (dof x dof each)
-VALID, AGE, SKIP, BACKOFF, STUCK, FRICTIONAL_SKIP, FRICTIONAL_BACKOFF, LINEAR_HEADER = range(8)
+# frictional step's (plant.frictional) calls to leave, its next back-off and whether it took the
+# last interval; then M_0 and D_0 (dof x dof each)
+VALID, AGE, SKIP, BACKOFF, STUCK, FRICTIONAL_SKIP, FRICTIONAL_BACKOFF, FRICTIONAL_LAST, LINEAR_HEADER = range(9)
 REFRESH_AFTER = 25  # exponential steps with one A (50 ms at the control period)
 BACKOFF_LIMIT = 64  # calls
 # a joint counts as stuck where its friction's slope exceeds this fraction of the slope at rest

@@ -400,9 +400,13 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
         return z, v, chart, status, h_start
     chart_start = chart_now
     if linear.shape[0] > 0:
+        # after a frictional step, with a joint still in its band, the exponential step would be
+        # refused (and its linear part rebuilt for that): the frictional step is tried first
+        stay = frictional and linear[ex.FRICTIONAL_LAST] == 1.0 and stuck_joints(chain, omega0) != 0.0
+        linear[ex.FRICTIONAL_LAST] = 0.0
         if linear[ex.SKIP] > 0.0:
             linear[ex.SKIP] -= 1.0
-        else:
+        elif not stay:
             accepted, z_end, v_end, _, chart_end = exponential_step(
                 chain, chart_now, z0, v0, a0, mass0, damping0, omega0, kf, tau, duration, rtol, atol_position,
                 atol_velocity, linear, cache, ws, counters, stages)
@@ -429,6 +433,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                 counters[ACCEPTED] += 1
                 counters[FRICTIONAL] += 1
                 linear[ex.FRICTIONAL_BACKOFF] = 1.0
+                linear[ex.FRICTIONAL_LAST] = 1.0
                 if chart_end != chart_start:
                     linear[ex.VALID] = 0.0
                 remember(chain, ws, z_end, v_end, memo)
