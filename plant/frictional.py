@@ -46,7 +46,7 @@ from .linalg import cholesky, cholesky_solve
 
 SUBSTEPS = 16  # of the last solve over the period (and SUBSTEPS / 2 for its error estimate)
 MAX_SUBSTEPS = 64  # where the fast solve's estimate refuses SUBSTEPS, it doubles them up to this
-STAGE_SUBSTEPS = 4  # per period, of the stages' solves (their errors reach the result only through g)
+STAGE_SUBSTEPS = 2  # per period, of the stages' solves (their errors reach the result only through g)
 NEWTON_ITERATIONS = 25
 # mode matrices per level: E (2 x 2), then delta phi_1, delta^2 phi_2, delta^3 phi_3 times e_2 (q and q')
 E00, E01, E10, E11, P1Q, P1V, P2Q, P2V, P3Q, P3V, MODE_ENTRIES = range(11)
