@@ -44,8 +44,8 @@ def scaled(y, reference, n, parameters) -> float:
 
 def one_period(plant: Plant, state, tau) -> tuple[np.ndarray, dict[str, int]]:
     """One period from ``state`` (without its exponential linear part where ``plant`` has none)."""
-    before = plant.counters
     plant.set_state(state if plant.parameters.exponential_step else replace(state, linear=np.zeros(0)))
+    before = plant.counters
     plant.step(DT, tau)
     after = plant.counters
     now = plant.get_state()

@@ -233,12 +233,24 @@ def stop_torque(stops, k, angle, rate):
 @njit(cache=True)
 def friction_torque(friction, k, rate):
     """Joint k's friction torque (arm order) at relative rate ``rate`` and its slope d/d rate."""
-    c = friction.coulomb[k]
-    b = friction.viscous[k]
-    if c == 0.0:
-        return -b * rate, -b
-    t = math.tanh(rate / friction.velocity)
-    return -(c * t + b * rate), -(c * (1.0 - t * t) / friction.velocity + b)
+    return smoothed_friction(friction.coulomb[k], friction.viscous[k], friction.velocity, rate)
+
+
+SATURATED = 20.0  # tanh(x) rounds to +-1 from here on: the law's value without computing it, the same bits
+
+
+@compiled_only
+def smoothed_friction(coulomb, viscous, velocity, rate):
+    """-(coulomb tanh(rate / velocity) + viscous rate) and its slope d/d rate (testbed.md's law)."""
+    if coulomb == 0.0:
+        return -viscous * rate, -viscous
+    x = rate / velocity
+    if x >= SATURATED:
+        return -(coulomb + viscous * rate), -viscous
+    if x <= -SATURATED:
+        return coulomb - viscous * rate, -viscous
+    t = math.tanh(x)
+    return -(coulomb * t + viscous * rate), -(coulomb * (1.0 - t * t) / velocity + viscous)
 
 
 @compiled_only

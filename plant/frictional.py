@@ -9,25 +9,24 @@ period the chain's configuration barely moves, so the step here splits the dynam
 
     q'' = -Lambda q - d q' + B(t) tau_f(C(t) q') + g,
 
-in the modal coordinates q of (M_0, K) at the period's start (M_0 Phi = K Phi Lambda^-1 ...,
-Phi^T M_0 Phi = I, z = Phi q; d the elastic damping's diagonal there), with the joint rates
+in the modal coordinates of (M_0, K) at the period's start (K Phi = M_0 Phi Lambda,
+Phi^T M_0 Phi = I, z = Phi q; d the elastic damping's diagonal in them), with the joint rates
 w = C(t) q' = J(z(t)) z' and the friction's map B(t) = Phi^T M_0 M(z(t))^-1 J(z(t))^T
-interpolated through the nodes where the chain is evaluated: between the period's start and
-end a joint's rate moves by J's change times the other joints' rates, which the band's width
-of 1e-3 rad/s cannot ignore (with J frozen at the start, the prototype in
-``benchmarks/bench_friction_band.py`` refused half the periods of the motion). g is the rest,
-from the chain's evaluations, interpolated as in ETD3RK (Cox and Matthews 2002): nodes 0, h/2,
-h, the stages' solves as the exponential step's propagations.
+interpolated through the nodes where the chain is evaluated: within a period a joint's rate
+moves by J's change times the other joints' rates, which the band's width of 1e-3 rad/s cannot
+ignore (with J and M frozen at the start, a prototype refused half the periods of the motion).
+g is the rest, from the chain's evaluations, interpolated as in ETD3RK (Cox and Matthews 2002):
+nodes 0, h/2, h, each stage's solve of the fast system in place of the exponential step's
+propagation.
 
 The fast system is solved on fixed substeps: each mode's 2 x 2 exponential and phi-functions
 exactly (:func:`mode_matrices`), the friction linear in time over a substep and implicit at its
-end (a six-joint Newton iteration), which is order 2 and A-stable for the stiff band. The last
-solve runs on :data:`SUBSTEPS` and on half as many substeps; their difference estimates its
-error (Richardson), and their extrapolation is the result. The error estimate is that plus the
-ETD3RK's own (its last term, in the modes' linear part). Measured on the testbed's refused
-periods against the plant at tolerances 1e-4 tighter: hundreds of times more accurate than the
-W-method at the start and in the final hold, as accurate during the motion, and its estimate
-refuses the periods it cannot take (docs/benchmarks.md).
+end (a six-joint Newton iteration), order 2 and A-stable for the stiff band. The last solve runs
+on :data:`SUBSTEPS` and on half as many; their difference estimates its error (Richardson) and
+their extrapolation is the result; where that estimate refuses, the substeps double up to
+:data:`MAX_SUBSTEPS`. The step's estimate is that plus ETD3RK's own (its last term, in the modes'
+linear part). On the testbed's 22 s replay it takes every period the exponential step refuses,
+4 to 7 times more accurately than the W-method did (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -37,6 +36,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .arm_terms import smoothed_friction
 from .chain import arm_and_index
 from .exponential import error_norm
 from .jit import compiled_only
@@ -52,7 +52,6 @@ NEWTON_ITERATIONS = 25
 E00, E01, E10, E11, P1Q, P1V, P2Q, P2V, P3Q, P3V, MODE_ENTRIES = range(11)
 LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, LEVEL_FINER, LEVELS = range(6)
 TAYLOR_TOLERANCE = 1e-17
-SATURATED = 20.0  # tanh(x) rounds to 1 from here on: the law's value without computing it
 
 
 @compiled_only
@@ -196,26 +195,10 @@ def friction_law(chain, law):
 
 @compiled_only
 def joint_friction(law, w, torque, slope):
-    """The six joints' friction torques and slopes at joint rates ``w`` (joints 1..6):
-    :func:`plant.arm_terms.friction_torque`'s law."""
+    """The six joints' friction torques and slopes at joint rates ``w`` (joints 1..6), the law's
+    parameters in ``law`` (:func:`friction_law`)."""
     for joint in range(6):
-        c = law[0, joint]
-        b = law[1, joint]
-        if c == 0.0:
-            torque[joint] = -b * w[joint]
-            slope[joint] = -b
-        else:
-            x = w[joint] / law[2, joint]
-            if x >= SATURATED:
-                torque[joint] = -(c + b * w[joint])
-                slope[joint] = -b
-            elif x <= -SATURATED:
-                torque[joint] = c - b * w[joint]
-                slope[joint] = -b
-            else:
-                t = math.tanh(x)
-                torque[joint] = -(c * t + b * w[joint])
-                slope[joint] = -(c * (1.0 - t * t) / law[2, joint] + b)
+        torque[joint], slope[joint] = smoothed_friction(law[0, joint], law[1, joint], law[2, joint], w[joint])
 
 
 @compiled_only
