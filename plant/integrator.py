@@ -1,11 +1,14 @@
 """The plant's integrator: each held-torque interval tried as one exponential step
-(:mod:`plant.exponential`), else the Rosenbrock-W method ROS34PW2 with step-size control
-(compiled).
+(:mod:`plant.exponential`), else as one frictional step (:mod:`plant.frictional`), else by the
+Rosenbrock-W method ROS34PW2 with step-size control (compiled).
 
 The exponential step solves the stiff linear part (the beams' modes, the friction's slope near
 rest) exactly and meets the tolerances over a whole 2 ms control period with three evaluations
-of the equations of motion; where its error estimate refuses (a joint's friction crossing its
-steep band near rest, tight tolerances, long intervals) the interval is integrated as before:
+of the equations of motion; where its error estimate refuses because a joint's friction crosses
+its steep band near rest, the frictional step takes the period with the same three evaluations,
+the friction solved in the chain's modes on substeps (after a frictional step, with a joint
+still in its band, it is tried first). Where both refuse (tight tolerances, long intervals) the
+interval is integrated as before:
 
 ROS34PW2 (Rang and Angermann 2005) has order 3 with an embedded order-2 solution, is
 L-stable and stiffly accurate. Being a W-method it keeps its order with an approximate
