@@ -55,24 +55,36 @@ TAYLOR_TOLERANCE = 1e-17
 
 
 @compiled_only
+def _apply(matrix, x, out):
+    """out = matrix x (small dense, any shape: the modal maps and coordinate changes)."""
+    for r in range(matrix.shape[0]):
+        acc = 0.0
+        for k in range(matrix.shape[1]):
+            acc += matrix[r, k] * x[k]
+        out[r] = acc
+
+
+@compiled_only
+def _forward_substitute(lower, b, out):
+    """out = lower^-1 b (lower triangular)."""
+    for r in range(b.shape[0]):
+        s = b[r]
+        for k in range(r):
+            s -= lower[r, k] * out[k]
+        out[r] = s / lower[r, r]
+
+
+@compiled_only
 def modal_basis(mass, lower, stiffness, damping, phi, lam, modal_damping, x, kt, column):
     """The modes of (M, K): Phi with Phi^T M Phi = I and Phi^T K Phi = diag(lam) (``lower`` = chol
     M), and d_i = phi_i^T D phi_i (``x``, ``kt``: n x n scratch, ``column``: n). Returns False where
     the eigenproblem fails."""
     n = mass.shape[0]
     for c in range(n):  # x = L^-1 K
-        for r in range(n):
-            s = stiffness[r, c]
-            for k in range(r):
-                s -= lower[r, k] * column[k]
-            column[r] = s / lower[r, r]
+        _forward_substitute(lower, stiffness[:, c], column)
         x[:, c] = column
     for c in range(n):  # kt = L^-1 x^T = L^-1 K L^-T
-        for r in range(n):
-            s = x[c, r]
-            for k in range(r):
-                s -= lower[r, k] * column[k]
-            column[r] = s / lower[r, r]
+        _forward_substitute(lower, x[c], column)
         kt[:, c] = column
     for r in range(n):
         for c in range(r):
@@ -205,11 +217,7 @@ def joint_friction(law, w, torque, slope):
 def fast_rate(law, lam, modal_damping, c_map, b_map, q, qd, out, w, torque, slope):
     """The fast system's q'' at (q, q') with the maps C, B: -lam q - d q' + B tau_f(C q')."""
     n = q.shape[0]
-    for j in range(6):
-        acc = 0.0
-        for k in range(n):
-            acc += c_map[j, k] * qd[k]
-        w[j] = acc
+    _apply(c_map, qd, w)
     joint_friction(law, w, torque, slope)
     for k in range(n):
         acc = -lam[k] * q[k] - modal_damping[k] * qd[k]
@@ -309,19 +317,10 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
         if law[0, j] != 0.0:
             smoothing = min(smoothing, law[2, j])
     _maps_at(times, count, node_c, node_b, 0.0, weights, c_map, b_map)
-    for j in range(6):
-        acc = 0.0
-        for k in range(n):
-            acc += c_map[j, k] * qd[k]
-        w[j] = acc
+    _apply(c_map, qd, w)
     joint_friction(law, w, torque, slope)
-    for j in range(6):
-        earlier[j] = torque[j]
-    for k in range(n):
-        acc = 0.0
-        for j in range(6):
-            acc += b_map[k, j] * torque[j]
-        f_now[k] = acc
+    earlier[:] = torque
+    _apply(b_map, torque, f_now)
     t = 0.0
     for _ in range(substeps):
         # the forcing's Taylor coefficients at the substep's start
@@ -335,11 +334,8 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
             base_v[k] = m[E10] * q[k] + m[E11] * qd[k] + m[P1V] * u0 + m[P2V] * u1 + m[P3V] * u2
         t_end = t + delta
         _maps_at(times, count, node_c, node_b, t_end, weights, c_map, b_map)
+        _apply(c_map, base_v, known)
         for j in range(6):
-            acc = 0.0
-            for k in range(n):
-                acc += c_map[j, k] * base_v[k]
-            known[j] = acc
             for i in range(6):
                 acc = 0.0
                 for k in range(n):
@@ -386,16 +382,24 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
                 break
         if not converged:
             return False
+        _apply(b_map, torque, f_now)
         for k in range(n):
-            acc = 0.0
-            for j in range(6):
-                acc += b_map[k, j] * torque[j]
-            f_now[k] = acc
-            q[k] = base_q[k] + modes[k, P2Q] * acc / delta
-            qd[k] = base_v[k] + modes[k, P2V] * acc / delta
+            q[k] = base_q[k] + modes[k, P2Q] * f_now[k] / delta
+            qd[k] = base_v[k] + modes[k, P2V] * f_now[k] / delta
         t = t_end
         counts[1] += 1
     return True
+
+
+@compiled_only
+def _joint_rate_map(jacobian, phi, out):
+    """C = J Phi: the joint rates of the modal rates."""
+    for j in range(6):
+        for k in range(phi.shape[1]):
+            acc = 0.0
+            for r in range(phi.shape[0]):
+                acc += jacobian[j, r] * phi[r, k]
+            out[j, k] = acc
 
 
 @compiled_only
@@ -403,12 +407,8 @@ def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out, column, solved):
     """C = J Phi and B = Phi^T M_0 M^-1 J^T at the evaluation in ``ws`` (``lower``: chol M there;
     ``column``: n and ``solved``: n x 6 scratch)."""
     n = phi.shape[0]
+    _joint_rate_map(ws.jacobian, phi, c_out)
     for j in range(6):
-        for k in range(n):
-            acc = 0.0
-            for r in range(n):
-                acc += ws.jacobian[j, r] * phi[r, k]
-            c_out[j, k] = acc
         cholesky_solve(lower, ws.jacobian[j], column)
         solved[:, j] = column
     for k in range(n):
@@ -417,26 +417,6 @@ def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out, column, solved):
             for r in range(n):
                 acc += phi_t_mass[k, r] * solved[r, j]
             b_out[k, j] = acc
-
-
-@compiled_only
-def _to_modes(phi_t_mass, x, out):
-    n = x.shape[0]
-    for k in range(n):
-        acc = 0.0
-        for r in range(n):
-            acc += phi_t_mass[k, r] * x[r]
-        out[k] = acc
-
-
-@compiled_only
-def _from_modes(phi, x, out):
-    n = x.shape[0]
-    for r in range(n):
-        acc = 0.0
-        for k in range(n):
-            acc += phi[r, k] * x[k]
-        out[r] = acc
 
 
 @compiled_only
@@ -494,20 +474,15 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
     times[0] = 0.0
     times[1] = 0.5 * h
     times[2] = h
-    for j in range(6):
-        for k in range(n):
-            acc = 0.0
-            for r in range(n):
-                acc += jacobian0[j, r] * phi[r, k]
-            node_c[0, j, k] = acc
-            node_b[0, k, j] = acc  # Phi^T M_0 M_0^-1 J_0^T = (J_0 Phi)^T
-    _to_modes(phi_t_mass, z0, q_start)
-    _to_modes(phi_t_mass, v0, qd_start)
+    _joint_rate_map(jacobian0, phi, node_c[0])
+    node_b[0] = node_c[0].T  # Phi^T M_0 M_0^-1 J_0^T = (J_0 Phi)^T
+    _apply(phi_t_mass, z0, q_start)
+    _apply(phi_t_mass, v0, qd_start)
     forcing[:, :] = 0.0
     newton_tolerance = 1e-3 * atol_velocity
     friction_law(chain, law)
     fast_rate(law, lam, modal_damping, node_c[0], node_b[0], q_start, qd_start, rate, w, torque, slope)
-    _to_modes(phi_t_mass, a0, accel)
+    _apply(phi_t_mass, a0, accel)
     for k in range(n):
         g[0, k] = accel[k] - rate[k]
     # the stages: U_2 over h/2 with g_0, U_3 over h with 2 g_2 - g_0 (the maps through the nodes so far)
@@ -520,15 +495,15 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         if not fast_solve(law, modes[LEVEL_STAGE], STAGE_SUBSTEPS * stage // 2, duration, h, forcing, times,
                           stage, node_c, node_b, q, qd, newton_tolerance, counts, fast_work):
             return False, z1, v1, a1, math.inf
-        _from_modes(phi, q, zs)
-        _from_modes(phi, qd, vs)
+        _apply(phi, q, zs)
+        _apply(phi, qd, vs)
         status = acceleration(chain, chart[0], chart[1], chart[2], zs, vs, tau, ws, a_s)
         counts[0] += 1
         if status != OK:
             return False, z1, v1, a1, math.inf
         _node_maps(ws, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage], column, solved)
         fast_rate(law, lam, modal_damping, node_c[stage], node_b[stage], q, qd, rate, w, torque, slope)
-        _to_modes(phi_t_mass, a_s, accel)
+        _apply(phi_t_mass, a_s, accel)
         for k in range(n):
             g[stage, k] = accel[k] - rate[k]
     # the result: g through its three values, on SUBSTEPS and on half as many (Richardson)
@@ -559,13 +534,13 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
             dqd[k] = (qd_fine[k] - qd[k]) / 3.0
             result_q[k] = q_fine[k] + dq[k]
             result_qd[k] = qd_fine[k] + dqd[k]
-        _from_modes(phi, result_q, z1)
-        _from_modes(phi, result_qd, v1)
-        _from_modes(phi, dq, ez)
-        _from_modes(phi, dqd, evz)
+        _apply(phi, result_q, z1)
+        _apply(phi, result_qd, v1)
+        _apply(phi, dq, ez)
+        _apply(phi, dqd, evz)
         err_inner = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
-        _from_modes(phi, eq, ez)
-        _from_modes(phi, ev, evz)
+        _apply(phi, eq, ez)
+        _apply(phi, ev, evz)
         err_outer = error_norm(ez, evz, z0, z1, v0, v1, rtol, atol_position, atol_velocity)
         err = err_inner + err_outer
         if err <= 1.0 or not err_outer <= 1.0 or substeps >= MAX_SUBSTEPS:
