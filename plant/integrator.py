@@ -571,6 +571,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
 # a delayed torque due within this of a sub-interval's end acts from there (the delay is a sum of floats)
 DUE_TOLERANCE = 1e-9  # s
 NOT_FINITE_TORQUE = -1  # step's status for a torque that is not finite: nothing was integrated
+PENDING_FULL = -2  # step_in_place's: its torques in transit need another row, nothing was done
 
 
 @njit(cache=True, nogil=True)
@@ -626,3 +627,54 @@ def step(model, pivot, branch, second_branch, z, v, start, dt, h_start, tau, gai
         acting = queue[due, 1:]
         due += 1
     return OK, z1, v1, chart_now, h, acting.copy(), queue[due:].copy()
+
+
+# the plant's live state (plant.Plant), one float64 vector: the time, the next step size, the
+# chart (pivot code, branch, second branch), the torques in transit (rows of ``pending``), then
+# z, z' and the torques acting now
+TIME, STEP_SIZE, PIVOT, BRANCH, SECOND_BRANCH, PENDING, STATE_HEADER = range(7)
+# step_in_place's settings: the torque-constant gains (6), then these
+DELAY, RTOL, ATOL_POSITION, ATOL_VELOCITY, SETTINGS = range(6, 11)
+
+
+@njit(cache=True)
+def state_size(ndof):
+    return STATE_HEADER + 2 * ndof + 6
+
+
+@njit(cache=True, nogil=True)
+def step_in_place(model, state, pending, tau, dt, settings, max_steps, counters, memo, linear, cache):
+    """:func:`step` on the plant's live state (:data:`STATE_HEADER`'s layout; ``pending`` holds
+    its torques in transit in its first ``state[PENDING]`` rows, and room for the one given
+    now), updated in place: a call from Python hands over a few arrays instead of every part of
+    the state, and gets back only the status. On failure the state, ``pending``, ``counters``
+    and ``linear`` are as they came (the memo is marked invalid); :data:`PENDING_FULL`: nothing
+    was done, ``pending`` needs another row."""
+    rows = int(state[PENDING])
+    if rows >= pending.shape[0]:
+        return PENDING_FULL
+    ndof = (state.shape[0] - STATE_HEADER - 6) // 2
+    z = state[STATE_HEADER:STATE_HEADER + ndof]
+    v = state[STATE_HEADER + ndof:STATE_HEADER + 2 * ndof]
+    applied = state[STATE_HEADER + 2 * ndof:]
+    counters_before = counters.copy()
+    linear_before = linear.copy()
+    status, z1, v1, chart, h, acting, queue = step(
+        model, int(state[PIVOT]), state[BRANCH], state[SECOND_BRANCH], z, v, state[TIME], dt, state[STEP_SIZE], tau,
+        settings[:6], settings[DELAY], applied, pending[:rows], settings[RTOL], settings[ATOL_POSITION],
+        settings[ATOL_VELOCITY], max_steps, counters, memo, linear, cache)
+    if status != OK:
+        counters[:] = counters_before
+        linear[:] = linear_before
+        return status
+    z[:] = z1
+    v[:] = v1
+    applied[:] = acting
+    pending[:queue.shape[0]] = queue  # at most one row more than came: the one given now
+    state[PENDING] = queue.shape[0]
+    state[TIME] += dt
+    state[STEP_SIZE] = h
+    state[PIVOT] = chart[0]
+    state[BRANCH] = chart[1]
+    state[SECOND_BRANCH] = chart[2]
+    return OK

@@ -129,20 +129,34 @@ class Plant:
         p = self.parameters
         self._packed = chain.pack(chain.chain_model(self.model, p.joint_limits, p.joint_stop_stiffness,
                                                     p.joint_stop_damping, self._initial_angles(), self.actuators))
-        self._gains = np.ascontiguousarray(self.actuators.torque_gains, dtype=np.float64)
-        self._delay = float(self.actuators.delay)
+        # step_in_place's settings (plant.integrator): read from the parameters and actuators here, once
+        self._settings = np.zeros(integrator.SETTINGS)
+        self._settings[:6] = self.actuators.torque_gains
+        self._settings[integrator.DELAY] = self.actuators.delay
+        self._settings[integrator.RTOL] = p.rtol
+        self._settings[integrator.ATOL_POSITION] = p.atol_position
+        self._settings[integrator.ATOL_VELOCITY] = p.atol_velocity
         self._stiffness, self._damping = kernel.packed_elastic_matrices(self._packed)
         # (h/2) kappa at the two gauges of each beam, (4, 2, n): strain from the modal coordinates
         self._strain_matrix = np.ascontiguousarray(self.model.strain_matrix)
         self._zero_torque = np.zeros(6)
         self._zero_rate = np.zeros(self.dof)
-        self._linear_size = exponential.linear_size(self.dof) if self.parameters.exponential_step else 0
-        # the integrator's last evaluation, valid for the state it produced (see plant.integrator)
+        # the state, stepped in place (plant.integrator.step_in_place): time, step size, chart, z,
+        # z', the torques acting and in transit (rows of _pending), the counters, the linear part
+        self._live = np.zeros(integrator.state_size(self.dof))
+        z0 = integrator.STATE_HEADER
+        self._z = self._live[z0:z0 + self.dof]
+        self._v = self._live[z0 + self.dof:z0 + 2 * self.dof]
+        self._applied = self._live[z0 + 2 * self.dof:]
+        self._pending = np.zeros((2, 7))
+        self._counters = np.zeros(len(COUNTERS), dtype=np.int64)
+        self._linear = np.zeros(exponential.linear_size(self.dof) if self.parameters.exponential_step else 0)
+        self._chart_key: tuple = ()
+        self._chart: Chart
+        # the integrator's last evaluation, valid for the live state while marked so (memo[0])
         self._memo = np.zeros(kernel.memo_size(self.dof))
-        self._memo_state: PlantState | None = None
         # the exponential step's phi-functions, for the linear part of the state they were built from
         self._phi_cache = np.zeros(exponential.cache_size(self.dof))
-        self._state: PlantState
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -152,19 +166,22 @@ class Plant:
 
     @property
     def time(self) -> float:
-        return self._state.time
+        return float(self._live[integrator.TIME])
 
     @property
     def chart(self) -> Chart:
         """The coordinate chart z is expressed in."""
-        chart_ = self._state.chart
-        assert chart_ is not None, "the plant's own state always has its chart: set_state fills it in"
-        return chart_
+        live = self._live
+        key = (live[integrator.PIVOT], live[integrator.BRANCH], live[integrator.SECOND_BRANCH])
+        if key != self._chart_key:
+            self._chart_key = key
+            self._chart = _chart(*key)
+        return self._chart
 
     @property
     def counters(self) -> dict[str, int]:
         """Right-hand-side evaluations, accepted / rejected steps, W factorizations, chart changes."""
-        return {name: int(value) for name, value in zip(COUNTERS, self._state.counters)}
+        return {name: int(value) for name, value in zip(COUNTERS, self._counters)}
 
     def coordinate_names(self) -> list[str]:
         """What each entry of z means in the current chart: payload_x, payload_y, payload_phi
@@ -199,11 +216,8 @@ class Plant:
         if status == 3:
             raise ConfigurationError(f"{where}: {_mechanism_text(_joint_order(theta), sines)}")
         chart_ = _chart(pivot, branch, second_branch)
-        state = PlantState(float(time), z, v, INITIAL_STEP, chart=chart_)
-        self._snapshot(state.z, state.z_rate, chart_)  # raises ConfigurationError if it cannot close
-        self._memo_state = None
-        self._phi_cache[0] = 0.0
-        self._state = state
+        self._snapshot(z, v, chart_)  # raises ConfigurationError if it cannot close
+        self._write(float(time), z, v, INITIAL_STEP, chart_)
 
     def set_chart(self, pivot: int) -> None:
         """Express the current state in another chart: 0 the payload pose, 1..6 the joint chart
@@ -211,15 +225,14 @@ class Plant:
         singular (an elbow, for the payload chart, or the pivot stretched or folded)."""
         if pivot not in range(7):
             raise ParameterError(f"pivot = {pivot!r}: expected 0 (the payload chart) or a joint number 1..6")
-        s = self._state
-        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, self.chart)
+        _, _, values, _, sines = self._snapshot(self._z, self._v, self.chart)
         code = chain.PAYLOAD if pivot == 0 else pivot - 1
         if chain.chart_measure(code, sines) < chain.MECHANISM_SINGULAR_BELOW:
             raise ConfigurationError(f"the chart {pivot} is singular here: turning sines at joints 1..6 "
                                      f"{np.round(sines, 4).tolist()}")
         chart_ = _chart(code, *chain.chart_branches(code, sines))
-        z = s.z.copy()
-        v = s.z_rate.copy()
+        z = self._z.copy()
+        v = self._v.copy()
         if pivot == 0:
             z[0:3] = values[kernel.POSE:kernel.POSE + 3]
             v[0:3] = values[kernel.RATE:kernel.RATE + 3]
@@ -228,11 +241,16 @@ class Plant:
             z[0:3] = values[kernel.THETA:kernel.THETA + 6][joints]
             v[0:3] = values[kernel.OMEGA:kernel.OMEGA + 6][joints]
         self._snapshot(z, v, chart_)
-        self._state = PlantState(s.time, z, v, s.step_size, s.counters.copy(), chart_, s.applied.copy(),
-                                 s.pending.copy())  # the linear part was in the chart before: rebuilt
+        live = self._live
+        self._write(self.time, z, v, float(live[integrator.STEP_SIZE]), chart_, self._counters.copy(),
+                    self._applied.copy(), self._pending[:int(live[integrator.PENDING])].copy())
+        # the linear part was in the chart before: rebuilt
 
     def get_state(self) -> PlantState:
-        return self._state.copy()
+        live = self._live
+        return PlantState(self.time, self._z.copy(), self._v.copy(), float(live[integrator.STEP_SIZE]),
+                          self._counters.copy(), self.chart, self._applied.copy(),
+                          self._pending[:int(live[integrator.PENDING])].copy(), self._linear.copy())
 
     def set_state(self, state: PlantState) -> None:
         if state.z.shape != (self.dof,) or state.z_rate.shape != (self.dof,):
@@ -253,8 +271,33 @@ class Plant:
                                  f"{exponential.linear_size(self.dof)}")
         if state.chart is None or chart_ != state.chart:
             linear = np.zeros(0)  # z perturbed in another chart's terms: the linear part is rebuilt
-        self._state = PlantState(float(state.time), np.array(state.z, dtype=float), np.array(state.z_rate, dtype=float),
-                                 float(state.step_size), counters, chart_, applied.copy(), pending, linear)
+        self._write(float(state.time), np.asarray(state.z, dtype=float), np.asarray(state.z_rate, dtype=float),
+                    float(state.step_size), chart_, counters, applied, pending, linear)
+
+    def _write(self, time: float, z, v, step_size: float, chart_: Chart, counters=None, applied=None,
+               pending=None, linear=None) -> None:
+        """The live state from its parts (defaults: zero counters and torques, none in transit,
+        no linear part: it is built at the next step); the memo and the phi-functions no longer
+        hold for it."""
+        live = self._live
+        live[integrator.TIME] = time
+        live[integrator.STEP_SIZE] = step_size
+        live[integrator.PIVOT] = chart_.pivot - 1  # the kernel's pivot code (chain.PAYLOAD = -1)
+        live[integrator.BRANCH] = chart_.branch
+        live[integrator.SECOND_BRANCH] = chart_.second_branch
+        self._z[:] = z
+        self._v[:] = v
+        self._applied[:] = 0.0 if applied is None else applied
+        rows = 0 if pending is None else len(pending)
+        if rows >= len(self._pending):
+            self._pending = np.zeros((rows + 1, 7))
+        if rows:
+            self._pending[:rows] = pending
+        live[integrator.PENDING] = rows
+        self._counters[:] = 0 if counters is None else counters
+        if self._linear.size:
+            self._linear[:] = linear if linear is not None and linear.size else 0.0
+        self._memo[0] = 0.0
         self._phi_cache[0] = 0.0
 
     # -- stepping ---------------------------------------------------------------------------
@@ -269,34 +312,22 @@ class Plant:
         if not (type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == (6,)
                 and tau.flags.c_contiguous):  # else convert and check (the kernel checks finiteness)
             tau = _vector(tau, 6, "tau")
-        s = self._state
-        chart_ = self.chart
-        p = self.parameters
-        counters = s.counters.copy()
-        if self._memo_state is not s:
-            self._memo[0] = 0.0
-        linear = s.linear.copy() if s.linear.size else np.zeros(self._linear_size)
-        status, z, v, (pivot, branch, second_branch), h_next, applied, pending = integrator.step(
-            self._packed, chart_.pivot - 1, float(chart_.branch), float(chart_.second_branch), s.z, s.z_rate,
-            s.time, dt, s.step_size, tau, self._gains, self._delay, s.applied, s.pending, p.rtol,
-            p.atol_position, p.atol_velocity, MAX_INTERNAL_STEPS, counters, self._memo, linear, self._phi_cache)
+        status = integrator.step_in_place(self._packed, self._live, self._pending, tau, dt, self._settings,
+                                          MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache)
         if status != kernel.OK:
-            self._memo_state = None
+            if status == integrator.PENDING_FULL:  # another torque in transit: room for it, then the step
+                self._pending = np.concatenate((self._pending, np.zeros_like(self._pending)))
+                return self.step(dt, tau)
             self._phi_cache[0] = 0.0  # it may hold a linear part the state does not
             if status == integrator.NOT_FINITE_TORQUE:
                 _vector(tau, 6, "tau")  # raises, naming the values
             raise self._step_error(status, dt)
-        unchanged = (pivot + 1, branch, second_branch) == chart_
-        chart_ = chart_ if unchanged else _chart(pivot, branch, second_branch)
-        self._state = PlantState(s.time + dt, z, v, h_next, counters, chart_, applied, pending, linear)
-        self._memo_state = self._state
 
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
-        s = self._state
         values = self._output_values()
         signals = self.signals()
-        return PlantOutputs(time=s.time, theta=signals[kernel.S_THETA:kernel.S_THETA + 6],
+        return PlantOutputs(time=self.time, theta=signals[kernel.S_THETA:kernel.S_THETA + 6],
                             omega=signals[kernel.S_THETA + 6:kernel.S_THETA + 12],
                             strain=signals[kernel.S_STRAIN:kernel.S_STRAIN + 8],
                             payload_pose=signals[kernel.S_POSE:kernel.S_POSE + 3],
@@ -310,19 +341,18 @@ class Plant:
         norm in the plane and the energy), written into ``out`` when given: :meth:`outputs`
         in one compiled call, for loops that step the plant (its FMU)."""
         out = np.empty(kernel.SIGNALS) if out is None else out
-        kernel.signal_vector(self._output_values(), self._state.z[3:], self._strain_matrix, out)
+        kernel.signal_vector(self._output_values(), self._z[3:], self._strain_matrix, out)
         return out
 
     def _output_values(self) -> np.ndarray:
         """The kernel's outputs at the current state: the step's last evaluation when valid."""
-        s = self._state
-        if self._memo_state is s and self._memo[0] == 1.0:
+        if self._memo[0] == 1.0:
             return self._memo[-kernel.OUTPUTS:]
-        return self._snapshot(s.z, s.z_rate, self.chart)[2]
+        return self._snapshot(self._z, self._v, self.chart)[2]
 
     def mass_matrix(self, z=None) -> np.ndarray:
         """M(z) in the current chart, symmetric positive definite (default: the current z)."""
-        z = self._state.z if z is None else _vector(z, self.dof, "z")
+        z = self._z if z is None else _vector(z, self.dof, "z")
         return self._snapshot(z, self._zero_rate, self.chart)[0].copy()
 
     def stiffness_matrix(self) -> np.ndarray:
@@ -334,14 +364,13 @@ class Plant:
 
     def joint_jacobian(self, z=None) -> np.ndarray:
         """d theta / d z (6 x dof) at z in the current chart, joints in order 1..6."""
-        z = self._state.z if z is None else _vector(z, self.dof, "z")
+        z = self._z if z is None else _vector(z, self.dof, "z")
         return self._snapshot(z, self._zero_rate, self.chart)[3].copy()
 
     def acceleration(self, tau, z=None, z_rate=None) -> np.ndarray:
         """z'' for the given torques at (z, z') in the current chart (default: the current state)."""
-        s = self._state
-        z = s.z if z is None else _vector(z, self.dof, "z")
-        v = s.z_rate if z_rate is None else _vector(z_rate, self.dof, "z_rate")
+        z = self._z if z is None else _vector(z, self.dof, "z")
+        v = self._v if z_rate is None else _vector(z_rate, self.dof, "z_rate")
         mass, force, *_ = self._snapshot(z, v, self.chart, _vector(tau, 6, "tau"))
         return np.linalg.solve(mass, force)
 
@@ -373,17 +402,16 @@ class Plant:
         return values
 
     def _step_error(self, status: int, dt: float) -> StepError:
-        s = self._state
-        _, _, values, _, sines = self._snapshot(s.z, s.z_rate, self.chart)
+        _, _, values, _, sines = self._snapshot(self._z, self._v, self.chart)
         theta = values[kernel.THETA:kernel.THETA + 6]
         if status == kernel.MECHANISM_SINGULAR:
             return MechanismSingularityError(f"plant step of {dt} s stopped: {_mechanism_text(theta, sines)}; "
-                                             "the state is kept from before the step", s.time, theta, sines)
+                                             "the state is kept from before the step", self.time, theta, sines)
         angles = ", ".join(f"{math.degrees(a):.2f}" for a in theta)
         return StepError(f"plant step of {dt} s failed: {kernel.STATUS_TEXT[status]}; elbow angles theta_2 = "
                          f"{math.degrees(theta[1]):.2f} deg, theta_5 = {math.degrees(theta[4]):.2f} deg (0 = fully "
                          f"stretched), joint angles theta_1..theta_6 = ({angles}) deg, coordinates "
-                         f"{self.coordinate_names()[:3]}; the state is kept from before the step", s.time, theta)
+                         f"{self.coordinate_names()[:3]}; the state is kept from before the step", self.time, theta)
 
 
 def _chart(code: int, branch: float, second_branch: float) -> Chart:
