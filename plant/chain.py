@@ -214,6 +214,17 @@ def arm_and_index(joint):
 
 
 @compiled_only
+def joint_friction_law(chain, joint):
+    """Loop joint ``joint``'s friction law (Coulomb torque, viscous coefficient, smoothing rate),
+    read by literal indices: ``chain.arms[arm]`` with a variable index copies both arms' arrays."""
+    if joint < 3:
+        friction = chain.arms[0].friction
+        return friction.coulomb[joint], friction.viscous[joint], friction.velocity
+    friction = chain.arms[1].friction
+    return friction.coulomb[5 - joint], friction.viscous[5 - joint], friction.velocity
+
+
+@compiled_only
 def dependent_count(pivot):
     return 6 if pivot == PAYLOAD else 3
 
@@ -325,10 +336,11 @@ def arm_angles(chain, phi, theta):
     """Loop angles to each arm's joint angles (2 x 3, arm order), each within pi of its
     reference (the plant's initial configuration: continuous wherever a joint stays within
     180 deg of where it started)."""
-    for joint in range(6):
-        arm, k = arm_and_index(joint)
-        reference = chain.arms[arm].angle_reference[k]
-        theta[arm, k] = reference + wrap((phi[joint] if arm == 0 else -phi[joint]) - reference)
+    first = chain.arms[0].angle_reference  # by literal indices: chain.arms[arm] copies both arms
+    second = chain.arms[1].angle_reference
+    for k in range(3):
+        theta[0, k] = first[k] + wrap(phi[k] - first[k])
+        theta[1, k] = second[k] + wrap(-phi[5 - k] - second[k])
 
 
 @compiled_only

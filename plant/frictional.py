@@ -37,7 +37,7 @@ import numpy as np
 from numba import njit
 
 from .arm_terms import smoothed_friction
-from .chain import arm_and_index
+from .chain import joint_friction_law
 from .exponential import error_norm
 from .jit import compiled_only
 from .kernel import OK, acceleration
@@ -195,14 +195,9 @@ def _maps_at(times, count, node_c, node_b, t, weights, c_out, b_out):
 @compiled_only
 def friction_law(chain, law):
     """The six joints' friction parameters (joints 1..6) into ``law`` (3 x 6): rows Coulomb,
-    viscous, smoothing rate; read once, since the chain's arms are a tuple that a joint's index
-    reaches only by copying."""
+    viscous, smoothing rate; read once for the fast solve's many friction evaluations."""
     for joint in range(6):
-        arm, index = arm_and_index(joint)
-        friction = chain.arms[arm].friction
-        law[0, joint] = friction.coulomb[index]
-        law[1, joint] = friction.viscous[index]
-        law[2, joint] = friction.velocity
+        law[0, joint], law[1, joint], law[2, joint] = joint_friction_law(chain, joint)
 
 
 @compiled_only

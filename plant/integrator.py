@@ -45,8 +45,8 @@ from numba import njit
 
 from . import exponential as ex
 from . import frictional as fr
-from .arm_terms import friction_torque
-from .chain import arm_and_index, borrow_chain, next_chart
+from .arm_terms import smoothed_friction
+from .chain import arm_and_index, borrow_chain, joint_friction_law, next_chart
 from .jit import borrowed, compiled_only
 from .kernel import (
     MECHANISM_SINGULAR,
@@ -147,8 +147,8 @@ def friction_damping(chain, damping, jacobian, omega, out):
     joint rates ``omega`` (joints 1..6) through the joint Jacobian, J^T diag(-d tau_f / d omega) J."""
     out[:, :] = damping
     for joint in range(6):
-        arm, index = arm_and_index(joint)
-        _, slope = friction_torque(chain.arms[arm].friction, index, omega[joint])
+        coulomb, viscous, velocity = joint_friction_law(chain, joint)
+        _, slope = smoothed_friction(coulomb, viscous, velocity, omega[joint])
         if slope != 0.0:
             row = jacobian[joint]
             for r in range(out.shape[0]):
@@ -171,11 +171,9 @@ def stuck_joints(chain, omega):
     :data:`plant.exponential.STUCK_FRACTION` of its Coulomb part's slope at rest."""
     mask = 0
     for joint in range(6):
-        arm, index = arm_and_index(joint)
-        friction = chain.arms[arm].friction
-        coulomb = friction.coulomb[index]
+        coulomb, _, velocity = joint_friction_law(chain, joint)
         if coulomb != 0.0:
-            t = math.tanh(omega[joint] / friction.velocity)
+            t = math.tanh(omega[joint] / velocity)
             if 1.0 - t * t > ex.STUCK_FRACTION:
                 mask += 1 << joint
     return float(mask)

@@ -204,16 +204,18 @@ def evaluate(chain, pivot, branch, second_branch, z, v, ws):
     if not loop_angles(chain, pivot, branch, second_branch, z, ws.links, ws.phi):
         return OUT_OF_CHART
     arm_angles(chain, ws.phi, ws.theta)
-    for i in range(2):
-        q = z[3 + 2 * n * i:3 + 2 * n * (i + 1)]
-        forward(chain.arms[i].geometry, ws.theta[i], q, True, 0.0, ws.pose[i], ws.g_theta[i], ws.g_elastic[i])
+    # each arm by a literal index: chain.arms[i] would copy the whole tuple of both arms' arrays
+    q1 = z[3:3 + 2 * n]
+    q2 = z[3 + 2 * n:3 + 4 * n]
+    forward(chain.arms[0].geometry, ws.theta[0], q1, True, 0.0, ws.pose[0], ws.g_theta[0], ws.g_elastic[0])
+    forward(chain.arms[1].geometry, ws.theta[1], q2, True, 0.0, ws.pose[1], ws.g_theta[1], ws.g_elastic[1])
     if not velocity_map(pivot, n, ws.g_theta, ws.g_elastic, ws.dependent_inverse, ws.b):
         return OUT_OF_CHART
     joint_rates(pivot, v, ws.b, ws.theta_rate)
-    for i in range(2):
-        tree_terms(chain.arms[i], ws.theta[i], ws.theta_rate[i], z[3 + 2 * n * i:3 + 2 * n * (i + 1)],
-                   v[3 + 2 * n * i:3 + 2 * n * (i + 1)], ws.tree_mass[i], ws.tree_force[i],
-                   ws.frame_bias[i], ws.frames)
+    tree_terms(chain.arms[0], ws.theta[0], ws.theta_rate[0], q1, v[3:3 + 2 * n], ws.tree_mass[0], ws.tree_force[0],
+               ws.frame_bias[0], ws.frames)
+    tree_terms(chain.arms[1], ws.theta[1], ws.theta_rate[1], q2, v[3 + 2 * n:3 + 4 * n], ws.tree_mass[1],
+               ws.tree_force[1], ws.frame_bias[1], ws.frames)
     # the dependent accelerations at z'' = 0 move the trees' forces: f_X - M_X X''|_{z''=0}
     dependent_accelerations(pivot, ws.frame_bias, ws.dependent_inverse, ws.dependent_bias)
     for k in range(dependent_count(pivot)):
@@ -274,17 +276,22 @@ def acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, out):
 def fill_elastic_matrices(chain, stiffness, damping):
     """The block-diagonal elastic stiffness and damping matrices in z (every chart's) into
     ``stiffness`` and ``damping`` (dof x dof each)."""
-    n = chain.n
     stiffness[:, :] = 0.0
     damping[:, :] = 0.0
-    for i in range(2):
-        inertia = chain.arms[i].inertia
-        for k in range(2):
-            o = 3 + (2 * i + k) * n
-            for r in range(n):
-                for c in range(n):
-                    stiffness[o + r, o + c] = inertia.stiffness[k, r, c]
-                    damping[o + r, o + c] = inertia.damping[k, r, c]
+    # by literal indices (chain.arms[i] copies both arms' arrays), handing on the arrays alone
+    _fill_arm_elastic(chain.arms[0].inertia.stiffness, chain.arms[0].inertia.damping, 0, stiffness, damping)
+    _fill_arm_elastic(chain.arms[1].inertia.stiffness, chain.arms[1].inertia.damping, 1, stiffness, damping)
+
+
+@compiled_only
+def _fill_arm_elastic(arm_stiffness, arm_damping, i, stiffness, damping):
+    n = arm_stiffness.shape[1]
+    for k in range(2):
+        o = 3 + (2 * i + k) * n
+        for r in range(n):
+            for c in range(n):
+                stiffness[o + r, o + c] = arm_stiffness[k, r, c]
+                damping[o + r, o + c] = arm_damping[k, r, c]
 
 
 @njit(cache=True)
@@ -368,18 +375,33 @@ def fill_outputs(chain, ws, z, v, out):
     for r in range(ndof):
         for c in range(ndof):
             energy += 0.5 * v[r] * ws.mass[r, c] * v[c]
-    for i in range(2):  # the elastic energy, beam by beam (the stiffness is block diagonal)
-        stiffness = chain.arms[i].inertia.stiffness
-        for k in range(2):
-            o = 3 + (2 * i + k) * n
-            for r in range(n):
-                for c in range(n):
-                    energy += 0.5 * z[o + r] * stiffness[k, r, c] * z[o + c]
-    for i in range(2):
-        for k in range(3):
-            _, potential = stop_torque(chain.arms[i].stops, k, ws.theta[i, k], ws.theta_rate[i, k])
-            energy += potential
+    # arm by arm by literal indices (no copy of the arms), each term added in the same order as ever
+    energy = _add_elastic_energy(chain.arms[0].inertia.stiffness, 0, z, energy)
+    energy = _add_elastic_energy(chain.arms[1].inertia.stiffness, 1, z, energy)
+    energy = _add_stop_energy(chain.arms[0].stops, ws.theta[0], ws.theta_rate[0], energy)
+    energy = _add_stop_energy(chain.arms[1].stops, ws.theta[1], ws.theta_rate[1], energy)
     out[ENERGY] = energy
+
+
+@compiled_only
+def _add_elastic_energy(stiffness, i, z, energy):
+    """``energy`` plus arm i's beams' elastic energy (the stiffness is block diagonal, beam by beam)."""
+    n = stiffness.shape[1]
+    for k in range(2):
+        o = 3 + (2 * i + k) * n
+        for r in range(n):
+            for c in range(n):
+                energy += 0.5 * z[o + r] * stiffness[k, r, c] * z[o + c]
+    return energy
+
+
+@compiled_only
+def _add_stop_energy(stops, theta, theta_rate, energy):
+    """``energy`` plus an arm's end stops' potential energy at its angles and rates (arm order)."""
+    for k in range(3):
+        _, potential = stop_torque(stops, k, theta[k], theta_rate[k])
+        energy += potential
+    return energy
 
 
 # The memo of an evaluation, in one array: a valid flag, M (dof x dof), f(z, z', 0) (dof),
