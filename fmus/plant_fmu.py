@@ -121,6 +121,7 @@ class Plant(SlaveRules, Fmi2Slave):
         self._failed = False
         self._add_parameters(PARAMETERS)
         self._sensors: Sensors | None = None
+        self._applied = np.zeros(len(TORQUES))  # the torques as the drives apply them (Sensors.actuate)
         self._add_inputs([(s.name, s.description) for s in TORQUES], Fmi2Variability.continuous)
         self._add_outputs([(s.name, s.description) for s in PLANT_OUTPUTS] + list(EXTRA_OUTPUTS),
                           Fmi2Variability.continuous)
@@ -173,13 +174,15 @@ class Plant(SlaveRules, Fmi2Slave):
     def _refresh(self) -> None:
         """The outputs from the plant's state: the signal table's, then EXTRA_OUTPUTS (the
         plant's signal vector has this layout), through the sensor model."""
-        values = self._model.signals(self._output_values)
+        self._model.signals(self._output_values)
+        self._sense()
+
+    def _sense(self) -> None:
+        """The sensor model on the plant's signals in the outputs (exact sensing: as they are)."""
         if self._exact_sensing:
             return
-        assert self._sensors is not None, "_build makes the sensors with the model"
-        sample = round(self._model.time / float(self.sensor_sample_period))
-        sensed = self._sensors.measure(sample, values[0:6], values[6:12], values[12:20])
-        np.concatenate(sensed, out=values[0:20])
+        assert self._sensors is not None and self._model is not None, "_build makes the sensors with the model"
+        self._sensors.measure_signals(round(self._model.time / float(self.sensor_sample_period)), self._output_values)
 
     def _current_outputs(self) -> np.ndarray:
         if self._model is None:
@@ -196,12 +199,13 @@ class Plant(SlaveRules, Fmi2Slave):
         try:
             plant = self._build()
             assert self._sensors is not None, "_build makes the sensors with the model"
-            plant.step(step_size, self._sensors.actuate(self._input_values))  # tau_1..tau_6
+            # tau_1..tau_6 as the drives apply them; the step writes the plant's signals into the outputs
+            plant.step(step_size, self._sensors.actuate(self._input_values, self._applied), self._output_values)
         except PlantError as error:
             self._failed = True
             self.log(f"Plant: step at t = {current_time} s failed: {error}", Fmi2Status.error)
             return False
-        self._refresh()
+        self._sense()
         return True
 
     # -- full state: the plant's state too, not only the registered variables -------------

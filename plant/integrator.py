@@ -63,6 +63,7 @@ from .kernel import (
     inspect,
     memo_parts,
     remember,
+    signal_vector,
     solve_acceleration,
     workspace_size,
 )
@@ -570,6 +571,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
 DUE_TOLERANCE = 1e-9  # s
 NOT_FINITE_TORQUE = -1  # step's status for a torque that is not finite: nothing was integrated
 PENDING_FULL = -2  # step_in_place's: its torques in transit need another row, nothing was done
+SIGNALS_LEFT = -3  # step_in_place's: stepped, but the signals were not written (no evaluation at the end kept)
 
 
 @njit(cache=True, nogil=True)
@@ -641,13 +643,16 @@ def state_size(ndof):
 
 
 @njit(cache=True, nogil=True)
-def step_in_place(model, state, pending, tau, dt, settings, max_steps, counters, memo, linear, cache):
+def step_in_place(model, state, pending, tau, dt, settings, max_steps, counters, memo, linear, cache, strain_matrix,
+                  signals):
     """:func:`step` on the plant's live state (:data:`STATE_HEADER`'s layout; ``pending`` holds
     its torques in transit in its first ``state[PENDING]`` rows, and room for the one given
     now), updated in place: a call from Python hands over a few arrays instead of every part of
     the state, and gets back only the status. On failure the state, ``pending``, ``counters``
     and ``linear`` are as they came (the memo is marked invalid); :data:`PENDING_FULL`: nothing
-    was done, ``pending`` needs another row."""
+    was done, ``pending`` needs another row. Where ``signals`` is not empty, the plant's signal
+    vector at the end goes there (:func:`plant.kernel.signal_vector`, ``strain_matrix`` the
+    gauges'), from the evaluation kept in the memo: :data:`SIGNALS_LEFT` where there is none."""
     rows = int(state[PENDING])
     if rows >= pending.shape[0]:
         return PENDING_FULL
@@ -675,4 +680,8 @@ def step_in_place(model, state, pending, tau, dt, settings, max_steps, counters,
     state[PIVOT] = chart[0]
     state[BRANCH] = chart[1]
     state[SECOND_BRANCH] = chart[2]
+    if signals.shape[0] > 0:
+        if memo[0] != 1.0:
+            return SIGNALS_LEFT
+        signal_vector(memo_parts(memo, ndof)[3], z[3:], strain_matrix, signals)
     return OK

@@ -141,6 +141,7 @@ class Plant:
         self._strain_matrix = np.ascontiguousarray(self.model.strain_matrix)
         self._zero_torque = np.zeros(6)
         self._zero_rate = np.zeros(self.dof)
+        self._no_signals = np.zeros(0)
         # the state, stepped in place (plant.integrator.step_in_place): time, step size, chart, z,
         # z', the torques acting and in transit (rows of _pending), the counters, the linear part
         self._live = np.zeros(integrator.state_size(self.dof))
@@ -301,10 +302,13 @@ class Plant:
         self._phi_cache[0] = 0.0
 
     # -- stepping ---------------------------------------------------------------------------
-    def step(self, dt: float, tau) -> None:
+    def step(self, dt: float, tau, signals: np.ndarray | None = None) -> None:
         """Advance by ``dt`` seconds with the joint torques ``tau`` (N m, joints 1..6) given
         now and held, acting through the actuator model: from ``actuators.delay`` seconds on
-        (until then the torques given before act), scaled by the torque-constant errors."""
+        (until then the torques given before act), scaled by the torque-constant errors.
+
+        ``signals``: a float64 vector of ``plant.kernel.SIGNALS`` that :meth:`signals` at the
+        step's end is written into, in the same compiled call (a loop's step and read)."""
         if not (type(dt) is float and 0.0 < dt < math.inf):  # else check and convert
             if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
                 raise ParameterError(f"dt = {dt!r}: must be a finite number of seconds > 0")
@@ -312,12 +316,24 @@ class Plant:
         if not (type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == (6,)
                 and tau.flags.c_contiguous):  # else convert and check (the kernel checks finiteness)
             tau = _vector(tau, 6, "tau")
+        if signals is None:
+            out = self._no_signals
+        elif (type(signals) is np.ndarray and signals.shape == (kernel.SIGNALS,) and signals.dtype == np.float64
+              and signals.flags.c_contiguous and signals.flags.writeable):
+            out = signals
+        else:
+            raise ParameterError(f"signals of {getattr(signals, 'shape', type(signals).__name__)}: expected a "
+                                 f"writable float64 vector of {kernel.SIGNALS}")
         status = integrator.step_in_place(self._packed, self._live, self._pending, tau, dt, self._settings,
-                                          MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache)
+                                          MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache,
+                                          self._strain_matrix, out)
         if status != kernel.OK:
             if status == integrator.PENDING_FULL:  # another torque in transit: room for it, then the step
                 self._pending = np.concatenate((self._pending, np.zeros_like(self._pending)))
-                return self.step(dt, tau)
+                return self.step(dt, tau, signals)
+            if status == integrator.SIGNALS_LEFT:
+                self.signals(out)
+                return None
             self._phi_cache[0] = 0.0  # it may hold a linear part the state does not
             if status == integrator.NOT_FINITE_TORQUE:
                 _vector(tau, 6, "tau")  # raises, naming the values

@@ -28,6 +28,7 @@ from .errors import ParameterError
 
 _BLOCK = 1024  # samples per block of drawn noise
 _CHANNELS = 6 + 8  # joint-rate noise, then strain noise
+SENSED = 20  # the signals the sensors change: encoder angles, joint rates, gauges (the plant's first 20)
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,10 @@ class Sensors:
         self._rate_noise = np.broadcast_to(np.asarray(m.rate_noise_rms, dtype=float), (6,)).copy()
         self._strain_noise = np.broadcast_to(np.asarray(m.strain_noise_rms, dtype=float), (8,)).copy()
         self._noisy = bool(self._rate_noise.any() or self._strain_noise.any())
+        # _sense's settings: the noise levels (6 + 8), the gauges' offsets (8), then the three resolutions
+        self._settings = np.concatenate((self._rate_noise, self._strain_noise, self._offset,
+                                         [self._angle_step, float(m.rate_resolution), float(m.strain_resolution)]))
+        self._torque_step = float(m.torque_resolution)
         self._block_index = -1
         self._block = np.zeros((_BLOCK, _CHANNELS))
         self._no_noise = np.zeros(_CHANNELS)
@@ -161,20 +166,27 @@ class Sensors:
     def measure(self, sample: int, theta, omega, strain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Encoder angles, joint rates and gauges as the testbed's sensors report them (views of
         one new array)."""
-        m = self.model
-        signals = [_signal(value, size, name) for value, size, name in ((theta, 6, "theta"), (omega, 6, "omega"),
-                                                                        (strain, 8, "strain"))]
-        out = np.empty(20)
-        _sense(*signals, self.noise(sample) if self._noisy else self._no_noise, self._noisy, self._rate_noise,
-               self._strain_noise, self._offset, self._angle_step, float(m.rate_resolution),
-               float(m.strain_resolution), out)
+        out = np.empty(SENSED)
+        out[0:6] = _signal(theta, 6, "theta")
+        out[6:12] = _signal(omega, 6, "omega")
+        out[12:20] = _signal(strain, 8, "strain")
+        self.measure_signals(sample, out)
         return out[0:6], out[6:12], out[12:20]
 
-    def actuate(self, tau) -> np.ndarray:
-        """Joint torques as the drives apply them."""
-        tau = np.array(tau, dtype=float)
-        step = self.model.torque_resolution
-        return np.rint(tau / step) * step if step else tau
+    def measure_signals(self, sample: int, signals: np.ndarray) -> None:
+        """:meth:`measure` in place on the first :data:`SENSED` entries of a float64 vector in the
+        plant's signal layout (theta, omega, strain: ``Plant.signals``), in one compiled call."""
+        _sense(signals, self.noise(sample) if self._noisy else self._no_noise, self._noisy, self._settings)
+
+    def actuate(self, tau, out: np.ndarray | None = None) -> np.ndarray:
+        """Joint torques as the drives apply them (a new array, or into ``out``, float64 of their size)."""
+        if out is None:
+            out = np.array(tau, dtype=float)
+        else:
+            out[:] = tau
+        if self._torque_step:
+            _round_to(out, self._torque_step)
+        return out
 
 
 def _signal(value, size: int, name: str) -> np.ndarray:
@@ -185,30 +197,39 @@ def _signal(value, size: int, name: str) -> np.ndarray:
 
 
 @njit(cache=True)
-def _sense(theta, omega, strain, drawn, noisy, rate_noise, strain_noise, offset, angle_step, rate_resolution,
-           strain_resolution, out):
-    """:meth:`Sensors.measure`'s arithmetic into ``out`` (theta, omega, strain), each value by
-    the operations numpy's array expressions used (noise, rounding half to even, offset), so
-    the results are the same to the bit."""
+def _sense(signals, drawn, noisy, settings):
+    """:meth:`Sensors.measure_signals`' arithmetic in place on ``signals`` (theta, omega, strain;
+    ``settings`` as ``Sensors._settings``), each value by the operations numpy's array
+    expressions used (noise, rounding half to even, offset), so the results are the same to the bit."""
+    angle_step = settings[22]
+    rate_resolution = settings[23]
+    strain_resolution = settings[24]
     for j in range(6):
-        angle = theta[j]
+        angle = signals[j]
         if angle_step != 0.0:
             angle = np.rint(angle / angle_step) * angle_step
-        out[j] = angle
-        rate = omega[j]
+        signals[j] = angle
+        rate = signals[6 + j]
         if noisy:
-            rate = rate + rate_noise[j] * drawn[j]
+            rate = rate + settings[j] * drawn[j]
         if rate_resolution != 0.0:
             rate = np.rint(rate / rate_resolution) * rate_resolution
-        out[6 + j] = rate
+        signals[6 + j] = rate
     for g in range(8):
-        value = strain[g]
+        value = signals[12 + g]
         if noisy:
-            value = value + strain_noise[g] * drawn[6 + g]
-        value = value + offset[g]
+            value = value + settings[6 + g] * drawn[6 + g]
+        value = value + settings[14 + g]
         if strain_resolution != 0.0:
             value = np.rint(value / strain_resolution) * strain_resolution
-        out[12 + g] = value
+        signals[12 + g] = value
+
+
+@njit(cache=True)
+def _round_to(values, step):
+    """``values`` rounded (half to even) to multiples of ``step``, in place: numpy's rint(values / step) * step."""
+    for j in range(values.shape[0]):
+        values[j] = np.rint(values[j] / step) * step
 
 
 __all__ = ["SensorModel", "Sensors"]

@@ -126,3 +126,10 @@ def test_the_compiled_measurement_equals_numpy_s_array_arithmetic_to_the_bit():
             np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
     with pytest.raises(ParameterError, match=r"strain of shape \(7,\): expected \(8,\)"):
         sensors.measure(0, theta, omega, strain[:7])
+    signals = rng.normal(size=28)
+    before = signals.copy()
+    sensors.measure_signals(3, signals)  # in place on the plant's signal vector: its first 20 entries alone
+    for got, want in zip((signals[0:6], signals[6:12], signals[12:20]),
+                         sensors.measure(3, before[0:6], before[6:12], before[12:20])):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(signals[20:], before[20:])

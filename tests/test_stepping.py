@@ -96,6 +96,24 @@ def test_a_torque_that_is_not_finite_leaves_a_delayed_plant_as_it_was():
     np.testing.assert_array_equal(plants[0].get_state().z, plants[1].get_state().z)
 
 
+@pytest.mark.parametrize("actuators", [ActuatorModel.ideal(), ActuatorModel.testbed()], ids=["ideal", "testbed"])
+def test_a_step_writes_the_signals_the_plant_reports_after_it(actuators):
+    """``step(dt, tau, signals)`` (one compiled call, the FMU's) against ``step`` then
+    ``signals()``: the same bits at every step, with the actuators' delay and friction too; a
+    vector that does not fit is refused, naming its shape, before anything is stepped."""
+    stepped, read = Plant(actuators=actuators), Plant(actuators=actuators)
+    out = np.full(28, np.nan)
+    for k in range(60):
+        tau = AMPLITUDE * np.sin(2 * np.pi * FREQUENCY * 0.002 * k)
+        stepped.step(0.002, tau, out)
+        read.step(0.002, tau)
+        np.testing.assert_array_equal(out.view(np.int64), read.signals().view(np.int64))
+    for bad in (np.zeros(27), np.zeros(28, dtype=np.float32), np.zeros((2, 28))[:, 0], [0.0] * 28):
+        with pytest.raises(ParameterError, match="expected a writable float64 vector of 28"):
+            stepped.step(0.002, np.zeros(6), bad)
+    assert stepped.time == pytest.approx(0.12)
+
+
 def test_rosenbrock_coefficients_satisfy_the_order_conditions():
     """Hairer and Wanner's order conditions of Rosenbrock methods, from the tableau."""
     gamma = integrator.GAMMA
