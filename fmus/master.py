@@ -12,7 +12,10 @@ Per communication step the master makes only the FMI calls themselves: doStep, o
 per FMU and one setReal per connected pair, through fmi2DoStep / fmi2GetReal / fmi2SetReal
 with value-reference and value arrays laid out once (fmpy's FMU2Slave.getReal / setReal
 build ctypes arrays and lists on every call). Outputs are read straight into one row of
-values, which is copied into a preallocated result table.
+values, which is copied into a preallocated result table. The steps themselves run in C
+(``fmus/native/master_loop.c``, compiled once per machine and cached): the same calls on the
+same arrays in the same order as the Python loop beside it, which runs where no C compiler is
+found (``native_loop=False`` chooses it).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 from xml.etree import ElementTree
 
 import numpy as np
@@ -265,12 +268,77 @@ class Component:
         if status > fmi2Warning:
             raise self._failure("getReal", FMICallException("fmi2GetReal", status))
 
+    def addresses(self) -> tuple[int, int, int, int]:
+        """The instance and its fmi2DoStep, fmi2GetReal, fmi2SetReal as addresses (bound)."""
+        assert self.slave is not None, "bound after instantiate"
+        functions = (self._fmi2_do_step, self._fmi2_get_real, self._fmi2_set_real)
+        do_step, get_real, set_real = (ctypes.cast(f, ctypes.c_void_p).value or 0 for f in functions)
+        return int(self.slave.component or 0), do_step, get_real, set_real
+
     def set_real(self, refs: ValueReferences, values_address: int) -> None:
         """fmi2SetReal of ``refs`` from the float64 values at ``values_address``."""
         assert self.slave is not None, "set between instantiate and free"
         status = self._fmi2_set_real(self.slave.component, refs.address, refs.count, values_address)
         if status > fmi2Warning:
             raise self._failure("setReal", FMICallException("fmi2SetReal", status))
+
+
+class _NativeComponent(ctypes.Structure):
+    """master_loop.c's MasterComponent."""
+
+    _fields_ = [("instance", ctypes.c_void_p), ("do_step", ctypes.c_void_p), ("get_real", ctypes.c_void_p),
+                ("set_real", ctypes.c_void_p), ("outputs", ctypes.c_void_p), ("output_count", ctypes.c_size_t),
+                ("offset", ctypes.c_size_t), ("first_route", ctypes.c_size_t), ("route_count", ctypes.c_size_t)]
+
+
+class _NativeRoute(ctypes.Structure):
+    """master_loop.c's MasterRoute."""
+
+    _fields_ = [("target", ctypes.c_size_t), ("refs", ctypes.c_void_p), ("count", ctypes.c_size_t),
+                ("positions", ctypes.c_void_p), ("buffer", ctypes.c_void_p), ("first", ctypes.c_size_t)]
+
+
+class _NativeFailure(ctypes.Structure):
+    """master_loop.c's MasterFailure."""
+
+    _fields_ = [("component", ctypes.c_size_t), ("call", ctypes.c_int), ("status", ctypes.c_int)]
+
+
+_STEP_CALLS = (("doStep", "fmi2DoStep"), ("getReal", "fmi2GetReal"), ("setReal", "fmi2SetReal"))
+
+
+@dataclass
+class _NativePlan:
+    """master_loop.c's function and arrays for one system; ``routes_kept``: the routes whose
+    arrays the addresses point into, alive as long as the plan."""
+
+    advance: Any
+    components: ctypes.Array
+    routes: ctypes.Array
+    routes_kept: list
+    failure: _NativeFailure
+_native_advance = None
+
+
+def native_advance():
+    """master_loop.c's coflex_master_advance (built and loaded once per process), or None where
+    it cannot be built (no C compiler): the master then steps in Python."""
+    global _native_advance
+    if _native_advance is None:
+        from .native import NativeBuildError, build_master_loop
+
+        try:
+            function = ctypes.CDLL(str(build_master_loop())).coflex_master_advance
+        except (NativeBuildError, OSError):
+            _native_advance = False
+        else:
+            address = ctypes.c_void_p
+            function.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_double, ctypes.c_int,
+                                 ctypes.c_int, ctypes.c_size_t, address, address, address, ctypes.c_size_t, address,
+                                 ctypes.c_long, address]
+            function.restype = ctypes.c_long
+            _native_advance = function
+    return _native_advance or None
 
 
 class ValueReferences:
@@ -301,7 +369,8 @@ class CoSimulation:
 
     def __init__(self, fmus: Mapping[str, Path | str], system: SystemDescription | None = None,
                  parameters: dict[str, dict] | None = None, step: float = CONTROL_PERIOD,
-                 ordering: str = "gauss-seidel", start_time: float = 0.0, cache: Path | None = None):
+                 ordering: str = "gauss-seidel", start_time: float = 0.0, cache: Path | None = None,
+                 native_loop: bool = True):
         if ordering not in ORDERINGS:
             raise ValueError(f"ordering = {ordering!r}: expected one of {ORDERINGS}")
         if not step > 0.0:
@@ -312,6 +381,7 @@ class CoSimulation:
             raise ValueError(f"no FMU given for components {sorted(missing)}")
         self.step = float(step)
         self.ordering = ordering
+        self.native_loop = native_loop
         self.start_time = float(start_time)
         self.parameters = parameters or {}
         self.components = {}
@@ -340,6 +410,7 @@ class CoSimulation:
         self._count = 0
         self._instantiated = False
         self._checkpointed = False
+        self._native: _NativePlan | None = None  # master_loop.c's plan, made with the Python loop's (_plan)
         #: seconds of the last :meth:`run`: ``initialize`` (instantiation, parameters,
         #: initialization mode: the FMUs' cold start) and ``advance`` (the stepping alone)
         self.times: dict[str, float] = {"initialize": 0.0, "advance": 0.0}
@@ -376,6 +447,11 @@ class CoSimulation:
         self._instantiated = False
 
     # -- stepping -------------------------------------------------------------------------
+    @property
+    def native(self) -> bool:
+        """Whether the communication steps run in master_loop.c (after initialization)."""
+        return self._native is not None
+
     @property
     def time(self) -> float:
         return self.start_time + self.n * self.step
@@ -417,6 +493,36 @@ class CoSimulation:
                 routes.append(Route(self.components[end], ValueReferences(refs), index, buffer, address))
             self._routes[name] = routes
             start += len(names)
+        self._native = self._native_plan() if self.native_loop else None
+
+    def _native_plan(self) -> _NativePlan | None:
+        """The components in order and their routes as master_loop.c's arrays (None where the
+        loop cannot be built: the Python loop steps)."""
+        advance = native_advance()
+        if advance is None:
+            return None
+        index = {name: i for i, name in enumerate(self.order)}
+        components = (_NativeComponent * len(self.order))()
+        routes = [route for name in self.order for route in self._routes[name]]
+        native_routes = (_NativeRoute * max(1, len(routes)))()
+        itemsize = self._values.itemsize
+        base = self._values.ctypes.data
+        first = 0
+        for i, name in enumerate(self.order):
+            c = self.components[name]
+            instance, do_step, get_real, set_real = c.addresses()
+            refs = self._recorded_refs[name]
+            components[i] = _NativeComponent(instance, do_step, get_real, set_real, refs.address, refs.count,
+                                             (self._addresses[name] - base) // itemsize, first,
+                                             len(self._routes[name]))
+            first += len(self._routes[name])
+        for r, route in enumerate(routes):
+            buffer = route.buffer
+            native_routes[r] = _NativeRoute(index[route.target.name], route.refs.address, route.refs.count,
+                                            route.positions.ctypes.data, 0 if buffer is None else buffer.ctypes.data,
+                                            (route.address - base) // itemsize if buffer is None else 0)
+        # the arrays the addresses point into live as long as the plan
+        return _NativePlan(advance, components, native_routes, routes, _NativeFailure())
 
     def _propagate(self, sources) -> None:
         """Read the outputs of ``sources`` (one getReal each) and set every input they feed."""
@@ -448,6 +554,9 @@ class CoSimulation:
     def advance(self, steps: int, progress=None) -> None:
         """Take ``steps`` communication steps, recording every output at every point."""
         self._reserve(self._count + steps)
+        if self._native is not None:
+            self._advance_native(steps, progress)
+            return
         components = [self.components[name] for name in self.order]
         gauss_seidel = self.ordering == "gauss-seidel"
         # noSetFMUStatePriorToCurrentPoint: only promised while no checkpoint was taken
@@ -471,6 +580,34 @@ class CoSimulation:
             self._record()
             if progress is not None:
                 progress.update(1)
+
+    def _advance_native(self, steps: int, progress) -> None:
+        """:meth:`advance` by master_loop.c, in chunks where a progress bar shows them; a failed
+        call raises as the Python loop's would, the steps before it recorded."""
+        assert self._native is not None, "stepped natively only with a plan"
+        plan = self._native
+        failure = plan.failure
+        order = [self.components[name] for name in self.order]
+        jacobi = self.ordering == "jacobi"
+        no_set_state_prior = not self._checkpointed
+        chunk = steps if progress is None else max(1, round(0.1 / self.step))  # the bar moves every 0.1 s simulated
+        left = steps
+        while left > 0:
+            count = min(chunk, left)
+            done = plan.advance(count, self.n, self.start_time, self.step, jacobi, no_set_state_prior, len(order),
+                                ctypes.addressof(plan.components), ctypes.addressof(plan.routes), self._values.ctypes.data,
+                                len(self._values), self._table.ctypes.data, self._count, ctypes.byref(failure))
+            self.n += done
+            self._count += done
+            left -= done
+            t = self.time
+            for c in order:
+                c.time = t
+            if progress is not None:
+                progress.update(done)
+            if done < count:
+                call, function = _STEP_CALLS[failure.call]
+                raise order[failure.component]._failure(call, FMICallException(function, failure.status))
 
     def run(self, stop_time: float, progress: bool = False) -> Result:
         """Initialize (if needed) and run to ``stop_time``; partial results stay on failure.

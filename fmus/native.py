@@ -24,6 +24,9 @@ from pathlib import Path
 
 SOURCES = Path(__file__).with_name("native")
 RUNTIME_NAME = "coflex_fmi2_runtime.so"
+MASTER_LOOP_NAME = "coflex_master_loop.so"
+# what the FMUs' own binaries are built from (master_loop.c is the master's, built by build_master_loop)
+FMU_SOURCES = ("loader.c", "runtime.c", "worker.c", "wire.h")
 WORKER_NAME = "coflex_fmu_worker"
 PLATFORM = "linux64"
 # what the slave classes import at instantiation, checked in the target environment at build time
@@ -131,8 +134,8 @@ def build_binaries(target: TargetPython | None = None) -> tuple[Path, Path, Path
     target = target or TargetPython.of()
     cc = compiler()
     digest = hashlib.sha256(repr((target, cc)).encode())
-    for source in sorted(SOURCES.glob("*.[ch]")):
-        digest.update(source.read_bytes())
+    for name in FMU_SOURCES:
+        digest.update((SOURCES / name).read_bytes())
     for header in sorted(fmi_headers().glob("fmi2*.h")):
         digest.update(header.read_bytes())
     out = _cache_root() / digest.hexdigest()[:16]
@@ -159,6 +162,30 @@ def build_binaries(target: TargetPython | None = None) -> tuple[Path, Path, Path
                 raise
     shutil.rmtree(staging, ignore_errors=True)
     return loader, runtime, worker
+
+
+def build_master_loop() -> Path:
+    """The co-simulation master's step loop (``fmus/native/master_loop.c``) as a shared
+    library for this machine, cached by its source and the compiler."""
+    cc = compiler()
+    source = SOURCES / "master_loop.c"
+    digest = hashlib.sha256(repr(cc).encode())
+    digest.update(source.read_bytes())
+    for header in sorted(fmi_headers().glob("fmi2*.h")):
+        digest.update(header.read_bytes())
+    out = _cache_root() / f"master-{digest.hexdigest()[:16]}" / MASTER_LOOP_NAME
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = out.with_name(f"{out.name}.{os.getpid()}")
+    command = [cc, "-shared", "-fPIC", "-O2", "-std=gnu11", "-Wall", "-fvisibility=hidden", f"-I{fmi_headers()}",
+               str(source), "-o", str(staging)]
+    done = subprocess.run(command, check=False, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise NativeBuildError(f"compiling fmus/native/master_loop.c failed ({' '.join(command)}):\n"
+                               f"{done.stderr.strip()}")
+    staging.replace(out)  # atomic: a process reading another's copy sees a complete library
+    return out
 
 
 # -- standalone FMUs: the Python and the packages an FMU carries ------------------------------

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from coflex.controller.config import IMPLEMENTATIONS
 from coflex.fmus.build import build_fmus, vendored_name
-from coflex.fmus.master import CoSimulation, CoSimulationError, SystemDescription, extracted
+from coflex.fmus.master import ORDERINGS, CoSimulation, CoSimulationError, SystemDescription, extracted
 from coflex.plant import ActuatorModel, Plant
 from fmpy import instantiate_fmu, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
@@ -255,6 +255,41 @@ def test_failed_step_stops_with_an_error_naming_fmu_call_and_time_and_keeps_rows
     assert 0.0 < error.time < 2.0
     assert "elbow angles" in str(error)  # the FMU's log message
     assert len(error.result.table) == round(error.time / 0.01) + 1
+
+
+@pytest.mark.parametrize("ordering", ORDERINGS)
+def test_the_master_s_c_loop_makes_the_python_loop_s_calls(fmus, cache, ordering):
+    """fmus/native/master_loop.c against the master's Python loop: the same table to the bit
+    (through a progress bar's chunks, and after a checkpoint's restore), and a failing run
+    stops at the same call, time and rows."""
+    runs = []
+    for native in (True, False):
+        simulation = CoSimulation(fmus, parameters={"Controller": {"mode": "adaptive"}}, ordering=ordering,
+                                  cache=cache, native_loop=native)
+        simulation.run(0.2, progress=native)
+        assert simulation.native == native
+        saved = simulation.checkpoint()
+        simulation.run(0.5)
+        simulation.restore(saved)
+        runs.append(simulation.run(0.4).table)
+        simulation.terminate()
+    assert len(runs[0]) == 201
+    for name in runs[0].dtype.names:
+        np.testing.assert_array_equal(runs[0][name], runs[1][name], err_msg=name)
+    failures = []
+    for native in (True, False):
+        simulation = CoSimulation({"Plant": fmus["Plant"]}, system=SystemDescription("plant", {"Plant": "Plant.fmu"}, ()),
+                                  cache=cache, parameters={"Plant": {"tau_1": 1e5, "tau_2": -1e5}}, step=0.01,
+                                  native_loop=native)
+        with pytest.raises(CoSimulationError) as info:
+            simulation.run(2.0, progress=True)
+        simulation.terminate()
+        failures.append(info.value)
+    native_error, python_error = failures
+    assert (native_error.fmu, native_error.call, native_error.time) == (python_error.fmu, python_error.call,
+                                                                         python_error.time)
+    assert str(native_error) == str(python_error)
+    np.testing.assert_array_equal(native_error.result.table["Plant.theta_1"], python_error.result.table["Plant.theta_1"])
 
 
 def test_bad_parameter_gives_an_fmi_error_with_a_log_message(fmus, cache):
