@@ -169,6 +169,13 @@ class Controller:
             _raise_not_finite(inputs, ideal)
         return self._out
 
+    def step_into(self, inputs: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
+        """:meth:`step_flat` with its outputs ``[layout]`` (int64) written into ``target``
+        (float64) in the same compiled call where the law is compiled: the FMU's hot loop."""
+        ideal = self.config.ideal_payload_sensor
+        if self.law.step_into(self.time, inputs, ideal, self._out, layout, target) == NOT_FINITE:
+            _raise_not_finite(inputs, ideal)
+
 
 def _raise_not_finite(inputs: np.ndarray, ideal: bool) -> None:
     names: tuple[tuple[str, int, int], ...] = (("theta", I_THETA, 6), ("omega", I_OMEGA, 6), ("strain", I_STRAIN, 8))

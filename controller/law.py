@@ -472,6 +472,17 @@ def law_step_packed(t, data, state, inputs, ideal_payload_sensor, out):
                     work)
 
 
+@njit(cache=True)
+def law_step_packed_into(t, data, state, inputs, ideal_payload_sensor, out, layout, target):
+    """:func:`law_step_packed`, then ``target[i] = out[layout[i]]``: the outputs in a caller's
+    layout (the controller FMU's), in the same call."""
+    status = law_step_packed(t, data, state, inputs, ideal_payload_sensor, out)
+    if status == OK:
+        for i in range(layout.shape[0]):
+            target[i] = out[layout[i]]
+    return status
+
+
 class Law:
     """The protocol of both implementations: state in one flat array, one sample per call."""
 
@@ -511,6 +522,14 @@ class Law:
         """The sample at ``t`` on ``inputs`` (layout I_*) into ``out`` (layout O_*): OK or NOT_FINITE."""
         raise NotImplementedError
 
+    def step_into(self, t: float, inputs: np.ndarray, ideal_payload_sensor: bool, out: np.ndarray,
+                  layout: np.ndarray, target: np.ndarray) -> int:
+        """:meth:`step`, then ``target[:] = out[layout]`` where it succeeds."""
+        status = self.step(t, inputs, ideal_payload_sensor, out)
+        if status == OK:
+            out.take(layout, out=target)
+        return status
+
 
 class CompiledLaw(Law):
     """The law as one numba call per sample (:func:`law_step_packed`); follows the CircleTrajectory."""
@@ -521,6 +540,10 @@ class CompiledLaw(Law):
 
     def step(self, t, inputs, ideal_payload_sensor, out):
         return law_step_packed(float(t), self._packed, self.state, inputs, bool(ideal_payload_sensor), out)
+
+    def step_into(self, t, inputs, ideal_payload_sensor, out, layout, target):
+        return law_step_packed_into(float(t), self._packed, self.state, inputs, bool(ideal_payload_sensor), out,
+                                    layout, target)
 
 
 class PythonLaw(Law):

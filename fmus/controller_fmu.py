@@ -150,11 +150,10 @@ class Controller(SlaveRules, Fmi2Slave):
         # a sample instant in [t, t + h): the next one is samples * period
         if controller.samples * period < elapsed + step_size - 1e-9 * period:
             try:  # INPUTS are in the law's input layout
-                flat = controller.step_flat(self._input_values)
+                controller.step_into(self._input_values, OUTPUT_LAYOUT, self._output_values)
             except ControllerError as error:
                 self.log(f"Controller: sample at t = {current_time} s refused: {error}", Fmi2Status.error)
                 return False
-            flat.take(OUTPUT_LAYOUT, out=self._output_values)
         return True
 
     def _get_fmu_state(self):
