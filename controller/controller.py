@@ -169,6 +169,12 @@ class Controller:
             _raise_not_finite(inputs, ideal)
         return self._out
 
+    def load_kernels(self, layout: np.ndarray, target: np.ndarray) -> None:
+        """Load :meth:`step_into`'s compiled code now, where the law is compiled (the FMU's
+        initialization): its first sample then takes as long as the others."""
+        if isinstance(self.law, law_module.CompiledLaw):
+            self.law.load_kernels(self._inputs, self._out, layout, target)
+
     def step_into(self, inputs: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
         """:meth:`step_flat` with its outputs ``[layout]`` (int64) written into ``target``
         (float64) in the same compiled call where the law is compiled: the FMU's hot loop."""

@@ -545,6 +545,14 @@ class CompiledLaw(Law):
         return law_step_packed_into(float(t), self._packed, self.state, inputs, bool(ideal_payload_sensor), out,
                                     layout, target)
 
+    def load_kernels(self, inputs: np.ndarray, out: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
+        """Load :meth:`step_into`'s compiled code for these arrays now (from numba's cache, else
+        compiling it): the first sample then takes as long as the others."""
+        import numba
+
+        arguments = (0.0, self._packed, self.state, inputs, True, out, layout, target)
+        law_step_packed_into.compile(tuple(numba.typeof(a) for a in arguments))
+
 
 class PythonLaw(Law):
     """The law equation by equation with numpy; follows any trajectory callable."""

@@ -128,6 +128,7 @@ class Controller(SlaveRules, Fmi2Slave):
     def _build(self) -> ControllerModel:
         if self._model is None:
             self._model = ControllerModel(self.config())
+            self._model.load_kernels(OUTPUT_LAYOUT, self._output_values)  # now, not in the first sample
         return self._model
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):

@@ -168,6 +168,7 @@ class Plant(SlaveRules, Fmi2Slave):
             self._sensors = Sensors(self.selected_sensor_model())
             self._exact_sensing = self._sensors.model.is_exact
             self._model = PlantModel(self.parameters(), self.selected_actuator_model())
+            self._model.load_kernels()  # now, not in the first step
             self._refresh()
         return self._model
 

@@ -339,6 +339,17 @@ class Plant:
                 _vector(tau, 6, "tau")  # raises, naming the values
             raise self._step_error(status, dt)
 
+    def load_kernels(self) -> None:
+        """Load the step's compiled code now (from numba's cache, else compiling it), so that the
+        first step takes as long as the others: for an FMU's initialization, or a loop with a
+        deadline."""
+        import numba
+
+        arguments = (self._packed, self._live, self._pending, self._zero_torque, 0.002, self._settings,
+                     MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache,
+                     self._strain_matrix, self._no_signals)
+        integrator.step_in_place.compile(tuple(numba.typeof(a) for a in arguments))
+
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:
         values = self._output_values()
