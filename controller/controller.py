@@ -80,6 +80,7 @@ class Controller:
             self.parameters, self.config.trajectory)
         self._inputs = np.zeros(INPUTS)
         self._out = np.zeros(OUTPUTS)
+        self._checked_layout: np.ndarray | None = None
 
     # -- the gains, for inspection -------------------------------------------------------
     @property
@@ -178,6 +179,14 @@ class Controller:
     def step_into(self, inputs: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
         """:meth:`step_flat` with its outputs ``[layout]`` (int64) written into ``target``
         (float64) in the same compiled call where the law is compiled: the FMU's hot loop."""
+        if layout is not self._checked_layout:  # checked once per layout: compiled code writes through it
+            if not (layout.dtype == np.int64 and layout.ndim == 1 and np.all((layout >= 0) & (layout < OUTPUTS))):
+                raise ConfigurationError(f"layout {layout!r}: expected int64 indices of the law's {OUTPUTS} outputs")
+            self._checked_layout = layout
+        if not (type(target) is np.ndarray and target.dtype == np.float64 and target.shape == layout.shape
+                and target.flags.c_contiguous and target.flags.writeable):
+            raise ConfigurationError(f"target of {getattr(target, 'shape', type(target).__name__)}: expected a "
+                                     f"writable float64 vector of the layout's {layout.shape[0]}")
         ideal = self.config.ideal_payload_sensor
         if self.law.step_into(self.time, inputs, ideal, self._out, layout, target) == NOT_FINITE:
             _raise_not_finite(inputs, ideal)

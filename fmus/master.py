@@ -445,6 +445,7 @@ class CoSimulation:
         for c in self.components.values():
             c.free(terminate=self._instantiated)
         self._instantiated = False
+        self._native = None  # its function pointers are into the libraries just unloaded
 
     # -- stepping -------------------------------------------------------------------------
     @property
@@ -590,7 +591,8 @@ class CoSimulation:
         order = [self.components[name] for name in self.order]
         jacobi = self.ordering == "jacobi"
         no_set_state_prior = not self._checkpointed
-        chunk = steps if progress is None else max(1, round(0.1 / self.step))  # the bar moves every 0.1 s simulated
+        # the bar moves every 0.1 s simulated; without one, chunks of 2 s let an interrupt land between them
+        chunk = max(1, round((2.0 if progress is None else 0.1) / self.step))
         left = steps
         while left > 0:
             count = min(chunk, left)

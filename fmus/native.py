@@ -178,8 +178,9 @@ def build_master_loop() -> Path:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = out.with_name(f"{out.name}.{os.getpid()}")
-    command = [cc, "-shared", "-fPIC", "-O2", "-std=gnu11", "-Wall", "-fvisibility=hidden", f"-I{fmi_headers()}",
-               str(source), "-o", str(staging)]
+    # -ffp-contract=off: t0 + n h exactly as Python computes it (no fused multiply-add)
+    command = [cc, "-shared", "-fPIC", "-O2", "-std=gnu11", "-ffp-contract=off", "-Wall", "-fvisibility=hidden",
+               f"-I{fmi_headers()}", str(source), "-o", str(staging)]
     done = subprocess.run(command, check=False, capture_output=True, text=True)
     if done.returncode != 0:
         raise NativeBuildError(f"compiling fmus/native/master_loop.c failed ({' '.join(command)}):\n"

@@ -649,8 +649,8 @@ def step_in_place(model, state, pending, tau, dt, settings, max_steps, counters,
     its torques in transit in its first ``state[PENDING]`` rows, and room for the one given
     now), updated in place: a call from Python hands over a few arrays instead of every part of
     the state, and gets back only the status. On failure the state, ``pending``, ``counters``
-    and ``linear`` are as they came (the memo is marked invalid); :data:`PENDING_FULL`: nothing
-    was done, ``pending`` needs another row. Where ``signals`` is not empty, the plant's signal
+    and ``linear`` are as they came (the memo marked invalid where anything was integrated);
+    :data:`PENDING_FULL`: nothing was done, ``pending`` needs another row. Where ``signals`` is not empty, the plant's signal
     vector at the end goes there (:func:`plant.kernel.signal_vector`, ``strain_matrix`` the
     gauges'), from the evaluation kept in the memo: :data:`SIGNALS_LEFT` where there is none."""
     rows = int(state[PENDING])

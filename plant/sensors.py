@@ -176,6 +176,10 @@ class Sensors:
     def measure_signals(self, sample: int, signals: np.ndarray) -> None:
         """:meth:`measure` in place on the first :data:`SENSED` entries of a float64 vector in the
         plant's signal layout (theta, omega, strain: ``Plant.signals``), in one compiled call."""
+        if not (type(signals) is np.ndarray and signals.dtype == np.float64 and signals.ndim == 1
+                and signals.shape[0] >= SENSED and signals.flags.c_contiguous and signals.flags.writeable):
+            raise ParameterError(f"signals of {getattr(signals, 'shape', type(signals).__name__)}: expected a "
+                                 f"writable float64 vector of at least {SENSED}")
         _sense(signals, self.noise(sample) if self._noisy else self._no_noise, self._noisy, self._settings)
 
     def actuate(self, tau, out: np.ndarray | None = None) -> np.ndarray:

@@ -126,10 +126,12 @@ def test_the_compiled_measurement_equals_numpy_s_array_arithmetic_to_the_bit():
             np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
     with pytest.raises(ParameterError, match=r"strain of shape \(7,\): expected \(8,\)"):
         sensors.measure(0, theta, omega, strain[:7])
-    signals = rng.normal(size=28)
+    signals = np.concatenate((theta, omega, strain, rng.normal(size=8)))
     before = signals.copy()
-    sensors.measure_signals(3, signals)  # in place on the plant's signal vector: its first 20 entries alone
-    for got, want in zip((signals[0:6], signals[6:12], signals[12:20]),
-                         sensors.measure(3, before[0:6], before[6:12], before[12:20])):
-        np.testing.assert_array_equal(got, want)
+    sensors.measure_signals(k, signals)  # in place on the plant's signal vector: its first 20 entries alone
+    for got, want in zip((signals[0:6], signals[6:12], signals[12:20]), expected):
+        np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
     np.testing.assert_array_equal(signals[20:], before[20:])
+    for bad in (np.zeros(19), np.zeros(56)[::2], np.zeros(28, dtype=np.float32)):
+        with pytest.raises(ParameterError, match="expected a writable float64 vector of at least 20"):
+            sensors.measure_signals(0, bad)

@@ -61,6 +61,8 @@ def test_a_step_that_cannot_succeed_raises_and_keeps_the_state():
     np.testing.assert_array_equal(after.z, before.z)
     np.testing.assert_array_equal(after.z_rate, before.z_rate)
     assert after.time == before.time and after.chart == before.chart
+    for part in ("counters", "linear", "applied", "pending"):  # the failed attempt's work undone too
+        np.testing.assert_array_equal(getattr(after, part), getattr(before, part), err_msg=part)
     assert np.all(np.isfinite(plant.outputs().theta))
 
 
@@ -108,10 +110,23 @@ def test_a_step_writes_the_signals_the_plant_reports_after_it(actuators):
         stepped.step(0.002, tau, out)
         read.step(0.002, tau)
         np.testing.assert_array_equal(out.view(np.int64), read.signals().view(np.int64))
-    for bad in (np.zeros(27), np.zeros(28, dtype=np.float32), np.zeros((2, 28))[:, 0], [0.0] * 28):
+    for bad in (np.zeros(27), np.zeros(28, dtype=np.float32), np.zeros(56)[::2], [0.0] * 28):
         with pytest.raises(ParameterError, match="expected a writable float64 vector of 28"):
             stepped.step(0.002, np.zeros(6), bad)
     assert stepped.time == pytest.approx(0.12)
+
+
+def test_a_long_delay_holds_every_torque_in_transit_and_applies_each_on_time():
+    """A transport delay of five periods (the torques in transit outgrow the plant's first
+    room for them): the delayed plant's run equals an undelayed plant given the same torques
+    five periods later, period by period."""
+    delayed, direct = Plant(actuators=ActuatorModel(delay=0.01)), Plant()
+    torques = [AMPLITUDE * np.sin(2 * np.pi * FREQUENCY * 0.002 * k) for k in range(60)]
+    for k, tau in enumerate(torques):
+        delayed.step(0.002, tau)
+        direct.step(0.002, torques[k - 5] if k >= 5 else np.zeros(6))
+        np.testing.assert_allclose(delayed.get_state().z, direct.get_state().z, rtol=0, atol=1e-12)
+    assert len(delayed.get_state().pending) == 4  # the last four given; the fifth acts from now on
 
 
 def test_rosenbrock_coefficients_satisfy_the_order_conditions():
