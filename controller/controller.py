@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..plant.jit import vector_problem, writable_vector
 from . import law as law_module
 from .config import ControllerConfig, true_payload_parameters
 from .errors import ConfigurationError, ControllerError
@@ -173,8 +174,7 @@ class Controller:
     def load_kernels(self, layout: np.ndarray, target: np.ndarray) -> None:
         """Load :meth:`step_into`'s compiled code now, where the law is compiled (the FMU's
         initialization): its first sample then takes as long as the others."""
-        if isinstance(self.law, law_module.CompiledLaw):
-            self.law.load_kernels(self._inputs, self._out, layout, target)
+        self.law.load_kernels(self._inputs, self._out, layout, target)
 
     def step_into(self, inputs: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
         """:meth:`step_flat` with its outputs ``[layout]`` (int64) written into ``target``
@@ -183,10 +183,8 @@ class Controller:
             if not (layout.dtype == np.int64 and layout.ndim == 1 and np.all((layout >= 0) & (layout < OUTPUTS))):
                 raise ConfigurationError(f"layout {layout!r}: expected int64 indices of the law's {OUTPUTS} outputs")
             self._checked_layout = layout
-        if not (type(target) is np.ndarray and target.dtype == np.float64 and target.shape == layout.shape
-                and target.flags.c_contiguous and target.flags.writeable):
-            raise ConfigurationError(f"target of {getattr(target, 'shape', type(target).__name__)}: expected a "
-                                     f"writable float64 vector of the layout's {layout.shape[0]}")
+        if not writable_vector(target, layout.shape[0]):
+            raise ConfigurationError(vector_problem(target, layout.shape[0], "target"))
         ideal = self.config.ideal_payload_sensor
         if self.law.step_into(self.time, inputs, ideal, self._out, layout, target) == NOT_FINITE:
             _raise_not_finite(inputs, ideal)

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from ..plant import testbed
-from ..plant.jit import borrowed, compiled_only
+from ..plant.jit import borrowed, compiled_only, load
 from ..plant.kinematics import flatten, forward, take, take_matrix
 from ..plant.model import build_model
 from . import estimation, friction, payload_model, prediction
@@ -522,6 +522,9 @@ class Law:
         """The sample at ``t`` on ``inputs`` (layout I_*) into ``out`` (layout O_*): OK or NOT_FINITE."""
         raise NotImplementedError
 
+    def load_kernels(self, inputs: np.ndarray, out: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
+        """Load :meth:`step_into`'s compiled code for these arrays now, where there is any."""
+
     def step_into(self, t: float, inputs: np.ndarray, ideal_payload_sensor: bool, out: np.ndarray,
                   layout: np.ndarray, target: np.ndarray) -> int:
         """:meth:`step`, then ``target[:] = out[layout]`` where it succeeds."""
@@ -548,10 +551,7 @@ class CompiledLaw(Law):
     def load_kernels(self, inputs: np.ndarray, out: np.ndarray, layout: np.ndarray, target: np.ndarray) -> None:
         """Load :meth:`step_into`'s compiled code for these arrays now (from numba's cache, else
         compiling it): the first sample then takes as long as the others."""
-        import numba
-
-        arguments = (0.0, self._packed, self.state, inputs, True, out, layout, target)
-        law_step_packed_into.compile(tuple(numba.typeof(a) for a in arguments))
+        load(law_step_packed_into, 0.0, self._packed, self.state, inputs, True, out, layout, target)
 
 
 class PythonLaw(Law):

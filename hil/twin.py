@@ -41,12 +41,10 @@ class PlantTwin:
         self.period = float(period)
         self.failure: str | None = None
         self._signals = np.empty(SIGNALS)
-        # load the compiled kernels now, not in the first cycle: one step, then back exactly
-        state = self.plant.get_state()
-        self.plant.step(self.period, np.zeros(6))
+        # load the compiled kernels now, not in the first cycle
+        self.plant.load_kernels()
         self.plant.outputs()
         self.plant.signals(self._signals)
-        self.plant.set_state(state)
 
     @property
     def time(self) -> float:

@@ -29,7 +29,8 @@ from __future__ import annotations
 
 import os
 
-from numba import njit, types
+import numpy as np
+from numba import njit, typeof, types
 from numba.core import cgutils
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
@@ -76,6 +77,27 @@ def borrowed(typingctx, array):
         return view._getvalue()
 
     return array(array), codegen
+
+
+def writable_vector(value, size: int, at_least: bool = False) -> bool:
+    """Whether ``value`` is a vector compiled code may write ``size`` float64 into (numba checks
+    no bounds): a C-contiguous, writable float64 ndarray of exactly ``size`` entries, or of at
+    least ``size`` with ``at_least``. The caller raises its own error, :func:`vector_problem`'s text."""
+    return (type(value) is np.ndarray and value.dtype == np.float64 and value.ndim == 1
+            and (value.shape[0] >= size if at_least else value.shape[0] == size)
+            and value.flags.c_contiguous and value.flags.writeable)
+
+
+def vector_problem(value, size: int, name: str, at_least: bool = False) -> str:
+    """The message for a ``value`` that :func:`writable_vector` refuses."""
+    shape = getattr(value, "shape", type(value).__name__)
+    return f"{name} of {shape}: expected a writable float64 vector of {'at least ' if at_least else ''}{size}"
+
+
+def load(dispatcher, *arguments) -> None:
+    """``dispatcher``'s compiled code for these arguments' types, loaded now (from numba's
+    cache, else compiled): the first real call then costs what the others do."""
+    dispatcher.compile(tuple(typeof(a) for a in arguments))
 
 
 def use_single_thread_refcounts() -> bool:

@@ -21,6 +21,7 @@ from . import chain, exponential, integrator, kernel
 from .actuators import ActuatorModel
 from .chain import Chart
 from .errors import ConfigurationError, MechanismSingularityError, ParameterError, StepError
+from .jit import load, vector_problem, writable_vector
 from .model import Model, build_model
 from .parameters import PlantParameters
 from .testbed import ARM_BODIES, default_parameters
@@ -318,12 +319,10 @@ class Plant:
             tau = _vector(tau, 6, "tau")
         if signals is None:
             out = self._no_signals
-        elif (type(signals) is np.ndarray and signals.shape == (kernel.SIGNALS,) and signals.dtype == np.float64
-              and signals.flags.c_contiguous and signals.flags.writeable):
+        elif writable_vector(signals, kernel.SIGNALS):
             out = signals
         else:
-            raise ParameterError(f"signals of {getattr(signals, 'shape', type(signals).__name__)}: expected a "
-                                 f"writable float64 vector of {kernel.SIGNALS}")
+            raise ParameterError(vector_problem(signals, kernel.SIGNALS, "signals"))
         status = integrator.step_in_place(self._packed, self._live, self._pending, tau, dt, self._settings,
                                           MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache,
                                           self._strain_matrix, out)
@@ -343,12 +342,9 @@ class Plant:
         """Load the step's compiled code now (from numba's cache, else compiling it), so that the
         first step takes as long as the others: for an FMU's initialization, or a loop with a
         deadline."""
-        import numba
-
-        arguments = (self._packed, self._live, self._pending, self._zero_torque, 0.002, self._settings,
-                     MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache,
-                     self._strain_matrix, self._no_signals)
-        integrator.step_in_place.compile(tuple(numba.typeof(a) for a in arguments))
+        load(integrator.step_in_place, self._packed, self._live, self._pending, self._zero_torque, 0.002,
+             self._settings, MAX_INTERNAL_STEPS, self._counters, self._memo, self._linear, self._phi_cache,
+             self._strain_matrix, self._no_signals)
 
     # -- outputs ----------------------------------------------------------------------------
     def outputs(self) -> PlantOutputs:

@@ -25,10 +25,14 @@ from numba import njit
 
 from . import testbed
 from .errors import ParameterError
+from .jit import vector_problem, writable_vector
 
 _BLOCK = 1024  # samples per block of drawn noise
 _CHANNELS = 6 + 8  # joint-rate noise, then strain noise
 SENSED = 20  # the signals the sensors change: encoder angles, joint rates, gauges (the plant's first 20)
+# Sensors._settings: the rates' noise (6), the gauges' noise (8), their offsets (8), then the
+# encoders' count, the rates' and the gauges' resolutions
+_RATE_NOISE, _STRAIN_NOISE, _OFFSET, _ANGLE_STEP, _RATE_RESOLUTION, _STRAIN_RESOLUTION = 0, 6, 14, 22, 23, 24
 
 
 @dataclass(frozen=True)
@@ -139,14 +143,14 @@ class Sensors:
     def __init__(self, model: SensorModel | None = None):
         self.model = SensorModel() if model is None else model
         m = self.model
-        self._angle_step = 2.0 * math.pi / m.encoder_counts_per_rev if m.encoder_counts_per_rev else 0.0
-        self._offset = np.broadcast_to(np.asarray(m.strain_offset, dtype=float), (8,)).copy()
-        self._rate_noise = np.broadcast_to(np.asarray(m.rate_noise_rms, dtype=float), (6,)).copy()
-        self._strain_noise = np.broadcast_to(np.asarray(m.strain_noise_rms, dtype=float), (8,)).copy()
-        self._noisy = bool(self._rate_noise.any() or self._strain_noise.any())
-        # _sense's settings: the noise levels (6 + 8), the gauges' offsets (8), then the three resolutions
-        self._settings = np.concatenate((self._rate_noise, self._strain_noise, self._offset,
-                                         [self._angle_step, float(m.rate_resolution), float(m.strain_resolution)]))
+        # _sense's settings (the layout beside it): noise levels, the gauges' offsets, the resolutions
+        self._settings = np.concatenate((
+            np.broadcast_to(np.asarray(m.rate_noise_rms, dtype=float), (6,)),
+            np.broadcast_to(np.asarray(m.strain_noise_rms, dtype=float), (8,)),
+            np.broadcast_to(np.asarray(m.strain_offset, dtype=float), (8,)),
+            [2.0 * math.pi / m.encoder_counts_per_rev if m.encoder_counts_per_rev else 0.0,
+             float(m.rate_resolution), float(m.strain_resolution)]))
+        self._noisy = bool(self._settings[_RATE_NOISE:_OFFSET].any())
         self._torque_step = float(m.torque_resolution)
         self._block_index = -1
         self._block = np.zeros((_BLOCK, _CHANNELS))
@@ -176,10 +180,8 @@ class Sensors:
     def measure_signals(self, sample: int, signals: np.ndarray) -> None:
         """:meth:`measure` in place on the first :data:`SENSED` entries of a float64 vector in the
         plant's signal layout (theta, omega, strain: ``Plant.signals``), in one compiled call."""
-        if not (type(signals) is np.ndarray and signals.dtype == np.float64 and signals.ndim == 1
-                and signals.shape[0] >= SENSED and signals.flags.c_contiguous and signals.flags.writeable):
-            raise ParameterError(f"signals of {getattr(signals, 'shape', type(signals).__name__)}: expected a "
-                                 f"writable float64 vector of at least {SENSED}")
+        if not writable_vector(signals, SENSED, at_least=True):
+            raise ParameterError(vector_problem(signals, SENSED, "signals", at_least=True))
         _sense(signals, self.noise(sample) if self._noisy else self._no_noise, self._noisy, self._settings)
 
     def actuate(self, tau, out: np.ndarray | None = None) -> np.ndarray:
@@ -205,9 +207,9 @@ def _sense(signals, drawn, noisy, settings):
     """:meth:`Sensors.measure_signals`' arithmetic in place on ``signals`` (theta, omega, strain;
     ``settings`` as ``Sensors._settings``), each value by the operations numpy's array
     expressions used (noise, rounding half to even, offset), so the results are the same to the bit."""
-    angle_step = settings[22]
-    rate_resolution = settings[23]
-    strain_resolution = settings[24]
+    angle_step = settings[_ANGLE_STEP]
+    rate_resolution = settings[_RATE_RESOLUTION]
+    strain_resolution = settings[_STRAIN_RESOLUTION]
     for j in range(6):
         angle = signals[j]
         if angle_step != 0.0:
@@ -215,15 +217,15 @@ def _sense(signals, drawn, noisy, settings):
         signals[j] = angle
         rate = signals[6 + j]
         if noisy:
-            rate = rate + settings[j] * drawn[j]
+            rate = rate + settings[_RATE_NOISE + j] * drawn[j]
         if rate_resolution != 0.0:
             rate = np.rint(rate / rate_resolution) * rate_resolution
         signals[6 + j] = rate
     for g in range(8):
         value = signals[12 + g]
         if noisy:
-            value = value + settings[6 + g] * drawn[6 + g]
-        value = value + settings[14 + g]
+            value = value + settings[_STRAIN_NOISE + g] * drawn[6 + g]
+        value = value + settings[_OFFSET + g]
         if strain_resolution != 0.0:
             value = np.rint(value / strain_resolution) * strain_resolution
         signals[12 + g] = value
