@@ -33,9 +33,10 @@ doubling). A step whose estimate exceeds the tolerance is not taken: the interva
 integrated by the error-controlled ROS34PW2 (:mod:`plant.integrator`), as is every interval
 after repeated failures (tight tolerances), with exponential attempts backing off.
 
-The linear part's reference (M_0, D_0 and the policy's counters) is part of the plant's state
-(:data:`LINEAR_HEADER`, :func:`linear_size`), so a restored state repeats bit for bit; the
-phi-functions are recomputed from it when needed (:func:`cache_size`).
+The linear part's reference (M_0, D_0 and the policy's counters, and the frictional step's
+reference mass matrix) is part of the plant's state (:data:`LINEAR_HEADER`, :func:`linear_size`),
+so a restored state repeats bit for bit; the phi-functions (and the frictional step's modal basis)
+are recomputed from it when needed (:func:`cache_size`, :func:`plant.integrator.cache_size`).
 """
 
 from __future__ import annotations
@@ -50,20 +51,24 @@ from .linalg import cholesky, cholesky_solve
 
 # the linear part's serialized state: a valid flag, exponential steps since it was built, calls
 # to leave to the W-method, the next back-off, the friction's stuck joints (a bit mask), the
-# frictional step's (plant.frictional) calls to leave, its next back-off and whether it took the
-# last interval; then M_0 and D_0 (dof x dof each)
-VALID, AGE, SKIP, BACKOFF, STUCK, FRICTIONAL_SKIP, FRICTIONAL_BACKOFF, FRICTIONAL_LAST, LINEAR_HEADER = range(9)
+# frictional step's (plant.frictional) calls to leave, its next back-off, whether it took the
+# last interval, and its modal basis's valid flag and age (frictional steps since it was taken);
+# then M_0 and D_0 and the frictional step's reference mass matrix (dof x dof each)
+(VALID, AGE, SKIP, BACKOFF, STUCK, FRICTIONAL_SKIP, FRICTIONAL_BACKOFF, FRICTIONAL_LAST, FRICTIONAL_VALID,
+ FRICTIONAL_AGE, LINEAR_HEADER) = range(11)
 REFRESH_AFTER = 25  # exponential steps with one A (50 ms at the control period)
 BACKOFF_LIMIT = 64  # calls
 # a joint counts as stuck where its friction's slope exceeds this fraction of the slope at rest
 STUCK_FRACTION = 0.01
-TAYLOR_DEGREE = 10  # of phi_3's series, at a norm of at most 1/4 after scaling
-SCALED_NORM = 0.25
+# phi_3's series to degree 17 at a norm of at most 1 after scaling: its first neglected term is below
+# 1/21! = 2e-20 (at 1/4 and degree 10 it was 2e-18, with two doublings more)
+TAYLOR_DEGREE = 17
+SCALED_NORM = 1.0
 
 
 @njit(cache=True)
 def linear_size(ndof):
-    return LINEAR_HEADER + 2 * ndof * ndof
+    return LINEAR_HEADER + 3 * ndof * ndof
 
 
 @njit(cache=True)
@@ -81,6 +86,22 @@ def linear_parts(linear, ndof):
     mass = linear[o:o + ndof * ndof].reshape(ndof, ndof)
     damping = linear[o + ndof * ndof:o + 2 * ndof * ndof].reshape(ndof, ndof)
     return mass, damping
+
+
+@njit(cache=True)
+def frictional_reference(linear, ndof):
+    """A view of the frictional step's reference mass matrix in the linear state (its modal
+    basis is built from it: :func:`plant.frictional.build_basis`)."""
+    o = LINEAR_HEADER + 2 * ndof * ndof
+    return linear[o:o + ndof * ndof].reshape(ndof, ndof)
+
+
+@njit(cache=True)
+def forget_chart(linear):
+    """After a chart change: the linear part's and the frictional basis's matrices were in the
+    chart before, both are rebuilt."""
+    linear[VALID] = 0.0
+    linear[FRICTIONAL_VALID] = 0.0
 
 
 @njit(cache=True)
@@ -122,27 +143,17 @@ def _inverse_spd(a):
 
 
 @compiled_only
-def _multiply(a, b, out, first):
-    """out[:, first:] = a b[:, first:] for small square matrices, ``out`` distinct from both (a
-    loop: BLAS's threads cost more than the arithmetic here; along row views, which numba's
-    loops run faster over than a column range that starts at a variable)."""
-    n = a.shape[0]
-    width = n - first
-    for r in range(n):
-        row = out[r, first:]
-        row[:] = 0.0
-        for k in range(n):
-            ark = a[r, k]
-            source = b[k, first:]
-            for c in range(width):
-                row[c] += ark * source[c]
+def _multiply(a, b, out):
+    """out = a b (C-contiguous, ``out`` distinct from both): BLAS, single-threaded at these sizes,
+    about twice as fast as a compiled loop at 22 x 22."""
+    np.dot(a, b, out)
 
 
 @compiled_only
 def _product(a, b):
     """a b, a new matrix."""
     out = np.empty((a.shape[0], b.shape[1]))
-    _multiply(a, b, out, 0)
+    _multiply(a, b, out)
     return out
 
 
@@ -153,7 +164,7 @@ def phi_functions(x, first=0):
 
     phi_3's Taylor series at y = x / 2^m (norm at most SCALED_NORM, m >= 1) by Paterson and
     Stockmeyer's scheme (Higham, Functions of Matrices, 2008, Sec. 4.4.3: powers up to y^3, then
-    Horner in y^3, 5 products for degree 10 against Horner's 10), phi_2, phi_1, phi_0 from
+    Horner in y^3, 7 products for degree 17 against Horner's 17), phi_2, phi_1, phi_0 from
     phi_k = y phi_{k+1} + I / k!, then m doublings phi_k(2y) = 2^-k (phi_0(y) phi_k(y) +
     sum_{j=1..k} phi_j(y) / (k - j)!), which act column by column on phi_1..phi_3. In place in
     a few matrices: a rebuild of the linear part allocates nothing per product."""
@@ -179,14 +190,14 @@ def phi_functions(x, first=0):
     q2 = np.empty((n, n))
     q3 = np.empty((n, n))
     product = np.empty((n, n))
-    _multiply(y, y, y2, 0)
-    _multiply(y2, y, y3, 0)
+    _multiply(y, y, y2)
+    _multiply(y2, y, y3)
     chunks = (TAYLOR_DEGREE + 3) // 3  # phi_3 = sum_i (y^3)^i (c_3i I + c_3i+1 y + c_3i+2 y^2), c_j = 1/(j+3)!
     for i in range(chunks - 1, -1, -1):
         if i == chunks - 1:
             p3[:, :] = 0.0
         else:
-            _multiply(p3, y3, product, 0)
+            _multiply(p3, y3, product)
             p3[:, :] = product
         for power in range(3):
             j = 3 * i + power
@@ -199,11 +210,11 @@ def phi_functions(x, first=0):
                     for r in range(n):
                         for c in range(n):
                             p3[r, c] += coefficient * term[r, c]
-    _multiply(y, p3, p2, 0)
+    _multiply(y, p3, p2)
     _add_to_diagonal(p2, 0.5)
-    _multiply(y, p2, p1, 0)
+    _multiply(y, p2, p1)
     _add_to_diagonal(p1, 1.0)
-    _multiply(y, p1, p0, 0)
+    _multiply(y, p1, p0)
     _add_to_diagonal(p0, 1.0)
     for p in (p1, p2, p3, q1, q2, q3):
         p[:, :first] = 0.0
@@ -211,19 +222,19 @@ def phi_functions(x, first=0):
     for level in range(m):
         if level == m - 1:
             half = (p0.copy(), p1.copy(), p2.copy(), p3.copy())
-        _multiply(p0, p3, product, first)
+        _multiply(p0, p3, product)
         for r in range(n):
             for c in range(first, n):
                 q3[r, c] = (product[r, c] + p1[r, c] / 2.0 + p2[r, c] + p3[r, c]) / 8.0
-        _multiply(p0, p2, product, first)
+        _multiply(p0, p2, product)
         for r in range(n):
             for c in range(first, n):
                 q2[r, c] = (product[r, c] + p1[r, c] + p2[r, c]) / 4.0
-        _multiply(p0, p1, product, first)
+        _multiply(p0, p1, product)
         for r in range(n):
             for c in range(first, n):
                 q1[r, c] = (product[r, c] + p1[r, c]) / 2.0
-        _multiply(p0, p0, q0, 0)
+        _multiply(p0, p0, q0)
         p0, q0 = q0, p0
         p1, q1 = q1, p1
         p2, q2 = q2, p2

@@ -9,15 +9,20 @@ period the chain's configuration barely moves, so the step here splits the dynam
 
     q'' = -Lambda q - d q' + B(t) tau_f(C(t) q') + g,
 
-in the modal coordinates of (M_0, K) at the period's start (K Phi = M_0 Phi Lambda,
-Phi^T M_0 Phi = I, z = Phi q; d the elastic damping's diagonal in them), with the joint rates
-w = C(t) q' = J(z(t)) z' and the friction's map B(t) = Phi^T M_0 M(z(t))^-1 J(z(t))^T
+in the modal coordinates of (M_r, K) (K Phi = M_r Phi Lambda, Phi^T M_r Phi = I, z = Phi q;
+d the elastic damping's diagonal in them), M_r the mass matrix at the start of a recent frictional
+period, with the joint rates w = C(t) q' = J(z(t)) z' and the friction's map
+B(t) = Phi^T M_r M(z(t))^-1 J(z(t))^T
 interpolated through the nodes where the chain is evaluated: within a period a joint's rate
 moves by J's change times the other joints' rates, which the band's width of 1e-3 rad/s cannot
 ignore (with J and M frozen at the start, a prototype refused half the periods of the motion).
 g is the rest, from the chain's evaluations, interpolated as in ETD3RK (Cox and Matthews 2002):
 nodes 0, h/2, h, each stage's solve of the fast system in place of the exponential step's
-propagation.
+propagation. Like the exponential step's linear part, the basis need not be the chain's own at
+the period's start (what M_r leaves out joins g), so it is kept for :data:`REFRESH_AFTER`
+frictional steps (its eigenproblem and mode matrices took a fifth of each frictional step): M_r is in
+the plant's state (:func:`plant.exponential.frictional_reference`), the basis in a cache built
+from it (:func:`build_basis`); a step refused in an older basis is tried once more in a new one.
 
 The fast system is solved on fixed substeps: each mode's 2 x 2 exponential and phi-functions
 exactly (:func:`mode_matrices`), the friction linear in time over a substep and implicit at its
@@ -44,13 +49,15 @@ from .kernel import OK, acceleration
 from .kinematics import take, take_matrix
 from .linalg import cholesky, cholesky_solve
 
+REFRESH_AFTER = 25  # frictional steps with one modal basis (50 ms at the control period)
 SUBSTEPS = 16  # of the last solve over the period (and SUBSTEPS / 2 for its error estimate)
 MAX_SUBSTEPS = 64  # where the fast solve's estimate refuses SUBSTEPS, it doubles them up to this
 STAGE_SUBSTEPS = 2  # per period, of the stages' solves (their errors reach the result only through g)
 NEWTON_ITERATIONS = 25
 # mode matrices per level: E (2 x 2), then delta phi_1, delta^2 phi_2, delta^3 phi_3 times e_2 (q and q')
 E00, E01, E10, E11, P1Q, P1V, P2Q, P2V, P3Q, P3V, MODE_ENTRIES = range(11)
-LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, LEVEL_FINER, LEVELS = range(6)
+# the levels the basis keeps (substeps of h / SUBSTEPS, 2 h / SUBSTEPS, h / STAGE_SUBSTEPS and h)
+LEVEL_FINE, LEVEL_HALF, LEVEL_STAGE, LEVEL_PERIOD, BASIS_LEVELS = range(5)
 TAYLOR_TOLERANCE = 1e-17
 
 
@@ -274,7 +281,61 @@ def fast_work_size(n):
 @njit(cache=True)
 def work_size(n):
     """:func:`frictional_step`'s work buffer (float64 entries) for n coordinates."""
-    return 5 * n * n + (32 + LEVELS * MODE_ENTRIES + 36) * n + 3 + 36 + fast_work_size(n)
+    return n * n + (66 + MODE_ENTRIES) * n + 3 + 36 + fast_work_size(n)
+
+
+@njit(cache=True)
+def basis_size(n):
+    """The modal basis's cache (float64 entries; :func:`build_basis`): the period it is for (0:
+    empty), Phi, Phi^T M_r, the modes' stiffnesses and dampings, their mode matrices at the
+    :data:`BASIS_LEVELS` levels."""
+    return 1 + 2 * n * n + 2 * n + BASIS_LEVELS * n * MODE_ENTRIES
+
+
+@njit(cache=True)
+def basis_parts(basis, n):
+    """Views of the basis cache: (Phi, Phi^T M_r, lambda, d, mode matrices (levels x n x entries))."""
+    o = 1
+    phi = basis[o:o + n * n].reshape(n, n)
+    o += n * n
+    phi_t_mass = basis[o:o + n * n].reshape(n, n)
+    o += n * n
+    lam = basis[o:o + n]
+    o += n
+    modal_damping = basis[o:o + n]
+    o += n
+    modes = basis[o:o + BASIS_LEVELS * n * MODE_ENTRIES].reshape(BASIS_LEVELS, n, MODE_ENTRIES)
+    return phi, phi_t_mass, lam, modal_damping, modes
+
+
+@njit(cache=True)
+def build_basis(reference, stiffness, damping, h, basis):
+    """The modal basis of (M_r, K) for periods ``h`` into ``basis`` (:func:`basis_size`), M_r =
+    ``reference`` (the mass matrix where it was taken), with the modes' matrices at each level.
+    Returns False where M_r is not positive definite or the eigenproblem fails (``basis`` then
+    marked empty)."""
+    n = reference.shape[0]
+    basis[0] = 0.0
+    phi, phi_t_mass, lam, modal_damping, modes = basis_parts(basis, n)
+    lower = np.empty((n, n))
+    if not cholesky(reference, lower):
+        return False
+    if not modal_basis(reference, lower, stiffness, damping, phi, lam, modal_damping, np.empty((n, n)),
+                       np.empty((n, n)), np.empty(n)):
+        return False
+    for k in range(n):
+        for r in range(n):
+            acc = 0.0
+            for c in range(n):
+                acc += phi[c, k] * reference[c, r]
+            phi_t_mass[k, r] = acc
+    for k in range(n):
+        mode_matrices(lam[k], modal_damping[k], h / SUBSTEPS, modes[LEVEL_FINE, k])
+        mode_matrices(lam[k], modal_damping[k], 2.0 * h / SUBSTEPS, modes[LEVEL_HALF, k])
+        mode_matrices(lam[k], modal_damping[k], h / STAGE_SUBSTEPS, modes[LEVEL_STAGE, k])
+        mode_matrices(lam[k], modal_damping[k], h, modes[LEVEL_PERIOD, k])
+    basis[0] = h
+    return True
 
 
 @compiled_only
@@ -398,13 +459,13 @@ def _joint_rate_map(jacobian, phi, out):
 
 
 @compiled_only
-def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out, column, solved):
-    """C = J Phi and B = Phi^T M_0 M^-1 J^T at the evaluation in ``ws`` (``lower``: chol M there;
-    ``column``: n and ``solved``: n x 6 scratch)."""
+def _node_maps(jacobian, lower, phi, phi_t_mass, c_out, b_out, column, solved):
+    """C = J Phi and B = Phi^T M_r M^-1 J^T at a node (``jacobian``: J there, ``lower``: chol M
+    there; ``column``: n and ``solved``: n x 6 scratch)."""
     n = phi.shape[0]
-    _joint_rate_map(ws.jacobian, phi, c_out)
+    _joint_rate_map(jacobian, phi, c_out)
     for j in range(6):
-        cholesky_solve(lower, ws.jacobian[j], column)
+        cholesky_solve(lower, jacobian[j], column)
         solved[:, j] = column
     for k in range(n):
         for j in range(6):
@@ -415,25 +476,21 @@ def _node_maps(ws, lower, phi, phi_t_mass, c_out, b_out, column, solved):
 
 
 @compiled_only
-def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elastic_damping, tau, h, rtol,
-                    atol_position, atol_velocity, ws, counts, work):
-    """One period ``h`` from (z0, z0', z0'' = a0) by the module's method; M_0 = ``mass0`` and J_0 =
-    ``jacobian0`` at the start. Returns (accepted, z1, z1', z1'', error estimate); accepted, ``ws``
-    holds the evaluation at (z1, z1') in ``chart`` (the caller follows the chart). ``counts``
-    (int64, 2) counts the chain's evaluations and the fast system's substeps; ``work``:
-    :func:`work_size` entries, borrowed (z1'' is a view of it, z1 and z1' are arrays of their own)."""
+def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, basis, tau, h, rtol, atol_position, atol_velocity,
+                    ws, counts, work):
+    """One period ``h`` from (z0, z0', z0'' = a0) by the module's method, in the modal basis
+    ``basis`` of a reference mass matrix M_r (:func:`build_basis`, for periods h; any M_r near the
+    chain's serves: what differs joins g); M_0 = ``mass0`` and J_0 = ``jacobian0`` at the start.
+    Returns (accepted, z1, z1', z1'', error estimate); accepted, ``ws`` holds the evaluation at
+    (z1, z1') in ``chart`` (the caller follows the chart). ``counts`` (int64, 2) counts the
+    chain's evaluations and the fast system's substeps; ``work``: :func:`work_size` entries,
+    borrowed (z1'' is a view of it, z1 and z1' are arrays of their own)."""
     n = z0.shape[0]
     z1 = np.empty(n)
     v1 = np.empty(n)
     lower0, o = take_matrix(work, 0, n, n, True)
-    phi, o = take_matrix(work, o, n, n, True)
-    phi_t_mass, o = take_matrix(work, o, n, n, True)
-    x, o = take_matrix(work, o, n, n, True)
-    kt, o = take_matrix(work, o, n, n, True)
-    lam, o = take(work, o, n, True)
-    modal_damping, o = take(work, o, n, True)
-    modes_flat, o = take(work, o, LEVELS * n * MODE_ENTRIES, True)
-    modes = modes_flat.reshape(LEVELS, n, MODE_ENTRIES)
+    finer, o = take(work, o, n * MODE_ENTRIES, True)
+    modes_finer = finer.reshape(n, MODE_ENTRIES)
     nodes_flat, o = take(work, o, 36 * n, True)
     node_c = nodes_flat[:18 * n].reshape(3, 6, n)
     node_b = nodes_flat[18 * n:].reshape(3, n, 6)
@@ -451,26 +508,13 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
     fast_work, o = take(work, o, fast_work_size(n), True)
     if o != work.shape[0]:
         raise ValueError("frictional_step: the work buffer does not match work_size(n)")
-    if not cholesky(mass0, lower0):
+    if basis[0] != h or not cholesky(mass0, lower0):
         return False, z1, v1, a1, math.inf
-    if not modal_basis(mass0, lower0, stiffness, elastic_damping, phi, lam, modal_damping, x, kt, column):
-        return False, z1, v1, a1, math.inf
-    for k in range(n):
-        for r in range(n):
-            acc = 0.0
-            for c in range(n):
-                acc += phi[c, k] * mass0[c, r]
-            phi_t_mass[k, r] = acc
-    for k in range(n):
-        mode_matrices(lam[k], modal_damping[k], h / SUBSTEPS, modes[LEVEL_FINE, k])
-        mode_matrices(lam[k], modal_damping[k], 2.0 * h / SUBSTEPS, modes[LEVEL_HALF, k])
-        mode_matrices(lam[k], modal_damping[k], h / STAGE_SUBSTEPS, modes[LEVEL_STAGE, k])
-        mode_matrices(lam[k], modal_damping[k], h, modes[LEVEL_PERIOD, k])
+    phi, phi_t_mass, lam, modal_damping, modes = basis_parts(basis, n)
     times[0] = 0.0
     times[1] = 0.5 * h
     times[2] = h
-    _joint_rate_map(jacobian0, phi, node_c[0])
-    node_b[0] = node_c[0].T  # Phi^T M_0 M_0^-1 J_0^T = (J_0 Phi)^T
+    _node_maps(jacobian0, lower0, phi, phi_t_mass, node_c[0], node_b[0], column, solved)
     _apply(phi_t_mass, z0, q_start)
     _apply(phi_t_mass, v0, qd_start)
     forcing[:, :] = 0.0
@@ -496,7 +540,7 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         counts[0] += 1
         if status != OK:
             return False, z1, v1, a1, math.inf
-        _node_maps(ws, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage], column, solved)
+        _node_maps(ws.jacobian, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage], column, solved)
         fast_rate(law, lam, modal_damping, node_c[stage], node_b[stage], q, qd, rate, w, torque, slope)
         _apply(phi_t_mass, a_s, accel)
         for k in range(n):
@@ -543,12 +587,12 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, stiffness, elast
         # the fast solve's own error too large: twice the substeps, the finer solution the coarser one
         substeps *= 2
         for k in range(n):
-            mode_matrices(lam[k], modal_damping[k], h / substeps, modes[LEVEL_FINER, k])
+            mode_matrices(lam[k], modal_damping[k], h / substeps, modes_finer[k])
         q[:] = q_fine
         qd[:] = qd_fine
         q_fine[:] = q_start
         qd_fine[:] = qd_start
-        if not fast_solve(law, modes[LEVEL_FINER], substeps, h, h, forcing, times, 3, node_c, node_b, q_fine,
+        if not fast_solve(law, modes_finer, substeps, h, h, forcing, times, 3, node_c, node_b, q_fine,
                           qd_fine, newton_tolerance, counts, fast_work):
             return False, z1, v1, a1, math.inf
     if not err <= 1.0:  # NaN too

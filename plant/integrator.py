@@ -110,6 +110,14 @@ def scratch_size(n):
     return workspace_size(n) + 6 * ndof * ndof + 14 * ndof + 6 + (14 + EXPONENTIAL_VECTORS) * ndof
 
 
+@njit(cache=True)
+def cache_size(ndof):
+    """The float64 entries of the cache :func:`advance` rebuilds from the linear state: the
+    exponential step's phi-functions (:func:`plant.exponential.cache_size`), then the frictional
+    step's modal basis (:func:`plant.frictional.basis_size`)."""
+    return ex.cache_size(ndof) + fr.basis_size(ndof)
+
+
 # counters: right-hand sides, accepted steps, rejected steps, W factorizations, chart changes,
 # exponential steps (of the accepted ones), rebuilds of the exponential step's linear part,
 # frictional steps (of the accepted ones, plant.frictional), the frictional step's fast substeps
@@ -234,7 +242,7 @@ def exponential_step(chain, chart, z0, v0, a0, mass0, damping0, omega0, stiffnes
         counters[ACCEPTED] += 1
         counters[EXPONENTIAL] += 1
         if chart_end != chart:
-            linear[ex.VALID] = 0.0
+            ex.forget_chart(linear)
     else:
         counters[REJECTED] += 1
         linear[ex.VALID] = 0.0
@@ -316,8 +324,8 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     start from; on success it holds the evaluation at the result. On failure the
     inputs come back unchanged and the memo is marked invalid. ``linear``
     (:func:`plant.exponential.linear_size`, or empty: W-method only) and ``cache``
-    (:func:`plant.exponential.cache_size`): the exponential step's linear part, updated in
-    place, and its phi-functions; the whole interval is first tried as one exponential step,
+    (:func:`cache_size`): the exponential step's linear part, updated in place, and its
+    phi-functions and the frictional step's modal basis; the whole interval is first tried as one exponential step,
     then, if that is refused, integrated by ROS34PW2. ``scratch`` (:func:`scratch_size`) and
     ``columns`` hold the workspace (:func:`plant.kernel.borrowed_workspace`) and the integrator's
     own arrays, borrowed (from the caller, which keeps them alive through the call; nothing
@@ -365,6 +373,8 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     stages, o = take(scratch, o, EXPONENTIAL_VECTORS * ndof, True)
     if o != scratch.shape[0]:
         raise ValueError("advance: the scratch buffer does not match scratch_size(n)")
+    if linear.shape[0] > 0 and (linear.shape[0] != ex.linear_size(ndof) or cache.shape[0] != cache_size(ndof)):
+        raise ValueError("advance: the linear part or its cache does not match linear_size / cache_size(dof)")
     fill_elastic_matrices(chain, kf, df)
     # the friction's slope joins the elastic damping in W (a W-method keeps its order with
     # any Jacobian; with it, the stiff smoothed Coulomb law near rest costs no small steps)
@@ -420,27 +430,43 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
         elif frictional:
             counts = np.zeros(2, dtype=np.int64)
             frictional_work = np.empty(fr.work_size(ndof))  # only where it is tried: the scratch stays small
-            accepted, z_end, v_end, a_end, _ = fr.frictional_step(
-                chain, chart_now, z0, v0, a0, mass0, jacobian0, kf, df, tau, duration, rtol, atol_position,
-                atol_velocity, ws, counts, frictional_work)
+            basis = cache[ex.cache_size(ndof):]
+            # in the modal basis of a mass matrix taken at most REFRESH_AFTER frictional steps ago;
+            # refused in an older one, once more in one taken here
+            for attempt in range(2):
+                if attempt == 1 or linear[ex.FRICTIONAL_VALID] != 1.0 or linear[ex.FRICTIONAL_AGE] >= fr.REFRESH_AFTER:
+                    ex.frictional_reference(linear, ndof)[:, :] = mass0
+                    linear[ex.FRICTIONAL_VALID] = 1.0
+                    linear[ex.FRICTIONAL_AGE] = 0.0
+                    basis[0] = 0.0
+                if basis[0] != duration:
+                    fr.build_basis(ex.frictional_reference(linear, ndof), kf, df, duration, basis)
+                accepted, z_end, v_end, a_end, _ = fr.frictional_step(
+                    chain, chart_now, z0, v0, a0, mass0, jacobian0, basis, tau, duration, rtol, atol_position,
+                    atol_velocity, ws, counts, frictional_work)
+                chart_end = chart_now
+                if accepted:
+                    st, p, b, b2 = follow_chart(chain, chart_now[0], chart_now[1], chart_now[2], z_end, v_end, tau,
+                                                ws, a_end, counters)
+                    chart_end = (p, b, b2)
+                    accepted = st == OK
+                if accepted or linear[ex.FRICTIONAL_AGE] == 0.0:
+                    break
+                counters[REJECTED] += 1
             counters[RHS] += counts[0]
             counters[FAST] += counts[1]
-            chart_end = chart_now
-            if accepted:
-                st, p, b, b2 = follow_chart(chain, chart_now[0], chart_now[1], chart_now[2], z_end, v_end, tau, ws,
-                                            a_end, counters)
-                chart_end = (p, b, b2)
-                accepted = st == OK
             if accepted:
                 counters[ACCEPTED] += 1
                 counters[FRICTIONAL] += 1
                 linear[ex.FRICTIONAL_BACKOFF] = 1.0
                 linear[ex.FRICTIONAL_LAST] = 1.0
+                linear[ex.FRICTIONAL_AGE] += 1.0
                 if chart_end != chart_start:
-                    linear[ex.VALID] = 0.0
+                    ex.forget_chart(linear)
                 remember(chain, ws, z_end, v_end, memo)
                 return z_end, v_end, chart_end, OK, h_start
             counters[REJECTED] += 1
+            linear[ex.FRICTIONAL_VALID] = 0.0  # the next try takes its basis where it starts
             backoff = max(1.0, linear[ex.FRICTIONAL_BACKOFF])
             linear[ex.FRICTIONAL_SKIP] = backoff - 1.0
             linear[ex.FRICTIONAL_BACKOFF] = min(2.0 * backoff, float(ex.BACKOFF_LIMIT))
@@ -563,7 +589,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                 return z, v, chart, STEP_UNDERFLOW, h_start
     remember(chain, ws, z0, v0, memo)  # ws holds the evaluation at (z0, v0): the last one
     if linear.shape[0] > 0 and chart_now != chart_start:
-        linear[ex.VALID] = 0.0  # its M_0 and D_0 were in the chart before
+        ex.forget_chart(linear)
     return z0.copy(), v0.copy(), chart_now, OK, h_next  # arrays of their own: the scratch dies with the step
 
 

@@ -157,8 +157,9 @@ class Plant:
         self._chart: Chart
         # the integrator's last evaluation, valid for the live state while marked so (memo[0])
         self._memo = np.zeros(kernel.memo_size(self.dof))
-        # the exponential step's phi-functions, for the linear part of the state they were built from
-        self._phi_cache = np.zeros(exponential.cache_size(self.dof))
+        # the exponential step's phi-functions and the frictional step's modal basis, for the
+        # linear part of the state they were built from (cleared wherever that part is replaced)
+        self._phi_cache = np.zeros(integrator.cache_size(self.dof))
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -300,7 +301,7 @@ class Plant:
         if self._linear.size:
             self._linear[:] = linear if linear is not None and linear.size else 0.0
         self._memo[0] = 0.0
-        self._phi_cache[0] = 0.0
+        self._phi_cache[:] = 0.0
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self, dt: float, tau, signals: np.ndarray | None = None) -> None:
@@ -333,7 +334,7 @@ class Plant:
             if status == integrator.SIGNALS_LEFT:
                 self.signals(out)
                 return None
-            self._phi_cache[0] = 0.0  # it may hold a linear part the state does not
+            self._phi_cache[:] = 0.0  # it may hold a linear part the state does not
             if status == integrator.NOT_FINITE_TORQUE:
                 _vector(tau, 6, "tau")  # raises, naming the values
             raise self._step_error(status, dt)

@@ -79,11 +79,11 @@ def test_the_integrator_returns_a_state_of_its_own_and_refuses_a_scratch_buffer_
     z, v = state.z.copy(), state.z_rate.copy()
     linear = np.zeros(ex.linear_size(ndof)) if exponential else np.zeros(0)
 
-    def advance(scratch):
+    def advance(scratch, cache_size=integrator.cache_size(ndof)):
         return integrator.advance(plant._packed, chart_.pivot - 1, float(chart_.branch), float(chart_.second_branch),
                                   z, v, 0.002, 1e-4, np.full(6, 0.5), 1e-6, 1e-8, 1e-6, 10_000,
                                   np.zeros(len(state.counters), dtype=np.int64), np.zeros(kernel.memo_size(ndof)),
-                                  linear, np.zeros(ex.cache_size(ndof)), scratch, np.zeros(ndof, dtype=np.int64))
+                                  linear, np.zeros(cache_size), scratch, np.zeros(ndof, dtype=np.int64))
 
     scratch = np.zeros(integrator.scratch_size(n))
     z_end, v_end, _, status, _ = advance(scratch)
@@ -95,6 +95,9 @@ def test_the_integrator_returns_a_state_of_its_own_and_refuses_a_scratch_buffer_
     np.testing.assert_array_equal(z, state.z)  # the caller's state untouched
     with pytest.raises(ValueError, match="scratch_size"):
         advance(np.zeros(integrator.scratch_size(n) - 1))
+    if exponential:  # the cache of the exponential step alone, without the frictional basis after it
+        with pytest.raises(ValueError, match="cache_size"):
+            advance(scratch, ex.cache_size(ndof))
 
 
 def test_the_law_keeps_the_work_buffer_it_allocates_until_law_step_returns():

@@ -1,13 +1,15 @@
 """The integrator's frictional step (plant.frictional): its mode matrices against scipy's matrix
 exponential, its modal basis against scipy's generalized eigenproblem, its fast solve against
-scipy's Radau on the same equation written here from the module's docstring, and the plant with
-it against the Rosenbrock-W method at tight tolerances where joints stick and slip."""
+scipy's Radau on the same equation written here from the module's docstring, one period in the
+basis of an older mass matrix against a tight Rosenbrock-W reference, and the plant with it
+against the Rosenbrock-W method at tight tolerances where joints stick and slip."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters, frictional
+from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters, frictional, kernel
+from coflex.plant.chain import borrow_chain
 from numba import njit
 from scipy.integrate import solve_ivp
 from scipy.linalg import eigh, expm
@@ -42,6 +44,28 @@ def _fast_solve(law, modes, substeps, duration, forcing, times, count, node_c, n
     ok = frictional.fast_solve(law, modes, substeps, duration, duration, forcing, times, count, node_c, node_b, q,
                                qd, 1e-13, counts, work)
     return ok, counts[1]
+
+
+@njit(cache=False)
+def _frictional_period(model, pivot, branch, second_branch, z, v, tau, reference):
+    """One frictional step of a period from (z, z') with torques tau, in the modal basis of
+    ``reference`` (empty: the mass matrix at z); returns (accepted, z1, z1', the mass matrix at z)."""
+    chain = borrow_chain(model)
+    ndof = z.shape[0]
+    ws = kernel.workspace(chain.n)
+    a0 = np.empty(ndof)
+    kernel.acceleration(chain, pivot, branch, second_branch, z, v, tau, ws, a0)
+    mass0 = ws.mass.copy()
+    jacobian0 = ws.jacobian.copy()
+    stiffness = np.zeros((ndof, ndof))
+    damping = np.zeros((ndof, ndof))
+    kernel.fill_elastic_matrices(chain, stiffness, damping)
+    basis = np.zeros(frictional.basis_size(ndof))
+    frictional.build_basis(reference if reference.shape[0] else mass0, stiffness, damping, PERIOD, basis)
+    accepted, z1, v1, _, _ = frictional.frictional_step(
+        chain, (pivot, branch, second_branch), z, v, a0, mass0, jacobian0, basis, tau, PERIOD, 1e-6, 1e-8, 1e-6, ws,
+        np.zeros(2, dtype=np.int64), np.empty(frictional.work_size(ndof)))
+    return accepted, z1, v1, mass0
 
 
 @pytest.mark.parametrize("stiffness", [0.0, 40.0, 4e3, 1.6e6])
@@ -167,6 +191,48 @@ def test_where_joints_stick_and_slip_the_frictional_step_takes_the_periods_as_ac
         error_rosenbrock = max(np.max(np.abs(getattr(f, name) - getattr(r, name)))
                                for f, r in zip(rosenbrock, reference))
         assert error <= 2.0 * error_rosenbrock, name
+
+
+def test_a_period_in_the_basis_of_an_older_mass_matrix_is_as_accurate_as_in_its_own():
+    """The plant keeps the frictional step's modal basis for up to REFRESH_AFTER frictional steps:
+    in the basis of the mass matrix of 4 x REFRESH_AFTER periods earlier (the chain moved), a
+    period where joints stick and slip lands as close to a tight Rosenbrock-W reference from the
+    same state as in the basis of its own start (errors in the step's tolerance scale)."""
+    torques = _stick_slip_torques(300)
+    actuators = ActuatorModel.testbed(delay=0.0)  # the torque given is the torque acting
+    plant = Plant(default_parameters(), actuators)
+    states, frictional_periods = [], []
+    for tau in torques:
+        states.append(plant.get_state())
+        before = plant.counters["frictional_steps"]
+        plant.step(PERIOD, tau)
+        if plant.counters["frictional_steps"] > before:
+            frictional_periods.append(len(states) - 1)
+    back = 4 * frictional.REFRESH_AFTER
+    periods = [k for k in frictional_periods if k >= back][::40]
+    assert len(periods) >= 4
+    truth_parameters = default_parameters(rtol=1e-11, atol_position=1e-13, atol_velocity=1e-11, exponential_step=False)
+    for k in periods:
+        start, earlier = states[k], states[k - back]
+        assert earlier.chart == start.chart
+
+        def period(state, tau, reference):
+            c = state.chart
+            return _frictional_period(plant._packed, c.pivot - 1, float(c.branch), float(c.second_branch), state.z,
+                                      state.z_rate, tau, reference)
+
+        older_mass = period(earlier, torques[k - back], np.zeros((0, 0)))[3]
+        own_accepted, own_z, own_v, mass = period(start, torques[k], np.zeros((0, 0)))
+        old_accepted, old_z, old_v, _ = period(start, torques[k], older_mass)
+        assert np.linalg.norm(older_mass - mass) > 1e-4 * np.linalg.norm(mass)  # a basis of its own
+        truth = Plant(truth_parameters, actuators)
+        truth.set_state(start)
+        truth.step(PERIOD, torques[k])
+        true_z, true_v = truth.get_state().z, truth.get_state().z_rate
+        assert own_accepted and old_accepted
+        for own, old, true, atol in ((own_z, old_z, true_z, 1e-8), (own_v, old_v, true_v, 1e-6)):
+            scale = atol + 1e-6 * np.abs(true)
+            assert np.max(np.abs(old - true) / scale) <= 1.5 * np.max(np.abs(own - true) / scale) + 0.05, k
 
 
 def test_a_restored_state_repeats_bit_for_bit_through_frictional_steps():
