@@ -281,7 +281,7 @@ def fast_work_size(n):
 @njit(cache=True)
 def work_size(n):
     """:func:`frictional_step`'s work buffer (float64 entries) for n coordinates."""
-    return n * n + (66 + MODE_ENTRIES) * n + 3 + 36 + fast_work_size(n)
+    return n * n + (64 + MODE_ENTRIES) * n + 3 + 36 + fast_work_size(n)
 
 
 @njit(cache=True)
@@ -448,30 +448,27 @@ def fast_solve(law, modes, substeps, duration, period, forcing, times, count, no
 
 
 @compiled_only
-def _joint_rate_map(jacobian, phi, out):
-    """C = J Phi: the joint rates of the modal rates."""
-    for j in range(6):
-        for k in range(phi.shape[1]):
-            acc = 0.0
-            for r in range(phi.shape[0]):
-                acc += jacobian[j, r] * phi[r, k]
-            out[j, k] = acc
-
-
-@compiled_only
-def _node_maps(jacobian, lower, phi, phi_t_mass, c_out, b_out, column, solved):
+def _node_maps(jacobian, lower, phi, phi_t_mass, c_out, b_out, solved):
     """C = J Phi and B = Phi^T M_r M^-1 J^T at a node (``jacobian``: J there, ``lower``: chol M
-    there; ``column``: n and ``solved``: n x 6 scratch)."""
+    there; ``solved``: 6 x n scratch, the rows of (M^-1 J^T)^T). Along rows: every inner loop
+    runs over contiguous memory."""
     n = phi.shape[0]
-    _joint_rate_map(jacobian, phi, c_out)
     for j in range(6):
-        cholesky_solve(lower, jacobian[j], column)
-        solved[:, j] = column
+        row = c_out[j]
+        row[:] = 0.0
+        for r in range(n):
+            jr = jacobian[j, r]
+            source = phi[r]
+            for k in range(n):
+                row[k] += jr * source[k]
+        cholesky_solve(lower, jacobian[j], solved[j])
     for k in range(n):
+        mass_row = phi_t_mass[k]
         for j in range(6):
+            other = solved[j]
             acc = 0.0
             for r in range(n):
-                acc += phi_t_mass[k, r] * solved[r, j]
+                acc += mass_row[r] * other[r]
             b_out[k, j] = acc
 
 
@@ -496,11 +493,11 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, basis, tau, h, r
     node_b = nodes_flat[18 * n:].reshape(3, n, 6)
     g, o = take_matrix(work, o, 3, n, True)  # g at the nodes, in the modes
     forcing, o = take_matrix(work, o, 3, n, True)
-    solved, o = take_matrix(work, o, n, 6, True)
-    vectors, o = take_matrix(work, o, 18, n, True)
+    solved, o = take_matrix(work, o, 6, n, True)
+    vectors, o = take_matrix(work, o, 16, n, True)
     q_start, qd_start, rate, accel, q, qd = vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5]
     zs, vs, a_s, a1, q_fine, qd_fine = vectors[6], vectors[7], vectors[8], vectors[9], vectors[10], vectors[11]
-    eq, ev, ez, evz, column = vectors[12], vectors[13], vectors[14], vectors[15], vectors[16]
+    eq, ev, ez, evz = vectors[12], vectors[13], vectors[14], vectors[15]
     times, o = take(work, o, 3, True)
     joint, o = take_matrix(work, o, 3, 6, True)
     w, torque, slope = joint[0], joint[1], joint[2]
@@ -514,7 +511,7 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, basis, tau, h, r
     times[0] = 0.0
     times[1] = 0.5 * h
     times[2] = h
-    _node_maps(jacobian0, lower0, phi, phi_t_mass, node_c[0], node_b[0], column, solved)
+    _node_maps(jacobian0, lower0, phi, phi_t_mass, node_c[0], node_b[0], solved)
     _apply(phi_t_mass, z0, q_start)
     _apply(phi_t_mass, v0, qd_start)
     forcing[:, :] = 0.0
@@ -540,7 +537,7 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, basis, tau, h, r
         counts[0] += 1
         if status != OK:
             return False, z1, v1, a1, math.inf
-        _node_maps(ws.jacobian, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage], column, solved)
+        _node_maps(ws.jacobian, ws.lower, phi, phi_t_mass, node_c[stage], node_b[stage], solved)
         fast_rate(law, lam, modal_damping, node_c[stage], node_b[stage], q, qd, rate, w, torque, slope)
         _apply(phi_t_mass, a_s, accel)
         for k in range(n):
