@@ -71,6 +71,24 @@ def linear_size(ndof):
     return LINEAR_HEADER + 3 * ndof * ndof
 
 
+def legacy_linear_size(ndof: int) -> int:
+    """The linear part's size in states saved before it held the frictional step's reference
+    (2026-12-25): the header up to FRICTIONAL_LAST, M_0 and D_0."""
+    return FRICTIONAL_VALID + 2 * ndof * ndof
+
+
+def current_linear(linear: np.ndarray, ndof: int) -> np.ndarray:
+    """``linear`` in the current layout: one of :func:`legacy_linear_size` gets the frictional
+    step's fields with its basis marked for a rebuild (the next frictional step takes one), the
+    rest as saved; any other size comes back as it is."""
+    if linear.size != legacy_linear_size(ndof):
+        return linear
+    current = np.zeros(linear_size(ndof))
+    current[:FRICTIONAL_VALID] = linear[:FRICTIONAL_VALID]
+    current[LINEAR_HEADER:LINEAR_HEADER + 2 * ndof * ndof] = linear[FRICTIONAL_VALID:]
+    return current
+
+
 @njit(cache=True)
 def cache_size(ndof):
     """The phi-functions' cache: its step (0: empty), M_0^-1, e^{hA/2}, e^{hA} (2 dof square),
@@ -144,9 +162,19 @@ def _inverse_spd(a):
 
 @compiled_only
 def _multiply(a, b, out):
-    """out = a b (C-contiguous, ``out`` distinct from both): BLAS, single-threaded at these sizes,
-    about twice as fast as a compiled loop at 22 x 22."""
-    np.dot(a, b, out)
+    """out = a b for small square matrices, ``out`` distinct from both: a loop along rows, each
+    entry summed over k in order, so the same bits on every machine and in every process (BLAS's
+    np.dot, twice as fast here, gave a host process other last bits than fmpy's in-process run:
+    tests/test_native_host.py)."""
+    n = a.shape[0]
+    for r in range(n):
+        row = out[r]
+        row[:] = 0.0
+        for k in range(n):
+            ark = a[r, k]
+            source = b[k]
+            for c in range(n):
+                row[c] += ark * source[c]
 
 
 @compiled_only

@@ -1,5 +1,5 @@
 """The integrator's frictional step: a control period where a joint's friction crosses its steep
-band near rest, with that friction solved in the chain's own modes and the chain evaluated only
+band near rest, with that friction solved in modes of the chain and the chain evaluated only
 at the exponential step's three nodes (compiled).
 
 Where the sensed loop's torque chatter keeps joints sticking and slipping, the smoothed Coulomb
@@ -10,8 +10,8 @@ period the chain's configuration barely moves, so the step here splits the dynam
     q'' = -Lambda q - d q' + B(t) tau_f(C(t) q') + g,
 
 in the modal coordinates of (M_r, K) (K Phi = M_r Phi Lambda, Phi^T M_r Phi = I, z = Phi q;
-d the elastic damping's diagonal in them), M_r the mass matrix at the start of a recent frictional
-period, with the joint rates w = C(t) q' = J(z(t)) z' and the friction's map
+d the elastic damping's diagonal in them), M_r the mass matrix at the start of one of the last
+frictional periods, with the joint rates w = C(t) q' = J(z(t)) z' and the friction's map
 B(t) = Phi^T M_r M(z(t))^-1 J(z(t))^T
 interpolated through the nodes where the chain is evaluated: within a period a joint's rate
 moves by J's change times the other joints' rates, which the band's width of 1e-3 rad/s cannot
@@ -49,7 +49,7 @@ from .kernel import OK, acceleration
 from .kinematics import take, take_matrix
 from .linalg import cholesky, cholesky_solve
 
-REFRESH_AFTER = 25  # frictional steps with one modal basis (50 ms at the control period)
+REFRESH_AFTER = 25  # accepted frictional steps with one modal basis (exponential periods between do not count)
 SUBSTEPS = 16  # of the last solve over the period (and SUBSTEPS / 2 for its error estimate)
 MAX_SUBSTEPS = 64  # where the fast solve's estimate refuses SUBSTEPS, it doubles them up to this
 STAGE_SUBSTEPS = 2  # per period, of the stages' solves (their errors reach the result only through g)
@@ -478,8 +478,8 @@ def frictional_step(chain, chart, z0, v0, a0, mass0, jacobian0, basis, tau, h, r
     """One period ``h`` from (z0, z0', z0'' = a0) by the module's method, in the modal basis
     ``basis`` of a reference mass matrix M_r (:func:`build_basis`, for periods h; any M_r near the
     chain's serves: what differs joins g); M_0 = ``mass0`` and J_0 = ``jacobian0`` at the start.
-    Returns (accepted, z1, z1', z1'', error estimate); accepted, ``ws`` holds the evaluation at
-    (z1, z1') in ``chart`` (the caller follows the chart). ``counts`` (int64, 2) counts the
+    Returns (accepted, z1, z1', z1'', error estimate), refused where ``basis`` is not for h;
+    accepted, ``ws`` holds the evaluation at (z1, z1') in ``chart`` (the caller follows the chart). ``counts`` (int64, 2) counts the
     chain's evaluations and the fast system's substeps; ``work``: :func:`work_size` entries,
     borrowed (z1'' is a view of it, z1 and z1' are arrays of their own)."""
     n = z0.shape[0]

@@ -410,6 +410,8 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
     memo[0] = 0.0
     if status != OK:
         return z, v, chart, status, h_start
+    if linear.shape[0] > 0 and chart_now != chart:
+        ex.forget_chart(linear)  # the chart changed at the start: the linear part was in the one before
     chart_start = chart_now
     if linear.shape[0] > 0:
         # after a frictional step, with a joint still in its band, the exponential step would be
@@ -439,7 +441,7 @@ def advance(model, pivot, branch, second_branch, z, v, duration, h_start, tau, r
                     linear[ex.FRICTIONAL_VALID] = 1.0
                     linear[ex.FRICTIONAL_AGE] = 0.0
                     basis[0] = 0.0
-                if basis[0] != duration:
+                if basis[0] != duration:  # where it fails, the basis stays empty and the step refuses
                     fr.build_basis(ex.frictional_reference(linear, ndof), kf, df, duration, basis)
                 accepted, z_end, v_end, a_end, _ = fr.frictional_step(
                     chain, chart_now, z0, v0, a0, mass0, jacobian0, basis, tau, duration, rtol, atol_position,

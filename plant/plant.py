@@ -60,8 +60,8 @@ class PlantState:
     (:class:`plant.chain.Chart`), the step size, the counters, and the actuators' torques:
     ``applied`` (N m, joints 1..6, acting now) and ``pending`` (rows of the time a torque
     will act and its six values: given, not yet acting); ``linear``: the integrator's
-    exponential step's linear part (:mod:`plant.exponential`; empty: none yet, built at the
-    next step).
+    exponential step's linear part and the frictional step's reference mass matrix
+    (:mod:`plant.exponential`; empty: none yet, built at the next step).
 
     A state built with ``chart=None`` is in the chart the plant is in when it is set
     (for perturbing z of a state taken with :meth:`Plant.get_state`).
@@ -100,14 +100,15 @@ class PlantState:
         count = int(data[fixed + 6]) if data.ndim == 1 and data.size > fixed + 6 else -1
         end = fixed + 7 + 7 * count
         size = int(data[end]) if count >= 0 and data.size > end else -1
-        if count < 0 or size not in (0, exponential.linear_size(dof)) or data.shape != (end + 1 + size,):
+        sizes = (0, exponential.linear_size(dof), exponential.legacy_linear_size(dof))
+        if count < 0 or size not in sizes or data.shape != (end + 1 + size,):
             raise ParameterError(f"plant state of shape {data.shape}: expected ({fixed + 8} + 7 x the torques in "
                                  f"transit + the linear part's 0 or {exponential.linear_size(dof)},) for {dof} "
                                  "degrees of freedom")
         return cls(float(data[0]), data[5:5 + dof].copy(), data[5 + dof:5 + 2 * dof].copy(), float(data[1]),
                    data[5 + 2 * dof:fixed].astype(np.int64), Chart(int(data[2]), int(data[3]), int(data[4])),
                    data[fixed:fixed + 6].copy(), data[fixed + 7:end].reshape(count, 7).copy(),
-                   data[end + 1:].copy())
+                   exponential.current_linear(data[end + 1:].copy(), dof))
 
 
 class Plant:
@@ -268,7 +269,7 @@ class Plant:
         counters[:min(len(COUNTERS), state.counters.size)] = state.counters[:len(COUNTERS)]
         applied = _vector(state.applied, 6, "applied")
         pending = np.array(state.pending, dtype=float).reshape(-1, 7)
-        linear = np.array(state.linear, dtype=float).reshape(-1)
+        linear = exponential.current_linear(np.array(state.linear, dtype=float).reshape(-1), self.dof)
         if linear.size not in (0, exponential.linear_size(self.dof)):
             raise ParameterError(f"state with a linear part of {linear.size} values: expected 0 or "
                                  f"{exponential.linear_size(self.dof)}")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters, frictional, kernel
+from coflex.plant import ActuatorModel, Plant, PlantState, default_parameters, exponential, frictional, kernel
 from coflex.plant.chain import borrow_chain
 from numba import njit
 from scipy.integrate import solve_ivp
@@ -247,6 +247,9 @@ def test_a_restored_state_repeats_bit_for_bit_through_frictional_steps():
             p.step(PERIOD, tau)
         return p.outputs(), p.counters
 
+    # saved with a modal basis in use, which the state carries only as its reference mass matrix
+    assert saved.linear[exponential.FRICTIONAL_VALID] == 1.0
+    assert 0 < saved.linear[exponential.FRICTIONAL_AGE] < frictional.REFRESH_AFTER
     first, counters = continued(plant)
     plant.set_state(saved)
     again, _ = continued(plant)
@@ -257,3 +260,36 @@ def test_a_restored_state_repeats_bit_for_bit_through_frictional_steps():
         for name in ("theta", "omega", "strain", "payload_pose", "payload_rate"):
             np.testing.assert_array_equal(getattr(out, name), getattr(first, name))
     assert counters["frictional_steps"] > 0
+
+
+def test_a_state_saved_before_the_basis_was_kept_continues_with_a_new_one():
+    """A linear part in the layout of states saved before it held the frictional step's
+    reference (its header up to FRICTIONAL_LAST, M_0, D_0) is read as the current one with the
+    basis marked for a rebuild: the same run, to the bit, as the current state so marked."""
+    torques = _stick_slip_torques(90, seed=5)
+    plant = Plant(default_parameters(), ActuatorModel.testbed())
+    for tau in torques[:45]:
+        plant.step(PERIOD, tau)
+    saved = plant.get_state()
+    n = plant.dof
+    header = exponential.LINEAR_HEADER
+    legacy = saved.copy()
+    legacy.linear = np.concatenate((saved.linear[:exponential.FRICTIONAL_VALID],
+                                    saved.linear[header:header + 2 * n * n]))
+    assert legacy.linear.size == exponential.legacy_linear_size(n)
+    marked = saved.copy()
+    marked.linear[exponential.FRICTIONAL_VALID] = 0.0
+
+    def continued(state):
+        p = Plant(default_parameters(), ActuatorModel.testbed())
+        p.set_state(state)
+        for tau in torques[45:]:
+            p.step(PERIOD, tau)
+        return p.outputs(), p.counters["frictional_steps"]
+
+    expected, frictional_steps = continued(marked)
+    assert frictional_steps > 0
+    for state in (legacy, PlantState.from_array(legacy.to_array(), n)):
+        out, _ = continued(state)
+        for name in ("theta", "omega", "strain", "payload_pose"):
+            np.testing.assert_array_equal(getattr(out, name), getattr(expected, name))
