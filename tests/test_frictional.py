@@ -235,6 +235,46 @@ def test_a_period_in_the_basis_of_an_older_mass_matrix_is_as_accurate_as_in_its_
             assert np.max(np.abs(old - true) / scale) <= 1.5 * np.max(np.abs(own - true) / scale) + 0.05, k
 
 
+def test_a_period_refused_in_a_stale_basis_is_taken_in_a_new_one():
+    """The integrator's retry: with the kept basis built from a reference mass matrix ten times
+    the chain's (in the state's linear part), a frictional period is refused in it, then taken in
+    a basis of its own start, to the bit as by a plant whose state asked for a new basis."""
+    torques = _stick_slip_torques(200)
+    plant = Plant(default_parameters(), ActuatorModel.testbed())
+    n = plant.dof
+    reference = slice(exponential.LINEAR_HEADER + 2 * n * n, exponential.LINEAR_HEADER + 3 * n * n)
+    candidates = []
+    for k, tau in enumerate(torques):
+        state = plant.get_state()
+        before = plant.counters["frictional_steps"]
+        plant.step(PERIOD, tau)
+        linear = state.linear
+        if (plant.counters["frictional_steps"] > before and linear[exponential.FRICTIONAL_LAST] == 1.0
+                and linear[exponential.FRICTIONAL_VALID] == 1.0
+                and 0 < linear[exponential.FRICTIONAL_AGE] < frictional.REFRESH_AFTER - 1):
+            candidates.append((state, tau))
+    assert len(candidates) >= 3
+    retried = 0
+    for state, tau in candidates[:3]:
+        stale, fresh = state.copy(), state.copy()
+        stale.linear[reference] *= 10.0
+        fresh.linear[exponential.FRICTIONAL_VALID] = 0.0
+        ends = []
+        for start in (stale, fresh):
+            p = Plant(default_parameters(), ActuatorModel.testbed())
+            p.set_state(start)
+            counters = p.counters
+            p.step(PERIOD, tau)
+            ends.append((p.get_state(), p.counters["rejected_steps"] - counters["rejected_steps"],
+                         p.counters["frictional_steps"] - counters["frictional_steps"]))
+        (stale_end, stale_refused, stale_frictional), (fresh_end, fresh_refused, _) = ends
+        assert stale_frictional == 1 and stale_end.linear[exponential.FRICTIONAL_AGE] == 1.0
+        retried += stale_refused - fresh_refused
+        np.testing.assert_array_equal(stale_end.z, fresh_end.z)
+        np.testing.assert_array_equal(stale_end.z_rate, fresh_end.z_rate)
+    assert retried >= 1  # the stale basis's attempt was refused and counted
+
+
 def test_a_restored_state_repeats_bit_for_bit_through_frictional_steps():
     torques = _stick_slip_torques(120, seed=3)
     plant = Plant(default_parameters(), ActuatorModel.testbed())
