@@ -47,7 +47,7 @@ import numpy as np
 from numba import njit
 
 from .jit import compiled_only
-from .linalg import cholesky, cholesky_solve
+from .linalg import cholesky, cholesky_solve, multiply
 
 # the linear part's serialized state: a valid flag, exponential steps since it was built, calls
 # to leave to the W-method, the next back-off, the friction's stuck joints (a bit mask), the
@@ -161,27 +161,10 @@ def _inverse_spd(a):
 
 
 @compiled_only
-def _multiply(a, b, out):
-    """out = a b for small square matrices, ``out`` distinct from both: a loop along rows, each
-    entry summed over k in order, so the same bits on every machine and in every process (BLAS's
-    np.dot, twice as fast here, gave a host process other last bits than fmpy's in-process run:
-    tests/test_native_host.py)."""
-    n = a.shape[0]
-    for r in range(n):
-        row = out[r]
-        row[:] = 0.0
-        for k in range(n):
-            ark = a[r, k]
-            source = b[k]
-            for c in range(n):
-                row[c] += ark * source[c]
-
-
-@compiled_only
 def _product(a, b):
     """a b, a new matrix."""
     out = np.empty((a.shape[0], b.shape[1]))
-    _multiply(a, b, out)
+    multiply(a, b, out)
     return out
 
 
@@ -218,14 +201,14 @@ def phi_functions(x, first=0):
     q2 = np.empty((n, n))
     q3 = np.empty((n, n))
     product = np.empty((n, n))
-    _multiply(y, y, y2)
-    _multiply(y2, y, y3)
+    multiply(y, y, y2)
+    multiply(y2, y, y3)
     chunks = (TAYLOR_DEGREE + 3) // 3  # phi_3 = sum_i (y^3)^i (c_3i I + c_3i+1 y + c_3i+2 y^2), c_j = 1/(j+3)!
     for i in range(chunks - 1, -1, -1):
         if i == chunks - 1:
             p3[:, :] = 0.0
         else:
-            _multiply(p3, y3, product)
+            multiply(p3, y3, product)
             p3[:, :] = product
         for power in range(3):
             j = 3 * i + power
@@ -238,11 +221,11 @@ def phi_functions(x, first=0):
                     for r in range(n):
                         for c in range(n):
                             p3[r, c] += coefficient * term[r, c]
-    _multiply(y, p3, p2)
+    multiply(y, p3, p2)
     _add_to_diagonal(p2, 0.5)
-    _multiply(y, p2, p1)
+    multiply(y, p2, p1)
     _add_to_diagonal(p1, 1.0)
-    _multiply(y, p1, p0)
+    multiply(y, p1, p0)
     _add_to_diagonal(p0, 1.0)
     for p in (p1, p2, p3, q1, q2, q3):
         p[:, :first] = 0.0
@@ -250,19 +233,19 @@ def phi_functions(x, first=0):
     for level in range(m):
         if level == m - 1:
             half = (p0.copy(), p1.copy(), p2.copy(), p3.copy())
-        _multiply(p0, p3, product)
+        multiply(p0, p3, product)
         for r in range(n):
             for c in range(first, n):
                 q3[r, c] = (product[r, c] + p1[r, c] / 2.0 + p2[r, c] + p3[r, c]) / 8.0
-        _multiply(p0, p2, product)
+        multiply(p0, p2, product)
         for r in range(n):
             for c in range(first, n):
                 q2[r, c] = (product[r, c] + p1[r, c] + p2[r, c]) / 4.0
-        _multiply(p0, p1, product)
+        multiply(p0, p1, product)
         for r in range(n):
             for c in range(first, n):
                 q1[r, c] = (product[r, c] + p1[r, c]) / 2.0
-        _multiply(p0, p0, q0)
+        multiply(p0, p0, q0)
         p0, q0 = q0, p0
         p1, q1 = q1, p1
         p2, q2 = q2, p2

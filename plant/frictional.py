@@ -47,7 +47,7 @@ from .exponential import error_norm
 from .jit import compiled_only
 from .kernel import OK, acceleration
 from .kinematics import take, take_matrix
-from .linalg import cholesky, cholesky_solve
+from .linalg import cholesky, cholesky_solve, multiply
 
 REFRESH_AFTER = 25  # accepted frictional steps with one modal basis (exponential periods between do not count)
 SUBSTEPS = 16  # of the last solve over the period (and SUBSTEPS / 2 for its error estimate)
@@ -323,12 +323,7 @@ def build_basis(reference, stiffness, damping, h, basis):
     if not modal_basis(reference, lower, stiffness, damping, phi, lam, modal_damping, np.empty((n, n)),
                        np.empty((n, n)), np.empty(n)):
         return False
-    for k in range(n):
-        for r in range(n):
-            acc = 0.0
-            for c in range(n):
-                acc += phi[c, k] * reference[c, r]
-            phi_t_mass[k, r] = acc
+    multiply(phi.T, reference, phi_t_mass)
     for k in range(n):
         mode_matrices(lam[k], modal_damping[k], h / SUBSTEPS, modes[LEVEL_FINE, k])
         mode_matrices(lam[k], modal_damping[k], 2.0 * h / SUBSTEPS, modes[LEVEL_HALF, k])
@@ -453,14 +448,8 @@ def _node_maps(jacobian, lower, phi, phi_t_mass, c_out, b_out, solved):
     there; ``solved``: 6 x n scratch, the rows of (M^-1 J^T)^T). Along rows: every inner loop
     runs over contiguous memory."""
     n = phi.shape[0]
+    multiply(jacobian, phi, c_out)
     for j in range(6):
-        row = c_out[j]
-        row[:] = 0.0
-        for r in range(n):
-            jr = jacobian[j, r]
-            source = phi[r]
-            for k in range(n):
-                row[k] += jr * source[k]
         cholesky_solve(lower, jacobian[j], solved[j])
     for k in range(n):
         mass_row = phi_t_mass[k]

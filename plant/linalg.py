@@ -10,6 +10,22 @@ from numba import njit
 from .jit import compiled_only
 
 
+@compiled_only
+def multiply(a, b, out):
+    """out = a b (``out`` distinct from both): a loop along rows, each entry summed over k in
+    order, so the same bits on every machine and in every process (BLAS's np.dot, twice as fast
+    at 22 x 22, gave a native host's process other last bits than fmpy's in-process run:
+    tests/test_native_host.py)."""
+    for r in range(a.shape[0]):
+        row = out[r]
+        row[:] = 0.0
+        for k in range(a.shape[1]):
+            ark = a[r, k]
+            source = b[k]
+            for c in range(b.shape[1]):
+                row[c] += ark * source[c]
+
+
 @njit(cache=True)
 def cholesky(a, lower):
     """The lower Cholesky factor of the symmetric ``a`` into ``lower``; False if ``a`` is not
